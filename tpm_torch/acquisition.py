@@ -1,0 +1,282 @@
+"""Acquisition geometry, push description and spectrum settings.
+
+Everything is in SI units: positions in m, times in s, density in kg/m^3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Acquisition", "uniform_grid", "next_pow2", "next_fast_len"]
+
+_TAPERS = (None, "hann", "tukey")
+
+
+def next_pow2(n: int) -> int:
+    """Smallest power of two >= n."""
+    return 1 << max(0, math.ceil(math.log2(max(1, n))))
+
+
+def next_fast_len(n: int) -> int:
+    """Smallest even 5-smooth integer (2^a 3^b 5^c, a >= 1) >= n: a fast FFT length."""
+    m = max(2, int(n))
+    while True:
+        r = m
+        for p in (2, 3, 5):
+            while r % p == 0:
+                r //= p
+        if r == 1 and m % 2 == 0:
+            return m
+        m += 1
+
+
+def uniform_grid(values: Any, name: str, unit: str, min_points: int = 2) -> tuple[float, float, int]:
+    """Check that ``values`` is a 1-D, finite, strictly increasing, uniform grid.
+
+    Returns
+    -------
+    (start, step, count)
+    """
+    try:
+        arr = np.asarray(values.detach().cpu() if hasattr(values, "detach") else values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a 1-D array of numbers in {unit}; got {type(values)!r}") from exc
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be 1-D (in {unit}); got an array of shape {arr.shape}")
+    if arr.size < min_points:
+        raise ValueError(f"{name} needs at least {min_points} samples; got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    d = np.diff(arr)
+    if np.any(d <= 0):
+        i = int(np.argmax(d <= 0))
+        raise ValueError(
+            f"{name} must be strictly increasing; {name}[{i}]={arr[i]:.6g} {unit} is followed by "
+            f"{arr[i + 1]:.6g} {unit}"
+        )
+    step = (arr[-1] - arr[0]) / (arr.size - 1)
+    dev = np.max(np.abs(d - step))
+    if dev > 1e-3 * step:
+        raise ValueError(
+            f"{name} must be uniformly spaced: mean step {step:.6g} {unit}, but a step deviates by "
+            f"{dev:.3g} {unit} (resample onto a uniform grid first)"
+        )
+    return float(arr[0]), float(step), int(arr.size)
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """Sampling grid of a shear wave elastography acquisition and the push that produced it.
+
+    Parameters
+    ----------
+    x : array-like, shape (nx,)
+        Lateral positions of the tracking line, m, measured from the push axis. Uniform and > 0.
+    t : array-like, shape (nt,)
+        Sample times, s, with t = 0 at the push start. Uniform and increasing.
+    push_duration : float
+        Duration T of the rectangular push, s (paper eq. 3).
+    push_sigma : float
+        Lateral Gaussian standard deviation of the push, m.
+    push_sigma_z : float or None
+        Axial Gaussian standard deviation of the push, m; ``None`` is an infinitely long push
+        (only the 2D model is possible then).
+    density : float
+        Mass density rho, kg/m^3.
+    pad_factor : float
+        Zero padding of the 2D FFT: each axis is padded to the smallest even 5-smooth length
+        (2^a 3^b 5^c) that is at least ``pad_factor`` times its length, unless ``nfft_x`` / ``nfft_t``
+        or ``df`` / ``dk`` say otherwise.
+    nfft_x, nfft_t : int or None
+        Explicit FFT lengths along x and t (>= nx and nt).
+    df : float or None
+        Target frequency resolution, Hz (sets ``nfft_t`` to the next fast length that reaches it).
+    dk : float or None
+        Target wavenumber resolution, rad/m (sets ``nfft_x`` likewise).
+    taper : {None, "hann", "tukey"}
+        Optional window applied along x and t before the FFT.
+    max_wave_speed : float
+        Largest shear wave speed the simulator must represent without wrap-around, m/s. Sets the
+        wavenumber quadrature step (see :mod:`tpm_torch.forward`). The default 6 m/s covers
+        G0 up to 36 kPa at 1000 kg/m^3; the fit raises it to match its upper bound on G0.
+    """
+
+    x: tuple[float, ...]
+    t: tuple[float, ...]
+    push_duration: float = 400e-6
+    push_sigma: float = 0.3e-3
+    push_sigma_z: float | None = None
+    density: float = 1000.0
+    pad_factor: float = 4.0
+    nfft_x: int | None = None
+    nfft_t: int | None = None
+    df: float | None = None
+    dk: float | None = None
+    taper: str | None = None
+    max_wave_speed: float = 6.0
+    # derived grid descriptors, filled in __post_init__
+    x0: float = field(init=False, repr=False, compare=False)
+    dx: float = field(init=False, repr=False, compare=False)
+    nx: int = field(init=False, repr=False, compare=False)
+    t0: float = field(init=False, repr=False, compare=False)
+    dt: float = field(init=False, repr=False, compare=False)
+    nt: int = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        x0, dx, nx = uniform_grid(self.x, "x", "m", min_points=4)
+        t0, dt, nt = uniform_grid(self.t, "t", "s", min_points=4)
+        if x0 <= 0:
+            raise ValueError(
+                f"x must be > 0 (lateral distance from the push axis, m); got x[0]={x0:.6g} m. "
+                "Mirror data from the other side of the push (tpm_torch.io.mirror) first."
+            )
+        if x0 + (nx - 1) * dx > 1.0:
+            raise ValueError(
+                f"x reaches {x0 + (nx - 1) * dx:.3g} m; positions must be in metres (did you pass mm?)"
+            )
+        if dx < 1e-6:
+            raise ValueError(f"x step {dx:.3g} m is below 1 um; positions must be in metres")
+        if t0 + (nt - 1) * dt > 10.0 or dt > 0.1:
+            raise ValueError(
+                f"t spans up to {t0 + (nt - 1) * dt:.3g} s with step {dt:.3g} s; times must be in "
+                "seconds (did you pass ms?)"
+            )
+        if t0 + (nt - 1) * dt <= 0:
+            raise ValueError("t must reach past the push start (t = 0)")
+        object.__setattr__(self, "x", tuple(float(x0 + i * dx) for i in range(nx)))
+        object.__setattr__(self, "t", tuple(float(t0 + i * dt) for i in range(nt)))
+        for name, val in (("x0", x0), ("dx", dx), ("nx", nx), ("t0", t0), ("dt", dt), ("nt", nt)):
+            object.__setattr__(self, name, val)
+        _positive(self.push_duration, "push_duration", "s", upper=0.1)
+        _positive(self.push_sigma, "push_sigma", "m", upper=0.05)
+        if self.push_sigma_z is not None:
+            _positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)
+        _positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
+        _positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
+        if not (self.pad_factor >= 1.0):
+            raise ValueError(f"pad_factor must be >= 1; got {self.pad_factor}")
+        if self.taper not in _TAPERS:
+            raise ValueError(f"taper must be one of {_TAPERS}; got {self.taper!r}")
+        for name, n in (("nfft_x", nx), ("nfft_t", nt)):
+            val = getattr(self, name)
+            if val is not None and (int(val) != val or val < n):
+                raise ValueError(f"{name} must be an integer >= the number of samples ({n}); got {val}")
+        for name in ("df", "dk"):
+            val = getattr(self, name)
+            if val is not None:
+                _positive(val, name, "Hz" if name == "df" else "rad/m")
+
+    # ------------------------------------------------------------------ grids
+    @classmethod
+    def from_grid(cls, x0: float, dx: float, nx: int, t0: float, dt: float, nt: int, **kw: Any) -> Acquisition:
+        """Build an acquisition from grid descriptors (start, step, count), in m and s."""
+        return cls(x=tuple(x0 + i * dx for i in range(int(nx))), t=tuple(t0 + i * dt for i in range(int(nt))), **kw)
+
+    @classmethod
+    def paper(cls, **kw: Any) -> Acquisition:
+        """The paper's in silico grid: dx 0.25 mm, 120 points from 0.25 mm; dt 0.1 ms, 150 samples."""
+        return cls.from_grid(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150, **kw)
+
+    def replace(self, **kw: Any) -> Acquisition:
+        """A copy with some fields changed (``x`` and ``t`` may be given as arrays)."""
+        return replace(self, **kw)
+
+    @property
+    def x_max(self) -> float:
+        """Largest lateral position, m."""
+        return self.x0 + (self.nx - 1) * self.dx
+
+    @property
+    def t_max(self) -> float:
+        """Last sample time, s."""
+        return self.t0 + (self.nt - 1) * self.dt
+
+    @property
+    def fft_shape(self) -> tuple[int, int]:
+        """(nfft_x, nfft_t) used by the f-k transform."""
+        if self.nfft_x is not None:
+            nfx = int(self.nfft_x)
+        elif self.dk is not None:
+            nfx = next_fast_len(max(self.nx, math.ceil(2 * math.pi / (self.dk * self.dx))))
+        else:
+            nfx = next_fast_len(math.ceil(self.pad_factor * self.nx))
+        if self.nfft_t is not None:
+            nft = int(self.nfft_t)
+        elif self.df is not None:
+            nft = next_fast_len(max(self.nt, math.ceil(1.0 / (self.df * self.dt))))
+        else:
+            nft = next_fast_len(math.ceil(self.pad_factor * self.nt))
+        return nfx, nft
+
+    @property
+    def f_nyquist(self) -> float:
+        """Nyquist frequency, Hz."""
+        return 0.5 / self.dt
+
+    @property
+    def k_nyquist(self) -> float:
+        """Nyquist wavenumber, rad/m."""
+        return math.pi / self.dx
+
+    def x_array(self) -> np.ndarray:
+        """x as a float64 numpy array, m."""
+        return self.x0 + self.dx * np.arange(self.nx)
+
+    def t_array(self) -> np.ndarray:
+        """t as a float64 numpy array, s."""
+        return self.t0 + self.dt * np.arange(self.nt)
+
+    def key(self) -> tuple:
+        """Hashable description (used to cache kernels)."""
+        out = []
+        for f in fields(self):
+            if f.name in ("x", "t") or not f.init:
+                continue
+            out.append(getattr(self, f.name))
+        return (self.x0, self.dx, self.nx, self.t0, self.dt, self.nt, *out)
+
+    def __hash__(self) -> int:
+        return hash(self.key())
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Acquisition) and _close_keys(self.key(), other.key())
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-friendly description (grid as start/step/count)."""
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.init and f.name not in ("x", "t")}
+        d.update(x0=self.x0, dx=self.dx, nx=self.nx, t0=self.t0, dt=self.dt, nt=self.nt)
+        return d
+
+    @classmethod
+    def from_description(cls, d: dict[str, Any]) -> Acquisition:
+        """Inverse of :meth:`describe`."""
+        d = dict(d)
+        grid = {k: d.pop(k) for k in ("x0", "dx", "nx", "t0", "dt", "nt")}
+        return cls.from_grid(**grid, **d)
+
+
+def _close_keys(a: tuple, b: tuple) -> bool:
+    if len(a) != len(b):
+        return False
+    for u, v in zip(a, b):
+        if isinstance(u, float) and isinstance(v, float):
+            if not math.isclose(u, v, rel_tol=1e-9, abs_tol=0.0):
+                return False
+        elif u != v:
+            return False
+    return True
+
+
+def _positive(value: Any, name: str, unit: str, lower: float = 0.0, upper: float | None = None) -> None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number in {unit}; got {value!r}") from exc
+    if not math.isfinite(v) or v <= lower:
+        raise ValueError(f"{name} must be finite and > {lower:g} {unit}; got {value!r}")
+    if upper is not None and v > upper:
+        raise ValueError(f"{name} = {v:.6g} {unit} is implausibly large (> {upper:g} {unit}); check units")
