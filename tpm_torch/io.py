@@ -1,0 +1,294 @@
+"""Reading and writing x-t shear wave data and fit results.
+
+Supported files: ``.npz`` (numpy), ``.mat`` (MATLAB v5 through scipy, v7.3 through h5py) and
+``.h5`` / ``.hdf5``. Variables: ``v`` [nx, nt] particle velocity (m/s), ``x`` [nx] lateral position (m),
+``t`` [nt] time (s). Other variables are ignored. QIBA-style names (``arfidata`` for v, ``lat`` for x)
+are accepted; units other than SI are declared explicitly (``x_unit="mm"``), never guessed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .acquisition import Acquisition, uniform_grid
+
+__all__ = ["SWEData", "load", "save", "save_json", "mirror", "UNIT_SCALE"]
+
+UNIT_SCALE = {
+    "m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6,
+    "s": 1.0, "ms": 1e-3, "us": 1e-6,
+    "m/s": 1.0, "mm/s": 1e-3, "um/s": 1e-6,
+}
+_ALIASES = {
+    "v": ("v", "arfidata", "vel", "velocity", "particle_velocity"),
+    "x": ("x", "lat", "lateral", "x_m"),
+    "t": ("t", "time", "t_s"),
+}
+
+
+@dataclass
+class SWEData:
+    """One x-t acquisition: v [nx, nt] (m/s) sampled at x [nx] (m, from the push axis) and t [nt] (s).
+
+    ``v`` may also carry leading batch dimensions [..., nx, nt] (several acquisitions on one grid).
+    """
+
+    v: np.ndarray
+    x: np.ndarray
+    t: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        v = self.v.detach().cpu().numpy() if isinstance(self.v, torch.Tensor) else np.asarray(self.v)
+        self.x = np.asarray(self.x.detach().cpu() if isinstance(self.x, torch.Tensor) else self.x, dtype=float).reshape(-1)
+        self.t = np.asarray(self.t.detach().cpu() if isinstance(self.t, torch.Tensor) else self.t, dtype=float).reshape(-1)
+        if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
+            raise ValueError(f"v must be a real numeric array; got dtype {v.dtype}")
+        v = v.astype(np.float64, copy=False)
+        if v.ndim < 2:
+            raise ValueError(f"v must have shape [nx, nt]; got {v.shape}")
+        if v.shape[-2:] != (self.x.size, self.t.size):
+            if v.ndim == 2 and v.shape == (self.t.size, self.x.size):
+                raise ValueError(
+                    f"v has shape {v.shape} = [nt, nx]; the layout is [nx, nt] = [{self.x.size}, {self.t.size}] "
+                    "(transpose it, or pass transpose=True to load)"
+                )
+            raise ValueError(
+                f"v shape {v.shape} does not match x ({self.x.size} points) and t ({self.t.size} samples): "
+                "expected [..., nx, nt]"
+            )
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"v contains {int(np.sum(~np.isfinite(v)))} NaN or inf values")
+        uniform_grid(self.x, "x", "m")
+        uniform_grid(self.t, "t", "s")
+        self.v = v
+
+    def acquisition(self, **kwargs: Any) -> Acquisition:
+        """The :class:`Acquisition` of this grid with push/spectrum options (SI units)."""
+        return Acquisition(x=self.x, t=self.t, **kwargs)
+
+    def window(self, x_window: Sequence[float] | None = None, t_window: Sequence[float] | None = None) -> SWEData:
+        """Keep x_window[0] <= x <= x_window[1] (m) and t_window[0] <= t <= t_window[1] (s)."""
+        xm = _window_mask(self.x, x_window, "x_window", "m")
+        tm = _window_mask(self.t, t_window, "t_window", "s")
+        return SWEData(self.v[..., xm, :][..., tm], self.x[xm], self.t[tm], dict(self.meta))
+
+    def tensor(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+        return torch.as_tensor(self.v, dtype=dtype)
+
+
+def _window_mask(values: np.ndarray, win: Sequence[float] | None, name: str, unit: str) -> np.ndarray:
+    if win is None:
+        return np.ones(values.size, dtype=bool)
+    lo, hi = (float(w) for w in win)
+    if not hi > lo:
+        raise ValueError(f"{name} must satisfy min < max; got ({lo:g}, {hi:g}) {unit}")
+    tol = 1e-9 * max(abs(lo), abs(hi), 1e-12)
+    mask = (values >= lo - tol) & (values <= hi + tol)
+    if mask.sum() < 4:
+        raise ValueError(
+            f"{name} ({lo:g}, {hi:g}) {unit} keeps {int(mask.sum())} samples; the data span "
+            f"[{values[0]:g}, {values[-1]:g}] {unit} and at least 4 are needed"
+        )
+    return mask
+
+
+def mirror(data: SWEData) -> SWEData:
+    """Data recorded at x < 0 (waves travelling towards -x) as outward data at x > 0."""
+    if np.all(data.x < 0):
+        order = np.argsort(-data.x)
+        return SWEData(data.v[..., order, :], -data.x[order], data.t, dict(data.meta))
+    raise ValueError("mirror expects data recorded entirely at x < 0 (the other side of the push)")
+
+
+def _pick(names: Sequence[str], store: Mapping[str, Any], role: str, path: Path):
+    for n in _ALIASES[role]:
+        for key in names:
+            if key.lower() == n:
+                return key
+    raise ValueError(
+        f"{path}: no variable for {role!r}; looked for {list(_ALIASES[role])}, found {sorted(names)}"
+    )
+
+
+def _read_raw(path: Path) -> dict[str, np.ndarray]:
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            return {k: np.asarray(z[k]) for k in z.files}
+    if suffix == ".mat":
+        from scipy.io import loadmat
+
+        try:
+            raw = loadmat(path)
+            return {k: np.asarray(v) for k, v in raw.items() if not k.startswith("__")}
+        except NotImplementedError:  # MATLAB v7.3 files are HDF5
+            return _read_h5(path, matlab=True)
+    if suffix in (".h5", ".hdf5"):
+        return _read_h5(path, matlab=False)
+    raise ValueError(f"{path}: unsupported file type {suffix!r}; use .npz, .mat, .h5 or .hdf5")
+
+
+def _read_h5(path: Path, matlab: bool) -> dict[str, np.ndarray]:
+    import h5py
+
+    out = {}
+    with h5py.File(path, "r") as f:
+        for k, ds in f.items():
+            if isinstance(ds, h5py.Dataset) and ds.dtype.kind in "fiu":
+                arr = np.asarray(ds)
+                # MATLAB v7.3 stores arrays column-major: transpose back to MATLAB's order
+                out[k] = arr.T if matlab else arr
+        if "attrs" not in out:
+            out["__attrs__"] = dict(f.attrs)  # type: ignore[assignment]
+    return out
+
+
+def load(
+    path: str | os.PathLike,
+    x_unit: str = "m",
+    t_unit: str = "s",
+    v_unit: str = "m/s",
+    x_window: Sequence[float] | None = None,
+    t_window: Sequence[float] | None = None,
+    mirror_negative: bool = False,
+    transpose: bool = False,
+) -> SWEData:
+    """Read one acquisition.
+
+    Parameters
+    ----------
+    path : path
+        ``.npz``, ``.mat`` (v5 or v7.3) or ``.h5``.
+    x_unit, t_unit, v_unit : str
+        Units in the file (``"mm"``, ``"ms"``, ``"mm/s"``, ...); values are converted to SI.
+    x_window, t_window : (float, float), optional
+        Truncation windows in SI (m, s), applied after unit conversion and mirroring.
+    mirror_negative : bool
+        Data recorded on the other side of the push (x < 0) are mirrored to x > 0.
+    transpose : bool
+        The file stores v as [nt, nx].
+    """
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"{p}: no such file")
+    for unit in (x_unit, t_unit, v_unit):
+        if unit not in UNIT_SCALE:
+            raise ValueError(f"unknown unit {unit!r}; known: {sorted(UNIT_SCALE)}")
+    try:
+        raw = _read_raw(p)
+    except ValueError:
+        raise
+    except Exception as exc:  # corrupt or unreadable files
+        raise ValueError(f"{p}: cannot read file ({type(exc).__name__}: {exc})") from exc
+    attrs = raw.pop("__attrs__", {}) if isinstance(raw.get("__attrs__"), dict) else {}
+    names = [k for k in raw if not k.startswith("__")]
+    kv, kx, kt = (_pick(names, raw, r, p) for r in ("v", "x", "t"))
+    v = np.asarray(raw[kv], dtype=float)
+    x = np.asarray(raw[kx], dtype=float).reshape(-1) * UNIT_SCALE[x_unit]
+    t = np.asarray(raw[kt], dtype=float).reshape(-1) * UNIT_SCALE[t_unit]
+    v = v * UNIT_SCALE[v_unit]
+    if transpose:
+        v = np.swapaxes(v, -1, -2)
+    meta = {"path": str(p), "variables": {"v": kv, "x": kx, "t": kt}}
+    meta.update({k: _jsonable(a) for k, a in attrs.items()})
+    if "meta_json" in raw:
+        pass
+    if np.all(x < 0):
+        if not mirror_negative:
+            raise ValueError(
+                f"{p}: all x are negative (data from the other side of the push); pass mirror_negative=True "
+                "(CLI: --mirror) to use them as outward data"
+            )
+        order = np.argsort(-x)
+        x, v = -x[order], v[..., order, :]
+    data = SWEData(v, x, t, meta)
+    if x_window is not None or t_window is not None:
+        data = data.window(x_window, t_window)
+    return data
+
+
+def _jsonable(a: Any) -> Any:
+    if isinstance(a, bytes):
+        return a.decode(errors="replace")
+    if isinstance(a, np.generic):
+        return a.item()
+    if isinstance(a, np.ndarray):
+        return a.tolist()
+    return a
+
+
+def _atomic_write(path: Path, writer) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix + ".tmp")
+    os.close(fd)
+    try:
+        writer(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save(path: str | os.PathLike, data: SWEData, attrs: Mapping[str, Any] | None = None) -> Path:
+    """Write an acquisition in a format :func:`load` reads (by suffix: .npz, .mat, .h5)."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    arrays = {"v": data.v, "x": data.x, "t": data.t}
+    attrs = {k: v for k, v in (attrs or {}).items() if v is not None}
+    if suffix == ".npz":
+        def w(tmp):
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays, meta_json=np.asarray(json.dumps(attrs, default=float)))
+    elif suffix == ".mat":
+        from scipy.io import savemat
+
+        def w(tmp):
+            savemat(tmp, {k: np.asarray(a) for k, a in arrays.items()})
+    elif suffix in (".h5", ".hdf5"):
+        import h5py
+
+        def w(tmp):
+            with h5py.File(tmp, "w") as f:
+                for k, a in arrays.items():
+                    f.create_dataset(k, data=a)
+                for k, a in attrs.items():
+                    f.attrs[k] = json.dumps(a, default=float) if isinstance(a, (dict, list)) else a
+    else:
+        raise ValueError(f"{p}: unsupported output type {suffix!r}; use .npz, .mat or .h5")
+    _atomic_write(p, w)
+    return p
+
+
+def save_json(path: str | os.PathLike, obj: Mapping[str, Any]) -> Path:
+    """Write a JSON file atomically (NaN written as null)."""
+    p = Path(path)
+    text = json.dumps(_clean(obj), indent=2)
+    _atomic_write(p, lambda tmp: Path(tmp).write_text(text))
+    return p
+
+
+def _clean(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, torch.Tensor):
+        return _clean(o.detach().cpu().tolist())
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    if isinstance(o, np.generic):
+        return _clean(o.item())
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o

@@ -1,0 +1,238 @@
+"""Batched L-BFGS with a strong Wolfe line search, one independent problem per batch row.
+
+Each row keeps its own curvature pairs, step length and stopping state, so hundreds of small fits
+run in one set of batched objective evaluations without influencing each other.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["BatchedLBFGSResult", "batched_lbfgs"]
+
+Closure = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+
+
+@dataclass
+class BatchedLBFGSResult:
+    """Per-row outcome (shapes [B] or [B, P])."""
+
+    x: Tensor
+    fun: Tensor
+    grad: Tensor
+    nit: Tensor
+    nfev: Tensor
+    status: Tensor  # 0 gtol, 1 ftol, 2 max_iter, 3 line search made no progress, 4 non-finite
+    messages: list[str]
+
+
+_MESSAGES = {
+    0: "converged: gradient norm below gtol",
+    1: "converged: relative objective change below ftol",
+    2: "stopped: maximum number of iterations reached",
+    3: "converged: no further decrease along the search direction (objective change below ftol_ls)",
+    4: "failed: objective or gradient is not finite",
+    5: "stopped: line search could not decrease the objective",
+}
+
+
+def _two_loop(g: Tensor, s_hist: Tensor, y_hist: Tensor, count: Tensor) -> Tensor:
+    """L-BFGS direction -H g for each row; histories [B, m, P], newest last; count [B]."""
+    b, m, _ = s_hist.shape
+    q = g.clone()
+    ys = (y_hist * s_hist).sum(-1)  # [B, m]
+    valid = (torch.arange(m, device=g.device)[None, :] >= (m - count)[:, None]) & (ys > 0)
+    rho = torch.where(valid, 1.0 / torch.where(valid, ys, torch.ones_like(ys)), torch.zeros_like(ys))
+    alpha = torch.zeros(b, m, dtype=g.dtype, device=g.device)
+    for i in range(m - 1, -1, -1):
+        a = rho[:, i] * (s_hist[:, i] * q).sum(-1)
+        alpha[:, i] = a
+        q = q - a[:, None] * y_hist[:, i]
+    yy = (y_hist[:, -1] * y_hist[:, -1]).sum(-1)
+    gamma = torch.where(valid[:, -1], ys[:, -1] / torch.where(valid[:, -1], yy, torch.ones_like(yy)), torch.ones_like(yy))
+    r = gamma[:, None] * q
+    for i in range(m):
+        beta = rho[:, i] * (y_hist[:, i] * r).sum(-1)
+        r = r + s_hist[:, i] * (alpha[:, i] - beta)[:, None]
+    return -r
+
+
+def batched_lbfgs(
+    closure: Closure,
+    x0: Tensor,
+    max_iter: int = 100,
+    history: int = 10,
+    gtol: float = 1e-7,
+    ftol: float = 1e-10,
+    c1: float = 1e-4,
+    c2: float = 0.9,
+    max_ls: int = 20,
+    max_step: float = 2.0,
+) -> BatchedLBFGSResult:
+    """Minimise B independent problems.
+
+    Parameters
+    ----------
+    closure : callable
+        ``closure(x, rows) -> (f, g)`` with x [n, P] the points of the rows ``rows`` [n] (long) and
+        f [n], g [n, P] the objectives and gradients there.
+    x0 : Tensor [B, P]
+        Starting points.
+    max_step : float
+        Largest step (inf-norm, in x units) of the first trial of each line search.
+    """
+    x = x0.clone()
+    bsz, p = x.shape
+    dev, dt = x.device, x.dtype
+    rows_all = torch.arange(bsz, device=dev)
+    f, g = closure(x, rows_all)
+    nfev = torch.ones(bsz, dtype=torch.long, device=dev)
+    nit = torch.zeros(bsz, dtype=torch.long, device=dev)
+    status = torch.full((bsz,), -1, dtype=torch.long, device=dev)
+    bad = ~torch.isfinite(f) | ~torch.all(torch.isfinite(g), -1)
+    status[bad] = 4
+    status[(status < 0) & (g.abs().amax(-1) <= gtol)] = 0
+    s_hist = torch.zeros(bsz, history, p, dtype=dt, device=dev)
+    y_hist = torch.zeros_like(s_hist)
+    count = torch.zeros(bsz, dtype=torch.long, device=dev)
+
+    for _ in range(max_iter):
+        act = status < 0
+        if not act.any():
+            break
+        idx = rows_all[act]
+        d = _two_loop(g[idx], s_hist[idx], y_hist[idx], count[idx])
+        gd = (g[idx] * d).sum(-1)
+        # fall back to steepest descent where the direction is not a descent direction
+        not_desc = ~(gd < 0)
+        d[not_desc] = -g[idx][not_desc]
+        gd = (g[idx] * d).sum(-1)
+        first = count[idx] == 0
+        dn = d.abs().amax(-1)
+        a0 = torch.where(first, torch.clamp(1.0 / dn, max=1.0), torch.ones_like(dn))
+        a0 = torch.minimum(a0, max_step / dn.clamp_min(1e-300))
+        step, f_new, g_new, ok, evals = _strong_wolfe(closure, idx, x[idx], f[idx], gd, d, a0, c1, c2, max_ls)
+        nfev[idx] += evals
+        nit[idx] += 1
+        s = step[:, None] * d
+        y = g_new - g[idx]
+        decreased = f_new < f[idx]
+        accept = ok | decreased
+        xi = torch.where(accept[:, None], x[idx] + s, x[idx])
+        fi = torch.where(accept, f_new, f[idx])
+        gi = torch.where(accept[:, None], g_new, g[idx])
+        rel = (f[idx] - fi).abs() / torch.clamp(torch.maximum(f[idx].abs(), fi.abs()), min=1e-300)
+        # history update where the curvature condition holds
+        upd = accept & ((s * y).sum(-1) > 1e-12 * (y * y).sum(-1).sqrt() * (s * s).sum(-1).sqrt())
+        sh, yh = s_hist[idx], y_hist[idx]
+        sh = torch.where(upd[:, None, None], torch.cat([sh[:, 1:], s[:, None]], 1), sh)
+        yh = torch.where(upd[:, None, None], torch.cat([yh[:, 1:], y[:, None]], 1), yh)
+        s_hist[idx], y_hist[idx] = sh, yh
+        count[idx] = torch.where(upd, (count[idx] + 1).clamp(max=history), count[idx])
+        x[idx], f[idx], g[idx] = xi, fi, gi
+        st = torch.full_like(idx, -1)
+        st = torch.where(~accept & (rel <= 1e-6), torch.full_like(st, 3), st)
+        st = torch.where(~accept & (rel > 1e-6), torch.full_like(st, 5), st)
+        st = torch.where(accept & (rel <= ftol), torch.full_like(st, 1), st)
+        st = torch.where(accept & (gi.abs().amax(-1) <= gtol), torch.full_like(st, 0), st)
+        st = torch.where(~torch.isfinite(fi) | ~torch.all(torch.isfinite(gi), -1), torch.full_like(st, 4), st)
+        # a row whose line search failed gets one more try with its memory cleared
+        retry = (st == 5) & (count[idx] > 0)
+        count[idx] = torch.where(retry, torch.zeros_like(count[idx]), count[idx])
+        st = torch.where(retry, torch.full_like(st, -1), st)
+        # a failed search right after a reset, at no decrease: no progress is possible
+        st = torch.where((st == 5), torch.full_like(st, 3), st)
+        status[idx] = st
+    status[status < 0] = 2
+    msgs = [_MESSAGES[int(s)] for s in status.tolist()]
+    return BatchedLBFGSResult(x=x, fun=f, grad=g, nit=nit, nfev=nfev, status=status, messages=msgs)
+
+
+def _cubic_min(a, fa, ga, b, fb, gb):
+    """Minimiser of the cubic through (a, fa, ga), (b, fb, gb), safeguarded into the bracket."""
+    d1 = ga + gb - 3 * (fa - fb) / (a - b)
+    rad = d1 * d1 - ga * gb
+    d2 = torch.sqrt(rad.clamp_min(0)) * torch.sign(b - a)
+    t = b - (b - a) * (gb + d2 - d1) / (gb - ga + 2 * d2)
+    lo, hi = torch.minimum(a, b), torch.maximum(a, b)
+    mid = 0.5 * (a + b)
+    good = (rad >= 0) & torch.isfinite(t) & (t > lo + 0.1 * (hi - lo)) & (t < hi - 0.1 * (hi - lo))
+    return torch.where(good, t, mid)
+
+
+def _strong_wolfe(closure, idx, x, f0, gd0, d, a0, c1, c2, max_ls):
+    """Vectorised strong Wolfe search (Nocedal & Wright, alg. 3.5/3.6) for each row."""
+    n = idx.shape[0]
+    dev, dt = x.device, x.dtype
+    zeros = torch.zeros(n, dtype=dt, device=dev)
+    a_lo, f_lo, g_lo = zeros.clone(), f0.clone(), gd0.clone()
+    a_hi, f_hi, g_hi = zeros.clone(), f0.clone(), gd0.clone()
+    bracketed = torch.zeros(n, dtype=torch.bool, device=dev)
+    done = torch.zeros(n, dtype=torch.bool, device=dev)
+    a = a0.clone()
+    best_a, best_f = zeros.clone(), f0.clone()
+    best_g = torch.zeros_like(x)
+    evals = torch.zeros(n, dtype=torch.long, device=dev)
+    for _ in range(max_ls):
+        live = ~done
+        if not live.any():
+            break
+        li = torch.nonzero(live).squeeze(-1)
+        fa, ga_full = closure(x[li] + a[li, None] * d[li], idx[li])
+        evals[li] += 1
+        ga = (ga_full * d[li]).sum(-1)
+        finite = torch.isfinite(fa) & torch.isfinite(ga)
+        fa = torch.where(finite, fa, torch.full_like(fa, float("inf")))
+        # track the best point seen (used if the search ends without Wolfe)
+        better = fa < best_f[li]
+        best_a[li] = torch.where(better, a[li], best_a[li])
+        best_f[li] = torch.where(better, fa, best_f[li])
+        best_g[li] = torch.where(better[:, None], ga_full, best_g[li])
+        armijo_fail = (fa > f0[li] + c1 * a[li] * gd0[li]) | (bracketed[li] & (fa >= f_lo[li]))
+        curv_ok = ga.abs() <= -c2 * gd0[li]
+        accept = ~armijo_fail & curv_ok
+        # update brackets
+        al, fl, gl = a_lo[li], f_lo[li], g_lo[li]
+        ah, fh, gh = a_hi[li], f_hi[li], g_hi[li]
+        br = bracketed[li]
+        # case 1: Armijo fails -> [lo, a]
+        c1m = armijo_fail & ~accept
+        ah = torch.where(c1m, a[li], ah)
+        fh = torch.where(c1m, fa, fh)
+        gh = torch.where(c1m, ga, gh)
+        # case 2: sufficient decrease, curvature fails
+        c2m = ~armijo_fail & ~accept
+        flip = c2m & (ga * (ah - al) >= 0) & br
+        ah = torch.where(flip, al, ah)
+        fh = torch.where(flip, fl, fh)
+        gh = torch.where(flip, gl, gh)
+        # without a bracket, a positive slope at a lower value closes one at [a, lo]
+        close = c2m & ~br & (ga >= 0)
+        ah = torch.where(close, al, ah)
+        fh = torch.where(close, fl, fh)
+        gh = torch.where(close, gl, gh)
+        al = torch.where(c2m, a[li], al)
+        fl = torch.where(c2m, fa, fl)
+        gl = torch.where(c2m, ga, gl)
+        br_new = br | c1m | close
+        a_lo[li], f_lo[li], g_lo[li] = al, fl, gl
+        a_hi[li], f_hi[li], g_hi[li] = ah, fh, gh
+        bracketed[li] = br_new
+        # next trial
+        extrap = ~br_new & ~accept
+        nxt_ext = a[li] * 2.0
+        nxt_zoom = _cubic_min(al, fl, gl, ah, fh, gh)
+        nxt = torch.where(extrap, nxt_ext, nxt_zoom)
+        tiny = br_new & ((ah - al).abs() < 1e-9 * torch.maximum(ah.abs(), al.abs()).clamp_min(1e-300))
+        done_li = accept | tiny
+        a[li] = torch.where(accept, a[li], nxt)
+        done[li] = done_li
+        best_a[li] = torch.where(accept, a[li], best_a[li])
+        best_f[li] = torch.where(accept, fa, best_f[li])
+        best_g[li] = torch.where(accept[:, None], ga_full, best_g[li])
+    ok = done & torch.isfinite(best_f) & (best_a > 0)
+    return best_a, best_f, best_g, ok & (best_f <= f0), evals
