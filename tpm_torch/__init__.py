@@ -1,1 +1,38 @@
-"""tpm-torch."""
+"""tpm-torch: the twin-peak method (TPM) for shear wave elastography viscoelasticity, in PyTorch.
+
+Conventions: SI units (m, s, Pa, kg/m^3, Hz), wavenumber k in rad/m, time convention e^{+i omega t},
+t = 0 at the push start, data layout v[..., nx, nt].
+"""
+
+from .acquisition import Acquisition
+from .fit import FitResult, fit, fit_batch, landscape
+from .forward import Simulator, simulate
+from .io import SWEData, load, save
+from .noise import add_noise
+from .objective import objective
+from .peaks import TwinPeaks, fk_spectrum, twin_peaks
+from .rheology import RheologyModel, available_models, get_model, register
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Acquisition",
+    "FitResult",
+    "RheologyModel",
+    "SWEData",
+    "Simulator",
+    "TwinPeaks",
+    "add_noise",
+    "available_models",
+    "fit",
+    "fit_batch",
+    "fk_spectrum",
+    "get_model",
+    "landscape",
+    "load",
+    "objective",
+    "register",
+    "save",
+    "simulate",
+    "twin_peaks",
+]

@@ -140,7 +140,7 @@ class Acquisition:
             )
         if dx < 1e-6:
             raise ValueError(f"x step {dx:.3g} m is below 1 um; positions must be in metres")
-        if t0 + (nt - 1) * dt > 10.0 or dt > 0.1:
+        if t0 + (nt - 1) * dt > 1.0 or dt > 0.01:
             raise ValueError(
                 f"t spans up to {t0 + (nt - 1) * dt:.3g} s with step {dt:.3g} s; times must be in "
                 "seconds (did you pass ms?)"

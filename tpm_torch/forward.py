@@ -265,8 +265,9 @@ class Simulator(nn.Module):
         self.freq_n, self.freq_sub, self.freq_period, self.freq_eta = n, sub, period, eta
         cdtype = torch.complex128 if dtype == torch.float64 else torch.complex64
         self.register_buffer("omega_c", torch.tensor(omega - 1j * eta, dtype=cdtype, device=device))
-        # sampling the fine grid at the acquisition times; t0 is folded in as a phase shift
-        shift = np.exp(1j * (omega - 1j * eta) * acq.t0)
+        # sampling the fine grid at the acquisition times; t0 is folded in as a phase shift of the
+        # weighted signal v e^{-eta t}, whose Fourier coefficients are V(omega - i eta)
+        shift = np.exp(1j * omega * acq.t0)
         self.register_buffer("shift", torch.tensor(shift, dtype=cdtype, device=device))
         tt = acq.t_array()
         self.register_buffer("undo_weight", torch.tensor(np.exp(eta * tt) / dt_fine, dtype=dtype, device=device))

@@ -1,0 +1,269 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import kv
+from tpm_torch import Acquisition, Simulator, objective, simulate, twin_peaks
+from tpm_torch.forward import kv_modal_velocity, radial_kernel, wavenumber_grid
+
+F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
+
+
+def _peaks(v, acq):
+    return twin_peaks(v, acq, F_RANGE, K_RANGE)
+
+
+@pytest.mark.parametrize("tau", [0.0, 1e-4, 5e-4, 1e-3])
+def test_time_and_frequency_routes_agree(paper_acq, tau):
+    """Closed-form modal response vs the plain Fourier route (no closed-form reference inside)."""
+    p = kv(2000.0, tau)
+    vt = Simulator(paper_acq, "kv", 2, "time", torch.float64)(p)
+    vf = Simulator(paper_acq, "kv", 2, "frequency", torch.float64, frequency_reference=False)(p)
+    obj = objective(_peaks(vt, paper_acq), _peaks(vf, paper_acq)).item()
+    assert obj <= 0.005, f"peak objective between routes {obj:.2e} > 0.005"
+    rel = ((vt - vf).norm() / vt.norm()).item()
+    assert rel < 0.03, f"relative L2 difference {rel:.3g}"
+
+
+def test_frequency_route_reference_matches_plain_route_for_springpot(paper_acq):
+    p = {"G0": torch.tensor([2000.0], dtype=torch.float64), "alpha": torch.tensor([0.4], dtype=torch.float64)}
+    v_ref = Simulator(paper_acq, "springpot", 2, "frequency", torch.float64)(p)
+    v_plain = Simulator(paper_acq, "springpot", 2, "frequency", torch.float64, frequency_reference=False)(p)
+    obj = objective(_peaks(v_ref, paper_acq), _peaks(v_plain, paper_acq)).item()
+    assert obj < 0.005, obj
+    rel = ((v_ref - v_plain).norm() / v_ref.norm()).item()
+    assert rel < 0.02, rel
+
+
+def _brute_force_2d(acq, G0, tau, t_idx, box=0.064, n=512):
+    """Independent route: periodic 2-D FFT over (kx, ky) of the Gaussian push and KV oscillators."""
+    h = box / n
+    k1 = 2 * np.pi * np.fft.fftfreq(n, d=h)
+    kx, ky = np.meshgrid(k1, k1, indexing="ij")
+    k = np.sqrt(kx**2 + ky**2)
+    s = acq.push_sigma
+    force = 2 * np.pi * s**2 * np.exp(-0.5 * (k * s) ** 2)
+    c2, rho, T = G0 / acq.density, acq.density, acq.push_duration
+    wn = np.sqrt(c2) * k
+    a = 0.5 * c2 * k**2 * tau
+    lam = -a[..., None] + np.sqrt((a**2 - wn**2)[..., None] + 0j) * np.array([1, -1])
+
+    def g(t):
+        if t <= 0:
+            return np.zeros_like(k)
+        e = np.exp(lam * t)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = (e[..., 0] - e[..., 1]) / (lam[..., 0] - lam[..., 1])
+        out = np.where(np.abs(lam[..., 0] - lam[..., 1]) < 1e-9 * (wn + 1), t * np.exp(-a * t), out)
+        out[0, 0] = t
+        return out.real
+
+    xs = np.round(acq.x_array() / h).astype(int)
+    res = []
+    for i in t_idx:
+        t = acq.t0 + i * acq.dt
+        modal = g(t) - (g(t - T) if t > T else 0.0)
+        field = np.fft.ifft2(force / rho * modal).real / h**2
+        res.append(field[xs, 0])
+    return np.stack(res, -1)
+
+
+@pytest.mark.parametrize("tau", [0.0, 3e-4])
+def test_matches_brute_force_2d_fft(paper_acq, tau):
+    acq = paper_acq.replace(x=paper_acq.x[:80])  # x <= 20 mm keeps the periodic box small
+    t_idx = [2, 4, 6, 10, 20, 40, 70]
+    ref = _brute_force_2d(acq, 2000.0, tau, t_idx)
+    v = simulate("kv", kv(2000.0, tau), acq)[0].numpy()[:, t_idx]
+    rel = np.linalg.norm(v - ref) / np.linalg.norm(ref)
+    assert rel < 2e-3, f"relative difference to the brute-force 2-D FFT: {rel:.3g}"
+
+
+def test_quadrature_converged(paper_acq):
+    p = kv(2000.0, 1e-4)
+    sim = Simulator(paper_acq, "kv", 2, "time", torch.float64)
+    v1 = sim(p)
+    q2 = wavenumber_grid(paper_acq, 2, refine=2.0)
+    sim.kappa = torch.tensor(q2.kappa)
+    sim.kernel_t = torch.tensor(radial_kernel(paper_acq, q2).T.copy())
+    v2 = sim(p)
+    rel = ((v1 - v2).norm() / v2.norm()).item()
+    assert rel < 2e-3, rel
+
+
+def test_3d_tends_to_2d(paper_acq):
+    p = kv(2000.0, 3e-4)
+    v2 = simulate("kv", p, paper_acq, dims=2)
+    rels = []
+    for sz in (2e-3, 10e-3, 100e-3):
+        v3 = simulate("kv", p, paper_acq.replace(push_sigma_z=sz), dims=3)
+        rels.append(((v3 - v2).norm() / v2.norm()).item())
+    assert rels[0] > rels[1] > rels[2], rels
+    assert rels[2] < 0.01, rels
+    assert rels[0] > 0.1, rels  # a short push is really different
+
+
+def test_elastic_f_of_k_follows_wave_speed(paper_acq):
+    G0 = 4000.0
+    v = simulate("kv", kv(G0, 0.0), paper_acq)
+    pk = _peaks(v, paper_acq)
+    expected = math.sqrt(G0 / 1000.0) * pk.k / (2 * math.pi)
+    rel = ((pk.f_of_k[0] - expected) / expected).abs().max().item()
+    assert rel < 0.04, f"max relative deviation of f(k) from c k / 2 pi: {rel:.3g}"
+    # and k(f) tends to 2 pi f / c likewise
+    k_exp = 2 * math.pi * pk.f / math.sqrt(G0 / 1000.0)
+    relk = ((pk.k_of_f[0] - k_exp) / k_exp).abs().mean().item()
+    assert relk < 0.04, relk
+
+
+def test_viscosity_separates_peaks(paper_acq):
+    """k(f) moves below the elastic line as tau grows (paper eq. 12); f(k) barely moves (eq. 11)."""
+    pks = [_peaks(simulate("kv", kv(2000.0, tau), paper_acq), paper_acq) for tau in (0.0, 5e-4, 1e-3)]
+    k_mean = [p.k_of_f.mean().item() for p in pks]
+    assert k_mean[0] > k_mean[1] > k_mean[2]
+
+
+def test_gradients_match_finite_differences(paper_acq):
+    acq = paper_acq
+    meas = _peaks(simulate("kv", kv(2100.0, 4.5e-4), acq), acq)
+    theta = torch.tensor([math.log(2000.0), math.log(5e-4)], dtype=torch.float64, requires_grad=True)
+
+    def f(th):
+        v = simulate("kv", {"G0": th[:1].exp(), "tau": th[1:].exp()}, acq)
+        return objective(meas, _peaks(v, acq), squared=True)[0]
+
+    (g,) = torch.autograd.grad(f(theta), theta)
+    h = 1e-4
+    fd = []
+    for i in range(2):
+        e = torch.zeros(2, dtype=torch.float64)
+        e[i] = h
+        fd.append(((f(theta.detach() + e) - f(theta.detach() - e)) / (2 * h)).item())
+    np.testing.assert_allclose(g.numpy(), fd, rtol=2e-2)
+
+
+def test_velocity_gradient_matches_finite_differences(paper_acq):
+    g0 = torch.tensor([2000.0], dtype=torch.float64, requires_grad=True)
+    tau = torch.tensor([3e-4], dtype=torch.float64, requires_grad=True)
+    w = torch.randn(1, paper_acq.nx, paper_acq.nt, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    val = (simulate("kv", {"G0": g0, "tau": tau}, paper_acq) * w).sum()
+    dg, dtau = torch.autograd.grad(val, (g0, tau))
+    for var, grad, h in ((0, dg, 1e-2), (1, dtau, 1e-9)):
+        p_hi = [2000.0, 3e-4]
+        p_lo = [2000.0, 3e-4]
+        p_hi[var] += h
+        p_lo[var] -= h
+        f_hi = (simulate("kv", kv(*p_hi), paper_acq) * w).sum()
+        f_lo = (simulate("kv", kv(*p_lo), paper_acq) * w).sum()
+        fd = ((f_hi - f_lo) / (2 * h)).item()
+        assert grad.item() == pytest.approx(fd, rel=1e-4)
+
+
+def test_batch_equals_loop(paper_acq):
+    G0 = torch.tensor([800.0, 2000.0, 9000.0], dtype=torch.float64)
+    tau = torch.tensor([0.0, 5e-4, 2e-3], dtype=torch.float64)
+    vb = simulate("kv", {"G0": G0, "tau": tau}, paper_acq)
+    for i in range(3):
+        vi = simulate("kv", kv(G0[i], tau[i]), paper_acq)
+        torch.testing.assert_close(vb[i : i + 1], vi, rtol=1e-12, atol=1e-20)
+    sp = {"G0": torch.tensor([1500.0, 3000.0], dtype=torch.float64), "alpha": torch.tensor([0.2, 0.6], dtype=torch.float64)}
+    vb = simulate("springpot", sp, paper_acq)
+    v1 = simulate("springpot", {k: v[1:] for k, v in sp.items()}, paper_acq)
+    torch.testing.assert_close(vb[1:], v1, rtol=1e-10, atol=1e-20)
+
+
+@pytest.mark.parametrize("model, params", [("kv", {"G0": 2000.0, "tau": 5e-4}), ("springpot", {"G0": 2000.0, "alpha": 0.4})])
+def test_float32_agrees_with_float64(paper_acq, model, params):
+    p64 = {k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()}
+    p32 = {k: torch.tensor([v], dtype=torch.float32) for k, v in params.items()}
+    v64 = simulate(model, p64, paper_acq)
+    v32 = simulate(model, p32, paper_acq)
+    assert v32.dtype == torch.float32
+    rel = ((v32.double() - v64).norm() / v64.norm()).item()
+    assert rel < 1e-4, rel
+    obj = objective(_peaks(v64, paper_acq), _peaks(v32.double(), paper_acq)).item()
+    assert obj < 1e-4, obj
+
+
+def test_finite_over_parameter_ranges(paper_acq):
+    G0 = torch.logspace(2, 5, 7, dtype=torch.float32)
+    tau = torch.tensor([0.0, 1e-5, 1e-4, 1e-3, 5e-3], dtype=torch.float32)
+    gg, tt = torch.meshgrid(G0, tau, indexing="ij")
+    acq = paper_acq.replace(max_wave_speed=10.0)
+    gp = gg.reshape(-1).clone().requires_grad_(True)
+    v = simulate("kv", {"G0": gp, "tau": tt.reshape(-1)}, acq)
+    assert torch.isfinite(v).all()
+    (g,) = torch.autograd.grad(v.square().sum(), gp)
+    assert torch.isfinite(g).all()
+    alpha = torch.linspace(0.05, 0.95, 7, dtype=torch.float64)
+    v = simulate("springpot", {"G0": torch.full((7,), 2000.0, dtype=torch.float64), "alpha": alpha}, acq)
+    assert torch.isfinite(v).all()
+    pk = _peaks(v, acq)
+    assert torch.isfinite(pk.f_of_k).all() and torch.isfinite(pk.k_of_f).all()
+
+
+def test_modal_response_limits():
+    kappa = torch.tensor([10.0, 500.0, 2000.0], dtype=torch.float64)
+    t = torch.linspace(0, 0.01, 50, dtype=torch.float64)
+    c2 = torch.tensor([4.0], dtype=torch.float64)
+    # elastic: sin(c k t) / (c k)
+    g = kv_modal_velocity(kappa, c2, torch.tensor([0.0], dtype=torch.float64), t)[0]
+    ref = torch.sin(2.0 * kappa[None] * t[:, None]) / (2.0 * kappa[None])
+    torch.testing.assert_close(g, ref)
+    # critical damping of the middle mode: c k tau / 2 = 1 -> t exp(-c k t)
+    tau_c = torch.tensor([2.0 / (2.0 * 500.0)], dtype=torch.float64)
+    g = kv_modal_velocity(kappa, c2, tau_c, t)[0, :, 1]
+    torch.testing.assert_close(g, t * torch.exp(-1000.0 * t))
+    # strongly overdamped: finite, positive, and matches the two-exponential form
+    g = kv_modal_velocity(kappa, c2, torch.tensor([1.0], dtype=torch.float64), t)[0, :, 2]
+    wn2, a = 4.0 * 2000.0**2, 0.5 * 4.0 * 2000.0**2
+    s = math.sqrt(a * a - wn2)
+    ref = (torch.exp(-(a - s) * t) - torch.exp(-(a + s) * t)) / (2 * s)
+    torch.testing.assert_close(g, ref, rtol=1e-6, atol=1e-30)
+
+
+def test_buffers_and_device_moves(paper_acq):
+    sim = Simulator(paper_acq, "kv", 2, "time", torch.float32)
+    names = set(dict(sim.named_buffers()))
+    assert {"kappa", "kernel_t", "eval_times", "idx_on", "idx_off"} <= names
+    sim64 = Simulator(paper_acq, "kv", 2, "time", torch.float32).double()
+    v = sim64(kv(2000.0, 5e-4))
+    assert v.dtype == torch.float64
+
+
+def test_unaligned_push_and_late_window():
+    """A window that starts after the push, with a push not a multiple of dt."""
+    acq = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40, push_duration=0.41e-3)
+    ref = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3 - 0.24e-3 * 2, 0.24e-3, 42, push_duration=0.41e-3)
+    p = kv(2000.0, 5e-4)
+    v = simulate("kv", p, acq)
+    v_ref = simulate("kv", p, ref)[..., 2:]
+    torch.testing.assert_close(v, v_ref, rtol=1e-9, atol=1e-18)
+    vf = Simulator(acq, "kv", 2, "frequency", torch.float64, frequency_reference=False)(p)
+    assert ((vf - v).norm() / v.norm()).item() < 0.03
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda a: simulate("kv", {"G0": 2000.0}, a), "missing"),
+        (lambda a: simulate("nope", {"G0": 2000.0}, a), "unknown rheology model"),
+        (lambda a: simulate("kv", {"G0": -5.0, "tau": 1e-4}, a), "G0"),
+        (lambda a: simulate("kv", {"G0": float("nan"), "tau": 1e-4}, a), "NaN"),
+        (lambda a: simulate("kv", {"G0": [1.0, 2.0], "tau": [1e-4, 1e-4, 1e-4]}, a), "batch sizes"),
+        (lambda a: simulate("kv", {"G0": 2000.0, "tau": 1e-4}, a, dims=3), "push_sigma_z"),
+        (lambda a: simulate("kv", {"G0": 2000.0, "tau": 1e-4}, a, dims=4), "dims"),
+        (lambda a: simulate("springpot", {"G0": 2000.0, "alpha": 0.3}, a, method="time"), "Kelvin-Voigt only"),
+        (lambda a: simulate("springpot", {"G0": 2000.0, "alpha": 1.3}, a), "alpha"),
+        (lambda a: simulate("kv", {"G0": 2000.0, "tau": 1e-4}, "grid"), "Acquisition"),
+    ],
+)
+def test_bad_simulation_input(paper_acq, call, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        call(paper_acq)
+
+
+def test_speed_warning(paper_acq):
+    with pytest.warns(UserWarning, match="max_wave_speed"):
+        simulate("kv", kv(80e3, 1e-4), paper_acq)

@@ -1,0 +1,143 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tpm_torch import Acquisition, TwinPeaks, add_noise, fk_spectrum, objective, twin_peaks
+
+
+def _plane_wave(acq, f0, k0, decay_t=None):
+    x = torch.tensor(acq.x_array())[:, None]
+    t = torch.tensor(acq.t_array())[None, :]
+    v = torch.cos(2 * math.pi * f0 * t - k0 * x)
+    if decay_t:
+        v = v * torch.exp(-t / decay_t)
+    return v
+
+
+def test_plane_wave_lands_in_outward_quadrant(paper_acq):
+    f0, k0 = 300.0, 1000.0
+    v = _plane_wave(paper_acq, f0, k0)
+    f, k, mag = fk_spectrum(v, paper_acq)
+    i, j = np.unravel_index(int(torch.argmax(mag)), mag.shape)
+    assert abs(k[i].item() - k0) <= k[1].item()
+    assert abs(f[j].item() - f0) <= f[1].item()
+    # the inward wave cos(omega t + k x) has no peak in the quadrant
+    v_in = torch.cos(2 * math.pi * f0 * torch.tensor(paper_acq.t_array())[None] + k0 * torch.tensor(paper_acq.x_array())[:, None])
+    assert fk_spectrum(v_in, paper_acq)[2].max() < 0.15 * mag.max()
+
+
+def test_plane_wave_peaks_sub_bin(paper_acq):
+    # off-bin wave: the parabola puts the peaks within a small fraction of a bin
+    f0, k0 = 311.7, 1033.3
+    v = _plane_wave(paper_acq, f0, k0)
+    pk = twin_peaks(v, paper_acq, (f0 - 5, f0 + 5), (k0 - 40, k0 + 40))
+    nfx, nft = paper_acq.fft_shape
+    df, dk = 1 / (nft * paper_acq.dt), 2 * math.pi / (nfx * paper_acq.dx)
+    assert (pk.f_of_k - f0).abs().max() < 0.2 * df
+    assert (pk.k_of_f - k0).abs().max() < 0.2 * dk
+
+
+def test_peaks_move_continuously(paper_acq):
+    ks = []
+    for f0 in np.linspace(300, 302, 9):
+        pk = twin_peaks(_plane_wave(paper_acq, f0, 1000.0, decay_t=5e-3), paper_acq, (290, 310), (950, 1050))
+        ks.append(pk.f_of_k.mean().item())
+    d = np.diff(ks)
+    assert np.all(d > 0), ks
+    assert d.max() < 3 * d.min() + 1e-9
+
+
+def test_twin_peaks_shapes_and_bins(paper_acq):
+    v = torch.randn(3, 2, paper_acq.nx, paper_acq.nt, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    pk = twin_peaks(v, paper_acq, (100, 500), (500, 1500))
+    nfx, nft = paper_acq.fft_shape
+    df, dk = 1 / (nft * paper_acq.dt), 2 * math.pi / (nfx * paper_acq.dx)
+    assert pk.f_of_k.shape == (3, 2, pk.k.numel()) and pk.k_of_f.shape == (3, 2, pk.f.numel())
+    assert pk.f.min() >= 100 - 1e-9 and pk.f.max() <= 500 + 1e-9 and pk.f.numel() == round(400 / df) + 1
+    assert pk.k.min() >= 500 and pk.k.max() <= 1500
+    torch.testing.assert_close(torch.diff(pk.k), torch.full_like(pk.k[1:], dk))
+    # a batch equals its elements
+    one = twin_peaks(v[1, 0], paper_acq, (100, 500), (500, 1500))
+    torch.testing.assert_close(pk.f_of_k[1, 0], one.f_of_k)
+    torch.testing.assert_close(pk.k_of_f[1, 0], one.k_of_f)
+
+
+def test_padding_and_taper_settings_change_bins(paper_acq):
+    v = _plane_wave(paper_acq, 300.0, 1000.0, decay_t=5e-3)
+    a = paper_acq.replace(nfft_t=2400, nfft_x=1920, taper="hann")
+    pk = twin_peaks(v, a, (250, 350), (900, 1100))
+    assert pk.f.numel() > twin_peaks(v, paper_acq, (250, 350), (900, 1100)).f.numel()
+    assert (pk.f_of_k - 300).abs().max() < 2.0
+
+
+@pytest.mark.parametrize(
+    "f_range, k_range, match",
+    [
+        ((500, 100), (500, 1500), "min < max"),
+        ((100, 6000), (500, 1500), "Nyquist"),
+        ((100, 500), (500, 20000), "Nyquist"),
+        ((-5, 500), (500, 1500), ">= 0"),
+        ((101, 102), (500, 1500), "no frequency bin"),
+        ((100, 500), (530, 531), "no wavenumber bin"),
+        ((100, float("nan")), (500, 1500), "finite"),
+        ((100,), (500, 1500), "pair"),
+    ],
+)
+def test_bad_ranges(paper_acq, f_range, k_range, match):
+    v = torch.zeros(paper_acq.nx, paper_acq.nt)
+    with pytest.raises(ValueError, match=match):
+        twin_peaks(v, paper_acq, f_range, k_range)
+
+
+def test_bad_data(paper_acq):
+    with pytest.raises(ValueError, match=r"\[\.\.\., 120, 150\]"):
+        twin_peaks(torch.zeros(150, 120), paper_acq, (100, 500), (500, 1500))
+    v = torch.zeros(paper_acq.nx, paper_acq.nt)
+    v[3, 4] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        twin_peaks(v, paper_acq, (100, 500), (500, 1500))
+    with pytest.raises(ValueError, match="real"):
+        twin_peaks(torch.zeros(paper_acq.nx, paper_acq.nt, dtype=torch.complex64), paper_acq, (100, 500), (500, 1500))
+
+
+def test_objective_closed_form():
+    k = torch.tensor([1.0, 2.0])
+    f = torch.tensor([1.0, 2.0, 3.0])
+    m = TwinPeaks(k, torch.tensor([10.0, 20.0]), f, torch.tensor([3.0, 4.0, 12.0]))
+    s = TwinPeaks(k, torch.tensor([11.0, 20.0]), f, torch.tensor([3.0, 4.0, 0.0]))
+    expected = math.sqrt(144 / 169 + 1 / 500)
+    assert objective(m, s).item() == pytest.approx(expected)
+    assert objective(m, s, squared=True).item() == pytest.approx(expected**2)
+    assert objective(m, m).item() == 0.0
+    # batched simulated against one measurement
+    sb = TwinPeaks(k, torch.stack([s.f_of_k, m.f_of_k]), f, torch.stack([s.k_of_f, m.k_of_f]))
+    torch.testing.assert_close(objective(m, sb), torch.tensor([expected, 0.0]))
+    with pytest.raises(ValueError, match="same bins"):
+        objective(m, TwinPeaks(k[:1], s.f_of_k[:1], f, s.k_of_f))
+
+
+def test_noise_model_statistics():
+    g = torch.Generator().manual_seed(0)
+    v = torch.ones(4, 200, 200, dtype=torch.float64) * torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)[:, None, None]
+    n = add_noise(v, 0.30, 0.007, generator=g)
+    resid = (n - v) / v.amax(dim=(-2, -1), keepdim=True)
+    # var = am^2 (v/max)^2 + aa^2 = 0.09 + 0.000049 for a constant field
+    assert resid.std().item() == pytest.approx(math.sqrt(0.09 + 0.007**2), rel=0.01)
+    assert abs(resid.mean().item()) < 0.003
+    # additive part alone scales with max|v|
+    z = add_noise(torch.zeros(1, 100, 100).double() + torch.eye(100).double() * 2.0, 0.0, 0.01, generator=g)
+    off = z[0][~torch.eye(100, dtype=torch.bool)]
+    assert off.std().item() == pytest.approx(0.02, rel=0.03)
+
+
+def test_noise_reproducible():
+    v = torch.randn(2, 10, 20, generator=torch.Generator().manual_seed(3))
+    a = add_noise(v, generator=torch.Generator().manual_seed(7))
+    b = add_noise(v, generator=torch.Generator().manual_seed(7))
+    c = add_noise(v, generator=torch.Generator().manual_seed(8))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert torch.equal(add_noise(v, 0.0, 0.0), v)
+    with pytest.raises(ValueError, match=">= 0"):
+        add_noise(v, -0.1)

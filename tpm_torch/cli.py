@@ -1,0 +1,423 @@
+"""The ``tpm`` command line: fit, simulate, landscape, plot, demo (and generate, moduli).
+
+All physical options are in SI units (m, s, Pa, Hz, rad/m). Exit status 0 on success, 2 on bad
+input or usage with a one-line ``error: ...`` on stderr (``--debug`` shows the traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "build_parser"]
+
+
+class CLIError(Exception):
+    """A user-facing error (printed as one line, exit status 2)."""
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from exc
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def _float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from exc
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def _add_push(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("push and model geometry (SI units)")
+    g.add_argument("--push-duration", type=_positive_float, default=400e-6, metavar="S", help="push duration, s")
+    g.add_argument("--push-sigma", type=_positive_float, default=0.3e-3, metavar="M", help="lateral push std, m")
+    g.add_argument("--push-sigma-z", type=_positive_float, default=None, metavar="M",
+                   help="axial push std, m (needed for --dims 3)")
+    g.add_argument("--density", type=_positive_float, default=1000.0, metavar="KG_M3")
+    g.add_argument("--dims", type=int, choices=(2, 3), default=2, help="2D line push or 3D finite push")
+
+
+def _add_ranges(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--f-range", nargs=2, type=_float, metavar=("FMIN", "FMAX"), default=(100.0, 500.0),
+                   help="frequencies (Hz) where k(f) peaks are matched (default 100 500)")
+    p.add_argument("--k-range", nargs=2, type=_float, metavar=("KMIN", "KMAX"), default=(500.0, 1500.0),
+                   help="wavenumbers (rad/m) where f(k) peaks are matched (default 500 1500)")
+
+
+def _add_data(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("data")
+    g.add_argument("--x-window", nargs=2, type=_float, metavar=("A", "B"), help="keep A <= x <= B, m")
+    g.add_argument("--t-window", nargs=2, type=_float, metavar=("A", "B"), help="keep A <= t <= B, s")
+    g.add_argument("--x-unit", default="m", help="unit of x in the file (m, mm, ...)")
+    g.add_argument("--t-unit", default="s", help="unit of t in the file (s, ms, ...)")
+    g.add_argument("--v-unit", default="m/s", help="unit of v in the file (m/s, mm/s, ...)")
+    g.add_argument("--mirror", action="store_true", help="mirror data recorded at x < 0")
+    g.add_argument("--transpose", action="store_true", help="the file stores v as [nt, nx]")
+
+
+def _add_grid(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("acquisition grid (SI units; default: the paper's grid)")
+    g.add_argument("--x0", type=_positive_float, default=0.25e-3, help="first lateral position, m")
+    g.add_argument("--dx", type=_positive_float, default=0.25e-3, help="lateral step, m")
+    g.add_argument("--nx", type=int, default=120, help="number of lateral positions")
+    g.add_argument("--t0", type=_float, default=0.0, help="first sample time, s")
+    g.add_argument("--dt", type=_positive_float, default=0.1e-3, help="time step, s")
+    g.add_argument("--nt", type=int, default=150, help="number of time samples")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tpm", description="Twin-peak method for shear wave viscoelasticity.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("fit", help="fit rheology parameters to x-t data (several files = one joint fit)")
+    p.add_argument("files", nargs="+", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
+    p.add_argument("--model", default="kv")
+    _add_ranges(p)
+    _add_push(p)
+    _add_data(p)
+    p.add_argument("--init", default="auto", choices=("auto", "grid", "learned"))
+    p.add_argument("--batch", action="store_true", help="fit the files independently (one result each)")
+    p.add_argument("--plot", metavar="OUT.png", help="write a figure of the fit")
+    p.add_argument("--out", metavar="RESULT.json", help="write the full result as JSON")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+
+    p = sub.add_parser("simulate", help="simulate x-t data and write it in the loader's format")
+    p.add_argument("--model", default="kv")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="parameter in SI, repeatable")
+    _add_grid(p)
+    _add_push(p)
+    p.add_argument("--noise", nargs=2, type=_float, metavar=("MULT", "ADD"), help="eq. 24 noise levels, e.g. 0.30 0.007")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="FILE", help="output .npz, .mat or .h5")
+
+    p = sub.add_parser("landscape", help="objective (eq. 23) on a 2D parameter grid")
+    p.add_argument("files", nargs="+")
+    p.add_argument("--model", default="kv")
+    p.add_argument("--grid", action="append", default=[], metavar="NAME=LO:HI:N", help="an axis, given twice")
+    p.add_argument("--fixed", action="append", default=[], metavar="NAME=VALUE")
+    _add_ranges(p)
+    _add_push(p)
+    _add_data(p)
+    p.add_argument("--out", metavar="FILE.npz", help="write the grid and objective")
+    p.add_argument("--plot", metavar="OUT.png")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("plot", help="figures of a data file: x-t, f-k maps, twin peaks, moduli")
+    p.add_argument("file")
+    p.add_argument("--result", metavar="RESULT.json", help="a result written by 'tpm fit --out' to overlay")
+    p.add_argument("--out", required=True, metavar="OUT.png")
+    _add_ranges(p)
+    _add_push(p)
+    _add_data(p)
+
+    p = sub.add_parser("demo", help="simulate a noisy phantom, fit it, print a table, write figures")
+    p.add_argument("--out", default="tpm-demo", metavar="DIR")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dims", type=int, choices=(2, 3), default=3, help="dims of the phantom's simulation")
+
+    return parser
+
+
+def _parse_params(items: Sequence[str], what: str = "--param") -> dict[str, float]:
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise CLIError(f"{what} expects NAME=VALUE; got {it!r}")
+        k, v = it.split("=", 1)
+        try:
+            out[k.strip()] = float(v)
+        except ValueError as exc:
+            raise CLIError(f"{what} {k}: expected a number, got {v!r}") from exc
+    return out
+
+
+def _load_all(args) -> list:
+    from .io import load
+
+    return [
+        load(f, x_unit=args.x_unit, t_unit=args.t_unit, v_unit=args.v_unit, x_window=args.x_window,
+             t_window=args.t_window, mirror_negative=args.mirror, transpose=args.transpose)
+        for f in args.files
+    ]
+
+
+def _push_kwargs(args) -> dict:
+    return dict(push_duration=args.push_duration, push_sigma=args.push_sigma, push_sigma_z=args.push_sigma_z,
+                dims=args.dims, density=args.density)
+
+
+def cmd_fit(args) -> int:
+    from .fit import fit, fit_batch
+    from .fit import make_acquisition
+    from .io import save_json
+
+    datasets = _load_all(args)
+    kw = dict(model=args.model, f_range=args.f_range, k_range=args.k_range, init=args.init, **_push_kwargs(args))
+    if args.batch:
+        results = fit_batch(datasets, **kw)
+    else:
+        results = [fit(datasets if len(datasets) > 1 else datasets[0], **kw)]
+    summaries = [_summary(r) for r in results]
+    if args.out:
+        save_json(args.out, {"results": [r.to_dict(peaks=True) for r in results], "files": args.files}
+                  if args.batch else dict(results[0].to_dict(peaks=True), files=args.files))
+    if args.plot:
+        from .plots import fit_report
+
+        r = results[0]
+        acq = make_acquisition(datasets[0], args.push_duration, args.push_sigma, args.push_sigma_z, args.density)
+        fit_report(r, datasets[0], acq, args.plot)
+    if args.json:
+        print(json.dumps(summaries if args.batch else summaries[0]))
+    else:
+        for f, r in zip(args.files if args.batch else [", ".join(args.files)], results):
+            print(_table(r, f))
+    return 0
+
+
+def _summary(r) -> dict:
+    return {
+        "model": r.model,
+        "params": r.params,
+        "objective": r.fun,
+        "converged": bool(r.success),
+        "n_iter": r.nit,
+        "time_s": r.time_s,
+        "init": r.init,
+    }
+
+
+def _fmt(name: str, value: float, unit: str) -> str:
+    if unit == "Pa":
+        return f"{value / 1e3:.4g} kPa"
+    if unit == "s":
+        return f"{value * 1e3:.4g} ms"
+    return f"{value:.4g} {unit}".strip()
+
+
+def _table(r, label: str) -> str:
+    from .rheology import get_model
+
+    units = get_model(r.model).units
+    lines = [f"{label}: model {r.model}, {r.dims}D, objective {r.fun:.4g}, "
+             f"{'converged' if r.success else 'NOT converged'} ({r.message}), {r.nit} iterations, {r.time_s:.2f} s"]
+    for k, v in r.params.items():
+        sd = r.std.get(k)
+        lines.append(f"  {k:6s} = {_fmt(k, v, units[k])}" + (f"  (+- {_fmt(k, sd, units[k])})" if sd else ""))
+    return "\n".join(lines)
+
+
+def cmd_simulate(args) -> int:
+    import torch
+
+    from .acquisition import Acquisition
+    from .forward import simulate
+    from .io import SWEData, save
+    from .noise import add_noise
+    from .rheology import get_model
+
+    mdl = get_model(args.model)
+    params = _parse_params(args.param)
+    mdl.check_params(params)
+    if args.nx < 4 or args.nt < 4:
+        raise CLIError(f"--nx and --nt must be >= 4; got {args.nx}, {args.nt}")
+    acq = Acquisition.from_grid(args.x0, args.dx, args.nx, args.t0, args.dt, args.nt,
+                                push_duration=args.push_duration, push_sigma=args.push_sigma,
+                                push_sigma_z=args.push_sigma_z, density=args.density)
+    p = {k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()}
+    v = simulate(mdl, p, acq, dims=args.dims)
+    if args.noise:
+        g = torch.Generator().manual_seed(args.seed)
+        v = add_noise(v, args.noise[0], args.noise[1], generator=g)
+    attrs = {"model": mdl.name, "params": json.dumps(params), "dims": args.dims, "seed": args.seed,
+             "noise": json.dumps(args.noise), "push_duration": args.push_duration, "push_sigma": args.push_sigma,
+             "push_sigma_z": args.push_sigma_z}
+    out = save(args.out, SWEData(v[0].numpy(), acq.x_array(), acq.t_array()), attrs)
+    print(f"wrote {out} (v [{acq.nx}, {acq.nt}], {mdl.name} {params}, dims={args.dims})")
+    return 0
+
+
+def _parse_axis(text: str) -> tuple[str, np.ndarray]:
+    try:
+        name, spec = text.split("=", 1)
+        lo, hi, n = spec.split(":")
+        lo_f, hi_f, n_i = float(lo), float(hi), int(n)
+    except ValueError as exc:
+        raise CLIError(f"--grid expects NAME=LO:HI:N (e.g. G0=1000:3000:31); got {text!r}") from exc
+    if not (hi_f > lo_f) or n_i < 2:
+        raise CLIError(f"--grid {name}: need LO < HI and N >= 2; got {text!r}")
+    return name.strip(), np.linspace(lo_f, hi_f, n_i)
+
+
+def cmd_landscape(args) -> int:
+    from .fit import landscape
+
+    if len(args.grid) != 2:
+        raise CLIError("landscape needs exactly two --grid NAME=LO:HI:N axes")
+    grid = dict(_parse_axis(g) for g in args.grid)
+    datasets = _load_all(args)
+    land = landscape(datasets, args.model, grid, args.f_range, args.k_range, fixed=_parse_params(args.fixed, "--fixed"),
+                     **_push_kwargs(args))
+    if args.out:
+        np.savez(args.out, a=land["a"], b=land["b"], objective=land["objective"], names=np.array(land["names"]))
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from .plots import plot_landscape
+
+        ax = plot_landscape(land, args.model)
+        ax.figure.savefig(args.plot, dpi=110)
+        plt.close(ax.figure)
+    i, j = np.unravel_index(np.argmin(land["objective"]), land["objective"].shape)
+    best = {land["names"][0]: float(land["a"][i]), land["names"][1]: float(land["b"][j])}
+    if args.json:
+        print(json.dumps({"model": args.model, "names": list(land["names"]), "a": land["a"].tolist(),
+                          "b": land["b"].tolist(), "objective": land["objective"].tolist(), "best": best,
+                          "best_objective": float(land["objective"][i, j])}))
+    else:
+        print(f"grid minimum {best} objective {land['objective'][i, j]:.4g}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from .fit import make_acquisition
+    from .peaks import TwinPeaks, twin_peaks
+    from .plots import plot_fk, plot_moduli, plot_twin_peaks, plot_xt
+
+    args.files = [args.file]
+    data = _load_all(args)[0]
+    acq = make_acquisition(data, args.push_duration, args.push_sigma, args.push_sigma_z, args.density)
+    v = torch.as_tensor(data.v if data.v.ndim == 2 else data.v.reshape(-1, acq.nx, acq.nt)[0])
+    meas = twin_peaks(v, acq, args.f_range, args.k_range)
+    fitted, result = None, None
+    if args.result:
+        try:
+            result = json.loads(Path(args.result).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CLIError(f"{args.result}: cannot read a fit result ({exc})") from exc
+        fp = result.get("fitted_peaks")
+        if isinstance(fp, dict):
+            fitted = TwinPeaks(*(torch.tensor(fp[n]) for n in ("k", "f_of_k", "f", "k_of_f")))
+    fig, axes = plt.subplots(2, 3, figsize=(15, 9))
+    axes = axes.ravel()
+    fmax, kmax = 2 * args.f_range[1], 2 * args.k_range[1]
+    plot_xt(v, acq, ax=axes[0])
+    plot_fk(v, acq, "k", f_max=fmax, k_max=kmax, peaks=meas, ax=axes[1])
+    plot_fk(v, acq, "f", f_max=fmax, k_max=kmax, peaks=meas, ax=axes[2])
+    if fitted is not None and fitted.k.shape == meas.k.shape:
+        plot_twin_peaks(meas, fitted, ax=axes[3])
+    else:
+        plot_twin_peaks(meas, ax=axes[3])
+    if result and "params" in result and "model" in result:
+        plot_moduli(result["model"], result["params"], (max(1.0, args.f_range[0]), args.f_range[1]), ax=axes[4])
+    else:
+        axes[4].axis("off")
+    axes[5].axis("off")
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=110)
+    plt.close(fig)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    import torch
+
+    from .acquisition import Acquisition
+    from .fit import fit, landscape
+    from .forward import simulate
+    from .io import SWEData, save, save_json
+    from .noise import add_noise
+    from .plots import fit_report
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = {"G0": 2000.0, "tau": 0.5e-3}
+    sigma_z = 5e-3
+    acq = Acquisition.paper(push_sigma_z=sigma_z)
+    print(f"simulating a Kelvin-Voigt phantom (G0 {truth['G0'] / 1e3:g} kPa, tau {truth['tau'] * 1e3:g} ms), "
+          f"{args.dims}D push (sigma_z {sigma_z * 1e3:g} mm), paper grid {acq.nx} x {acq.nt}, noise 0.30 / 0.007, "
+          f"seed {args.seed}")
+    t0 = time.perf_counter()
+    v = simulate("kv", {k: torch.tensor([val], dtype=torch.float64) for k, val in truth.items()}, acq, dims=args.dims)
+    v = add_noise(v, 0.30, 0.007, generator=torch.Generator().manual_seed(args.seed))[0]
+    data = SWEData(v.numpy(), acq.x_array(), acq.t_array())
+    save(out / "phantom.npz", data, {"model": "kv", "params": json.dumps(truth), "dims": args.dims})
+    rows = []
+    results = {}
+    for dims in (2, 3):
+        r = fit(data, "kv", (100.0, 500.0), (500.0, 1500.0), push_sigma_z=sigma_z if dims == 3 else None, dims=dims,
+                init="auto")
+        results[dims] = r
+        rows.append((f"TPM {dims}D", r))
+    land = landscape(data, "kv", {"G0": np.linspace(1500, 2600, 23), "tau": np.linspace(0.25e-3, 0.8e-3, 23)},
+                     (100.0, 500.0), (500.0, 1500.0))
+    fit_report(results[2], data, acq, out / "fit_2d.png", land=land, truth=truth)
+    fit_report(results[3], data, acq.replace(push_sigma_z=sigma_z), out / "fit_3d.png", truth=truth)
+    save_json(out / "results.json", {"truth": truth, "fits": {f"{d}D": r.to_dict(peaks=True) for d, r in results.items()}})
+    print()
+    print("| fit | G0 (kPa) | tau (ms) | G0 error | tau error | objective | iterations | time (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    print(f"| truth | {truth['G0'] / 1e3:.3f} | {truth['tau'] * 1e3:.3f} | | | | | |")
+    for name, r in rows:
+        eg = 100 * (r.params["G0"] / truth["G0"] - 1)
+        et = 100 * (r.params["tau"] / truth["tau"] - 1)
+        print(f"| {name} | {r.params['G0'] / 1e3:.3f} | {r.params['tau'] * 1e3:.3f} | {eg:+.1f}% | {et:+.1f}% | "
+              f"{r.fun:.4f} | {r.nit} | {r.time_s:.2f} |")
+    print(f"\nfigures: {out / 'fit_2d.png'}, {out / 'fit_3d.png'}; results: {out / 'results.json'} "
+          f"(total {time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+COMMANDS = {"fit": cmd_fit, "simulate": cmd_simulate, "landscape": cmd_landscape, "plot": cmd_plot, "demo": cmd_demo}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler = COMMANDS[args.command]
+    try:
+        with warnings.catch_warnings():
+            if not args.debug:
+                warnings.simplefilter("ignore", UserWarning)
+            return int(handler(args) or 0)
+    except (CLIError, ValueError, TypeError, KeyError, OSError, RuntimeError) as exc:
+        if args.debug:
+            raise
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,172 @@
+"""Figures a researcher draws by hand: x-t data, normalised f-k maps, twin peaks, objective bowls,
+storage and loss moduli. Each function draws into a given matplotlib Axes (or makes one) and
+returns it; display units (mm, ms, kPa) are used here only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from .acquisition import Acquisition
+from .peaks import TwinPeaks, fk_spectrum
+from .rheology import get_model
+
+__all__ = ["plot_xt", "plot_fk", "plot_twin_peaks", "plot_landscape", "plot_moduli", "fit_report"]
+
+
+def _axes(ax):
+    if ax is None:
+        import matplotlib.pyplot as plt
+
+        _, ax = plt.subplots(figsize=(5, 4))
+    return ax
+
+
+def _np(a) -> np.ndarray:
+    return a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
+
+
+def plot_xt(v, acq: Acquisition, ax=None, title: str = "particle velocity"):
+    """x-t image of v [nx, nt] (x in mm, t in ms)."""
+    ax = _axes(ax)
+    v = _np(v)
+    lim = np.abs(v).max() or 1.0
+    ext = [acq.t0 * 1e3, acq.t_max * 1e3, acq.x0 * 1e3, acq.x_max * 1e3]
+    im = ax.imshow(v, aspect="auto", origin="lower", extent=ext, cmap="RdBu_r", vmin=-lim, vmax=lim)
+    ax.set_xlabel("t (ms)")
+    ax.set_ylabel("x (mm)")
+    ax.set_title(title)
+    ax.figure.colorbar(im, ax=ax, label="v (m/s)")
+    return ax
+
+
+def plot_fk(v, acq: Acquisition, normalise: str = "k", f_max: float | None = None, k_max: float | None = None,
+            peaks: TwinPeaks | None = None, ax=None):
+    """|V(k, f)| normalised per k (``"k"``: shows f(k)), per f (``"f"``: shows k(f)) or globally."""
+    ax = _axes(ax)
+    f, k, mag = fk_spectrum(torch.as_tensor(_np(v)), acq)
+    f, k, mag = _np(f), _np(k), _np(mag)
+    if normalise == "k":
+        mag = mag / np.maximum(mag.max(axis=1, keepdims=True), 1e-300)
+    elif normalise == "f":
+        mag = mag / np.maximum(mag.max(axis=0, keepdims=True), 1e-300)
+    else:
+        mag = mag / max(mag.max(), 1e-300)
+    f_max = f_max or f[-1]
+    k_max = k_max or k[-1]
+    fm, km = f <= f_max, k <= k_max
+    ax.pcolormesh(k[km], f[fm], mag[np.ix_(km, fm)].T, shading="auto", cmap="viridis")
+    if peaks is not None:
+        ax.plot(_np(peaks.k), _np(peaks.f_of_k).reshape(-1, len(peaks.k))[0], "w-", lw=1.5, label="f(k)")
+        ax.plot(_np(peaks.k_of_f).reshape(-1, len(peaks.f))[0], _np(peaks.f), "r--", lw=1.5, label="k(f)")
+        ax.legend(loc="upper left", fontsize=8)
+    ax.set_xlabel("k (rad/m)")
+    ax.set_ylabel("f (Hz)")
+    ax.set_title({"k": "|V| normalised per k", "f": "|V| normalised per f"}.get(normalise, "|V|"))
+    return ax
+
+
+def plot_twin_peaks(measured: TwinPeaks | Sequence[TwinPeaks], fitted: TwinPeaks | Sequence[TwinPeaks] | None = None,
+                    ax=None, label: str = "fitted"):
+    """Twin peaks in the f-k plane: measured dashed, fitted solid."""
+    ax = _axes(ax)
+    meas = list(measured) if isinstance(measured, (list, tuple)) else [measured]
+    fits = [] if fitted is None else (list(fitted) if isinstance(fitted, (list, tuple)) else [fitted])
+    for i, m in enumerate(meas):
+        lab = "measured" if i == 0 else None
+        ax.plot(_np(m.k), _np(m.f_of_k).reshape(-1), "b--", label=None if lab is None else "f(k) " + lab)
+        ax.plot(_np(m.k_of_f).reshape(-1), _np(m.f), "r--", label=None if lab is None else "k(f) " + lab)
+    for i, p in enumerate(fits):
+        lab = label if i == 0 else None
+        ax.plot(_np(p.k), _np(p.f_of_k).reshape(-1), "b-", label=None if lab is None else "f(k) " + lab)
+        ax.plot(_np(p.k_of_f).reshape(-1), _np(p.f), "r-", label=None if lab is None else "k(f) " + lab)
+    ax.set_xlabel("k (rad/m)")
+    ax.set_ylabel("f (Hz)")
+    ax.set_title("twin peaks")
+    ax.legend(fontsize=8)
+    return ax
+
+
+_DISPLAY = {"Pa": (1e-3, "kPa"), "s": (1e3, "ms"), "1/s": (1.0, "1/s"), "": (1.0, "")}
+
+
+def plot_landscape(land: Mapping[str, Any], model: str = "kv", best: Mapping[str, float] | None = None,
+                   truth: Mapping[str, float] | None = None, ax=None):
+    """Objective bowl from :func:`tpm_torch.fit.landscape` (log10 of eq. 23)."""
+    ax = _axes(ax)
+    mdl = get_model(model)
+    na, nb = land["names"]
+    sa, ua = _DISPLAY.get(mdl.units[na], (1.0, mdl.units[na]))
+    sb, ub = _DISPLAY.get(mdl.units[nb], (1.0, mdl.units[nb]))
+    obj = np.log10(np.maximum(land["objective"], 1e-12))
+    cs = ax.contourf(np.asarray(land["b"]) * sb, np.asarray(land["a"]) * sa, obj, levels=30, cmap="magma_r")
+    ax.figure.colorbar(cs, ax=ax, label="log10 objective")
+    if best:
+        ax.plot(best[nb] * sb, best[na] * sa, "c*", ms=12, label="fit")
+    if truth:
+        ax.plot(truth[nb] * sb, truth[na] * sa, "wx", ms=10, label="truth")
+    if best or truth:
+        ax.legend(fontsize=8)
+    ax.set_xlabel(f"{nb} ({ub})")
+    ax.set_ylabel(f"{na} ({ua})")
+    ax.set_title("objective (eq. 23)")
+    return ax
+
+
+def plot_moduli(model: str, params: Mapping[str, float], f_range: Sequence[float] = (50.0, 600.0),
+                ax=None, label: str | None = None, extra: Sequence[Mapping[str, Any]] = ()):
+    """Storage G' and loss G'' moduli (kPa) against frequency for fitted parameters.
+
+    ``extra`` adds model-free curves: dicts with ``f``, ``storage``, ``loss`` and ``label``.
+    """
+    ax = _axes(ax)
+    mdl = get_model(model)
+    f = np.linspace(float(f_range[0]), float(f_range[1]), 200)
+    g = mdl.complex_modulus(torch.as_tensor(2 * np.pi * f), {k: torch.tensor(v, dtype=torch.float64) for k, v in params.items()})
+    g = _np(g)
+    lab = label or mdl.name
+    ax.plot(f, g.real * 1e-3, "b-", label=f"G' {lab}")
+    ax.plot(f, g.imag * 1e-3, "r-", label=f"G'' {lab}")
+    for e in extra:
+        ax.plot(e["f"], np.asarray(e["storage"]) * 1e-3, "b:", marker="o", ms=3, label=f"G' {e.get('label', '')}")
+        ax.plot(e["f"], np.asarray(e["loss"]) * 1e-3, "r:", marker="s", ms=3, label=f"G'' {e.get('label', '')}")
+    ax.set_xlabel("f (Hz)")
+    ax.set_ylabel("modulus (kPa)")
+    ax.set_title("storage and loss moduli")
+    ax.legend(fontsize=8)
+    return ax
+
+
+def fit_report(result, data, acq: Acquisition, path, land: Mapping[str, Any] | None = None,
+               truth: Mapping[str, float] | None = None):
+    """A one-page figure: x-t, f-k maps, twin peaks, bowl (if given) and moduli; saved to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    v = data.v if data.v.ndim == 2 else data.v.reshape(-1, *data.v.shape[-2:])[0]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 9))
+    axes = axes.ravel()
+    meas = result.measured[0] if isinstance(result.measured, list) else result.measured
+    plot_xt(v, acq, ax=axes[0])
+    fmax = 2.0 * float(_np(meas.f).max())
+    kmax = 2.0 * float(_np(meas.k).max())
+    plot_fk(v, acq, "k", f_max=fmax, k_max=kmax, ax=axes[1])
+    plot_fk(v, acq, "f", f_max=fmax, k_max=kmax, ax=axes[2])
+    plot_twin_peaks(result.measured, result.fitted, ax=axes[3])
+    plot_moduli(result.model, result.params, (max(1.0, result.f_range[0]), result.f_range[1]), ax=axes[4])
+    if land is not None:
+        plot_landscape(land, result.model, best=result.params, truth=truth, ax=axes[5])
+    else:
+        axes[5].axis("off")
+    txt = ", ".join(f"{k}={v:.4g}" for k, v in result.params.items())
+    fig.suptitle(f"TPM fit ({result.model}, {result.dims}D): {txt}; objective {result.fun:.3g}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
