@@ -20,4 +20,7 @@ def paper_acq():
 
 
 def kv(G0, tau, dtype=torch.float64):
-    return {"G0": torch.as_tensor(G0, dtype=dtype).reshape(-1), "tau": torch.as_tensor(tau, dtype=dtype).reshape(-1)}
+    return {
+        "G0": torch.as_tensor(G0, dtype=dtype).reshape(-1),
+        "tau": torch.as_tensor(tau, dtype=dtype).reshape(-1),
+    }

@@ -42,7 +42,10 @@ def test_hashable_and_equal(paper_acq):
         (dict(x=np.linspace(1e-3, 2e-2, 20), t=np.arange(50) * 0.1), "seconds"),
         (dict(x=np.linspace(1e-3, 2e-2, 20), t=np.r_[0.0, np.nan, 2e-4, 3e-4, 4e-4]), "NaN"),
         (dict(x=np.linspace(1e-3, 2e-2, 3), t=np.arange(50) * 1e-4), "at least 4"),
-        (dict(x=np.linspace(1e-3, 2e-2, 20), t=np.arange(50) * 1e-4, push_sigma=-1.0), "push_sigma"),
+        (
+            dict(x=np.linspace(1e-3, 2e-2, 20), t=np.arange(50) * 1e-4, push_sigma=-1.0),
+            "push_sigma",
+        ),
         (dict(x=np.linspace(1e-3, 2e-2, 20), t=np.arange(50) * 1e-4, taper="bartlett"), "taper"),
         (dict(x=np.linspace(1e-3, 2e-2, 20), t=np.arange(50) * 1e-4, nfft_t=10), "nfft_t"),
         (dict(x=np.zeros((3, 3)), t=np.arange(50) * 1e-4), "1-D"),

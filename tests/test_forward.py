@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from conftest import kv
+
 from tpm_torch import Acquisition, Simulator, objective, simulate, twin_peaks
 from tpm_torch.forward import kv_modal_velocity, radial_kernel, wavenumber_grid
 
@@ -28,7 +28,10 @@ def test_time_and_frequency_routes_agree(paper_acq, tau):
 
 
 def test_frequency_route_reference_matches_plain_route_for_springpot(paper_acq):
-    p = {"G0": torch.tensor([2000.0], dtype=torch.float64), "alpha": torch.tensor([0.4], dtype=torch.float64)}
+    p = {
+        "G0": torch.tensor([2000.0], dtype=torch.float64),
+        "alpha": torch.tensor([0.4], dtype=torch.float64),
+    }
     v_ref = Simulator(paper_acq, "springpot", 2, "frequency", torch.float64)(p)
     v_plain = Simulator(paper_acq, "springpot", 2, "frequency", torch.float64, frequency_reference=False)(p)
     obj = objective(_peaks(v_ref, paper_acq), _peaks(v_plain, paper_acq)).item()
@@ -146,7 +149,13 @@ def test_gradients_match_finite_differences(paper_acq):
 def test_velocity_gradient_matches_finite_differences(paper_acq):
     g0 = torch.tensor([2000.0], dtype=torch.float64, requires_grad=True)
     tau = torch.tensor([3e-4], dtype=torch.float64, requires_grad=True)
-    w = torch.randn(1, paper_acq.nx, paper_acq.nt, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    w = torch.randn(
+        1,
+        paper_acq.nx,
+        paper_acq.nt,
+        generator=torch.Generator().manual_seed(0),
+        dtype=torch.float64,
+    )
     val = (simulate("kv", {"G0": g0, "tau": tau}, paper_acq) * w).sum()
     dg, dtau = torch.autograd.grad(val, (g0, tau))
     for var, grad, h in ((0, dg, 1e-2), (1, dtau, 1e-9)):
@@ -167,13 +176,19 @@ def test_batch_equals_loop(paper_acq):
     for i in range(3):
         vi = simulate("kv", kv(G0[i], tau[i]), paper_acq)
         torch.testing.assert_close(vb[i : i + 1], vi, rtol=1e-12, atol=1e-20)
-    sp = {"G0": torch.tensor([1500.0, 3000.0], dtype=torch.float64), "alpha": torch.tensor([0.2, 0.6], dtype=torch.float64)}
+    sp = {
+        "G0": torch.tensor([1500.0, 3000.0], dtype=torch.float64),
+        "alpha": torch.tensor([0.2, 0.6], dtype=torch.float64),
+    }
     vb = simulate("springpot", sp, paper_acq)
     v1 = simulate("springpot", {k: v[1:] for k, v in sp.items()}, paper_acq)
     torch.testing.assert_close(vb[1:], v1, rtol=1e-10, atol=1e-20)
 
 
-@pytest.mark.parametrize("model, params", [("kv", {"G0": 2000.0, "tau": 5e-4}), ("springpot", {"G0": 2000.0, "alpha": 0.4})])
+@pytest.mark.parametrize(
+    "model, params",
+    [("kv", {"G0": 2000.0, "tau": 5e-4}), ("springpot", {"G0": 2000.0, "alpha": 0.4})],
+)
 def test_float32_agrees_with_float64(paper_acq, model, params):
     p64 = {k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()}
     p32 = {k: torch.tensor([v], dtype=torch.float32) for k, v in params.items()}
@@ -254,7 +269,10 @@ def test_unaligned_push_and_late_window():
         (lambda a: simulate("kv", {"G0": [1.0, 2.0], "tau": [1e-4, 1e-4, 1e-4]}, a), "batch sizes"),
         (lambda a: simulate("kv", {"G0": 2000.0, "tau": 1e-4}, a, dims=3), "push_sigma_z"),
         (lambda a: simulate("kv", {"G0": 2000.0, "tau": 1e-4}, a, dims=4), "dims"),
-        (lambda a: simulate("springpot", {"G0": 2000.0, "alpha": 0.3}, a, method="time"), "Kelvin-Voigt only"),
+        (
+            lambda a: simulate("springpot", {"G0": 2000.0, "alpha": 0.3}, a, method="time"),
+            "Kelvin-Voigt only",
+        ),
         (lambda a: simulate("springpot", {"G0": 2000.0, "alpha": 1.3}, a), "alpha"),
         (lambda a: simulate("kv", {"G0": 2000.0, "tau": 1e-4}, "grid"), "Acquisition"),
     ],
@@ -267,3 +285,34 @@ def test_bad_simulation_input(paper_acq, call, match):
 def test_speed_warning(paper_acq):
     with pytest.warns(UserWarning, match="max_wave_speed"):
         simulate("kv", kv(80e3, 1e-4), paper_acq)
+
+
+@pytest.mark.parametrize(
+    "model, params",
+    [
+        ("springpot", {"G0": 2000.0, "alpha": 0.9}),
+        ("zener", {"G0": 3000.0, "Ginf": 2000.0, "beta": 500.0}),
+        ("fkv", {"G0": 2000.0, "tau": 5e-4, "alpha": 0.6}),
+        ("maxwell", {"G0": 2000.0, "tau": 2e-3}),
+    ],
+)
+def test_frequency_route_time_step_converged(paper_acq, model, params):
+    p = {k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()}
+    v1 = Simulator(paper_acq, model, 2, "frequency", torch.float64)(p)
+    v4 = Simulator(paper_acq, model, 2, "frequency", torch.float64, frequency_oversample=4)(p)
+    rel = ((v1 - v4).norm() / v4.norm()).item()
+    assert rel < 2e-3, rel
+
+
+def test_fkv_with_alpha_one_is_kelvin_voigt(paper_acq):
+    v_fkv = simulate(
+        "fkv",
+        {
+            "G0": torch.tensor([2000.0], dtype=torch.float64),
+            "tau": torch.tensor([5e-4], dtype=torch.float64),
+            "alpha": torch.tensor([1.0], dtype=torch.float64),
+        },
+        paper_acq,
+    )
+    v_kv = simulate("kv", kv(2000.0, 5e-4), paper_acq)
+    assert ((v_fkv - v_kv).norm() / v_kv.norm()).item() < 1e-6

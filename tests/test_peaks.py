@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from tpm_torch import Acquisition, TwinPeaks, add_noise, fk_spectrum, objective, twin_peaks
+from tpm_torch import TwinPeaks, add_noise, fk_spectrum, objective, twin_peaks
 
 
 def _plane_wave(acq, f0, k0, decay_t=None):
@@ -24,7 +24,9 @@ def test_plane_wave_lands_in_outward_quadrant(paper_acq):
     assert abs(k[i].item() - k0) <= k[1].item()
     assert abs(f[j].item() - f0) <= f[1].item()
     # the inward wave cos(omega t + k x) has no peak in the quadrant
-    v_in = torch.cos(2 * math.pi * f0 * torch.tensor(paper_acq.t_array())[None] + k0 * torch.tensor(paper_acq.x_array())[:, None])
+    v_in = torch.cos(
+        2 * math.pi * f0 * torch.tensor(paper_acq.t_array())[None] + k0 * torch.tensor(paper_acq.x_array())[:, None]
+    )
     assert fk_spectrum(v_in, paper_acq)[2].max() < 0.15 * mag.max()
 
 
@@ -50,7 +52,14 @@ def test_peaks_move_continuously(paper_acq):
 
 
 def test_twin_peaks_shapes_and_bins(paper_acq):
-    v = torch.randn(3, 2, paper_acq.nx, paper_acq.nt, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    v = torch.randn(
+        3,
+        2,
+        paper_acq.nx,
+        paper_acq.nt,
+        dtype=torch.float64,
+        generator=torch.Generator().manual_seed(1),
+    )
     pk = twin_peaks(v, paper_acq, (100, 500), (500, 1500))
     nfx, nft = paper_acq.fft_shape
     df, dk = 1 / (nft * paper_acq.dt), 2 * math.pi / (nfx * paper_acq.dx)
@@ -99,7 +108,12 @@ def test_bad_data(paper_acq):
     with pytest.raises(ValueError, match="NaN"):
         twin_peaks(v, paper_acq, (100, 500), (500, 1500))
     with pytest.raises(ValueError, match="real"):
-        twin_peaks(torch.zeros(paper_acq.nx, paper_acq.nt, dtype=torch.complex64), paper_acq, (100, 500), (500, 1500))
+        twin_peaks(
+            torch.zeros(paper_acq.nx, paper_acq.nt, dtype=torch.complex64),
+            paper_acq,
+            (100, 500),
+            (500, 1500),
+        )
 
 
 def test_objective_closed_form():
@@ -120,7 +134,10 @@ def test_objective_closed_form():
 
 def test_noise_model_statistics():
     g = torch.Generator().manual_seed(0)
-    v = torch.ones(4, 200, 200, dtype=torch.float64) * torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)[:, None, None]
+    v = (
+        torch.ones(4, 200, 200, dtype=torch.float64)
+        * torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)[:, None, None]
+    )
     n = add_noise(v, 0.30, 0.007, generator=g)
     resid = (n - v) / v.amax(dim=(-2, -1), keepdim=True)
     # var = am^2 (v/max)^2 + aa^2 = 0.09 + 0.000049 for a constant field

@@ -135,9 +135,7 @@ class Acquisition:
                 "Mirror data from the other side of the push (tpm_torch.io.mirror) first."
             )
         if x0 + (nx - 1) * dx > 1.0:
-            raise ValueError(
-                f"x reaches {x0 + (nx - 1) * dx:.3g} m; positions must be in metres (did you pass mm?)"
-            )
+            raise ValueError(f"x reaches {x0 + (nx - 1) * dx:.3g} m; positions must be in metres (did you pass mm?)")
         if dx < 1e-6:
             raise ValueError(f"x step {dx:.3g} m is below 1 um; positions must be in metres")
         if t0 + (nt - 1) * dt > 1.0 or dt > 0.01:
@@ -174,7 +172,11 @@ class Acquisition:
     @classmethod
     def from_grid(cls, x0: float, dx: float, nx: int, t0: float, dt: float, nt: int, **kw: Any) -> Acquisition:
         """Build an acquisition from grid descriptors (start, step, count), in m and s."""
-        return cls(x=tuple(x0 + i * dx for i in range(int(nx))), t=tuple(t0 + i * dt for i in range(int(nt))), **kw)
+        return cls(
+            x=tuple(x0 + i * dx for i in range(int(nx))),
+            t=tuple(t0 + i * dt for i in range(int(nt))),
+            **kw,
+        )
 
     @classmethod
     def paper(cls, **kw: Any) -> Acquisition:

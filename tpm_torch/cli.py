@@ -46,19 +46,48 @@ def _float(text: str) -> float:
 
 def _add_push(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("push and model geometry (SI units)")
-    g.add_argument("--push-duration", type=_positive_float, default=400e-6, metavar="S", help="push duration, s")
-    g.add_argument("--push-sigma", type=_positive_float, default=0.3e-3, metavar="M", help="lateral push std, m")
-    g.add_argument("--push-sigma-z", type=_positive_float, default=None, metavar="M",
-                   help="axial push std, m (needed for --dims 3)")
+    g.add_argument(
+        "--push-duration",
+        type=_positive_float,
+        default=400e-6,
+        metavar="S",
+        help="push duration, s",
+    )
+    g.add_argument(
+        "--push-sigma",
+        type=_positive_float,
+        default=0.3e-3,
+        metavar="M",
+        help="lateral push std, m",
+    )
+    g.add_argument(
+        "--push-sigma-z",
+        type=_positive_float,
+        default=None,
+        metavar="M",
+        help="axial push std, m (needed for --dims 3)",
+    )
     g.add_argument("--density", type=_positive_float, default=1000.0, metavar="KG_M3")
     g.add_argument("--dims", type=int, choices=(2, 3), default=2, help="2D line push or 3D finite push")
 
 
 def _add_ranges(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--f-range", nargs=2, type=_float, metavar=("FMIN", "FMAX"), default=(100.0, 500.0),
-                   help="frequencies (Hz) where k(f) peaks are matched (default 100 500)")
-    p.add_argument("--k-range", nargs=2, type=_float, metavar=("KMIN", "KMAX"), default=(500.0, 1500.0),
-                   help="wavenumbers (rad/m) where f(k) peaks are matched (default 500 1500)")
+    p.add_argument(
+        "--f-range",
+        nargs=2,
+        type=_float,
+        metavar=("FMIN", "FMAX"),
+        default=(100.0, 500.0),
+        help="frequencies (Hz) where k(f) peaks are matched (default 100 500)",
+    )
+    p.add_argument(
+        "--k-range",
+        nargs=2,
+        type=_float,
+        metavar=("KMIN", "KMAX"),
+        default=(500.0, 1500.0),
+        help="wavenumbers (rad/m) where f(k) peaks are matched (default 500 1500)",
+    )
 
 
 def _add_data(p: argparse.ArgumentParser) -> None:
@@ -101,10 +130,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="simulate x-t data and write it in the loader's format")
     p.add_argument("--model", default="kv")
-    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="parameter in SI, repeatable")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="parameter in SI, repeatable",
+    )
     _add_grid(p)
     _add_push(p)
-    p.add_argument("--noise", nargs=2, type=_float, metavar=("MULT", "ADD"), help="eq. 24 noise levels, e.g. 0.30 0.007")
+    p.add_argument(
+        "--noise",
+        nargs=2,
+        type=_float,
+        metavar=("MULT", "ADD"),
+        help="eq. 24 noise levels, e.g. 0.30 0.007",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="FILE", help="output .npz, .mat or .h5")
 
@@ -153,32 +194,54 @@ def _load_all(args) -> list:
     from .io import load
 
     return [
-        load(f, x_unit=args.x_unit, t_unit=args.t_unit, v_unit=args.v_unit, x_window=args.x_window,
-             t_window=args.t_window, mirror_negative=args.mirror, transpose=args.transpose)
+        load(
+            f,
+            x_unit=args.x_unit,
+            t_unit=args.t_unit,
+            v_unit=args.v_unit,
+            x_window=args.x_window,
+            t_window=args.t_window,
+            mirror_negative=args.mirror,
+            transpose=args.transpose,
+        )
         for f in args.files
     ]
 
 
 def _push_kwargs(args) -> dict:
-    return dict(push_duration=args.push_duration, push_sigma=args.push_sigma, push_sigma_z=args.push_sigma_z,
-                dims=args.dims, density=args.density)
+    return dict(
+        push_duration=args.push_duration,
+        push_sigma=args.push_sigma,
+        push_sigma_z=args.push_sigma_z,
+        dims=args.dims,
+        density=args.density,
+    )
 
 
 def cmd_fit(args) -> int:
-    from .fit import fit, fit_batch
-    from .fit import make_acquisition
+    from .fit import fit, fit_batch, make_acquisition
     from .io import save_json
 
     datasets = _load_all(args)
-    kw = dict(model=args.model, f_range=args.f_range, k_range=args.k_range, init=args.init, **_push_kwargs(args))
+    kw = dict(
+        model=args.model,
+        f_range=args.f_range,
+        k_range=args.k_range,
+        init=args.init,
+        **_push_kwargs(args),
+    )
     if args.batch:
         results = fit_batch(datasets, **kw)
     else:
         results = [fit(datasets if len(datasets) > 1 else datasets[0], **kw)]
     summaries = [_summary(r) for r in results]
     if args.out:
-        save_json(args.out, {"results": [r.to_dict(peaks=True) for r in results], "files": args.files}
-                  if args.batch else dict(results[0].to_dict(peaks=True), files=args.files))
+        save_json(
+            args.out,
+            {"results": [r.to_dict(peaks=True) for r in results], "files": args.files}
+            if args.batch
+            else dict(results[0].to_dict(peaks=True), files=args.files),
+        )
     if args.plot:
         from .plots import fit_report
 
@@ -217,8 +280,10 @@ def _table(r, label: str) -> str:
     from .rheology import get_model
 
     units = get_model(r.model).units
-    lines = [f"{label}: model {r.model}, {r.dims}D, objective {r.fun:.4g}, "
-             f"{'converged' if r.success else 'NOT converged'} ({r.message}), {r.nit} iterations, {r.time_s:.2f} s"]
+    lines = [
+        f"{label}: model {r.model}, {r.dims}D, objective {r.fun:.4g}, "
+        f"{'converged' if r.success else 'NOT converged'} ({r.message}), {r.nit} iterations, {r.time_s:.2f} s"
+    ]
     for k, v in r.params.items():
         sd = r.std.get(k)
         lines.append(f"  {k:6s} = {_fmt(k, v, units[k])}" + (f"  (+- {_fmt(k, sd, units[k])})" if sd else ""))
@@ -239,17 +304,33 @@ def cmd_simulate(args) -> int:
     mdl.check_params(params)
     if args.nx < 4 or args.nt < 4:
         raise CLIError(f"--nx and --nt must be >= 4; got {args.nx}, {args.nt}")
-    acq = Acquisition.from_grid(args.x0, args.dx, args.nx, args.t0, args.dt, args.nt,
-                                push_duration=args.push_duration, push_sigma=args.push_sigma,
-                                push_sigma_z=args.push_sigma_z, density=args.density)
+    acq = Acquisition.from_grid(
+        args.x0,
+        args.dx,
+        args.nx,
+        args.t0,
+        args.dt,
+        args.nt,
+        push_duration=args.push_duration,
+        push_sigma=args.push_sigma,
+        push_sigma_z=args.push_sigma_z,
+        density=args.density,
+    )
     p = {k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()}
     v = simulate(mdl, p, acq, dims=args.dims)
     if args.noise:
         g = torch.Generator().manual_seed(args.seed)
         v = add_noise(v, args.noise[0], args.noise[1], generator=g)
-    attrs = {"model": mdl.name, "params": json.dumps(params), "dims": args.dims, "seed": args.seed,
-             "noise": json.dumps(args.noise), "push_duration": args.push_duration, "push_sigma": args.push_sigma,
-             "push_sigma_z": args.push_sigma_z}
+    attrs = {
+        "model": mdl.name,
+        "params": json.dumps(params),
+        "dims": args.dims,
+        "seed": args.seed,
+        "noise": json.dumps(args.noise),
+        "push_duration": args.push_duration,
+        "push_sigma": args.push_sigma,
+        "push_sigma_z": args.push_sigma_z,
+    }
     out = save(args.out, SWEData(v[0].numpy(), acq.x_array(), acq.t_array()), attrs)
     print(f"wrote {out} (v [{acq.nx}, {acq.nt}], {mdl.name} {params}, dims={args.dims})")
     return 0
@@ -274,10 +355,23 @@ def cmd_landscape(args) -> int:
         raise CLIError("landscape needs exactly two --grid NAME=LO:HI:N axes")
     grid = dict(_parse_axis(g) for g in args.grid)
     datasets = _load_all(args)
-    land = landscape(datasets, args.model, grid, args.f_range, args.k_range, fixed=_parse_params(args.fixed, "--fixed"),
-                     **_push_kwargs(args))
+    land = landscape(
+        datasets,
+        args.model,
+        grid,
+        args.f_range,
+        args.k_range,
+        fixed=_parse_params(args.fixed, "--fixed"),
+        **_push_kwargs(args),
+    )
     if args.out:
-        np.savez(args.out, a=land["a"], b=land["b"], objective=land["objective"], names=np.array(land["names"]))
+        np.savez(
+            args.out,
+            a=land["a"],
+            b=land["b"],
+            objective=land["objective"],
+            names=np.array(land["names"]),
+        )
     if args.plot:
         import matplotlib
 
@@ -292,9 +386,19 @@ def cmd_landscape(args) -> int:
     i, j = np.unravel_index(np.argmin(land["objective"]), land["objective"].shape)
     best = {land["names"][0]: float(land["a"][i]), land["names"][1]: float(land["b"][j])}
     if args.json:
-        print(json.dumps({"model": args.model, "names": list(land["names"]), "a": land["a"].tolist(),
-                          "b": land["b"].tolist(), "objective": land["objective"].tolist(), "best": best,
-                          "best_objective": float(land["objective"][i, j])}))
+        print(
+            json.dumps(
+                {
+                    "model": args.model,
+                    "names": list(land["names"]),
+                    "a": land["a"].tolist(),
+                    "b": land["b"].tolist(),
+                    "objective": land["objective"].tolist(),
+                    "best": best,
+                    "best_objective": float(land["objective"][i, j]),
+                }
+            )
+        )
     else:
         print(f"grid minimum {best} objective {land['objective'][i, j]:.4g}")
     return 0
@@ -336,7 +440,12 @@ def cmd_plot(args) -> int:
     else:
         plot_twin_peaks(meas, ax=axes[3])
     if result and "params" in result and "model" in result:
-        plot_moduli(result["model"], result["params"], (max(1.0, args.f_range[0]), args.f_range[1]), ax=axes[4])
+        plot_moduli(
+            result["model"],
+            result["params"],
+            (max(1.0, args.f_range[0]), args.f_range[1]),
+            ax=axes[4],
+        )
     else:
         axes[4].axis("off")
     axes[5].axis("off")
@@ -362,26 +471,48 @@ def cmd_demo(args) -> int:
     truth = {"G0": 2000.0, "tau": 0.5e-3}
     sigma_z = 5e-3
     acq = Acquisition.paper(push_sigma_z=sigma_z)
-    print(f"simulating a Kelvin-Voigt phantom (G0 {truth['G0'] / 1e3:g} kPa, tau {truth['tau'] * 1e3:g} ms), "
-          f"{args.dims}D push (sigma_z {sigma_z * 1e3:g} mm), paper grid {acq.nx} x {acq.nt}, noise 0.30 / 0.007, "
-          f"seed {args.seed}")
+    print(
+        f"simulating a Kelvin-Voigt phantom (G0 {truth['G0'] / 1e3:g} kPa, tau {truth['tau'] * 1e3:g} ms), "
+        f"{args.dims}D push (sigma_z {sigma_z * 1e3:g} mm), paper grid {acq.nx} x {acq.nt}, noise 0.30 / 0.007, "
+        f"seed {args.seed}"
+    )
     t0 = time.perf_counter()
-    v = simulate("kv", {k: torch.tensor([val], dtype=torch.float64) for k, val in truth.items()}, acq, dims=args.dims)
+    v = simulate(
+        "kv",
+        {k: torch.tensor([val], dtype=torch.float64) for k, val in truth.items()},
+        acq,
+        dims=args.dims,
+    )
     v = add_noise(v, 0.30, 0.007, generator=torch.Generator().manual_seed(args.seed))[0]
     data = SWEData(v.numpy(), acq.x_array(), acq.t_array())
     save(out / "phantom.npz", data, {"model": "kv", "params": json.dumps(truth), "dims": args.dims})
     rows = []
     results = {}
     for dims in (2, 3):
-        r = fit(data, "kv", (100.0, 500.0), (500.0, 1500.0), push_sigma_z=sigma_z if dims == 3 else None, dims=dims,
-                init="auto")
+        r = fit(
+            data,
+            "kv",
+            (100.0, 500.0),
+            (500.0, 1500.0),
+            push_sigma_z=sigma_z if dims == 3 else None,
+            dims=dims,
+            init="auto",
+        )
         results[dims] = r
         rows.append((f"TPM {dims}D", r))
-    land = landscape(data, "kv", {"G0": np.linspace(1500, 2600, 23), "tau": np.linspace(0.25e-3, 0.8e-3, 23)},
-                     (100.0, 500.0), (500.0, 1500.0))
+    land = landscape(
+        data,
+        "kv",
+        {"G0": np.linspace(1500, 2600, 23), "tau": np.linspace(0.25e-3, 0.8e-3, 23)},
+        (100.0, 500.0),
+        (500.0, 1500.0),
+    )
     fit_report(results[2], data, acq, out / "fit_2d.png", land=land, truth=truth)
     fit_report(results[3], data, acq.replace(push_sigma_z=sigma_z), out / "fit_3d.png", truth=truth)
-    save_json(out / "results.json", {"truth": truth, "fits": {f"{d}D": r.to_dict(peaks=True) for d, r in results.items()}})
+    save_json(
+        out / "results.json",
+        {"truth": truth, "fits": {f"{d}D": r.to_dict(peaks=True) for d, r in results.items()}},
+    )
     print()
     print("| fit | G0 (kPa) | tau (ms) | G0 error | tau error | objective | iterations | time (s) |")
     print("|---|---|---|---|---|---|---|---|")
@@ -389,14 +520,24 @@ def cmd_demo(args) -> int:
     for name, r in rows:
         eg = 100 * (r.params["G0"] / truth["G0"] - 1)
         et = 100 * (r.params["tau"] / truth["tau"] - 1)
-        print(f"| {name} | {r.params['G0'] / 1e3:.3f} | {r.params['tau'] * 1e3:.3f} | {eg:+.1f}% | {et:+.1f}% | "
-              f"{r.fun:.4f} | {r.nit} | {r.time_s:.2f} |")
-    print(f"\nfigures: {out / 'fit_2d.png'}, {out / 'fit_3d.png'}; results: {out / 'results.json'} "
-          f"(total {time.perf_counter() - t0:.1f} s)")
+        print(
+            f"| {name} | {r.params['G0'] / 1e3:.3f} | {r.params['tau'] * 1e3:.3f} | {eg:+.1f}% | {et:+.1f}% | "
+            f"{r.fun:.4f} | {r.nit} | {r.time_s:.2f} |"
+        )
+    print(
+        f"\nfigures: {out / 'fit_2d.png'}, {out / 'fit_3d.png'}; results: {out / 'results.json'} "
+        f"(total {time.perf_counter() - t0:.1f} s)"
+    )
     return 0
 
 
-COMMANDS = {"fit": cmd_fit, "simulate": cmd_simulate, "landscape": cmd_landscape, "plot": cmd_plot, "demo": cmd_demo}
+COMMANDS = {
+    "fit": cmd_fit,
+    "simulate": cmd_simulate,
+    "landscape": cmd_landscape,
+    "plot": cmd_plot,
+    "demo": cmd_demo,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

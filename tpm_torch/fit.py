@@ -109,8 +109,10 @@ class FitResult:
             "k_range": list(self.k_range),
         }
         if peaks:
+
             def conv(p):
                 return [q.as_dict() for q in p] if isinstance(p, list) else p.as_dict()
+
             out["measured_peaks"] = conv(self.measured)
             out["fitted_peaks"] = conv(self.fitted)
         return out
@@ -126,7 +128,11 @@ def make_acquisition(
 ) -> Acquisition:
     """The acquisition of ``data`` with push and spectrum settings (SI units)."""
     return data.acquisition(
-        push_duration=push_duration, push_sigma=push_sigma, push_sigma_z=push_sigma_z, density=density, **spectrum
+        push_duration=push_duration,
+        push_sigma=push_sigma,
+        push_sigma_z=push_sigma_z,
+        density=density,
+        **spectrum,
     )
 
 
@@ -217,7 +223,9 @@ def _grid_losses(obj: _Objective, grid: Tensor) -> Tensor:
             sim = obj.simulated_peaks(term, grid[i : i + chunk])  # batch [g]
             meas = term.measured
             f2 = objective(
-                TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None]), sim, squared=True
+                TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None]),
+                sim,
+                squared=True,
             )  # [n, g]
             out[:, i : i + chunk].index_add_(0, term.problem, term.weight * f2)
     return out
@@ -347,10 +355,12 @@ def _run(
         methods = ["grid"]
     n_s = u0.shape[1]
     # every (problem, start) pair is an independent row of the batched optimiser
-    rows_prob = torch.arange(n_prob).repeat_interleave(n_s)
-    expanded = _Objective(mdl, bnd, [
-        _Term(t.sim, t.f_range, t.k_range, *_expand_term(t, n_prob, n_s), t.weight) for t in terms
-    ], n_prob * n_s)
+    expanded = _Objective(
+        mdl,
+        bnd,
+        [_Term(t.sim, t.f_range, t.k_range, *_expand_term(t, n_prob, n_s), t.weight) for t in terms],
+        n_prob * n_s,
+    )
     res = batched_lbfgs(expanded.closure, u0.reshape(-1, p).clone(), max_iter=max_iter)
     fun = res.fun.view(n_prob, n_s)
     best = torch.argmin(torch.where(torch.isfinite(fun), fun, torch.full_like(fun, math.inf)), dim=1)
@@ -385,7 +395,10 @@ def _run(
                 message=msg,
                 nit=int(res.nit[pick[i]]),
                 nfev=int(res.nfev[pick[i]]),
-                init={"method": method_i, "params": {k: float(v[i]) for k, v in init_params.items()}},
+                init={
+                    "method": method_i,
+                    "params": {k: float(v[i]) for k, v in init_params.items()},
+                },
                 measured=meas_i if n_sets > 1 else meas_i[0],
                 fitted=fit_i if n_sets > 1 else fit_i[0],
                 time_s=elapsed / n_prob,
@@ -394,7 +407,9 @@ def _run(
                     "curvature: Gauss-Newton covariance of the peak residuals (central differences in the "
                     "log-parameters), scaled by the residual variance; peak residuals are correlated, so "
                     "treat it as a lower bound"
-                ) if std else "not computed",
+                )
+                if std
+                else "not computed",
                 x=u_best[i].tolist(),
                 dims=dims,
                 f_range=f_range,
@@ -514,8 +529,23 @@ def fit(
     items = _as_list(data)
     if any(d.v.ndim > 2 for d in items):
         raise ValueError("data carries a batch of acquisitions; use fit_batch for independent fits")
-    return _run([items], model, f_range, k_range, push_duration, push_sigma, push_sigma_z, dims, init, bounds,
-                density, max_iter, n_starts, uncertainty, spectrum)[0]
+    return _run(
+        [items],
+        model,
+        f_range,
+        k_range,
+        push_duration,
+        push_sigma,
+        push_sigma_z,
+        dims,
+        init,
+        bounds,
+        density,
+        max_iter,
+        n_starts,
+        uncertainty,
+        spectrum,
+    )[0]
 
 
 def fit_batch(
@@ -547,8 +577,23 @@ def fit_batch(
     items = []
     for d in _as_list(data):
         items.extend(_split_batch(d) if d.v.ndim > 2 else [d])
-    return _run([[d] for d in items], model, f_range, k_range, push_duration, push_sigma, push_sigma_z, dims,
-                init, bounds, density, max_iter, n_starts, uncertainty, spectrum)
+    return _run(
+        [[d] for d in items],
+        model,
+        f_range,
+        k_range,
+        push_duration,
+        push_sigma,
+        push_sigma_z,
+        dims,
+        init,
+        bounds,
+        density,
+        max_iter,
+        n_starts,
+        uncertainty,
+        spectrum,
+    )
 
 
 fit.__doc__ += _COMMON_DOC  # type: ignore[operator]

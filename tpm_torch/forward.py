@@ -53,7 +53,7 @@ import torch
 from scipy import special
 from torch import Tensor, nn
 
-from .acquisition import Acquisition, next_pow2
+from .acquisition import Acquisition, next_fast_len
 from .rheology import KelvinVoigt, RheologyModel, get_model
 
 __all__ = [
@@ -171,7 +171,9 @@ def kv_modal_velocity(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> 
     decay = torch.exp(-rate[:, None, :] * t)
     osc_under = torch.sin(q[:, None, :] * t) / q[:, None, :]
     osc_over = torch.where(
-        s_pos[:, None, :], -torch.expm1(-2.0 * s_safe[:, None, :] * t) / (2.0 * s_safe[:, None, :]), t
+        s_pos[:, None, :],
+        -torch.expm1(-2.0 * s_safe[:, None, :] * t) / (2.0 * s_safe[:, None, :]),
+        t,
     )
     return decay * torch.where(under[:, None, :], osc_under, osc_over)
 
@@ -212,7 +214,12 @@ class Simulator(nn.Module):
     frequency_reference : bool
         Frequency route only: subtract a closed-form Kelvin-Voigt oscillator matched to G* at the
         fine grid's Nyquist frequency before the inverse FFT and add it back exactly, which removes
-        the slowly converging kinks at t = 0 and t = T. ``False`` gives the plain Fourier route.
+        the slowly converging kinks at t = 0 and t = T and carries the content above the Nyquist
+        frequency. ``False`` gives the plain Fourier route (on a time step fine enough for
+        ``max_wave_speed * kappa_max``).
+    frequency_oversample : int
+        Frequency route with reference: time steps per acquisition step (1 suffices; larger values
+        are for convergence checks).
 
     ``forward(params)`` takes a dict of [B] tensors and returns v [B, nx, nt] (m/s per N/m^3 of
     peak push force density).
@@ -227,9 +234,11 @@ class Simulator(nn.Module):
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
         frequency_reference: bool = True,
+        frequency_oversample: int = 1,
     ) -> None:
         super().__init__()
         self.frequency_reference = bool(frequency_reference)
+        self.frequency_oversample = int(frequency_oversample)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64; got {dtype}")
         self.acquisition = acquisition
@@ -253,12 +262,17 @@ class Simulator(nn.Module):
         acq = self.acquisition
         t_end = max(acq.t_max, acq.push_duration)
         period_min = 4.0 * t_end
-        omega_max = acq.max_wave_speed * float(self.quadrature.kappa[-1])
-        dt_fine = min(acq.dt, math.pi / omega_max, acq.push_duration / 4)
+        if self.frequency_reference:
+            # the closed-form reference carries the content above the acquisition's Nyquist
+            # frequency (it matches G* there), so the difference needs no finer time step
+            dt_fine = acq.dt / max(1, self.frequency_oversample)
+        else:
+            omega_max = acq.max_wave_speed * float(self.quadrature.kappa[-1])
+            dt_fine = min(acq.dt, math.pi / omega_max, acq.push_duration / 4)
         # an integer number of fine steps per acquisition step keeps the sampling exact
-        sub = int(math.ceil(acq.dt / dt_fine))
+        sub = int(math.ceil(acq.dt / dt_fine - 1e-9))
         dt_fine = acq.dt / sub
-        n = next_pow2(int(math.ceil(period_min / dt_fine)))
+        n = next_fast_len(int(math.ceil(period_min / dt_fine)))
         period = n * dt_fine
         eta = math.log(1e5) / (period - t_end)
         omega = 2 * math.pi * np.arange(n // 2 + 1) / period

@@ -25,9 +25,16 @@ from .acquisition import Acquisition, uniform_grid
 __all__ = ["SWEData", "load", "save", "save_json", "mirror", "UNIT_SCALE"]
 
 UNIT_SCALE = {
-    "m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6,
-    "s": 1.0, "ms": 1e-3, "us": 1e-6,
-    "m/s": 1.0, "mm/s": 1e-3, "um/s": 1e-6,
+    "m": 1.0,
+    "cm": 1e-2,
+    "mm": 1e-3,
+    "um": 1e-6,
+    "s": 1.0,
+    "ms": 1e-3,
+    "us": 1e-6,
+    "m/s": 1.0,
+    "mm/s": 1e-3,
+    "um/s": 1e-6,
 }
 _ALIASES = {
     "v": ("v", "arfidata", "vel", "velocity", "particle_velocity"),
@@ -50,8 +57,12 @@ class SWEData:
 
     def __post_init__(self) -> None:
         v = self.v.detach().cpu().numpy() if isinstance(self.v, torch.Tensor) else np.asarray(self.v)
-        self.x = np.asarray(self.x.detach().cpu() if isinstance(self.x, torch.Tensor) else self.x, dtype=float).reshape(-1)
-        self.t = np.asarray(self.t.detach().cpu() if isinstance(self.t, torch.Tensor) else self.t, dtype=float).reshape(-1)
+        self.x = np.asarray(self.x.detach().cpu() if isinstance(self.x, torch.Tensor) else self.x, dtype=float).reshape(
+            -1
+        )
+        self.t = np.asarray(self.t.detach().cpu() if isinstance(self.t, torch.Tensor) else self.t, dtype=float).reshape(
+            -1
+        )
         if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
             raise ValueError(f"v must be a real numeric array; got dtype {v.dtype}")
         v = v.astype(np.float64, copy=False)
@@ -116,9 +127,7 @@ def _pick(names: Sequence[str], store: Mapping[str, Any], role: str, path: Path)
         for key in names:
             if key.lower() == n:
                 return key
-    raise ValueError(
-        f"{path}: no variable for {role!r}; looked for {list(_ALIASES[role])}, found {sorted(names)}"
-    )
+    raise ValueError(f"{path}: no variable for {role!r}; looked for {list(_ALIASES[role])}, found {sorted(names)}")
 
 
 def _read_raw(path: Path) -> dict[str, np.ndarray]:
@@ -127,8 +136,11 @@ def _read_raw(path: Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as z:
             return {k: np.asarray(z[k]) for k in z.files}
     if suffix == ".mat":
+        import h5py
         from scipy.io import loadmat
 
+        if h5py.is_hdf5(path):  # MATLAB v7.3
+            return _read_h5(path, matlab=True)
         try:
             raw = loadmat(path)
             return {k: np.asarray(v) for k, v in raw.items() if not k.startswith("__")}
@@ -202,8 +214,6 @@ def load(
         v = np.swapaxes(v, -1, -2)
     meta = {"path": str(p), "variables": {"v": kv, "x": kx, "t": kt}}
     meta.update({k: _jsonable(a) for k, a in attrs.items()})
-    if "meta_json" in raw:
-        pass
     if np.all(x < 0):
         if not mirror_negative:
             raise ValueError(
@@ -247,6 +257,7 @@ def save(path: str | os.PathLike, data: SWEData, attrs: Mapping[str, Any] | None
     arrays = {"v": data.v, "x": data.x, "t": data.t}
     attrs = {k: v for k, v in (attrs or {}).items() if v is not None}
     if suffix == ".npz":
+
         def w(tmp):
             with open(tmp, "wb") as fh:
                 np.savez(fh, **arrays, meta_json=np.asarray(json.dumps(attrs, default=float)))

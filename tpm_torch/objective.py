@@ -34,8 +34,10 @@ def objective(measured: TwinPeaks, simulated: TwinPeaks, squared: bool = False) 
             f"k {tuple(measured.k.shape)} vs {tuple(simulated.k.shape)}, "
             f"f {tuple(measured.f.shape)} vs {tuple(simulated.f.shape)}"
         )
-    if not (torch.allclose(measured.k, simulated.k.to(measured.k.dtype))
-            and torch.allclose(measured.f, simulated.f.to(measured.f.dtype))):
+    if not (
+        torch.allclose(measured.k, simulated.k.to(measured.k.dtype))
+        and torch.allclose(measured.f, simulated.f.to(measured.f.dtype))
+    ):
         raise ValueError("measured and simulated peaks were taken on different f or k bins")
     km, ks = measured.k_of_f, simulated.k_of_f
     fm, fs = measured.f_of_k, simulated.f_of_k

@@ -53,7 +53,11 @@ def _two_loop(g: Tensor, s_hist: Tensor, y_hist: Tensor, count: Tensor) -> Tenso
         alpha[:, i] = a
         q = q - a[:, None] * y_hist[:, i]
     yy = (y_hist[:, -1] * y_hist[:, -1]).sum(-1)
-    gamma = torch.where(valid[:, -1], ys[:, -1] / torch.where(valid[:, -1], yy, torch.ones_like(yy)), torch.ones_like(yy))
+    gamma = torch.where(
+        valid[:, -1],
+        ys[:, -1] / torch.where(valid[:, -1], yy, torch.ones_like(yy)),
+        torch.ones_like(yy),
+    )
     r = gamma[:, None] * q
     for i in range(m):
         beta = rho[:, i] * (y_hist[:, i] * r).sum(-1)

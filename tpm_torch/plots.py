@@ -44,8 +44,15 @@ def plot_xt(v, acq: Acquisition, ax=None, title: str = "particle velocity"):
     return ax
 
 
-def plot_fk(v, acq: Acquisition, normalise: str = "k", f_max: float | None = None, k_max: float | None = None,
-            peaks: TwinPeaks | None = None, ax=None):
+def plot_fk(
+    v,
+    acq: Acquisition,
+    normalise: str = "k",
+    f_max: float | None = None,
+    k_max: float | None = None,
+    peaks: TwinPeaks | None = None,
+    ax=None,
+):
     """|V(k, f)| normalised per k (``"k"``: shows f(k)), per f (``"f"``: shows k(f)) or globally."""
     ax = _axes(ax)
     f, k, mag = fk_spectrum(torch.as_tensor(_np(v)), acq)
@@ -62,7 +69,13 @@ def plot_fk(v, acq: Acquisition, normalise: str = "k", f_max: float | None = Non
     ax.pcolormesh(k[km], f[fm], mag[np.ix_(km, fm)].T, shading="auto", cmap="viridis")
     if peaks is not None:
         ax.plot(_np(peaks.k), _np(peaks.f_of_k).reshape(-1, len(peaks.k))[0], "w-", lw=1.5, label="f(k)")
-        ax.plot(_np(peaks.k_of_f).reshape(-1, len(peaks.f))[0], _np(peaks.f), "r--", lw=1.5, label="k(f)")
+        ax.plot(
+            _np(peaks.k_of_f).reshape(-1, len(peaks.f))[0],
+            _np(peaks.f),
+            "r--",
+            lw=1.5,
+            label="k(f)",
+        )
         ax.legend(loc="upper left", fontsize=8)
     ax.set_xlabel("k (rad/m)")
     ax.set_ylabel("f (Hz)")
@@ -70,8 +83,12 @@ def plot_fk(v, acq: Acquisition, normalise: str = "k", f_max: float | None = Non
     return ax
 
 
-def plot_twin_peaks(measured: TwinPeaks | Sequence[TwinPeaks], fitted: TwinPeaks | Sequence[TwinPeaks] | None = None,
-                    ax=None, label: str = "fitted"):
+def plot_twin_peaks(
+    measured: TwinPeaks | Sequence[TwinPeaks],
+    fitted: TwinPeaks | Sequence[TwinPeaks] | None = None,
+    ax=None,
+    label: str = "fitted",
+):
     """Twin peaks in the f-k plane: measured dashed, fitted solid."""
     ax = _axes(ax)
     meas = list(measured) if isinstance(measured, (list, tuple)) else [measured]
@@ -94,8 +111,13 @@ def plot_twin_peaks(measured: TwinPeaks | Sequence[TwinPeaks], fitted: TwinPeaks
 _DISPLAY = {"Pa": (1e-3, "kPa"), "s": (1e3, "ms"), "1/s": (1.0, "1/s"), "": (1.0, "")}
 
 
-def plot_landscape(land: Mapping[str, Any], model: str = "kv", best: Mapping[str, float] | None = None,
-                   truth: Mapping[str, float] | None = None, ax=None):
+def plot_landscape(
+    land: Mapping[str, Any],
+    model: str = "kv",
+    best: Mapping[str, float] | None = None,
+    truth: Mapping[str, float] | None = None,
+    ax=None,
+):
     """Objective bowl from :func:`tpm_torch.fit.landscape` (log10 of eq. 23)."""
     ax = _axes(ax)
     mdl = get_model(model)
@@ -117,8 +139,14 @@ def plot_landscape(land: Mapping[str, Any], model: str = "kv", best: Mapping[str
     return ax
 
 
-def plot_moduli(model: str, params: Mapping[str, float], f_range: Sequence[float] = (50.0, 600.0),
-                ax=None, label: str | None = None, extra: Sequence[Mapping[str, Any]] = ()):
+def plot_moduli(
+    model: str,
+    params: Mapping[str, float],
+    f_range: Sequence[float] = (50.0, 600.0),
+    ax=None,
+    label: str | None = None,
+    extra: Sequence[Mapping[str, Any]] = (),
+):
     """Storage G' and loss G'' moduli (kPa) against frequency for fitted parameters.
 
     ``extra`` adds model-free curves: dicts with ``f``, ``storage``, ``loss`` and ``label``.
@@ -126,14 +154,31 @@ def plot_moduli(model: str, params: Mapping[str, float], f_range: Sequence[float
     ax = _axes(ax)
     mdl = get_model(model)
     f = np.linspace(float(f_range[0]), float(f_range[1]), 200)
-    g = mdl.complex_modulus(torch.as_tensor(2 * np.pi * f), {k: torch.tensor(v, dtype=torch.float64) for k, v in params.items()})
+    g = mdl.complex_modulus(
+        torch.as_tensor(2 * np.pi * f),
+        {k: torch.tensor(v, dtype=torch.float64) for k, v in params.items()},
+    )
     g = _np(g)
     lab = label or mdl.name
     ax.plot(f, g.real * 1e-3, "b-", label=f"G' {lab}")
     ax.plot(f, g.imag * 1e-3, "r-", label=f"G'' {lab}")
     for e in extra:
-        ax.plot(e["f"], np.asarray(e["storage"]) * 1e-3, "b:", marker="o", ms=3, label=f"G' {e.get('label', '')}")
-        ax.plot(e["f"], np.asarray(e["loss"]) * 1e-3, "r:", marker="s", ms=3, label=f"G'' {e.get('label', '')}")
+        ax.plot(
+            e["f"],
+            np.asarray(e["storage"]) * 1e-3,
+            "b:",
+            marker="o",
+            ms=3,
+            label=f"G' {e.get('label', '')}",
+        )
+        ax.plot(
+            e["f"],
+            np.asarray(e["loss"]) * 1e-3,
+            "r:",
+            marker="s",
+            ms=3,
+            label=f"G'' {e.get('label', '')}",
+        )
     ax.set_xlabel("f (Hz)")
     ax.set_ylabel("modulus (kPa)")
     ax.set_title("storage and loss moduli")
@@ -141,8 +186,14 @@ def plot_moduli(model: str, params: Mapping[str, float], f_range: Sequence[float
     return ax
 
 
-def fit_report(result, data, acq: Acquisition, path, land: Mapping[str, Any] | None = None,
-               truth: Mapping[str, float] | None = None):
+def fit_report(
+    result,
+    data,
+    acq: Acquisition,
+    path,
+    land: Mapping[str, Any] | None = None,
+    truth: Mapping[str, float] | None = None,
+):
     """A one-page figure: x-t, f-k maps, twin peaks, bowl (if given) and moduli; saved to ``path``."""
     import matplotlib
 

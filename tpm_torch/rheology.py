@@ -105,7 +105,10 @@ class RheologyModel:
 
     # ------------------------------------------------- parameter handling
     def check_params(
-        self, params: Mapping[str, object], dtype: torch.dtype | None = None, device: torch.device | None = None
+        self,
+        params: Mapping[str, object],
+        dtype: torch.dtype | None = None,
+        device: torch.device | None = None,
     ) -> dict[str, Tensor]:
         """Validate a params dict and return 1-D tensors of a common batch size B."""
         if not isinstance(params, Mapping):
@@ -144,7 +147,9 @@ class RheologyModel:
                 raise ValueError(f"parameter {n} must lie in [{lo:g}, {hi:g}] {p.unit}; got {bad:.6g}")
         return out
 
-    def to_unconstrained(self, params: Mapping[str, Tensor], bounds: Mapping[str, tuple[float, float]] | None = None) -> Tensor:
+    def to_unconstrained(
+        self, params: Mapping[str, Tensor], bounds: Mapping[str, tuple[float, float]] | None = None
+    ) -> Tensor:
         """Map params (dict of [B]) to u [B, P]: a scaled logit inside the bounds."""
         bnd = self.bounds(bounds)
         cols = []
@@ -157,7 +162,9 @@ class RheologyModel:
             cols.append(torch.log(s) - torch.log1p(-s))
         return torch.stack(torch.broadcast_tensors(*cols), dim=-1)
 
-    def from_unconstrained(self, u: Tensor, bounds: Mapping[str, tuple[float, float]] | None = None) -> dict[str, Tensor]:
+    def from_unconstrained(
+        self, u: Tensor, bounds: Mapping[str, tuple[float, float]] | None = None
+    ) -> dict[str, Tensor]:
         """Inverse of :meth:`to_unconstrained`: u [B, P] -> dict of [B] inside the bounds."""
         bnd = self.bounds(bounds)
         out = {}
@@ -188,7 +195,8 @@ class KelvinVoigt(RheologyModel):
     """Kelvin-Voigt: G* = G0 (1 + i omega tau). G0 in Pa, tau in s (tau = 0 is elastic)."""
 
     name = "kv"
-    parameters = (Parameter("G0", "Pa", 100.0, 5e4, physical=(1e-3, math.inf)),
+    parameters = (
+        Parameter("G0", "Pa", 100.0, 5e4, physical=(1e-3, math.inf)),
         Parameter("tau", "s", 1e-6, 1e-2),
     )
 

@@ -1,0 +1,173 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tpm_torch import load
+from tpm_torch.cli import main
+
+
+@pytest.fixture(scope="module")
+def phantom(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    out = d / "phantom.npz"
+    rc = main(
+        [
+            "simulate",
+            "--model",
+            "kv",
+            "--param",
+            "G0=2000",
+            "--param",
+            "tau=5e-4",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    return out
+
+
+def test_simulate_writes_loadable_file(phantom):
+    data = load(phantom)
+    assert data.v.shape == (120, 150)
+    assert data.x[0] == pytest.approx(0.25e-3) and data.t[1] == pytest.approx(1e-4)
+
+
+def test_fit_json_is_one_object(phantom, capsys):
+    rc = main(
+        [
+            "fit",
+            str(phantom),
+            "--model",
+            "kv",
+            "--f-range",
+            "100",
+            "500",
+            "--k-range",
+            "500",
+            "1500",
+            "--init",
+            "grid",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    obj = json.loads(out)
+    assert set(obj) == {"model", "params", "objective", "converged", "n_iter", "time_s", "init"}
+    assert obj["params"]["G0"] == pytest.approx(2000.0, rel=5e-3)
+    assert obj["params"]["tau"] == pytest.approx(5e-4, rel=5e-3)
+    assert obj["converged"] is True and obj["init"]["method"] == "grid"
+
+
+def test_fit_table_plot_and_result(phantom, tmp_path, capsys):
+    png, res = tmp_path / "fit.png", tmp_path / "res.json"
+    rc = main(["fit", str(phantom), "--init", "grid", "--plot", str(png), "--out", str(res)])
+    assert rc == 0
+    assert "G0" in capsys.readouterr().out
+    assert png.stat().st_size > 10_000
+    saved = json.loads(res.read_text())
+    assert "fitted_peaks" in saved and saved["params"]["G0"] == pytest.approx(2000.0, rel=5e-3)
+    rc = main(["plot", str(phantom), "--result", str(res), "--out", str(tmp_path / "p.png")])
+    assert rc == 0 and (tmp_path / "p.png").exists()
+
+
+def test_joint_and_batch_fit(phantom, tmp_path, capsys):
+    noisy = tmp_path / "noisy.npz"
+    assert (
+        main(
+            [
+                "simulate",
+                "--param",
+                "G0=2000",
+                "--param",
+                "tau=5e-4",
+                "--noise",
+                "0.05",
+                "0.001",
+                "--seed",
+                "3",
+                "--out",
+                str(noisy),
+            ]
+        )
+        == 0
+    )
+    capsys.readouterr()
+    assert main(["fit", str(phantom), str(noisy), "--init", "grid", "--json"]) == 0
+    joint = json.loads(capsys.readouterr().out)
+    assert joint["params"]["G0"] == pytest.approx(2000.0, rel=0.05)
+    assert main(["fit", str(phantom), str(noisy), "--init", "grid", "--batch", "--json"]) == 0
+    many = json.loads(capsys.readouterr().out)
+    assert isinstance(many, list) and len(many) == 2
+
+
+def test_landscape_json(phantom, capsys):
+    rc = main(
+        [
+            "landscape",
+            str(phantom),
+            "--grid",
+            "G0=1800:2200:5",
+            "--grid",
+            "tau=4e-4:6e-4:5",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert obj["best"] == {"G0": 2000.0, "tau": 5e-4}
+    assert np.asarray(obj["objective"]).shape == (5, 5)
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["fit", "missing.npz"], "no such file"),
+        (["fit", "{p}", "--model", "nope"], "unknown rheology model"),
+        (["fit", "{p}", "--f-range", "500", "100"], "min < max"),
+        (["fit", "{p}", "--k-range", "500", "90000"], "Nyquist"),
+        (["fit", "{p}", "--dims", "3"], "push_sigma_z"),
+        (["simulate", "--param", "G0=abc", "--out", "x.npz"], "expected a number"),
+        (["simulate", "--param", "G0=2000", "--out", "x.npz"], "missing"),
+        (
+            ["simulate", "--param", "G0=2000", "--param", "tau=1e-4", "--out", "x.csv"],
+            "unsupported output",
+        ),
+        (["landscape", "{p}", "--grid", "G0=1:2"], "NAME=LO:HI:N"),
+    ],
+)
+def test_bad_input_exit_2_one_line(phantom, tmp_path, argv, match):
+    argv = [a.replace("{p}", str(phantom)) for a in argv]
+    proc = subprocess.run([sys.executable, "-m", "tpm_torch.cli", *argv], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    assert match in lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_usage_error_exit_2(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "tpm_torch.cli", "fit"], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_corrupt_file(tmp_path):
+    bad = tmp_path / "bad.mat"
+    bad.write_bytes(b"\x00" * 300)
+    proc = subprocess.run([sys.executable, "-m", "tpm_torch.cli", "fit", str(bad)], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
+
+
+def test_demo(tmp_path, capsys):
+    rc = main(["demo", "--out", str(tmp_path / "demo")])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "| TPM 2D |" in out and "| TPM 3D |" in out
+    assert (tmp_path / "demo" / "fit_2d.png").exists() and (tmp_path / "demo" / "results.json").exists()
+    res = json.loads((tmp_path / "demo" / "results.json").read_text())
+    g3 = res["fits"]["3D"]["params"]["G0"]
+    assert abs(g3 / 2000.0 - 1) < 0.2

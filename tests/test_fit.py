@@ -1,0 +1,164 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tpm_torch import Acquisition, SWEData, fit, fit_batch, landscape, simulate
+from tpm_torch.optim import batched_lbfgs
+
+F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
+
+
+def _data(acq, model="kv", dims=2, **params):
+    p = {k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()}
+    v = simulate(model, p, acq, dims=dims)[0]
+    return SWEData(v.numpy(), acq.x_array(), acq.t_array())
+
+
+@pytest.mark.parametrize("G0, tau", [(2000.0, 5e-4), (1000.0, 1e-4), (8000.0, 1e-3)])
+def test_inverse_crime_kv(paper_acq, G0, tau):
+    r = fit(_data(paper_acq, G0=G0, tau=tau), "kv", F_RANGE, K_RANGE, init="grid")
+    assert r.success, r.message
+    assert r.params["G0"] == pytest.approx(G0, rel=5e-3), r.params
+    assert r.params["tau"] == pytest.approx(tau, rel=5e-3), r.params
+    assert r.fun < 5e-3
+    assert r.nit > 0 and r.nfev >= r.nit
+    assert r.init["method"] == "grid"
+    assert set(r.std) == {"G0", "tau"} and all(np.isfinite(list(r.std.values())))
+
+
+def test_inverse_crime_springpot(paper_acq):
+    r = fit(
+        _data(paper_acq, "springpot", G0=2000.0, alpha=0.4),
+        "springpot",
+        F_RANGE,
+        K_RANGE,
+        init="grid",
+    )
+    assert r.success, r.message
+    assert r.params["G0"] == pytest.approx(2000.0, rel=5e-3)
+    assert r.params["alpha"] == pytest.approx(0.4, rel=5e-3)
+
+
+def test_explicit_init_and_result_fields(paper_acq):
+    r = fit(
+        _data(paper_acq, G0=3000.0, tau=3e-4),
+        "kv",
+        F_RANGE,
+        K_RANGE,
+        init={"G0": 2500.0, "tau": 5e-4},
+    )
+    assert r.init["method"] == "explicit"
+    assert r.init["params"]["G0"] == pytest.approx(2500.0)
+    assert r.params["G0"] == pytest.approx(3000.0, rel=5e-3)
+    d = r.to_dict(peaks=True)
+    json.dumps(d)
+    assert {"model", "params", "objective", "converged", "n_iter", "time_s", "init"} <= set(d)
+    assert r["fun"] == r.fun and "params" in r.keys()
+    assert r.measured.f_of_k.shape == r.fitted.f_of_k.shape
+
+
+def test_joint_fit_of_two_windows(paper_acq):
+    a2 = Acquisition.from_grid(2e-3, 0.3e-3, 60, 0.0, 0.12e-3, 110)
+    d1, d2 = _data(paper_acq, G0=2500.0, tau=4e-4), _data(a2, G0=2500.0, tau=4e-4)
+    r = fit([d1, d2], "kv", F_RANGE, K_RANGE, init="grid")
+    assert r.success
+    assert isinstance(r.measured, list) and len(r.measured) == 2
+    assert r.params["G0"] == pytest.approx(2500.0, rel=5e-3)
+    assert r.params["tau"] == pytest.approx(4e-4, rel=1e-2)
+
+
+def test_batched_fits_are_independent(paper_acq):
+    truths = [(1500.0, 2e-4), (2500.0, 6e-4), (5000.0, 1e-4), (900.0, 1.2e-3)]
+    G0 = torch.tensor([t[0] for t in truths], dtype=torch.float64)
+    tau = torch.tensor([t[1] for t in truths], dtype=torch.float64)
+    v = simulate("kv", {"G0": G0, "tau": tau}, paper_acq)
+    data = SWEData(v.numpy(), paper_acq.x_array(), paper_acq.t_array())
+    rs = fit_batch(data, "kv", F_RANGE, K_RANGE, init="grid")
+    assert len(rs) == 4
+    for (g, t), r in zip(truths, rs):
+        assert r.params["G0"] == pytest.approx(g, rel=5e-3), (g, t, r.params)
+        assert r.params["tau"] == pytest.approx(t, rel=1e-2), (g, t, r.params)
+    single = fit(
+        SWEData(v[1].numpy(), paper_acq.x_array(), paper_acq.t_array()),
+        "kv",
+        F_RANGE,
+        K_RANGE,
+        init="grid",
+    )
+    assert single.params["G0"] == pytest.approx(rs[1].params["G0"], rel=1e-6)
+    assert single.nit == rs[1].nit
+
+
+def test_dims3_fit_of_3d_data(paper_acq):
+    acq = paper_acq.replace(push_sigma_z=5e-3)
+    d = _data(acq, dims=3, G0=2000.0, tau=5e-4)
+    r3 = fit(d, "kv", F_RANGE, K_RANGE, push_sigma_z=5e-3, dims=3, init="grid")
+    assert r3.params["G0"] == pytest.approx(2000.0, rel=5e-3)
+    assert r3.params["tau"] == pytest.approx(5e-4, rel=1e-2)
+    r2 = fit(d, "kv", F_RANGE, K_RANGE, dims=2, init="grid")
+    # the 2D model on 3D data is close (paper Table 1) but not exact
+    assert abs(r2.params["G0"] / 2000.0 - 1) < 0.05
+    assert abs(r2.params["G0"] / 2000.0 - 1) > abs(r3.params["G0"] / 2000.0 - 1)
+
+
+def test_landscape_minimum_at_truth(paper_acq):
+    d = _data(paper_acq, G0=2000.0, tau=5e-4)
+    land = landscape(
+        d,
+        "kv",
+        {"G0": np.linspace(1600, 2400, 9), "tau": np.linspace(3e-4, 7e-4, 9)},
+        F_RANGE,
+        K_RANGE,
+    )
+    i, j = np.unravel_index(np.argmin(land["objective"]), land["objective"].shape)
+    assert land["a"][i] == pytest.approx(2000.0) and land["b"][j] == pytest.approx(5e-4)
+    assert land["objective"][i, j] < 1e-3
+    assert land["objective"].shape == (9, 9)
+
+
+def test_bound_hit_is_reported(paper_acq):
+    d = _data(paper_acq, G0=2000.0, tau=5e-4)
+    r = fit(d, "kv", F_RANGE, K_RANGE, init="grid", bounds={"G0": (2500.0, 4000.0)})
+    assert not r.success
+    assert "bound" in r.message and r.on_bound == ["G0"]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(model="nope"), "unknown rheology model"),
+        (dict(f_range=(500, 100)), "min < max"),
+        (dict(k_range=(500, 50000)), "Nyquist"),
+        (dict(init="magic"), "init must be"),
+        (dict(bounds={"G0": (10.0, 1.0)}), "lower < upper"),
+        (dict(bounds={"eta": (1.0, 2.0)}), "unknown parameter"),
+        (dict(dims=3), "push_sigma_z"),
+    ],
+)
+def test_bad_fit_input(paper_acq, kwargs, match):
+    d = _data(paper_acq, G0=2000.0, tau=5e-4)
+    with pytest.raises((ValueError, TypeError), match=match):
+        fit(d, **kwargs)
+
+
+def test_fit_rejects_non_data():
+    with pytest.raises(TypeError, match="SWEData"):
+        fit(np.zeros((10, 10)))
+
+
+def test_batched_lbfgs_rows_do_not_interact():
+    """Quadratics of very different scales: each row converges in its own few iterations."""
+    scales = torch.tensor([1e-3, 1.0, 1e3], dtype=torch.float64)
+
+    def closure(x, rows):
+        s = scales[rows][:, None]
+        f = (s * (x - 1.0) ** 2 * torch.tensor([1.0, 10.0], dtype=torch.float64)).sum(-1)
+        g = 2 * s * (x - 1.0) * torch.tensor([1.0, 10.0], dtype=torch.float64)
+        return f, g
+
+    res = batched_lbfgs(closure, torch.zeros(3, 2, dtype=torch.float64), gtol=1e-12)
+    torch.testing.assert_close(res.x, torch.ones(3, 2, dtype=torch.float64))
+    res1 = batched_lbfgs(lambda x, r: closure(x, r + 2), torch.zeros(1, 2, dtype=torch.float64), gtol=1e-12)
+    assert int(res.nit[2]) == int(res1.nit[0])
