@@ -316,3 +316,15 @@ def test_fkv_with_alpha_one_is_kelvin_voigt(paper_acq):
     )
     v_kv = simulate("kv", kv(2000.0, 5e-4), paper_acq)
     assert ((v_fkv - v_kv).norm() / v_kv.norm()).item() < 1e-6
+
+
+def test_cached_kernels_survive_inference_mode(paper_acq):
+    acq = paper_acq.replace(push_sigma=0.31e-3)  # a fresh cache entry
+    with torch.inference_mode():
+        twin_peaks(simulate("kv", kv(2000.0, 5e-4), acq), acq, F_RANGE, K_RANGE)
+    g0 = torch.tensor([2000.0], dtype=torch.float64, requires_grad=True)
+    pk = twin_peaks(
+        simulate("kv", {"G0": g0, "tau": torch.tensor([5e-4], dtype=torch.float64)}, acq), acq, F_RANGE, K_RANGE
+    )
+    pk.f_of_k.sum().backward()
+    assert torch.isfinite(g0.grad).all()

@@ -168,7 +168,9 @@ def kv_modal_velocity(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> 
     lam_s = wn2 / (a + s)  # slow overdamped rate, cancellation-free form of a - s
     rate = torch.where(under, a, lam_s)
     t = times[None, :, None]
-    decay = torch.exp(-rate[:, None, :] * t)
+    # exponents below -40 are clamped: the factor is then < 5e-18 (negligible) instead of a
+    # subnormal float, whose arithmetic is orders of magnitude slower on CPUs
+    decay = torch.exp(torch.clamp(-rate[:, None, :] * t, min=-40.0))
     osc_under = torch.sin(q[:, None, :] * t) / q[:, None, :]
     osc_over = torch.where(
         s_pos[:, None, :],
@@ -416,7 +418,9 @@ def get_simulator(
     if sim is None or (mkey == id(mdl) and sim.model is not mdl):
         if len(_SIMULATORS) > 64:
             _SIMULATORS.clear()
-        sim = Simulator(acquisition, mdl, dims, meth, dtype, dev)
+        # cached buffers must stay usable by autograd even when first built under inference_mode
+        with torch.inference_mode(False):
+            sim = Simulator(acquisition, mdl, dims, meth, dtype, dev)
         _SIMULATORS[key] = sim
     return sim
 

@@ -229,4 +229,6 @@ def _dft_matrices(acq: Acquisition, k_idx: tuple[int, ...], f_idx: tuple[int, ..
     px = 2 * np.pi * np.outer(np.asarray(k_idx), np.arange(acq.nx)) / nfx
     pt = 2 * np.pi * np.outer(np.arange(acq.nt), np.asarray(f_idx)) / nft
     mats = (np.cos(px), np.sin(px), np.cos(pt), -np.sin(pt))
-    return tuple(torch.as_tensor(m, dtype=dtype, device=device) for m in mats)
+    # cached tensors must stay usable by autograd even when first built under inference_mode
+    with torch.inference_mode(False):
+        return tuple(torch.as_tensor(m, dtype=dtype, device=device) for m in mats)
