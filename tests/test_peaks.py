@@ -158,3 +158,19 @@ def test_noise_reproducible():
     assert torch.equal(add_noise(v, 0.0, 0.0), v)
     with pytest.raises(ValueError, match=">= 0"):
         add_noise(v, -0.1)
+
+
+def test_peak_smoothing_keeps_clean_peaks_and_cuts_noise_scatter(paper_acq):
+    from conftest import kv
+    from tpm_torch import simulate
+
+    v = simulate("kv", kv(2000.0, 5e-4), paper_acq)
+    smooth = paper_acq.replace(peak_smoothing=0.5)
+    raw, sm = twin_peaks(v, paper_acq, (100, 500), (500, 1500)), twin_peaks(v, smooth, (100, 500), (500, 1500))
+    assert objective(raw, sm).item() < 0.03  # broad clean peaks move little
+    noisy = add_noise(v.expand(20, -1, -1), 0.3, 0.007, generator=torch.Generator().manual_seed(0))
+    scatter_raw = objective(raw, twin_peaks(noisy, paper_acq, (100, 500), (500, 1500))).mean()
+    scatter_sm = objective(sm, twin_peaks(noisy, smooth, (100, 500), (500, 1500))).mean()
+    assert scatter_sm < 0.9 * scatter_raw, (scatter_sm, scatter_raw)
+    with pytest.raises(ValueError, match="peak_smoothing"):
+        paper_acq.replace(peak_smoothing=-1.0)

@@ -99,6 +99,10 @@ class Acquisition:
         Target wavenumber resolution, rad/m (sets ``nfft_x`` likewise).
     taper : {None, "hann", "tukey"}
         Optional window applied along x and t before the FFT.
+    peak_smoothing : float
+        Standard deviation of a Gaussian smoothing of |V| along the search axis before the argmax,
+        in native resolution cells (1 / (nt dt) Hz for f(k), 2 pi / (nx dx) rad/m for k(f)).
+        0 (default) gives the paper's raw peaks; 0.5 lowers the scatter of noisy fits (README).
     max_wave_speed : float
         Largest shear wave speed the simulator must represent without wrap-around, m/s. Sets the
         wavenumber quadrature step (see :mod:`tpm_torch.forward`). The default 6 m/s covers
@@ -117,6 +121,7 @@ class Acquisition:
     df: float | None = None
     dk: float | None = None
     taper: str | None = None
+    peak_smoothing: float = 0.0
     max_wave_speed: float = 6.0
     # derived grid descriptors, filled in __post_init__
     x0: float = field(init=False, repr=False, compare=False)
@@ -157,6 +162,8 @@ class Acquisition:
         _positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
         if not (self.pad_factor >= 1.0):
             raise ValueError(f"pad_factor must be >= 1; got {self.pad_factor}")
+        if not (math.isfinite(self.peak_smoothing) and 0 <= self.peak_smoothing <= 10):
+            raise ValueError(f"peak_smoothing must be in [0, 10] resolution cells; got {self.peak_smoothing}")
         if self.taper not in _TAPERS:
             raise ValueError(f"taper must be one of {_TAPERS}; got {self.taper!r}")
         for name, n in (("nfft_x", nx), ("nfft_t", nt)):

@@ -160,6 +160,24 @@ def fk_spectrum(v: Tensor, acq: Acquisition) -> tuple[Tensor, Tensor, Tensor]:
     return f, k, spec.abs()
 
 
+def _smooth(mag: Tensor, width_bins: float) -> Tensor:
+    """Gaussian smoothing (std ``width_bins``) along the last axis, edges reflected."""
+    if width_bins <= 0:
+        return mag
+    half = int(math.ceil(3 * width_bins))
+    xs = torch.arange(-half, half + 1, dtype=mag.dtype, device=mag.device)
+    w = torch.exp(-0.5 * (xs / width_bins) ** 2)
+    w = (w / w.sum()).view(1, 1, -1)
+    shape = mag.shape
+    flat = mag.reshape(-1, 1, shape[-1])
+    pad = min(half, shape[-1] - 1)
+    flat = torch.nn.functional.pad(flat, (pad, pad), mode="reflect")
+    if pad < half:
+        w = w[..., half - pad : half + pad + 1]
+        w = w / w.sum()
+    return torch.nn.functional.conv1d(flat, w).reshape(shape)
+
+
 def _refined_argmax(mag: Tensor, lo: int) -> Tensor:
     """Sub-bin position of the maximum along the last axis, searched over indices >= lo.
 
@@ -202,7 +220,8 @@ def twin_peaks(
     TwinPeaks
         ``f_of_k`` [..., Nk] is the argmax over all positive f (Hz) for each k bin in ``k_range``;
         ``k_of_f`` [..., Nf] the argmax over all positive k (rad/m) for each f bin in ``f_range``;
-        both refined below the bin spacing by a 3-point parabola on |V|.
+        both refined below the bin spacing by a 3-point parabola on |V|. With
+        ``acquisition.peak_smoothing`` > 0, |V| is first smoothed along the search axis.
     """
     acq = acquisition
     v = check_data(v, acq)
@@ -212,11 +231,12 @@ def twin_peaks(
     vt = _tapered(v, acq)
     # f(k): spatial DFT at the few k bins inside k_range, then a padded FFT over every frequency
     rows = torch.fft.fft(torch.complex(torch.matmul(ar, vt), torch.matmul(ai, vt)), n=nft, dim=-1)
-    f_of_k = _refined_argmax(rows[..., : nft // 2 + 1].abs(), lo=1) * df
+    sm = acq.peak_smoothing
+    f_of_k = _refined_argmax(_smooth(rows[..., : nft // 2 + 1].abs(), sm * nft / acq.nt), lo=1) * df
     # k(f): temporal DFT at the few f bins inside f_range, then a padded FFT over every wavenumber
     cols = torch.complex(torch.matmul(vt, cr), torch.matmul(vt, ci)).transpose(-1, -2)  # [..., Nf, nx]
     cols = torch.fft.ifft(cols, n=nfx, dim=-1)
-    k_of_f = _refined_argmax(cols[..., : nfx // 2 + 1].abs(), lo=1) * dk
+    k_of_f = _refined_argmax(_smooth(cols[..., : nfx // 2 + 1].abs(), sm * nfx / acq.nx), lo=1) * dk
     k_axis = torch.as_tensor(k_idx * dk, dtype=v.dtype, device=v.device)
     f_axis = torch.as_tensor(f_idx * df, dtype=v.dtype, device=v.device)
     return TwinPeaks(k=k_axis, f_of_k=f_of_k, f=f_axis, k_of_f=k_of_f)
