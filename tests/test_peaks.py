@@ -162,6 +162,7 @@ def test_noise_reproducible():
 
 def test_peak_smoothing_keeps_clean_peaks_and_cuts_noise_scatter(paper_acq):
     from conftest import kv
+
     from tpm_torch import simulate
 
     v = simulate("kv", kv(2000.0, 5e-4), paper_acq)

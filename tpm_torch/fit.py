@@ -300,6 +300,7 @@ def _run(
     n_starts: int,
     uncertainty: bool,
     spectrum: Mapping[str, Any],
+    polish: bool = True,
 ) -> list[FitResult]:
     t_start = time.perf_counter()
     mdl = get_model(model)
@@ -366,6 +367,11 @@ def _run(
     best = torch.argmin(torch.where(torch.isfinite(fun), fun, torch.full_like(fun, math.inf)), dim=1)
     pick = torch.arange(n_prob) * n_s + best
     u_best = res.x[pick]
+    nit_all, nfev_all = res.nit[pick].clone(), res.nfev[pick].clone()
+    if polish:
+        u_best, extra_it, extra_ev = _polish(obj, mdl, bnd, u_best, res.fun[pick], max_iter)
+        nit_all += extra_it
+        nfev_all += extra_ev
     std = _curvature_std(obj, mdl, bnd, u_best) if uncertainty else None
     with torch.no_grad():
         fitted_all = [obj.simulated_peaks(t, u_best[t.problem]) for t in terms]
@@ -393,8 +399,8 @@ def _run(
                 fun=float(torch.sqrt(final_loss[i])),
                 success=success,
                 message=msg,
-                nit=int(res.nit[pick[i]]),
-                nfev=int(res.nfev[pick[i]]),
+                nit=int(nit_all[i]),
+                nfev=int(nfev_all[i]),
                 init={
                     "method": method_i,
                     "params": {k: float(v[i]) for k, v in init_params.items()},
@@ -420,6 +426,67 @@ def _run(
     return out
 
 
+def _polish(
+    obj: _Objective,
+    mdl: RheologyModel,
+    bnd: dict,
+    u: Tensor,
+    f: Tensor,
+    max_iter: int,
+    steps: Sequence[float] = (0.3, 0.12, 0.05, 0.02),
+    moves: int = 3,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Escape the shallow local minima that peak-bin jumps leave in noisy objectives.
+
+    A compass search in the log-parameters: at each step h, the 3^P - 1 neighbours at +-h are
+    evaluated in one batch and the point moves to the lowest while that lowers the objective (at most
+    ``moves`` times per step). Problems that moved are refined by L-BFGS again, whose end point is kept
+    where it is lower still.
+    """
+    n, p = u.shape
+    offs = torch.stack(torch.meshgrid(*([torch.tensor([-1.0, 0.0, 1.0], dtype=_DTYPE)] * p), indexing="ij"), -1)
+    offs = offs.reshape(-1, p)
+    offs = offs[offs.abs().sum(-1) > 0]
+    m = offs.shape[0]
+    expanded = _Objective(
+        mdl, bnd, [_Term(t.sim, t.f_range, t.k_range, *_expand_term(t, n, m), t.weight) for t in obj.terms], n * m
+    )
+    extra_it = torch.zeros(n, dtype=torch.long)
+    extra_ev = torch.zeros(n, dtype=torch.long)
+    u, f = u.clone(), f.clone()
+    moved = torch.zeros(n, dtype=torch.bool)
+    for h in steps:
+        active = torch.ones(n, dtype=torch.bool)
+        for _ in range(moves):
+            if not active.any():
+                break
+            theta = _u_to_theta(mdl, bnd, u)
+            cand = _theta_to_u(mdl, bnd, (theta[:, None, :] + h * offs[None]).reshape(-1, p))
+            with torch.no_grad():
+                fc = expanded.loss(cand, torch.arange(n * m)).view(n, m)
+            extra_ev[active] += m
+            j = torch.argmin(fc, 1)
+            fbest = fc[torch.arange(n), j]
+            better = active & (fbest < f * (1 - 1e-6))
+            u[better] = cand.view(n, m, p)[better, j[better]]
+            f[better] = fbest[better]
+            moved |= better
+            active = better
+    idx = torch.nonzero(moved).flatten()
+    if idx.numel():
+        res = batched_lbfgs(lambda x, r: obj.closure(x, idx[r]), u[idx].clone(), max_iter=max_iter)
+        extra_it[idx] += res.nit
+        extra_ev[idx] += res.nfev
+        keep = res.fun < f[idx]
+        u[idx[keep]] = res.x[keep]
+    return u, extra_it, extra_ev
+
+
+def _u_to_theta(mdl: RheologyModel, bnd: dict, u: Tensor) -> Tensor:
+    vals = mdl.from_unconstrained(u, bnd)
+    return torch.stack([torch.log(vals[p.name]) if p.log else vals[p.name] for p in mdl.parameters], -1)
+
+
 def _expand_term(t: _Term, n_prob: int, n_s: int) -> tuple[TwinPeaks, Tensor]:
     rep = torch.arange(n_s)
     prob = (t.problem[:, None] * n_s + rep[None, :]).reshape(-1)
@@ -439,7 +506,7 @@ def _check_measured(meas: TwinPeaks, f_range, k_range) -> None:
 @torch.no_grad()
 def _curvature_std(obj: _Objective, mdl: RheologyModel, bnd: dict, u: Tensor) -> dict[str, Tensor] | None:
     params = mdl.from_unconstrained(u, bnd)
-    theta = torch.stack([torch.log(params[p.name]) if p.log else params[p.name] for p in mdl.parameters], -1)
+    theta = _u_to_theta(mdl, bnd, u)
     h = 1e-3
     p = theta.shape[1]
     cols = []

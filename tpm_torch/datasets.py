@@ -1,0 +1,542 @@
+"""Synthetic twin-peak datasets at scale: seeded generation into HDF5 shards, and a reader.
+
+Generation works in *groups* of ``group_size`` samples that share one acquisition (so they are
+simulated in one batch); each group draws its acquisition from the :class:`Protocol`, and each
+sample its parameters from the model's prior (:data:`PRIORS`), its matching ranges and its noise
+levels. Group ``g`` uses the random streams ``SeedSequence([seed, g])``, and every shard is computed
+with one CPU thread, so the same seed gives identical shards whatever the number of workers.
+
+Layout of ``DIR``: ``manifest.json`` (schema, seeds, versions, prior, protocol, feature grid, shard
+list with SHA-256) and ``shard_00000.h5`` ... written atomically (temporary file, then rename);
+an interrupted run resumes by skipping complete shards.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .acquisition import Acquisition
+from .features import DEFAULT_GRID, DESCRIPTOR_NAMES, FeatureGrid, acquisition_descriptors, peak_features
+from .forward import Simulator
+from .noise import add_noise
+from .peaks import twin_peaks
+from .rheology import get_model
+
+__all__ = ["PRIORS", "Protocol", "generate_dataset", "TwinPeakDataset", "draw_group", "SCHEMA_VERSION"]
+
+SCHEMA_VERSION = 1
+
+# parameter priors: name -> (low, high, log-uniform?)
+PRIORS: dict[str, dict[str, tuple[float, float, bool]]] = {
+    "kv": {"G0": (500.0, 20000.0, True), "tau": (0.02e-3, 2e-3, True)},
+    "springpot": {"G0": (500.0, 20000.0, True), "alpha": (0.05, 0.95, False)},
+    "fkv": {"G0": (500.0, 20000.0, True), "tau": (0.02e-3, 2e-3, True), "alpha": (0.2, 0.95, False)},
+    "maxwell": {"G0": (500.0, 20000.0, True), "tau": (0.5e-3, 50e-3, True)},
+    # Ginf is drawn as a fraction (0.2-0.95) of G0 so that G0 > Ginf
+    "zener": {"G0": (700.0, 30000.0, True), "Ginf": (0.2, 0.95, False), "beta": (50.0, 5000.0, True)},
+}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Distribution of acquisitions (uniform draws; SI units).
+
+    The first lateral position is ``x_start + dx``; the time window starts at the push (t = 0).
+    Matching ranges are drawn per sample from the grid and the sample's wave speed c = sqrt(G0/rho):
+    f_range = [f_lo, f_hi] with f_lo ~ U(f_low) but >= 2 / t_length, f_hi = f_lo * U(f_span) capped at
+    ``f_cap * Nyquist``; k_range brackets 2 pi f / c over that band (times U(k_pad)) and is capped at
+    ``k_cap * Nyquist`` and floored at 2 pi / x_length.
+    """
+
+    dx: tuple[float, float] = (0.1e-3, 0.6e-3)
+    x_start: tuple[float, float] = (0.0, 6e-3)
+    x_length: tuple[float, float] = (5e-3, 35e-3)
+    dt: tuple[float, float] = (0.05e-3, 0.3e-3)
+    t_length: tuple[float, float] = (5e-3, 30e-3)
+    push_sigma: tuple[float, float] = (0.15e-3, 0.8e-3)
+    push_duration: tuple[float, float] = (50e-6, 800e-6)
+    noise_multiplicative: tuple[float, float] = (0.0, 0.4)
+    noise_additive: tuple[float, float] = (0.0, 0.012)
+    p_noise_free: float = 0.2
+    f_low: tuple[float, float] = (40.0, 150.0)
+    f_span: tuple[float, float] = (2.0, 5.0)
+    f_cap: float = 0.4
+    k_pad: tuple[float, float] = (0.7, 1.3)
+    k_cap: float = 0.6
+    density: float = 1000.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def contains(self, acq: Acquisition, tol: float = 0.02) -> list[str]:
+        """Names of the acquisition descriptors outside the protocol (relative tolerance ``tol``)."""
+        d = dict(zip(DESCRIPTOR_NAMES, acquisition_descriptors(acq)))
+        checks = {
+            "dx": self.dx,
+            "x0": (self.x_start[0] + self.dx[0], self.x_start[1] + self.dx[1]),
+            "x_length": self.x_length,
+            "dt": self.dt,
+            "t_length": self.t_length,
+            "push_sigma": self.push_sigma,
+            "push_duration": self.push_duration,
+        }
+        out = [k for k, (lo, hi) in checks.items() if not (lo * (1 - tol) <= d[k] <= hi * (1 + tol))]
+        if not (-tol * self.dt[1] <= d["t0"] <= 0.6 * d["t_length"]):
+            out.append("t0")
+        return out
+
+
+def _u(rng: np.random.Generator, rng_pair: Sequence[float], size=None):
+    return rng.uniform(rng_pair[0], rng_pair[1], size)
+
+
+def draw_parameters(model: str, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """n parameter draws from the model's prior (SI)."""
+    prior = PRIORS[model]
+    out = {}
+    for name, (lo, hi, log) in prior.items():
+        out[name] = np.exp(rng.uniform(math.log(lo), math.log(hi), n)) if log else rng.uniform(lo, hi, n)
+    if model == "zener":
+        out["Ginf"] = out["Ginf"] * out["G0"]
+    return out
+
+
+def draw_acquisition(protocol: Protocol, rng: np.random.Generator) -> Acquisition:
+    dx = _u(rng, protocol.dx)
+    x0 = _u(rng, protocol.x_start) + dx
+    nx = max(8, int(round(_u(rng, protocol.x_length) / dx)) + 1)
+    dt = _u(rng, protocol.dt)
+    nt = max(16, int(round(_u(rng, protocol.t_length) / dt)) + 1)
+    return Acquisition.from_grid(
+        x0,
+        dx,
+        nx,
+        0.0,
+        dt,
+        nt,
+        push_sigma=_u(rng, protocol.push_sigma),
+        push_duration=_u(rng, protocol.push_duration),
+        density=protocol.density,
+    )
+
+
+def draw_ranges(protocol: Protocol, acq: Acquisition, c: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Per-sample (f_lo, f_hi, k_lo, k_hi) [n, 4], consistent with the grid and the wave speed c."""
+    n = c.size
+    df = 1.0 / (acq.t_max - acq.t0 + acq.dt)
+    dk = 2 * math.pi / (acq.x_max - acq.x0 + acq.dx)
+    f_cap = protocol.f_cap * acq.f_nyquist
+    k_cap = protocol.k_cap * acq.k_nyquist
+    f_lo = np.maximum(_u(rng, protocol.f_low, n), 2 * df)
+    f_hi = np.minimum(f_lo * _u(rng, protocol.f_span, n), f_cap)
+    # keep the k band inside the grid: lower the top frequency where 2 pi f / c would exceed it
+    f_hi = np.minimum(f_hi, k_cap * c / (2 * math.pi) / protocol.k_pad[1])
+    f_lo = np.minimum(f_lo, 0.5 * f_hi)
+    k_lo = np.maximum(2 * math.pi * f_lo / c * _u(rng, protocol.k_pad, n), 2 * dk)
+    k_hi = np.minimum(2 * math.pi * f_hi / c * _u(rng, protocol.k_pad, n), k_cap)
+    k_lo = np.minimum(k_lo, 0.5 * k_hi)
+    return np.stack([f_lo, f_hi, k_lo, k_hi], -1)
+
+
+@dataclass
+class Group:
+    """One simulated group: shared acquisition, per-sample parameters, ranges, noise and peaks."""
+
+    acquisition: Acquisition
+    params: dict[str, np.ndarray]
+    ranges: np.ndarray
+    noise: np.ndarray
+    features: np.ndarray
+    peaks: dict[str, np.ndarray]
+    xt: np.ndarray | None = None
+
+
+def draw_group(
+    model: str,
+    seed: int,
+    index: int,
+    group_size: int,
+    protocol: Protocol = Protocol(),
+    grid: FeatureGrid = DEFAULT_GRID,
+    device: str | torch.device = "cpu",
+    keep_xt: bool = False,
+) -> Group:
+    """Simulate group ``index`` of the dataset with base seed ``seed`` (deterministic)."""
+    ss = np.random.SeedSequence([int(seed), int(index)])
+    rng = np.random.default_rng(ss)
+    acq = draw_acquisition(protocol, rng)
+    params = draw_parameters(model, group_size, rng)
+    c = np.sqrt(params["G0"] / protocol.density)
+    ranges = draw_ranges(protocol, acq, c, rng)
+    clean = rng.uniform(size=group_size) < protocol.p_noise_free
+    noise = np.stack(
+        [_u(rng, protocol.noise_multiplicative, group_size), _u(rng, protocol.noise_additive, group_size)], -1
+    )
+    noise[clean] = 0.0
+    acq = acq.replace(max_wave_speed=max(1.0, 1.05 * float(c.max())))
+    sim = Simulator(acq, model, 2, "auto", torch.float32, device)
+    p = {k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in params.items()}
+    gen = torch.Generator(device=device).manual_seed(int(ss.generate_state(1)[0]))
+    with torch.no_grad():
+        v = sim(p)
+        v = add_noise(
+            v, torch.as_tensor(noise[:, 0], device=device), torch.as_tensor(noise[:, 1], device=device), generator=gen
+        )
+        union_f = (float(ranges[:, 0].min()), float(ranges[:, 1].max()))
+        union_k = (float(ranges[:, 2].min()), float(ranges[:, 3].max()))
+        pk = twin_peaks(v, acq, union_f, union_k)
+        rt = torch.as_tensor(ranges, dtype=torch.float64, device=device)
+        feats = peak_features(pk.k, pk.f_of_k, pk.f, pk.k_of_f, rt[:, :2], rt[:, 2:], grid)
+    # peaks outside each sample's own ranges are stored as NaN
+    f_mask = (pk.f[None, :].cpu().numpy() >= ranges[:, :1]) & (pk.f[None, :].cpu().numpy() <= ranges[:, 1:2])
+    k_mask = (pk.k[None, :].cpu().numpy() >= ranges[:, 2:3]) & (pk.k[None, :].cpu().numpy() <= ranges[:, 3:4])
+    peaks = {
+        "k": pk.k.cpu().numpy(),
+        "f_of_k": np.where(k_mask, pk.f_of_k.cpu().numpy(), np.nan),
+        "f": pk.f.cpu().numpy(),
+        "k_of_f": np.where(f_mask, pk.k_of_f.cpu().numpy(), np.nan),
+    }
+    return Group(acq, params, ranges, noise, feats.float().cpu().numpy(), peaks, v.cpu().numpy() if keep_xt else None)
+
+
+# --------------------------------------------------------------------------------------------
+# shards
+
+
+@dataclass
+class _Job:
+    model: str
+    seed: int
+    shard: int
+    groups_per_shard: int
+    group_size: int
+    n_total: int
+    out: str
+    protocol: Protocol = field(default_factory=Protocol)
+    grid: FeatureGrid = DEFAULT_GRID
+    device: str = "cpu"
+    keep_xt: bool = False
+
+
+def _pad(rows: list[np.ndarray], width: int) -> np.ndarray:
+    out = np.full((sum(r.shape[0] for r in rows), width), np.nan, dtype=np.float32)
+    i = 0
+    for r in rows:
+        out[i : i + r.shape[0], : r.shape[1]] = r
+        i += r.shape[0]
+    return out
+
+
+def _write_shard(job: _Job) -> dict[str, Any]:
+    import h5py
+
+    path = Path(job.out) / f"shard_{job.shard:05d}.h5"
+    if path.exists():
+        info = _shard_info(path)
+        if info is not None:
+            return info
+    if job.device == "cpu":
+        torch.set_num_threads(1)  # identical arithmetic whatever the number of workers
+    first = job.shard * job.groups_per_shard
+    groups = []
+    for g in range(first, first + job.groups_per_shard):
+        start = g * job.group_size
+        if start >= job.n_total:
+            break
+        grp = draw_group(job.model, job.seed, g, job.group_size, job.protocol, job.grid, job.device, job.keep_xt)
+        take = min(job.group_size, job.n_total - start)
+        groups.append((g, take, grp))
+    names = get_model(job.model).names
+    tmp = path.with_suffix(".h5.tmp")
+    with h5py.File(tmp, "w") as f:
+        f.attrs.update(
+            schema=SCHEMA_VERSION,
+            model=job.model,
+            seed=job.seed,
+            shard=job.shard,
+            group_size=job.group_size,
+            parameter_names=json.dumps(names),
+        )
+        cat = lambda key: np.concatenate([key(grp)[:take] for _, take, grp in groups])  # noqa: E731
+        f.create_dataset("params", data=np.stack([cat(lambda gr, n=n: gr.params[n]) for n in names], -1))
+        f.create_dataset("features", data=cat(lambda gr: gr.features).astype(np.float32))
+        f.create_dataset(
+            "acquisition",
+            data=np.concatenate(
+                [np.repeat(acquisition_descriptors(grp.acquisition)[None], take, 0) for _, take, grp in groups]
+            ),
+        )
+        f.create_dataset("ranges", data=cat(lambda gr: gr.ranges))
+        f.create_dataset("noise", data=cat(lambda gr: gr.noise))
+        f.create_dataset("group", data=np.concatenate([np.full(take, g) for g, take, _ in groups]))
+        lk = max(grp.peaks["k"].size for _, _, grp in groups)
+        lf = max(grp.peaks["f"].size for _, _, grp in groups)
+        f.create_dataset(
+            "peaks_k", data=_pad([np.repeat(grp.peaks["k"][None], take, 0) for _, take, grp in groups], lk)
+        )
+        f.create_dataset("peaks_f_of_k", data=_pad([grp.peaks["f_of_k"][:take] for _, take, grp in groups], lk))
+        f.create_dataset(
+            "peaks_f", data=_pad([np.repeat(grp.peaks["f"][None], take, 0) for _, take, grp in groups], lf)
+        )
+        f.create_dataset("peaks_k_of_f", data=_pad([grp.peaks["k_of_f"][:take] for _, take, grp in groups], lf))
+        if job.keep_xt:
+            xt = f.create_group("xt")
+            for g, take, grp in groups:
+                ds = xt.create_dataset(f"g{g:07d}", data=grp.xt[:take].astype(np.float32), compression="gzip")
+                ds.attrs["acquisition"] = json.dumps(grp.acquisition.describe())
+        f.attrs["n"] = int(sum(take for _, take, _ in groups))
+        f.attrs["complete"] = 1
+    os.replace(tmp, path)
+    return _shard_info(path)
+
+
+def _shard_info(path: Path) -> dict[str, Any] | None:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            if int(f.attrs.get("complete", 0)) != 1:
+                return None
+            n = int(f.attrs["n"])
+    except OSError:
+        return None
+    return {"file": path.name, "n": n, "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def _versions() -> dict[str, str]:
+    import h5py
+
+    from . import __version__
+
+    return {
+        "tpm_torch": __version__,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "h5py": h5py.__version__,
+        "python": sys.version.split()[0],
+    }
+
+
+def generate_dataset(
+    out: str | os.PathLike,
+    model: str = "kv",
+    n: int = 10000,
+    seed: int = 0,
+    shard_size: int = 8192,
+    group_size: int = 64,
+    workers: int | None = None,
+    device: str = "cpu",
+    keep_xt: bool = False,
+    protocol: Protocol = Protocol(),
+    grid: FeatureGrid = DEFAULT_GRID,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Generate ``n`` samples into ``out`` (resumable, deterministic). Returns the manifest.
+
+    Parameters
+    ----------
+    shard_size : int
+        Samples per shard (rounded up to a multiple of ``group_size``).
+    group_size : int
+        Samples sharing one acquisition (one batched simulation).
+    workers : int
+        Processes (default: the number of CPU cores); each computes whole shards with one thread.
+    device : str
+        ``"cpu"`` or ``"cuda"`` (CUDA runs in this process).
+    keep_xt : bool
+        Also store the noisy x-t data (float32, gzip), one dataset per group.
+    """
+    if model not in PRIORS:
+        raise ValueError(f"no dataset prior for model {model!r}; available: {sorted(PRIORS)}")
+    if n < 1 or group_size < 1 or shard_size < 1:
+        raise ValueError(f"n, shard_size and group_size must be >= 1; got {n}, {shard_size}, {group_size}")
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    gps = max(1, math.ceil(shard_size / group_size))
+    shard_size = gps * group_size
+    n_shards = math.ceil(n / shard_size)
+    manifest = {
+        "schema": SCHEMA_VERSION,
+        "model": model,
+        "parameter_names": list(get_model(model).names),
+        "n": int(n),
+        "seed": int(seed),
+        "shard_size": shard_size,
+        "group_size": group_size,
+        "n_shards": n_shards,
+        "prior": {k: list(v) for k, v in PRIORS[model].items()},
+        "protocol": protocol.as_dict(),
+        "feature_grid": grid.as_dict(),
+        "descriptors": list(DESCRIPTOR_NAMES),
+        "keep_xt": keep_xt,
+        "versions": _versions(),
+    }
+    mpath = root / "manifest.json"
+    if mpath.exists():
+        old = json.loads(mpath.read_text())
+        same = {
+            k: old.get(k)
+            for k in ("schema", "model", "n", "seed", "shard_size", "group_size", "protocol", "feature_grid", "keep_xt")
+        }
+        new = {k: manifest[k] for k in same}
+        if same != new:
+            diff = [k for k in same if same[k] != new[k]]
+            raise ValueError(f"{root} holds a different dataset (differs in {diff}); use another directory")
+    _write_json(mpath, manifest)
+    jobs = [
+        _Job(model, seed, s, gps, group_size, n, str(root), protocol, grid, device, keep_xt) for s in range(n_shards)
+    ]
+    workers = workers or os.cpu_count() or 1
+    t0 = time.perf_counter()
+    bar = _progress(n_shards, progress)
+    infos: list[dict | None] = [None] * n_shards
+    if device != "cpu" or workers == 1 or n_shards == 1:
+        threads = torch.get_num_threads()
+        try:
+            for j in jobs:
+                infos[j.shard] = _write_shard(j)
+                bar(1)
+        finally:
+            torch.set_num_threads(threads)
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(workers, n_shards)) as pool:
+            for info in pool.imap_unordered(_write_shard, jobs):
+                infos[int(info["file"][6:11])] = info
+                bar(1)
+    bar(0, close=True)
+    manifest["shards"] = infos
+    manifest["generation_time_s"] = round(time.perf_counter() - t0, 2)
+    _write_json(mpath, manifest)
+    if log:
+        log(f"wrote {n} samples in {n_shards} shards to {root} in {manifest['generation_time_s']} s")
+    return manifest
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return lambda k, close=False: None
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="shard", file=sys.stderr)
+
+        def step(k, close=False):
+            bar.update(k)
+            if close:
+                bar.close()
+
+        return step
+    except ImportError:
+        done = [0]
+
+        def step(k, close=False):
+            done[0] += k
+            if k:
+                print(f"\r{done[0]}/{total} shards", end="", file=sys.stderr)
+            if close:
+                print(file=sys.stderr)
+
+        return step
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+
+
+class TwinPeakDataset(torch.utils.data.Dataset):
+    """Samples of a generated dataset directory.
+
+    Each item is a dict with ``features`` [F] (float32), ``descriptors`` [8] (SI), ``params`` [P] (SI),
+    ``ranges`` [4] and ``noise`` [2]. HDF5 files are opened lazily in each process, so the dataset is
+    safe with DataLoader workers.
+    """
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        mpath = self.root / "manifest.json"
+        try:
+            self.manifest = json.loads(mpath.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{self.root}: no readable manifest.json ({exc})") from exc
+        if self.manifest.get("schema") != SCHEMA_VERSION:
+            raise ValueError(f"{self.root}: dataset schema {self.manifest.get('schema')} != {SCHEMA_VERSION}")
+        shards = self.manifest.get("shards") or []
+        if not shards or any(s is None for s in shards):
+            raise ValueError(f"{self.root}: dataset is incomplete; run the same generate command again to resume")
+        self.files = [self.root / s["file"] for s in shards]
+        self.counts = np.array([s["n"] for s in shards])
+        self.offsets = np.concatenate([[0], np.cumsum(self.counts)])
+        self._handles: dict[int, Any] = {}
+        self._pid = None
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def _file(self, i: int):
+        import h5py
+
+        if self._pid != os.getpid():
+            self._handles, self._pid = {}, os.getpid()
+        if i not in self._handles:
+            self._handles[i] = h5py.File(self.files[i], "r")
+        return self._handles[i]
+
+    def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
+        if idx < 0:
+            idx += len(self)
+        if not 0 <= idx < len(self):
+            raise IndexError(idx)
+        s = int(np.searchsorted(self.offsets, idx, side="right") - 1)
+        j = idx - int(self.offsets[s])
+        f = self._file(s)
+        return {
+            "features": torch.as_tensor(f["features"][j]),
+            "descriptors": torch.as_tensor(f["acquisition"][j]),
+            "params": torch.as_tensor(f["params"][j]),
+            "ranges": torch.as_tensor(f["ranges"][j]),
+            "noise": torch.as_tensor(f["noise"][j]),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every sample in memory: features, descriptors, params, ranges, noise (numpy)."""
+        import h5py
+
+        keys = {
+            "features": "features",
+            "descriptors": "acquisition",
+            "params": "params",
+            "ranges": "ranges",
+            "noise": "noise",
+        }
+        parts: dict[str, list] = {k: [] for k in keys}
+        for path in self.files:
+            with h5py.File(path, "r") as f:
+                for k, d in keys.items():
+                    parts[k].append(np.asarray(f[d]))
+        return {k: np.concatenate(v) for k, v in parts.items()}
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_handles"], state["_pid"] = {}, None
+        return state
