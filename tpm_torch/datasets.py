@@ -34,9 +34,20 @@ from .noise import add_noise
 from .peaks import twin_peaks
 from .rheology import get_model
 
-__all__ = ["PRIORS", "Protocol", "generate_dataset", "TwinPeakDataset", "draw_group", "SCHEMA_VERSION"]
+__all__ = [
+    "PRIORS",
+    "Protocol",
+    "generate_dataset",
+    "TwinPeakDataset",
+    "draw_group",
+    "SCHEMA_VERSION",
+    "PRIOR_PAD_FACTOR",
+]
 
 SCHEMA_VERSION = 1
+# zero padding used for the prior's peaks (generation and inference alike); 2x keeps the parabola
+# refinement accurate at half the FFT cost of the fit's default
+PRIOR_PAD_FACTOR = 2.0
 
 # parameter priors: name -> (low, high, log-uniform?)
 PRIORS: dict[str, dict[str, tuple[float, float, bool]]] = {
@@ -185,7 +196,7 @@ def draw_group(
         [_u(rng, protocol.noise_multiplicative, group_size), _u(rng, protocol.noise_additive, group_size)], -1
     )
     noise[clean] = 0.0
-    acq = acq.replace(max_wave_speed=max(1.0, 1.05 * float(c.max())))
+    acq = acq.replace(max_wave_speed=max(1.0, 1.05 * float(c.max())), pad_factor=PRIOR_PAD_FACTOR)
     sim = Simulator(acq, model, 2, "auto", torch.float32, device)
     p = {k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in params.items()}
     gen = torch.Generator(device=device).manual_seed(int(ss.generate_state(1)[0]))
@@ -243,9 +254,12 @@ def _write_shard(job: _Job) -> dict[str, Any]:
     import h5py
 
     path = Path(job.out) / f"shard_{job.shard:05d}.h5"
+    expected = min(job.n_total, (job.shard + 1) * job.groups_per_shard * job.group_size) - (
+        job.shard * job.groups_per_shard * job.group_size
+    )
     if path.exists():
         info = _shard_info(path)
-        if info is not None:
+        if info is not None and info["n"] == expected:
             return info
     if job.device == "cpu":
         torch.set_num_threads(1)  # identical arithmetic whatever the number of workers
@@ -389,9 +403,10 @@ def generate_dataset(
         old = json.loads(mpath.read_text())
         same = {
             k: old.get(k)
-            for k in ("schema", "model", "n", "seed", "shard_size", "group_size", "protocol", "feature_grid", "keep_xt")
+            # n may change: complete shards depend only on the seed and the group indices
+            for k in ("schema", "model", "seed", "shard_size", "group_size", "protocol", "feature_grid", "keep_xt")
         }
-        new = {k: manifest[k] for k in same}
+        new = json.loads(json.dumps({k: manifest[k] for k in same}))  # tuples compare as JSON lists
         if same != new:
             diff = [k for k in same if same[k] != new[k]]
             raise ValueError(f"{root} holds a different dataset (differs in {diff}); use another directory")
@@ -414,7 +429,10 @@ def generate_dataset(
     else:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(min(workers, n_shards)) as pool:
+        # fork: no re-import of the caller's script; each worker computes with one thread
+        # (as DataLoader workers do), which keeps intra-op thread pools out of forked children
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+        with ctx.Pool(min(workers, n_shards), initializer=torch.set_num_threads, initargs=(1,)) as pool:
             for info in pool.imap_unordered(_write_shard, jobs):
                 infos[int(info["file"][6:11])] = info
                 bar(1)
