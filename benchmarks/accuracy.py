@@ -95,8 +95,9 @@ def section_near_field():
         r2 = fit(d, "kv", fr, kr, dims=2, init="grid")
         r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid")
         print(
-            f"| {g0 / 1e3:.1f} | {tau * 1e3:.1f} | {pct(r2.params['G0'], g0):+.1f}% | {pct(r2.params['tau'], tau):+.1f}% "
-            f"| {pct(r3.params['G0'], g0):+.2f}% | {pct(r3.params['tau'], tau):+.2f}% | {r3.time_s:.2f} |"
+            f"| {g0 / 1e3:.1f} | {tau * 1e3:.1f} | {pct(r2.params['G0'], g0):+.1f}% | "
+            f"{pct(r2.params['tau'], tau):+.1f}% | {pct(r3.params['G0'], g0):+.2f}% | "
+            f"{pct(r3.params['tau'], tau):+.2f}% | {r3.time_s:.2f} |"
         )
     print()
 

@@ -68,15 +68,18 @@ def test_reader_and_contents(tmp_path):
 
 
 def test_group_peaks_match_direct_extraction():
-    g = draw_group("kv", 0, 4, 8)
-    from tpm_torch import simulate, twin_peaks
+    """Peaks stored for each sample equal a direct extraction on its own x-t data and ranges."""
+    from tpm_torch import twin_peaks
 
-    # re-simulate the first (noise-free or noisy) sample without noise: peaks inside its range are finite
-    assert np.isfinite(g.peaks["f_of_k"]).any(axis=1).all()
-    fr, kr = g.ranges[0, :2], g.ranges[0, 2:]
-    ok = (g.peaks["k"] >= kr[0]) & (g.peaks["k"] <= kr[1])
-    assert np.isfinite(g.peaks["f_of_k"][0, ok]).all() and np.isnan(g.peaks["f_of_k"][0, ~ok]).all()
-    del simulate, twin_peaks
+    g = draw_group("kv", 0, 4, 8, keep_xt=True)
+    for i in (0, 5):
+        fr, kr = tuple(g.ranges[i, :2]), tuple(g.ranges[i, 2:])
+        pk = twin_peaks(torch.as_tensor(g.xt[i]), g.acquisition, fr, kr)
+        ok_k = np.isin(g.peaks["k"], pk.k.numpy())
+        ok_f = np.isin(g.peaks["f"], pk.f.numpy())
+        np.testing.assert_allclose(g.peaks["f_of_k"][i, ok_k], pk.f_of_k.numpy(), rtol=1e-5)
+        np.testing.assert_allclose(g.peaks["k_of_f"][i, ok_f], pk.k_of_f.numpy(), rtol=1e-5)
+        assert np.isnan(g.peaks["f_of_k"][i, ~ok_k]).all()
 
 
 def test_features_resample_and_mask():

@@ -1,6 +1,6 @@
 # Learned prior for the spring-pot: python -m training.train --config training/configs/springpot.yaml
 model: springpot
-dataset: {root: data/springpot, n: 200000, seed: 12, shard_size: 8192, group_size: 64}
+dataset: {root: data/springpot, n: 100000, seed: 12, shard_size: 8192, group_size: 64}
 data: {batch_size: 512, val_fraction: 0.05, test_fraction: 0.05, split_seed: 0}
 network: {hidden: [256, 256, 128]}
 optim: {lr: 0.002, weight_decay: 0.0001}
