@@ -42,8 +42,10 @@ def main() -> None:
     prior = LearnedPrior.load(args.model)
     names = prior.names
     cfg = prior.config
-    print(f"Learned prior {args.model!r}: trained on {cfg['dataset']['n']} samples "
-          f"(test median relative error {cfg['metrics']['test_median_rel_error']})\n")
+    print(
+        f"Learned prior {args.model!r}: trained on {cfg['dataset']['n']} samples "
+        f"(test median relative error {cfg['metrics']['test_median_rel_error']})\n"
+    )
 
     # 1. fresh synthetic data, same protocol, other seed
     feats, desc, truth = [], [], {n: [] for n in names}
@@ -69,7 +71,9 @@ def main() -> None:
     p = draw_parameters(args.model, n_paper, rng)
     v = simulate(args.model, {k: torch.as_tensor(x) for k, x in p.items()}, acq)
     noise = np.stack([rng.uniform(0, 0.35, n_paper), rng.uniform(0, 0.01, n_paper)], -1)
-    v = add_noise(v, torch.as_tensor(noise[:, 0]), torch.as_tensor(noise[:, 1]), generator=torch.Generator().manual_seed(5))
+    v = add_noise(
+        v, torch.as_tensor(noise[:, 0]), torch.as_tensor(noise[:, 1]), generator=torch.Generator().manual_seed(5)
+    )
     fr, kr = (100.0, 500.0), (500.0, 1500.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -81,8 +85,10 @@ def main() -> None:
     print("|---|" + "---|" * len(names))
     print(_row(f"training protocol, fresh seed ({feats.shape[0]} samples, noisy and clean)", err_syn, names))
     print(_row(f"paper grid, f 100-500 Hz, k 500-1500 rad/m ({n_paper} samples)", err_paper, names))
-    print(f"\n{int(valid.sum())}/{n_paper} paper-grid estimates inside the prior's domain; "
-          f"inference {t_inf * 1e6:.1f} us per sample (batch {feats.shape[0]}, CPU).\n")
+    print(
+        f"\n{int(valid.sum())}/{n_paper} paper-grid estimates inside the prior's domain; "
+        f"inference {t_inf * 1e6:.1f} us per sample (batch {feats.shape[0]}, CPU).\n"
+    )
 
     # 3. fits from learned vs grid init on paper-grid data
     n_fit = args.fits
@@ -112,17 +118,23 @@ def main() -> None:
     g, lrn = rows["grid"], rows["learned"]
     worse = int(np.sum(lrn[2] > g[2] * (1 + 1e-3) + 1e-6))
     print(f"## Refinement from learned vs grid init ({n_fit} noisy paper-grid acquisitions)\n")
-    print("| init | median time per fit | total (single fits) | batched fit_batch total | median iterations | "
-          "median objective | " + " | ".join(f"median {n} error" for n in names) + " |")
+    print(
+        "| init | median time per fit | total (single fits) | batched fit_batch total | median iterations | "
+        "median objective | " + " | ".join(f"median {n} error" for n in names) + " |"
+    )
     print("|---|---|---|---|---|---|" + "---|" * len(names))
     for how, (t, it, fu, er) in rows.items():
         cells = " | ".join(f"{100 * np.median(er[n]):.1f}%" for n in names)
-        print(f"| {how} | {np.median(t):.2f} s | {t.sum():.1f} s | {t_b[how]:.1f} s | {np.median(it):.0f} | "
-              f"{np.median(fu):.4f} | {cells} |")
-    print(f"\nLearned init: {np.median(g[0]) / np.median(lrn[0]):.2f}x faster per single fit "
-          f"({g[0].sum() / lrn[0].sum():.2f}x in total, {t_b['grid'] / t_b['learned']:.2f}x batched); "
-          f"final objective worse than from grid init (by > 0.1 %) in {worse}/{n_fit} fits; "
-          f"prior domain {PRIORS[args.model]}.")
+        print(
+            f"| {how} | {np.median(t):.2f} s | {t.sum():.1f} s | {t_b[how]:.1f} s | {np.median(it):.0f} | "
+            f"{np.median(fu):.4f} | {cells} |"
+        )
+    print(
+        f"\nLearned init: {np.median(g[0]) / np.median(lrn[0]):.2f}x faster per single fit "
+        f"({g[0].sum() / lrn[0].sum():.2f}x in total, {t_b['grid'] / t_b['learned']:.2f}x batched); "
+        f"final objective worse than from grid init (by > 0.1 %) in {worse}/{n_fit} fits; "
+        f"prior domain {PRIORS[args.model]}."
+    )
 
 
 if __name__ == "__main__":

@@ -171,3 +171,27 @@ def test_demo(tmp_path, capsys):
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     g3 = res["fits"]["3D"]["params"]["G0"]
     assert abs(g3 / 2000.0 - 1) < 0.2
+
+
+def test_generate_command(tmp_path, capsys):
+    rc = main(
+        [
+            "generate",
+            "--model",
+            "kv",
+            "--n",
+            "32",
+            "--out",
+            str(tmp_path / "ds"),
+            "--shard-size",
+            "16",
+            "--group-size",
+            "16",
+            "--workers",
+            "1",
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    assert "wrote 32 samples" in capsys.readouterr().out
+    assert len(list((tmp_path / "ds").glob("shard_*.h5"))) == 2

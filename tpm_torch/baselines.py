@@ -44,8 +44,12 @@ class Moduli:
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        out = {"method": self.method, "f": self.f.tolist(), "storage": _nan_list(self.storage),
-               "loss": _nan_list(self.loss)}
+        out = {
+            "method": self.method,
+            "f": self.f.tolist(),
+            "storage": _nan_list(self.storage),
+            "loss": _nan_list(self.loss),
+        }
         for k, v in self.extra.items():
             out[k] = _nan_list(v) if isinstance(v, np.ndarray) else v
         return out
@@ -92,8 +96,11 @@ def _kv_from_speed(f: np.ndarray, c: np.ndarray, rho: float) -> tuple[float, flo
         return np.sqrt(2 * m**2 / (rho * (g0 + m)))
 
     g_start = rho * np.median(c[ok]) ** 2
-    res = least_squares(lambda p: speed(p) / c[ok] - 1, x0=[np.log(g_start), np.log(3e-4)],
-                        bounds=([np.log(1.0), np.log(1e-7)], [np.log(1e7), np.log(1e-1)]))
+    res = least_squares(
+        lambda p: speed(p) / c[ok] - 1,
+        x0=[np.log(g_start), np.log(3e-4)],
+        bounds=([np.log(1.0), np.log(1e-7)], [np.log(1e7), np.log(1e-1)]),
+    )
     return float(np.exp(res.x[0])), float(np.exp(res.x[1]))
 
 
@@ -104,8 +111,13 @@ def phase_velocity(v, acq: Acquisition, f_range: Sequence[float]) -> Moduli:
     c = 2 * np.pi * f / kp
     g0, tau = _kv_from_speed(f, c, acq.density)
     w = 2 * np.pi * f
-    return Moduli("phase-velocity", f, np.full_like(f, g0), g0 * w * tau,
-                  {"phase_velocity": c, "dispersion_fit": {"model": "kv", "G0": g0, "tau": tau}})
+    return Moduli(
+        "phase-velocity",
+        f,
+        np.full_like(f, g0),
+        g0 * w * tau,
+        {"phase_velocity": c, "dispersion_fit": {"model": "kv", "G0": g0, "tau": tau}},
+    )
 
 
 def _moduli_from_wave(f, c, alpha, rho):
@@ -171,9 +183,12 @@ def fw2dft(v, acq: Acquisition, f_range: Sequence[float]) -> Moduli:
 
         amp0 = scale / max(np.abs(phase[int(round(pb[r]))] @ np.exp(-(a_start + 1j * k0_start) * x)), 1e-300)
         try:
-            sol = least_squares(resid, x0=[k0_start, a_start, amp0],
-                                bounds=([0.2 * k0_start, 0.0, 0.0], [5 * k0_start, 20 * k0_start + 100, np.inf]),
-                                x_scale=[k0_start, a_start, amp0])
+            sol = least_squares(
+                resid,
+                x0=[k0_start, a_start, amp0],
+                bounds=([0.2 * k0_start, 0.0, 0.0], [5 * k0_start, 20 * k0_start + 100, np.inf]),
+                x_scale=[k0_start, a_start, amp0],
+            )
         except ValueError:
             continue
         c_out[r] = 2 * np.pi * f[r] / sol.x[0]
@@ -220,13 +235,22 @@ def post_fit(mod: Moduli, model: str = "kv") -> dict[str, float]:
 def tpm_moduli(result, f: np.ndarray) -> Moduli:
     """G'(f), G''(f) of a TPM fit (a :class:`tpm_torch.fit.FitResult`)."""
     mdl = get_model(result.model)
-    g = mdl.complex_modulus(torch.as_tensor(2 * np.pi * np.asarray(f, dtype=float)),
-                            {k: torch.tensor(v, dtype=torch.float64) for k, v in result.params.items()}).numpy()
+    g = mdl.complex_modulus(
+        torch.as_tensor(2 * np.pi * np.asarray(f, dtype=float)),
+        {k: torch.tensor(v, dtype=torch.float64) for k, v in result.params.items()},
+    ).numpy()
     return Moduli("tpm", np.asarray(f, dtype=float), g.real, g.imag, {"params": result.params, "model": result.model})
 
 
-def moduli(method: str, v, acq: Acquisition, f_range: Sequence[float], k_range: Sequence[float] | None = None,
-           model: str = "kv", dims: int = 2) -> Moduli:
+def moduli(
+    method: str,
+    v,
+    acq: Acquisition,
+    f_range: Sequence[float],
+    k_range: Sequence[float] | None = None,
+    model: str = "kv",
+    dims: int = 2,
+) -> Moduli:
     """Dispatch by name: ``tpm``, ``amuse``, ``fw2dft`` or ``phase-velocity``."""
     method = method.lower()
     if method == "tpm":
@@ -236,8 +260,18 @@ def moduli(method: str, v, acq: Acquisition, f_range: Sequence[float], k_range: 
         if k_range is None:
             raise ValueError("method 'tpm' needs k_range")
         data = SWEData(np.asarray(v), acq.x_array(), acq.t_array())
-        res = fit(data, model, f_range, k_range, push_duration=acq.push_duration, push_sigma=acq.push_sigma,
-                  push_sigma_z=acq.push_sigma_z, dims=dims, density=acq.density, uncertainty=False)
+        res = fit(
+            data,
+            model,
+            f_range,
+            k_range,
+            push_duration=acq.push_duration,
+            push_sigma=acq.push_sigma,
+            push_sigma_z=acq.push_sigma_z,
+            dims=dims,
+            density=acq.density,
+            uncertainty=False,
+        )
         f_idx, _, df, _ = peak_bins(acq, tuple(map(float, f_range)), tuple(map(float, k_range)))
         return tpm_moduli(res, f_idx * df)
     table = {"amuse": amuse, "fw2dft": fw2dft, "phase-velocity": phase_velocity, "phase_velocity": phase_velocity}

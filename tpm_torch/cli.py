@@ -174,6 +174,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dims", type=int, choices=(2, 3), default=3, help="dims of the phantom's simulation")
 
+    p = sub.add_parser("moduli", help="storage and loss moduli G'(f), G''(f) by TPM or a model-free baseline")
+    p.add_argument("file")
+    p.add_argument("--method", default="tpm", choices=("tpm", "amuse", "fw2dft", "phase-velocity"))
+    p.add_argument("--model", default="kv", help="rheology model for --method tpm")
+    p.add_argument(
+        "--post-fit",
+        choices=("kv", "springpot", "fkv", "zener", "maxwell"),
+        help="also fit this model to the moduli (least squares)",
+    )
+    _add_ranges(p)
+    _add_push(p)
+    _add_data(p)
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("generate", help="synthetic twin-peak dataset (HDF5 shards, resumable, deterministic)")
     p.add_argument("--model", default="kv")
     p.add_argument("--n", type=int, required=True, help="number of samples")
@@ -186,6 +200,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-xt", action="store_true", help="also store the x-t data")
     p.add_argument("--no-progress", action="store_true")
     return parser
+
+
+def cmd_moduli(args) -> int:
+    from .baselines import moduli, post_fit
+    from .fit import make_acquisition
+
+    args.files = [args.file]
+    data = _load_all(args)[0]
+    if data.v.ndim != 2:
+        raise CLIError(f"moduli takes one acquisition [nx, nt]; the file holds {data.v.shape}")
+    acq = make_acquisition(data, args.push_duration, args.push_sigma, args.push_sigma_z, args.density)
+    mod = moduli(args.method, data.v, acq, args.f_range, args.k_range, model=args.model, dims=args.dims)
+    out = mod.as_dict()
+    if args.post_fit:
+        out["post_fit"] = {"model": args.post_fit, "params": post_fit(mod, args.post_fit)}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{'f (Hz)':>8} {'G_storage (kPa)':>16} {'G_loss (kPa)':>13}")
+        for f, gs, gl in zip(mod.f, mod.storage, mod.loss):
+            print(f"{f:8.1f} {gs / 1e3:16.4f} {gl / 1e3:13.4f}")
+        if args.post_fit:
+            print(f"post-fit {args.post_fit}: {out['post_fit']['params']}")
+    return 0
 
 
 def cmd_generate(args) -> int:
@@ -576,6 +614,8 @@ COMMANDS = {
     "landscape": cmd_landscape,
     "plot": cmd_plot,
     "demo": cmd_demo,
+    "generate": cmd_generate,
+    "moduli": cmd_moduli,
 }
 
 
