@@ -174,11 +174,14 @@ def fw2dft(v, acq: Acquisition, f_range: Sequence[float]) -> Moduli:
         k0_start = pb[r] * dk
         a_start = max(np.nan_to_num(fwhm[r], nan=4.0) * dk / (2 * math.sqrt(3)), 1.0)
 
-        def model(p):
-            k0, alpha, amp = p
-            return amp * np.abs(phase @ np.exp(-(alpha + 1j * k0) * x))
+        # the profile up to three times the peak wavenumber carries the peak and its skirts
+        sel = slice(0, min(k.size, int(3 * pb[r]) + 8))
 
-        def resid(p):
+        def model(p, ph=phase[sel]):
+            k0, alpha, amp = p
+            return amp * np.abs(ph @ np.exp(-(alpha + 1j * k0) * x))
+
+        def resid(p, prof=prof[sel], scale=scale, model=model):
             return (model(p) - prof) / scale
 
         amp0 = scale / max(np.abs(phase[int(round(pb[r]))] @ np.exp(-(a_start + 1j * k0_start) * x)), 1e-300)
