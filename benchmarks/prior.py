@@ -117,6 +117,7 @@ def main() -> None:
         t_b[how] = time.perf_counter() - t0
     g, lrn = rows["grid"], rows["learned"]
     worse = int(np.sum(lrn[2] > g[2] * (1 + 1e-3) + 1e-6))
+    other_basin = int(np.sum(lrn[2] > g[2] * 1.01 + 1e-6))
     print(f"## Refinement from learned vs grid init ({n_fit} noisy paper-grid acquisitions)\n")
     print(
         "| init | median time per fit | total (single fits) | batched fit_batch total | median iterations | "
@@ -132,7 +133,8 @@ def main() -> None:
     print(
         f"\nLearned init: {np.median(g[0]) / np.median(lrn[0]):.2f}x faster per single fit "
         f"({g[0].sum() / lrn[0].sum():.2f}x in total, {t_b['grid'] / t_b['learned']:.2f}x batched); "
-        f"final objective worse than from grid init (by > 0.1 %) in {worse}/{n_fit} fits; "
+        f"final objective higher than from grid init by > 0.1 % in {worse}/{n_fit} fits, by > 1 % (another "
+        f"basin) in {other_basin}/{n_fit}; "
         f"prior domain {PRIORS[args.model]}."
     )
 

@@ -328,3 +328,15 @@ def test_cached_kernels_survive_inference_mode(paper_acq):
     )
     pk.f_of_k.sum().backward()
     assert torch.isfinite(g0.grad).all()
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu(paper_acq):
+    p = kv(2000.0, 5e-4)
+    v_cpu = simulate("kv", p, paper_acq)
+    p_gpu = {k: v.cuda() for k, v in p.items()}
+    v_gpu = simulate("kv", p_gpu, paper_acq)
+    assert v_gpu.device.type == "cuda"
+    torch.testing.assert_close(v_gpu.cpu(), v_cpu, rtol=1e-9, atol=1e-18)
+    pk = twin_peaks(v_gpu, paper_acq, F_RANGE, K_RANGE)
+    torch.testing.assert_close(pk.f_of_k.cpu(), twin_peaks(v_cpu, paper_acq, F_RANGE, K_RANGE).f_of_k)

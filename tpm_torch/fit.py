@@ -339,11 +339,14 @@ def _run(
         from .prior import LearnedPrior
 
         prior = LearnedPrior.load(mdl.name)
-        est, valid = prior.predict_data([ds[0] for ds in problems], f_range, k_range, push_duration, push_sigma)
-        grid, n_axis = _grid_u(mdl)
+        est, valid, spread = prior.predict_data(
+            [ds[0] for ds in problems], f_range, k_range, push_duration, push_sigma, density
+        )
+        del spread
         u_learned = mdl.to_unconstrained(est, bnd)
         if not bool(valid.all()):
             # outside the prior's domain: grid starts for those problems
+            grid, n_axis = _grid_u(mdl)
             losses = _grid_losses(obj, grid)
             gs = grid[_distinct_starts(losses, n_axis, p, 1)[:, 0]]
             u_learned = torch.where(valid[:, None], u_learned, gs)

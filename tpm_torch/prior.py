@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .features import DEFAULT_GRID, FeatureGrid, acquisition_descriptors, peak_features
+from .features import FeatureGrid, acquisition_descriptors, peak_features
 
 __all__ = ["PriorNet", "LearnedPrior", "checkpoint_dirs", "descriptor_features", "to_box", "from_box"]
 
@@ -194,8 +194,12 @@ class LearnedPrior:
         acquisition,
         f_range: Sequence[float],
         k_range: Sequence[float],
-    ) -> tuple[dict[str, Tensor], Tensor]:
+        return_spread: bool = False,
+    ):
         """Estimates from x-t data v [..., nx, nt] on ``acquisition``; returns (params, valid [B]).
+
+        With ``return_spread``, also the one-sigma spread per parameter (SI) from the network's
+        log-variance.
 
         The peaks are taken with the prior's own processing (the acquisition's push, padding 2x,
         no taper), whatever the fit uses. Inputs outside the training domain give a warning and
@@ -215,7 +219,7 @@ class LearnedPrior:
         kr = torch.tensor([list(map(float, k_range))] * b, dtype=torch.float64)
         feats = peak_features(pk.k, pk.f_of_k, pk.f, pk.k_of_f, fr, kr, self.grid)
         desc = torch.as_tensor(acquisition_descriptors(acq), dtype=torch.float64)[None].expand(b, -1)
-        est, _ = self.predict_features(feats, desc)
+        est, spread = self.predict_features(feats, desc)
         problems = self.protocol.contains(acq)
         valid = torch.full((b,), not problems, dtype=torch.bool)
         if problems:
@@ -237,20 +241,22 @@ class LearnedPrior:
                     f"learned prior {self.model!r}: {n} estimate at the edge of its training range", stacklevel=2
                 )
             valid &= ~edge
-        return est, valid
+        return (est, valid, spread) if return_spread else (est, valid)
 
     def predict_data(
         self, datasets, f_range, k_range, push_duration: float, push_sigma: float, density: float = 1000.0
     ):
-        """Estimates for a list of SWEData (first of each problem); returns (params [B], valid [B])."""
-        ests, valids = [], []
+        """Estimates for a list of SWEData: (params [B], valid [B], spread [B]) in SI."""
+        ests, valids, spreads = [], [], []
         for d in datasets:
             acq = d.acquisition(push_duration=push_duration, push_sigma=push_sigma, density=density)
-            e, ok = self.predict(d.v, acq, f_range, k_range)
+            e, ok, sp = self.predict(d.v, acq, f_range, k_range, return_spread=True)
             ests.append(e)
             valids.append(ok)
+            spreads.append(sp)
         params = {n: torch.cat([e[n] for e in ests]) for n in self.names}
-        return params, torch.cat(valids)
+        spread = {n: torch.cat([e[n] for e in spreads]) for n in self.names}
+        return params, torch.cat(valids), spread
 
 
 def save_checkpoint(net: PriorNet, config: dict[str, Any], stem: str | os.PathLike) -> tuple[Path, Path]:
@@ -265,7 +271,3 @@ def save_checkpoint(net: PriorNet, config: dict[str, Any], stem: str | os.PathLi
     save_file(state, str(stem.with_suffix(".safetensors")))
     stem.with_suffix(".json").write_text(json.dumps(cfg, indent=2))
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
-
-
-def default_grid() -> FeatureGrid:
-    return DEFAULT_GRID
