@@ -308,7 +308,7 @@ class Simulator(nn.Module):
         num = (1 - torch.exp(-iw * acq.push_duration)) * self.shift  # [nf]
         outs = []
         # chunk over samples: the frequency grid times kappa is large
-        per = max(1, int(4e6 // (w.numel() * k2.numel())))
+        per = max(1, int(2.5e5 // (w.numel() * k2.numel())))
         for i in range(0, gstar.shape[0], per):
             gs = gstar[i : i + per, None, :] * k2[None, :, None] / acq.density
             wn2 = (c2_ref[i : i + per, None, None] * k2[None, :, None]).to(w.dtype)

@@ -67,10 +67,11 @@ def fig2(out):
     plot_twin_peaks(pk, ax=ax[3])
     out.append("## Fig. 2: f-k response and twin peaks (G0 2 kPa, tau 0.5 ms, 3D data)\n")
     out.append(f"![fig2]({save(fig, 'fig2_fk_twin_peaks.png')})\n")
-    sep = (2 * np.pi * pk.f / pk.k_of_f[0]).mean().item()
+    c_kf = (2 * np.pi * pk.f / pk.k_of_f).mean().item()
+    c_fk = (2 * np.pi * pk.f_of_k / pk.k).mean().item()
     out.append(
-        f"The k(f) peaks sit below the f(k) line (mean k(f) phase speed {sep:.2f} m/s vs "
-        f"sqrt(G0/rho) = 1.41 m/s): the two peaks diverge with viscosity, as in the paper.\n"
+        f"Mean phase speed along k(f) {c_kf:.2f} m/s and along f(k) {c_fk:.2f} m/s (sqrt(G0/rho) = 1.41 m/s): "
+        "the two peak curves diverge with viscosity, as in the paper's Fig. 2d.\n"
     )
 
 
@@ -133,15 +134,16 @@ def bowls(out, noisy_kv, noisy_sp):
     clean = data_of(sim(acq, G0=2000.0, tau=5e-4)[0], acq)
     grid = {"G0": np.linspace(1500, 2600, 31), "tau": np.linspace(0.25e-3, 0.8e-3, 31)}
     fig, ax = plt.subplots(1, 3, figsize=(16, 4.2))
-    for i, (d, title) in enumerate(((clean, "noise-free 3D data (Fig. 4a)"), (noisy_kv, "noisy 3D data (Fig. 6a)"))):
+    cases = (
+        (clean, "noise-free 3D data (Fig. 4a)", "paper: 2.04 kPa, 0.51 ms"),
+        (noisy_kv, "noisy 3D data (Fig. 6a)", "the paper shows this bowl without numbers"),
+    )
+    for i, (d, title, paper) in enumerate(cases):
         land = landscape(d, "kv", grid, (100, 500), (500, 1500))
         r = fit(d, "kv", (100, 500), (500, 1500), init="grid", uncertainty=False)
         plot_landscape(land, "kv", best=r.params, truth={"G0": 2000.0, "tau": 5e-4}, ax=ax[i])
         ax[i].set_title(title)
-        out.append(
-            f"- {title}: fit G0 {r.params['G0']:.0f} Pa, tau {r.params['tau'] * 1e3:.3f} ms "
-            f"(paper Fig. 4: 2.04 kPa, 0.51 ms for its noise-free data)"
-        )
+        out.append(f"- {title}: fit G0 {r.params['G0']:.0f} Pa, tau {r.params['tau'] * 1e3:.3f} ms ({paper})")
     land = landscape(
         noisy_sp,
         "springpot",
@@ -219,16 +221,23 @@ def fig5_7(out, draws):
         )
     # Fig. 7c-d: errors over draws and tau, model-free methods post-fitted with Kelvin-Voigt
     out.append(f"\n### Fig. 7c-d: mean |error| over {draws} noisy draws (AMUSE and fw2DFT post-fitted with KV)\n")
-    out.append("| tau (ms) | TPM G0 | AMUSE G0 | fw2DFT G0 | TPM tau | AMUSE tau | fw2DFT tau |")
-    out.append("|---|---|---|---|---|---|---|")
+    out.append(
+        "TPM 2D is the paper's setting (2D model on 3D data); TPM 3D uses the 3D model with the right push_sigma_z.\n"
+    )
+    out.append(
+        "| tau (ms) | TPM 2D G0 | TPM 3D G0 | AMUSE G0 | fw2DFT G0 | TPM 2D tau | TPM 3D tau | AMUSE tau | fw2DFT tau |"
+    )
+    out.append("|---|---|---|---|---|---|---|---|---|")
     for tau in TAUS:
         fr, kr = ranges_for(tau)
         v = sim(acq, n=draws, noise=(0.30, 0.007), seed=int(tau * 1000) + 7, G0=2000.0, tau=tau * 1e-3)
         rs = fit_batch(data_of(v, acq), "kv", fr, kr, init="grid", uncertainty=False)
-        errs = {m: ([], []) for m in ("tpm", "amuse", "fw2dft")}
+        rs3 = fit_batch(data_of(v, acq), "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", uncertainty=False)
+        errs = {m: ([], []) for m in ("tpm", "tpm3", "amuse", "fw2dft")}
         for i, r in enumerate(rs):
             for name, p in (
                 ("tpm", r.params),
+                ("tpm3", rs3[i].params),
                 ("amuse", _safe_post(amuse(v[i].numpy(), acq, fr))),
                 ("fw2dft", _safe_post(fw2dft(v[i].numpy(), acq, fr))),
             ):
@@ -237,8 +246,10 @@ def fig5_7(out, draws):
         cells = [f"{np.nanmean(errs[m][0]):.1f}%" for m in errs] + [f"{np.nanmean(errs[m][1]):.1f}%" for m in errs]
         out.append(f"| {tau:.1f} | " + " | ".join(cells) + " |")
     out.append(
-        "\nAs in the paper, AMUSE degrades at low frequencies and fw2DFT at high frequencies, and TPM "
-        "gives the lowest parameter errors once the model-free moduli are post-fitted.\n"
+        "\nAs in the paper (Fig. 5), AMUSE's moduli degrade at low frequencies and fw2DFT's at high frequencies, "
+        "while TPM's follow the model across the band. After a Kelvin-Voigt post-fit, though, fw2DFT's G0 is "
+        "closer than 2D TPM's in our runs: 2D TPM carries the 2D-model bias on 3D data (Table 1), which the 3D "
+        "model removes; see the TPM 3D columns. This differs from the paper's Fig. 7, where TPM was best.\n"
     )
 
 
