@@ -102,8 +102,9 @@ def section_near_field():
     print()
 
 
-def section_noise(draws: int = 10):
-    print(f"## Noise (eq. 24, 0.30 / 0.007), {draws} draws per tau, G0 2 kPa, paper grid\n")
+def section_noise(draws: int = 10, smoothing: float = 0.0):
+    extra = f", peak_smoothing {smoothing}" if smoothing else ", raw peaks"
+    print(f"## Noise (eq. 24, 0.30 / 0.007), {draws} draws per tau, G0 2 kPa, paper grid{extra}\n")
     print("| data / model | tau (ms) | mean abs G0 err | sd G0 err | mean abs tau err | sd tau err | converged |")
     print("|---|---|---|---|---|---|---|")
     for label, dims_data in (("2D / 2D", 2), ("3D / 2D", 3)):
@@ -112,7 +113,7 @@ def section_noise(draws: int = 10):
             tau = tau_ms * 1e-3
             fr, kr = ranges_for(tau)
             d = make(acq, "kv", dims_data, n=draws, noise=(0.30, 0.007), seed=int(tau_ms * 1000), G0=2000.0, tau=tau)
-            rs = fit_batch(d, "kv", fr, kr, dims=2, init="grid", uncertainty=False)
+            rs = fit_batch(d, "kv", fr, kr, dims=2, init="grid", uncertainty=False, peak_smoothing=smoothing)
             eg = np.array([pct(r.params["G0"], 2000.0) for r in rs])
             et = np.array([pct(r.params["tau"], tau) for r in rs])
             ok = sum(r.success for r in rs)
@@ -252,6 +253,7 @@ SECTIONS = {
     "table1": section_table1,
     "nearfield": section_near_field,
     "noise": section_noise,
+    "noise_smoothed": lambda: section_noise(smoothing=0.5),
     "springpot": section_springpot,
     "speed": section_speed,
     "robustness": section_robustness,

@@ -577,6 +577,11 @@ def cmd_demo(args) -> int:
         )
         results[dims] = r
         rows.append((f"TPM {dims}D", r))
+    # the same 3D fit with the optional smoothing of |V| before the argmax (lower noise scatter)
+    r_sm = fit(
+        data, "kv", (100.0, 500.0), (500.0, 1500.0), push_sigma_z=sigma_z, dims=3, init="auto", peak_smoothing=0.5
+    )
+    rows.append(("TPM 3D, peak_smoothing 0.5", r_sm))
     land = landscape(
         data,
         "kv",
@@ -588,7 +593,13 @@ def cmd_demo(args) -> int:
     fit_report(results[3], data, acq.replace(push_sigma_z=sigma_z), out / "fit_3d.png", truth=truth)
     save_json(
         out / "results.json",
-        {"truth": truth, "fits": {f"{d}D": r.to_dict(peaks=True) for d, r in results.items()}},
+        {
+            "truth": truth,
+            "fits": {
+                **{f"{d}D": r.to_dict(peaks=True) for d, r in results.items()},
+                "3D_smoothed": r_sm.to_dict(peaks=True),
+            },
+        },
     )
     print()
     print("| fit | G0 (kPa) | tau (ms) | G0 error | tau error | objective | iterations | time (s) |")
