@@ -162,3 +162,9 @@ def test_batched_lbfgs_rows_do_not_interact():
     torch.testing.assert_close(res.x, torch.ones(3, 2, dtype=torch.float64))
     res1 = batched_lbfgs(lambda x, r: closure(x, r + 2), torch.zeros(1, 2, dtype=torch.float64), gtol=1e-12)
     assert int(res.nit[2]) == int(res1.nit[0])
+
+
+def test_zero_data_is_refused(paper_acq):
+    d = SWEData(np.zeros((paper_acq.nx, paper_acq.nt)), paper_acq.x_array(), paper_acq.t_array())
+    with pytest.raises(ValueError, match="identically zero"):
+        fit(d)

@@ -256,10 +256,15 @@ def _distinct_starts(losses: Tensor, n_axis: int, p: int, n_starts: int) -> Tens
 
 def _as_list(data: SWEData | Sequence[SWEData]) -> list[SWEData]:
     if isinstance(data, SWEData):
-        return [data]
-    items = list(data)
+        items = [data]
+    else:
+        items = list(data) if isinstance(data, (list, tuple)) else []
     if not items or not all(isinstance(d, SWEData) for d in items):
         raise TypeError("data must be an SWEData or a non-empty list of SWEData (see tpm_torch.load)")
+    for d in items:
+        peak = np.abs(d.v).reshape(-1, d.x.size * d.t.size).max(axis=1)
+        if np.any(peak == 0):
+            raise ValueError("v is identically zero (no shear wave to fit)")
     return items
 
 
