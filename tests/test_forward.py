@@ -340,3 +340,15 @@ def test_cuda_matches_cpu(paper_acq):
     torch.testing.assert_close(v_gpu.cpu(), v_cpu, rtol=1e-9, atol=1e-18)
     pk = twin_peaks(v_gpu, paper_acq, F_RANGE, K_RANGE)
     torch.testing.assert_close(pk.f_of_k.cpu(), twin_peaks(v_cpu, paper_acq, F_RANGE, K_RANGE).f_of_k)
+
+
+def test_simulators_are_cached_per_model_settings(paper_acq):
+    from tpm_torch.forward import get_simulator
+    from tpm_torch.rheology import SpringPot
+
+    a = get_simulator(paper_acq, SpringPot(), 2, "auto", torch.float64)
+    b = get_simulator(paper_acq, "springpot", 2, "auto", torch.float64)
+    c = get_simulator(paper_acq, SpringPot(omega0=2 * math.pi * 100), 2, "auto", torch.float64)
+    assert a is b and a is not c
+    p = {"G0": torch.tensor([2000.0], dtype=torch.float64), "alpha": torch.tensor([0.4], dtype=torch.float64)}
+    assert not torch.allclose(a(p), c(p))

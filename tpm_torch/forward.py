@@ -412,10 +412,9 @@ def get_simulator(
     mdl = get_model(model)
     meth = _resolve_method(mdl, method)
     dev = torch.device(device) if device is not None else torch.device("cpu")
-    mkey = mdl.name if type(mdl) is type(get_model(mdl.name)) and not vars(mdl) else id(mdl)
-    key = (acquisition.key(), mkey, int(dims), meth, dtype, str(dev))
+    key = (acquisition.key(), _model_key(mdl), int(dims), meth, dtype, str(dev))
     sim = _SIMULATORS.get(key)
-    if sim is None or (mkey == id(mdl) and sim.model is not mdl):
+    if sim is None:
         if len(_SIMULATORS) > 64:
             _SIMULATORS.clear()
         # cached buffers must stay usable by autograd even when first built under inference_mode
@@ -423,6 +422,16 @@ def get_simulator(
             sim = Simulator(acquisition, mdl, dims, meth, dtype, dev)
         _SIMULATORS[key] = sim
     return sim
+
+
+def _model_key(mdl: RheologyModel):
+    """Models of one class with equal settings (e.g. the spring-pot's omega0) share a simulator."""
+    try:
+        settings = tuple(sorted(vars(mdl).items()))
+        hash(settings)
+    except TypeError:
+        return id(mdl)
+    return (type(mdl).__module__, type(mdl).__qualname__, settings)
 
 
 def simulate(
