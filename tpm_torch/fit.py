@@ -463,8 +463,10 @@ def _polish(
     extra_ev = torch.zeros(n, dtype=torch.long)
     u, f = u.clone(), f.clone()
     moved = torch.zeros(n, dtype=torch.bool)
+    # eq. 23 below 1e-3 (peaks matched to 0.1 %) is a noise-free match: no rough minima to escape
+    rough = f > 1e-6
     for h in steps:
-        active = torch.ones(n, dtype=torch.bool)
+        active = rough.clone()
         for _ in range(moves):
             if not active.any():
                 break
