@@ -66,10 +66,10 @@ def load_config(path: str | None) -> dict:
     return cfg
 
 
-def _dataset_complete(root: Path) -> bool:
+def _dataset_complete(root: Path, n: int) -> bool:
+    """Whether ``root`` already holds exactly the n samples the config asks for."""
     try:
-        TwinPeakDataset(root)
-        return True
+        return TwinPeakDataset(root).manifest["n"] == int(n)
     except ValueError:
         return False
 
@@ -80,7 +80,7 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
     ds_cfg = dict(cfg["dataset"])
     root = Path(ds_cfg.pop("root"))
     gen_time = None
-    if not _dataset_complete(root):
+    if not _dataset_complete(root, ds_cfg["n"]):
         t0 = time.perf_counter()
         generate_dataset(root, model=model, **ds_cfg, progress=not fast_dev_run)
         gen_time = time.perf_counter() - t0
