@@ -11,14 +11,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Acquisition", "uniform_grid", "next_pow2", "next_fast_len"]
+__all__ = ["Acquisition", "uniform_grid", "next_fast_len"]
 
 _TAPERS = (None, "hann", "tukey")
-
-
-def next_pow2(n: int) -> int:
-    """Smallest power of two >= n."""
-    return 1 << max(0, math.ceil(math.log2(max(1, n))))
 
 
 def next_fast_len(n: int) -> int:

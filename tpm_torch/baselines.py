@@ -27,7 +27,7 @@ import torch
 from scipy.optimize import least_squares
 
 from .acquisition import Acquisition
-from .peaks import check_data, peak_bins
+from .peaks import _refined_argmax, check_data, peak_bins
 from .rheology import get_model
 
 __all__ = ["Moduli", "phase_velocity", "amuse", "fw2dft", "post_fit", "tpm_moduli", "moduli"]
@@ -72,17 +72,8 @@ def _k_profiles(v, acq: Acquisition, f_range, sqrt_r: bool):
 
 
 def _peak(mag: np.ndarray) -> np.ndarray:
-    """Sub-bin argmax (3-point parabola) over bins >= 1 for each row; in bin units."""
-    i = np.argmax(mag[:, 1:], axis=1) + 1
-    n = mag.shape[1]
-    out = i.astype(float)
-    ok = (i > 0) & (i < n - 1)
-    r = np.arange(mag.shape[0])
-    y0, y1, y2 = mag[r, np.maximum(i - 1, 0)], mag[r, i], mag[r, np.minimum(i + 1, n - 1)]
-    den = y0 - 2 * y1 + y2
-    good = ok & (den < 0)
-    out[good] += np.clip(0.5 * (y0 - y2)[good] / den[good], -0.5, 0.5)
-    return out
+    """Sub-bin argmax over bins >= 1 for each row, in bin units: the twin-peak refinement itself."""
+    return _refined_argmax(torch.as_tensor(mag), lo=1).numpy()
 
 
 def _kv_from_speed(f: np.ndarray, c: np.ndarray, rho: float) -> tuple[float, float]:

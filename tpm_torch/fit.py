@@ -364,12 +364,7 @@ def _run(
         methods = ["grid"]
     n_s = u0.shape[1]
     # every (problem, start) pair is an independent row of the batched optimiser
-    expanded = _Objective(
-        mdl,
-        bnd,
-        [_Term(t.sim, t.f_range, t.k_range, *_expand_term(t, n_prob, n_s), t.weight) for t in terms],
-        n_prob * n_s,
-    )
+    expanded = _expanded(obj, n_s)
     res = batched_lbfgs(expanded.closure, u0.reshape(-1, p).clone(), max_iter=max_iter)
     fun = res.fun.view(n_prob, n_s)
     best = torch.argmin(torch.where(torch.isfinite(fun), fun, torch.full_like(fun, math.inf)), dim=1)
@@ -456,9 +451,7 @@ def _polish(
     offs = offs.reshape(-1, p)
     offs = offs[offs.abs().sum(-1) > 0]
     m = offs.shape[0]
-    expanded = _Objective(
-        mdl, bnd, [_Term(t.sim, t.f_range, t.k_range, *_expand_term(t, n, m), t.weight) for t in obj.terms], n * m
-    )
+    expanded = _expanded(obj, m)
     extra_it = torch.zeros(n, dtype=torch.long)
     extra_ev = torch.zeros(n, dtype=torch.long)
     u, f = u.clone(), f.clone()
@@ -495,6 +488,12 @@ def _polish(
 def _u_to_theta(mdl: RheologyModel, bnd: dict, u: Tensor) -> Tensor:
     vals = mdl.from_unconstrained(u, bnd)
     return torch.stack([torch.log(vals[p.name]) if p.log else vals[p.name] for p in mdl.parameters], -1)
+
+
+def _expanded(obj: _Objective, copies: int) -> _Objective:
+    """The objective with ``copies`` independent rows per problem (row i * copies + j is copy j of i)."""
+    terms = [_Term(t.sim, t.f_range, t.k_range, *_expand_term(t, obj.n, copies), t.weight) for t in obj.terms]
+    return _Objective(obj.model, obj.bounds, terms, obj.n * copies)
 
 
 def _expand_term(t: _Term, n_prob: int, n_s: int) -> tuple[TwinPeaks, Tensor]:
