@@ -6,7 +6,7 @@ import torch
 from conftest import kv
 
 from tpm_torch import Acquisition, Simulator, objective, simulate, twin_peaks
-from tpm_torch.forward import kv_modal_velocity, radial_kernel, wavenumber_grid
+from tpm_torch.forward import kv_impulse_response, radial_kernel, wavenumber_grid
 
 F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
 
@@ -223,15 +223,15 @@ def test_modal_response_limits():
     t = torch.linspace(0, 0.01, 50, dtype=torch.float64)
     c2 = torch.tensor([4.0], dtype=torch.float64)
     # elastic: sin(c k t) / (c k)
-    g = kv_modal_velocity(kappa, c2, torch.tensor([0.0], dtype=torch.float64), t)[0]
+    g = kv_impulse_response(kappa, c2, torch.tensor([0.0], dtype=torch.float64), t)[0]
     ref = torch.sin(2.0 * kappa[None] * t[:, None]) / (2.0 * kappa[None])
     torch.testing.assert_close(g, ref)
     # critical damping of the middle mode: c k tau / 2 = 1 -> t exp(-c k t)
     tau_c = torch.tensor([2.0 / (2.0 * 500.0)], dtype=torch.float64)
-    g = kv_modal_velocity(kappa, c2, tau_c, t)[0, :, 1]
+    g = kv_impulse_response(kappa, c2, tau_c, t)[0, :, 1]
     torch.testing.assert_close(g, t * torch.exp(-1000.0 * t))
     # strongly overdamped: finite, positive, and matches the two-exponential form
-    g = kv_modal_velocity(kappa, c2, torch.tensor([1.0], dtype=torch.float64), t)[0, :, 2]
+    g = kv_impulse_response(kappa, c2, torch.tensor([1.0], dtype=torch.float64), t)[0, :, 2]
     wn2, a = 4.0 * 2000.0**2, 0.5 * 4.0 * 2000.0**2
     s = math.sqrt(a * a - wn2)
     ref = (torch.exp(-(a - s) * t) - torch.exp(-(a + s) * t)) / (2 * s)

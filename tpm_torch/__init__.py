@@ -5,7 +5,7 @@ t = 0 at the push start, data layout v[..., nx, nt].
 """
 
 from .acquisition import Acquisition
-from .fit import FitResult, fit, fit_batch, landscape
+from .fitting import FitOptions, FitResult, fit, fit_batch, landscape
 from .forward import Simulator, simulate
 from .io import SWEData, load, save
 from .noise import add_noise
@@ -17,6 +17,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Acquisition",
+    "FitOptions",
     "FitResult",
     "RheologyModel",
     "SWEData",

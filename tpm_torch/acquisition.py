@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Acquisition", "uniform_grid", "next_fast_len"]
+__all__ = ["Acquisition", "uniform_grid", "next_fast_len", "positive"]
 
 _TAPERS = (None, "hann", "tukey")
 
@@ -149,12 +149,12 @@ class Acquisition:
         object.__setattr__(self, "t", tuple(float(t0 + i * dt) for i in range(nt)))
         for name, val in (("x0", x0), ("dx", dx), ("nx", nx), ("t0", t0), ("dt", dt), ("nt", nt)):
             object.__setattr__(self, name, val)
-        _positive(self.push_duration, "push_duration", "s", upper=0.1)
-        _positive(self.push_sigma, "push_sigma", "m", upper=0.05)
+        positive(self.push_duration, "push_duration", "s", upper=0.1)
+        positive(self.push_sigma, "push_sigma", "m", upper=0.05)
         if self.push_sigma_z is not None:
-            _positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)
-        _positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
-        _positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
+            positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)
+        positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
+        positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
         if not (self.pad_factor >= 1.0):
             raise ValueError(f"pad_factor must be >= 1; got {self.pad_factor}")
         if not (math.isfinite(self.peak_smoothing) and 0 <= self.peak_smoothing <= 10):
@@ -168,7 +168,7 @@ class Acquisition:
         for name in ("df", "dk"):
             val = getattr(self, name)
             if val is not None:
-                _positive(val, name, "Hz" if name == "df" else "rad/m")
+                positive(val, name, "Hz" if name == "df" else "rad/m")
 
     # ------------------------------------------------------------------ grids
     @classmethod
@@ -235,19 +235,23 @@ class Acquisition:
         return self.t0 + self.dt * np.arange(self.nt)
 
     def key(self) -> tuple:
-        """Hashable description (used to cache kernels)."""
+        """Hashable description, floats rounded to 12 significant digits.
+
+        Equality and the hash both use this key, so equal acquisitions hash alike (grids rebuilt
+        from start/step/count, or read back from a file, differ only in the last bits).
+        """
         out = []
         for f in fields(self):
             if f.name in ("x", "t") or not f.init:
                 continue
             out.append(getattr(self, f.name))
-        return (self.x0, self.dx, self.nx, self.t0, self.dt, self.nt, *out)
+        return tuple(_canonical(v) for v in (self.x0, self.dx, self.nx, self.t0, self.dt, self.nt, *out))
 
     def __hash__(self) -> int:
         return hash(self.key())
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, Acquisition) and _close_keys(self.key(), other.key())
+        return isinstance(other, Acquisition) and self.key() == other.key()
 
     def describe(self) -> dict[str, Any]:
         """JSON-friendly description (grid as start/step/count)."""
@@ -263,19 +267,14 @@ class Acquisition:
         return cls.from_grid(**grid, **d)
 
 
-def _close_keys(a: tuple, b: tuple) -> bool:
-    if len(a) != len(b):
-        return False
-    for u, v in zip(a, b):
-        if isinstance(u, float) and isinstance(v, float):
-            if not math.isclose(u, v, rel_tol=1e-9, abs_tol=0.0):
-                return False
-        elif u != v:
-            return False
-    return True
+def _canonical(v: Any) -> Any:
+    if isinstance(v, float):
+        return 0.0 if v == 0 else float(f"{v:.12g}")
+    return v
 
 
-def _positive(value: Any, name: str, unit: str, lower: float = 0.0, upper: float | None = None) -> None:
+def positive(value: Any, name: str, unit: str, lower: float = 0.0, upper: float | None = None) -> None:
+    """Raise ``ValueError`` unless ``lower < value <= upper`` (finite), naming the unit."""
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:

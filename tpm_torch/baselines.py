@@ -27,7 +27,7 @@ import torch
 from scipy.optimize import least_squares
 
 from .acquisition import Acquisition
-from .peaks import _refined_argmax, check_data, peak_bins
+from .peaks import check_data, peak_bins, refined_argmax, tapered
 from .rheology import get_model
 
 __all__ = ["Moduli", "phase_velocity", "amuse", "fw2dft", "post_fit", "tpm_moduli", "moduli"]
@@ -60,10 +60,15 @@ def _nan_list(a) -> list:
 
 
 def _k_profiles(v, acq: Acquisition, f_range, sqrt_r: bool):
-    """|V(k, f)| for the f bins in f_range: (f [Nf], k [nk], mag [Nf, nk]) as numpy float64."""
-    v = check_data(torch.as_tensor(np.asarray(v, dtype=float)), acq).reshape(acq.nx, acq.nt).numpy()
+    """|V(k, f)| for the f bins in f_range: (f [Nf], k [nk], mag [Nf, nk]) as numpy float64.
+
+    The acquisition's padding and taper apply as for the twin peaks; the taper comes after the
+    sqrt(r) correction, as it would on any measured line.
+    """
+    v = check_data(torch.as_tensor(np.asarray(v, dtype=float)), acq).reshape(acq.nx, acq.nt)
     if sqrt_r:
-        v = v * np.sqrt(acq.x_array())[:, None]
+        v = v * torch.as_tensor(np.sqrt(acq.x_array()))[:, None]
+    v = tapered(v, acq).numpy()
     nfx, nft = acq.fft_shape
     f_idx, _, df, dk = peak_bins(acq, tuple(map(float, f_range)), (0.0, acq.k_nyquist))
     spec_t = np.fft.rfft(v, n=nft, axis=1)[:, f_idx]  # [nx, Nf]
@@ -73,7 +78,7 @@ def _k_profiles(v, acq: Acquisition, f_range, sqrt_r: bool):
 
 def _peak(mag: np.ndarray) -> np.ndarray:
     """Sub-bin argmax over bins >= 1 for each row, in bin units: the twin-peak refinement itself."""
-    return _refined_argmax(torch.as_tensor(mag), lo=1).numpy()
+    return refined_argmax(torch.as_tensor(mag), lo=1).numpy()
 
 
 def _kv_from_speed(f: np.ndarray, c: np.ndarray, rho: float) -> tuple[float, float]:
@@ -227,7 +232,7 @@ def post_fit(mod: Moduli, model: str = "kv") -> dict[str, float]:
 
 
 def tpm_moduli(result, f: np.ndarray) -> Moduli:
-    """G'(f), G''(f) of a TPM fit (a :class:`tpm_torch.fit.FitResult`)."""
+    """G'(f), G''(f) of a TPM fit (a :class:`tpm_torch.FitResult`)."""
     mdl = get_model(result.model)
     g = mdl.complex_modulus(
         torch.as_tensor(2 * np.pi * np.asarray(f, dtype=float)),
@@ -248,12 +253,13 @@ def moduli(
     """Dispatch by name: ``tpm``, ``amuse``, ``fw2dft`` or ``phase-velocity``."""
     method = method.lower()
     if method == "tpm":
-        from .fit import fit
+        from .fitting import SPECTRUM_FIELDS, fit
         from .io import SWEData
 
         if k_range is None:
             raise ValueError("method 'tpm' needs k_range")
         data = SWEData(np.asarray(v), acq.x_array(), acq.t_array())
+        spectrum = {k: getattr(acq, k) for k in SPECTRUM_FIELDS}
         res = fit(
             data,
             model,
@@ -264,7 +270,8 @@ def moduli(
             push_sigma_z=acq.push_sigma_z,
             dims=dims,
             density=acq.density,
-            uncertainty=False,
+            uncertainty="none",
+            **spectrum,
         )
         f_idx, _, df, _ = peak_bins(acq, tuple(map(float, f_range)), tuple(map(float, k_range)))
         return tpm_moduli(res, f_idx * df)

@@ -1,7 +1,9 @@
 """The ``tpm`` command line: fit, simulate, landscape, plot, demo (and generate, moduli).
 
 All physical options are in SI units (m, s, Pa, Hz, rad/m). Exit status 0 on success, 2 on bad
-input or usage with a one-line ``error: ...`` on stderr (``--debug`` shows the traceback).
+input or usage with a one-line ``error: ...`` on stderr (``--debug`` shows the traceback), 3 when a
+fit ran but did not converge (its result is still printed). Warnings from the library reach stderr
+as one ``warning: ...`` line each (``--quiet`` silences them).
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ __all__ = ["main", "build_parser"]
 
 class CLIError(Exception):
     """A user-facing error (printed as one line, exit status 2)."""
+
+
+EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
 
 
 def _float(text: str) -> float:
@@ -111,6 +116,7 @@ def _add_grid(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tpm", description="Twin-peak method for shear wave viscoelasticity.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    parser.add_argument("--quiet", action="store_true", help="do not print warnings")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("fit", help="fit rheology parameters to x-t data (several files = one joint fit)")
@@ -120,6 +126,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_push(p)
     _add_data(p)
     p.add_argument("--init", default="auto", choices=("auto", "grid", "learned"))
+    p.add_argument(
+        "--peak-smoothing",
+        type=_float,
+        default=0.0,
+        metavar="CELLS",
+        help="Gaussian smoothing of |V| along each search line, in native resolution cells (0 = raw peaks)",
+    )
+    p.add_argument("--max-iter", type=int, default=60, help="L-BFGS iterations per run")
     p.add_argument("--batch", action="store_true", help="fit the files independently (one result each)")
     p.add_argument("--plot", metavar="OUT.png", help="write a figure of the fit")
     p.add_argument("--out", metavar="RESULT.json", help="write the full result as JSON")
@@ -201,13 +215,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_moduli(args) -> int:
     from .baselines import moduli, post_fit
-    from .fit import make_acquisition
 
     args.files = [args.file]
     data = _load_all(args)[0]
     if data.v.ndim != 2:
         raise CLIError(f"moduli takes one acquisition [nx, nt]; the file holds {data.v.shape}")
-    acq = make_acquisition(data, args.push_duration, args.push_sigma, args.push_sigma_z, args.density)
+    data.check_signal()
+    acq = _acquisition(data, args)
     mod = moduli(args.method, data.v, acq, args.f_range, args.k_range, model=args.model, dims=args.dims)
     out = mod.as_dict()
     if args.post_fit:
@@ -282,6 +296,16 @@ def _load_all(args) -> list:
     ]
 
 
+def _acquisition(data, args):
+    """The acquisition of ``data`` with the command's push settings."""
+    return data.acquisition(
+        push_duration=args.push_duration,
+        push_sigma=args.push_sigma,
+        push_sigma_z=args.push_sigma_z,
+        density=args.density,
+    )
+
+
 def _push_kwargs(args) -> dict:
     return dict(
         push_duration=args.push_duration,
@@ -293,15 +317,19 @@ def _push_kwargs(args) -> dict:
 
 
 def cmd_fit(args) -> int:
-    from .fit import fit, fit_batch, make_acquisition
+    from .fitting import fit, fit_batch
     from .io import save_json
 
     datasets = _load_all(args)
+    if args.max_iter < 1:
+        raise CLIError(f"--max-iter must be >= 1; got {args.max_iter}")
     kw = dict(
         model=args.model,
         f_range=args.f_range,
         k_range=args.k_range,
         init=args.init,
+        peak_smoothing=args.peak_smoothing,
+        max_iter=args.max_iter,
         **_push_kwargs(args),
     )
     if args.batch:
@@ -320,14 +348,14 @@ def cmd_fit(args) -> int:
         from .plots import fit_report
 
         r = results[0]
-        acq = make_acquisition(datasets[0], args.push_duration, args.push_sigma, args.push_sigma_z, args.density)
+        acq = _acquisition(datasets[0], args).replace(peak_smoothing=args.peak_smoothing)
         fit_report(r, datasets[0], acq, args.plot)
     if args.json:
         print(json.dumps(summaries if args.batch else summaries[0]))
     else:
         for f, r in zip(args.files if args.batch else [", ".join(args.files)], results):
             print(_table(r, f))
-    return 0
+    return EXIT_OK if all(r.success for r in results) else EXIT_NOT_CONVERGED
 
 
 def _summary(r) -> dict:
@@ -423,7 +451,7 @@ def _parse_axis(text: str) -> tuple[str, np.ndarray]:
 
 
 def cmd_landscape(args) -> int:
-    from .fit import landscape
+    from .fitting import landscape
 
     if len(args.grid) != 2:
         raise CLIError("landscape needs exactly two --grid NAME=LO:HI:N axes")
@@ -485,13 +513,12 @@ def cmd_plot(args) -> int:
     import matplotlib.pyplot as plt
     import torch
 
-    from .fit import make_acquisition
     from .peaks import TwinPeaks, twin_peaks
     from .plots import plot_fk, plot_moduli, plot_twin_peaks, plot_xt
 
     args.files = [args.file]
     data = _load_all(args)[0]
-    acq = make_acquisition(data, args.push_duration, args.push_sigma, args.push_sigma_z, args.density)
+    acq = _acquisition(data, args)
     v = torch.as_tensor(data.v if data.v.ndim == 2 else data.v.reshape(-1, acq.nx, acq.nt)[0])
     meas = twin_peaks(v, acq, args.f_range, args.k_range)
     fitted, result = None, None
@@ -534,7 +561,7 @@ def cmd_demo(args) -> int:
     import torch
 
     from .acquisition import Acquisition
-    from .fit import fit, landscape
+    from .fitting import fit, landscape
     from .forward import simulate
     from .io import SWEData, save, save_json
     from .noise import add_noise
@@ -627,24 +654,50 @@ COMMANDS = {
 }
 
 
+def _warning_printer(seen: set[str]):
+    """``warnings.showwarning`` replacement: one ``warning: ...`` line on stderr per distinct message."""
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        text = " ".join(str(message).split())
+        if text in seen:
+            return
+        seen.add(text)
+        print(f"warning: {text}", file=sys.stderr)
+
+    return show
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handler = COMMANDS[args.command]
     try:
         with warnings.catch_warnings():
-            if not args.debug:
-                warnings.simplefilter("ignore", UserWarning)
+            if args.quiet:
+                warnings.simplefilter("ignore")
+            else:
+                warnings.simplefilter("always", UserWarning)
+                warnings.simplefilter("always", RuntimeWarning)
+                warnings.showwarning = _warning_printer(set())
             return int(handler(args) or 0)
     except (CLIError, ValueError, TypeError, KeyError, OSError, RuntimeError) as exc:
         if args.debug:
             raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"error: {msg}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a defect, not bad input: still one line, never a traceback
+        if args.debug:
+            raise
+        msg = " ".join(str(exc).split())
+        print(
+            f"error: internal error ({type(exc).__name__}: {msg}); rerun with --debug for the traceback",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

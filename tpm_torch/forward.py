@@ -60,7 +60,8 @@ __all__ = [
     "Quadrature",
     "wavenumber_grid",
     "radial_kernel",
-    "kv_modal_velocity",
+    "kv_impulse_response",
+    "in_chunks",
     "Simulator",
     "simulate",
 ]
@@ -136,7 +137,19 @@ def _check_dims(acq: Acquisition, dims: int) -> None:
 # modal responses
 
 
-def kv_modal_velocity(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> Tensor:
+def in_chunks(fn, n: int, per: int, *args: Tensor) -> Tensor:
+    """``fn(*[a[i:i + per] for a in args])`` over row chunks of the batch, concatenated along dim 0.
+
+    The forward model evaluates a few samples at a time so that its [b, times, kappa]
+    intermediates stay in cache; every row is computed from its own inputs only.
+    """
+    per = max(1, int(per))
+    if n <= per:
+        return fn(*args)
+    return torch.cat([fn(*(a[i : i + per] for a in args)) for i in range(0, n, per)])
+
+
+def kv_impulse_response(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> Tensor:
     """Impulse response g(kappa, t) of u'' + c^2 kappa^2 tau u' + c^2 kappa^2 u = delta(t).
 
     Parameters
@@ -301,27 +314,25 @@ class Simulator(nn.Module):
         p = {k: v[:, None] for k, v in params.items()}
         gstar = self.model.complex_modulus(w, p)  # [B, nf]
         c2_ref, tau_ref = self._kv_reference(params)
-        if not self.frequency_reference:
-            c2_ref, tau_ref = c2_ref * 0, tau_ref * 0
         k2 = (self.kappa * self.kappa).to(w.dtype)  # [nk]
         iw = 1j * w
         num = (1 - torch.exp(-iw * acq.push_duration)) * self.shift  # [nf]
-        outs = []
-        # chunk over samples: the frequency grid times kappa is large
-        per = max(1, int(2.5e5 // (w.numel() * k2.numel())))
-        for i in range(0, gstar.shape[0], per):
-            gs = gstar[i : i + per, None, :] * k2[None, :, None] / acq.density
-            wn2 = (c2_ref[i : i + per, None, None] * k2[None, :, None]).to(w.dtype)
-            ref = wn2 * (1 + iw * tau_ref[i : i + per, None, None])
+
+        def modal(gstar_b: Tensor, c2_b: Tensor, tau_b: Tensor) -> Tensor:
+            gs = gstar_b[:, None, :] * k2[None, :, None] / acq.density
             # only the difference to the closed-form reference goes through the FFT; it is smooth
             # in time, so the truncated Fourier series converges fast
             diff = 1.0 / (gs - (w * w))
             if self.frequency_reference:
-                diff = diff - 1.0 / (ref - (w * w))
+                wn2 = (c2_b[:, None, None] * k2[None, :, None]).to(w.dtype)
+                diff = diff - 1.0 / (wn2 * (1 + iw * tau_b[:, None, None]) - (w * w))
             sig = torch.fft.irfft(num * diff, n=self.freq_n, dim=-1)  # [b, nk, n]
             sig = sig[..., : acq.nt * self.freq_sub : self.freq_sub]
-            outs.append(sig.transpose(1, 2) * self.undo_weight[None, :, None])
-        corr = torch.cat(outs, dim=0)
+            return sig.transpose(1, 2) * self.undo_weight[None, :, None]
+
+        # the frequency grid times kappa is large: a few samples at a time
+        per = 2.5e5 // (w.numel() * k2.numel())
+        corr = in_chunks(modal, gstar.shape[0], per, gstar, c2_ref, tau_ref)
         if not self.frequency_reference:
             return corr
         return corr + self._kv_modal(c2_ref, tau_ref)
@@ -330,12 +341,16 @@ class Simulator(nn.Module):
         """Kelvin-Voigt oscillator matching G* at the fine grid's Nyquist frequency (per sample)."""
         w_ref = torch.tensor(math.pi / (self.acquisition.dt / self.freq_sub), dtype=torch.float64)
         g = self.model.complex_modulus(w_ref.to(self.kappa.device), params).detach()
-        gp = g.real.clamp_min(1e-6 * g.abs().max().item() + 1e-30)
+        # floor per sample (never batch-wide), so a result does not depend on its batch-mates
+        gp = torch.maximum(g.real, 1e-6 * g.abs() + 1e-30)
         tau = (g.imag.clamp_min(0.0) / (w_ref * gp)).to(self.kappa.dtype)
         return (gp / self.acquisition.density).to(self.kappa.dtype), tau
 
     def _kv_modal(self, c2: Tensor, tau: Tensor) -> Tensor:
-        return self._push_off(_chunked_kv(self.kappa, c2, tau, self.eval_times))
+        def modal(c2_b: Tensor, tau_b: Tensor) -> Tensor:
+            return self._push_off(kv_impulse_response(self.kappa, c2_b, tau_b, self.eval_times))
+
+        return in_chunks(modal, c2.shape[0], self._chunk_rows(), c2, tau)
 
     def forward(self, params: Mapping[str, Tensor]) -> Tensor:
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
@@ -349,17 +364,19 @@ class Simulator(nn.Module):
     def _time_forward(self, p: Mapping[str, Tensor]) -> Tensor:
         # the elementwise chain, the push-off subtraction and the radial sum run a few samples at a
         # time, so the [b, nte, nk] intermediates stay in cache
-        c2 = p["G0"] / self.acquisition.density
-        tau = p["tau"]
-        per = max(1, int(_CHUNK_ELEMENTS // (self.kappa.numel() * self.eval_times.numel())))
         nk, nt, nx = self.kappa.numel(), self.acquisition.nt, self.acquisition.nx
-        outs = []
-        for i in range(0, c2.shape[0], per):
-            g = kv_modal_velocity(self.kappa, c2[i : i + per], tau[i : i + per], self.eval_times)
-            m = self._push_off(g)  # [b, nt, nk]
+
+        def velocity(c2: Tensor, tau: Tensor) -> Tensor:
+            m = self._push_off(kv_impulse_response(self.kappa, c2, tau, self.eval_times))  # [b, nt, nk]
             # one 2-D GEMM (b*nt, nk) x (nk, nx): far faster than a broadcast batched matmul
-            outs.append(torch.mm(m.reshape(-1, nk), self.kernel_t).view(-1, nt, nx).transpose(1, 2))
-        return torch.cat(outs) if len(outs) > 1 else outs[0].contiguous()
+            return torch.mm(m.reshape(-1, nk), self.kernel_t).view(-1, nt, nx).transpose(1, 2)
+
+        c2 = p["G0"] / self.acquisition.density
+        out = in_chunks(velocity, c2.shape[0], self._chunk_rows(), c2, p["tau"])
+        return out.contiguous()
+
+    def _chunk_rows(self) -> int:
+        return int(_CHUNK_ELEMENTS // (self.kappa.numel() * self.eval_times.numel()))
 
     def _push_off(self, g: Tensor) -> Tensor:
         """m(t_n) = g(t_n) - g(t_n - T) H(t_n - T) from g on the evaluation times [b, nte, nk]."""
@@ -375,16 +392,6 @@ class Simulator(nn.Module):
                 "raise max_wave_speed",
                 stacklevel=3,
             )
-
-
-def _chunked_kv(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> Tensor:
-    # evaluate a few samples at a time so the elementwise chain stays in cache
-    per = max(1, int(_CHUNK_ELEMENTS // (kappa.numel() * times.numel())))
-    if c2.shape[0] <= per:
-        return kv_modal_velocity(kappa, c2, tau, times)
-    return torch.cat(
-        [kv_modal_velocity(kappa, c2[i : i + per], tau[i : i + per], times) for i in range(0, c2.shape[0], per)]
-    )
 
 
 def _resolve_method(model: RheologyModel, method: str) -> str:

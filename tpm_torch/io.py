@@ -63,8 +63,7 @@ class SWEData:
         self.t = np.asarray(self.t.detach().cpu() if isinstance(self.t, torch.Tensor) else self.t, dtype=float).reshape(
             -1
         )
-        if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
-            raise ValueError(f"v must be a real numeric array; got dtype {v.dtype}")
+        _check_real(v, "v")
         v = v.astype(np.float64, copy=False)
         if v.ndim < 2:
             raise ValueError(f"v must have shape [nx, nt]; got {v.shape}")
@@ -84,6 +83,16 @@ class SWEData:
         uniform_grid(self.t, "t", "s")
         self.v = v
 
+    def check_signal(self) -> None:
+        """Raise ``ValueError`` if any acquisition in ``v`` is constant (zero included): no wave to use."""
+        flat = self.v.reshape(-1, self.x.size * self.t.size)
+        span = flat.max(axis=1) - flat.min(axis=1)
+        if np.any(span == 0):
+            i = int(np.argmax(span == 0))
+            what = "identically zero" if flat[i, 0] == 0 else f"constant ({flat[i, 0]:.6g} m/s everywhere)"
+            where = f" (acquisition {i} of {flat.shape[0]})" if flat.shape[0] > 1 else ""
+            raise ValueError(f"v is {what}{where}: there is no shear wave to fit")
+
     def acquisition(self, **kwargs: Any) -> Acquisition:
         """The :class:`Acquisition` of this grid with push/spectrum options (SI units)."""
         return Acquisition(x=self.x, t=self.t, **kwargs)
@@ -96,6 +105,15 @@ class SWEData:
 
     def tensor(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         return torch.as_tensor(self.v, dtype=dtype)
+
+
+def _check_real(a: np.ndarray, name: str) -> None:
+    """Refuse booleans, complex numbers, strings and objects: only real numbers are data."""
+    if a.dtype.kind not in "fiu":
+        kind = {"b": "boolean", "c": "complex", "U": "text", "S": "bytes", "O": "object"}.get(
+            a.dtype.kind, str(a.dtype)
+        )
+        raise ValueError(f"{name} must hold real numbers; got {kind} values (dtype {a.dtype})")
 
 
 def _window_mask(values: np.ndarray, win: Sequence[float] | None, name: str, unit: str) -> np.ndarray:
@@ -157,7 +175,7 @@ def _read_h5(path: Path, matlab: bool) -> dict[str, np.ndarray]:
     out = {}
     with h5py.File(path, "r") as f:
         for k, ds in f.items():
-            if isinstance(ds, h5py.Dataset) and ds.dtype.kind in "fiu":
+            if isinstance(ds, h5py.Dataset) and ds.dtype.kind in "fiubc":
                 arr = np.asarray(ds)
                 # MATLAB v7.3 stores arrays column-major: transpose back to MATLAB's order
                 out[k] = arr.T if matlab else arr
@@ -206,6 +224,8 @@ def load(
     attrs = raw.pop("__attrs__", {}) if isinstance(raw.get("__attrs__"), dict) else {}
     names = [k for k in raw if not k.startswith("__")]
     kv, kx, kt = (_pick(names, raw, r, p) for r in ("v", "x", "t"))
+    for role, key in (("v", kv), ("x", kx), ("t", kt)):
+        _check_real(np.asarray(raw[key]), f"{p}: {role} (variable {key!r})")
     v = np.asarray(raw[kv], dtype=float)
     x = np.asarray(raw[kx], dtype=float).reshape(-1) * UNIT_SCALE[x_unit]
     t = np.asarray(raw[kt], dtype=float).reshape(-1) * UNIT_SCALE[t_unit]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["BatchedLBFGSResult", "batched_lbfgs"]
+__all__ = ["BatchedLBFGSResult", "batched_lbfgs", "STATUS"]
 
 Closure = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
 
@@ -26,17 +26,24 @@ class BatchedLBFGSResult:
     grad: Tensor
     nit: Tensor
     nfev: Tensor
-    status: Tensor  # 0 gtol, 1 ftol, 2 max_iter, 3 line search made no progress, 4 non-finite
+    status: Tensor  # see STATUS
     messages: list[str]
 
+    @property
+    def converged(self) -> Tensor:
+        """[B] bool: the row stopped on a convergence test (status 0 or 1)."""
+        return (self.status == 0) | (self.status == 1)
 
-_MESSAGES = {
+
+#: Stopping reasons. Only 0 and 1 are convergence tests; 5 happens both at a kink minimum of a
+#: piecewise-smooth objective and at a non-stationary point (e.g. a wrong gradient), so a caller
+#: that needs a verified minimum must check the end point itself (``tpm_torch.fit`` does).
+STATUS = {
     0: "converged: gradient norm below gtol",
     1: "converged: relative objective change below ftol",
     2: "stopped: maximum number of iterations reached",
-    3: "converged: no further decrease along the search direction (objective change below ftol_ls)",
     4: "failed: objective or gradient is not finite",
-    5: "stopped: line search could not decrease the objective",
+    5: "stopped: the line search found no lower objective along the search direction",
 }
 
 
@@ -86,8 +93,25 @@ def batched_lbfgs(
         f [n], g [n, P] the objectives and gradients there.
     x0 : Tensor [B, P]
         Starting points.
+    history : int
+        Curvature pairs kept per row.
+    gtol : float
+        Convergence when the largest gradient component is <= gtol (status 0).
+    ftol : float
+        Convergence when an accepted step changes the objective by <= ftol relative (status 1).
+    c1, c2 : float
+        Strong Wolfe constants (sufficient decrease, curvature).
+    max_ls : int
+        Objective evaluations per line search.
     max_step : float
         Largest step (inf-norm, in x units) of the first trial of each line search.
+
+    Returns
+    -------
+    BatchedLBFGSResult
+        ``status`` per row (:data:`STATUS`): a line search that fails is retried once from
+        steepest descent with the memory cleared; a second failure ends the row with status 5, and
+        a search whose every trial was non-finite ends it with status 4.
     """
     x = x0.clone()
     bsz, p = x.shape
@@ -119,7 +143,9 @@ def batched_lbfgs(
         dn = d.abs().amax(-1)
         a0 = torch.where(first, torch.clamp(1.0 / dn, max=1.0), torch.ones_like(dn))
         a0 = torch.minimum(a0, max_step / dn.clamp_min(1e-300))
-        step, f_new, g_new, ok, evals = _strong_wolfe(closure, idx, x[idx], f[idx], gd, d, a0, c1, c2, max_ls)
+        step, f_new, g_new, ok, evals, all_nonfinite = _strong_wolfe(
+            closure, idx, x[idx], f[idx], gd, d, a0, c1, c2, max_ls
+        )
         nfev[idx] += evals
         nit[idx] += 1
         s = step[:, None] * d
@@ -139,20 +165,17 @@ def batched_lbfgs(
         count[idx] = torch.where(upd, (count[idx] + 1).clamp(max=history), count[idx])
         x[idx], f[idx], g[idx] = xi, fi, gi
         st = torch.full_like(idx, -1)
-        st = torch.where(~accept & (rel <= 1e-6), torch.full_like(st, 3), st)
-        st = torch.where(~accept & (rel > 1e-6), torch.full_like(st, 5), st)
         st = torch.where(accept & (rel <= ftol), torch.full_like(st, 1), st)
         st = torch.where(accept & (gi.abs().amax(-1) <= gtol), torch.full_like(st, 0), st)
         st = torch.where(~torch.isfinite(fi) | ~torch.all(torch.isfinite(gi), -1), torch.full_like(st, 4), st)
-        # a row whose line search failed gets one more try with its memory cleared
-        retry = (st == 5) & (count[idx] > 0)
+        # a failed search is retried once from steepest descent with the memory cleared
+        failed = ~accept
+        retry = failed & (count[idx] > 0)
         count[idx] = torch.where(retry, torch.zeros_like(count[idx]), count[idx])
-        st = torch.where(retry, torch.full_like(st, -1), st)
-        # a failed search right after a reset, at no decrease: no progress is possible
-        st = torch.where((st == 5), torch.full_like(st, 3), st)
+        st = torch.where(failed & ~retry, torch.where(all_nonfinite, 4, 5), st)
         status[idx] = st
     status[status < 0] = 2
-    msgs = [_MESSAGES[int(s)] for s in status.tolist()]
+    msgs = [STATUS[int(s)] for s in status.tolist()]
     return BatchedLBFGSResult(x=x, fun=f, grad=g, nit=nit, nfev=nfev, status=status, messages=msgs)
 
 
@@ -181,6 +204,7 @@ def _strong_wolfe(closure, idx, x, f0, gd0, d, a0, c1, c2, max_ls):
     best_a, best_f = zeros.clone(), f0.clone()
     best_g = torch.zeros_like(x)
     evals = torch.zeros(n, dtype=torch.long, device=dev)
+    n_finite = torch.zeros(n, dtype=torch.long, device=dev)
     for _ in range(max_ls):
         live = ~done
         if not live.any():
@@ -190,6 +214,7 @@ def _strong_wolfe(closure, idx, x, f0, gd0, d, a0, c1, c2, max_ls):
         evals[li] += 1
         ga = (ga_full * d[li]).sum(-1)
         finite = torch.isfinite(fa) & torch.isfinite(ga)
+        n_finite[li] += finite.long()
         fa = torch.where(finite, fa, torch.full_like(fa, float("inf")))
         # track the best point seen (used if the search ends without Wolfe)
         better = fa < best_f[li]
@@ -239,4 +264,4 @@ def _strong_wolfe(closure, idx, x, f0, gd0, d, a0, c1, c2, max_ls):
         best_f[li] = torch.where(accept, fa, best_f[li])
         best_g[li] = torch.where(accept[:, None], ga_full, best_g[li])
     ok = done & torch.isfinite(best_f) & (best_a > 0)
-    return best_a, best_f, best_g, ok & (best_f <= f0), evals
+    return best_a, best_f, best_g, ok & (best_f <= f0), evals, (n_finite == 0) & (evals > 0)

@@ -19,7 +19,17 @@ from torch import Tensor
 
 from .acquisition import Acquisition
 
-__all__ = ["TwinPeaks", "fk_spectrum", "twin_peaks", "check_data", "check_range", "peak_bins"]
+__all__ = [
+    "TwinPeaks",
+    "fk_spectrum",
+    "twin_peaks",
+    "check_data",
+    "check_range",
+    "peak_bins",
+    "refined_argmax",
+    "outward_fraction",
+    "tapered",
+]
 
 
 @dataclass
@@ -126,7 +136,8 @@ def _taper(acq: Acquisition) -> tuple[np.ndarray, np.ndarray] | None:
     return windows.tukey(acq.nx, 0.25), windows.tukey(acq.nt, 0.25)
 
 
-def _tapered(v: Tensor, acq: Acquisition) -> Tensor:
+def tapered(v: Tensor, acq: Acquisition) -> Tensor:
+    """v [..., nx, nt] times the acquisition's taper along x and t (unchanged without a taper)."""
     w = _taper(acq)
     if w is None:
         return v
@@ -153,7 +164,7 @@ def fk_spectrum(v: Tensor, acq: Acquisition) -> tuple[Tensor, Tensor, Tensor]:
     """
     v = check_data(v, acq)
     nfx, nft = acq.fft_shape
-    spec_t = torch.fft.rfft(_tapered(v, acq), n=nft, dim=-1)
+    spec_t = torch.fft.rfft(tapered(v, acq), n=nft, dim=-1)
     spec = torch.fft.ifft(spec_t, n=nfx, dim=-2)[..., : nfx // 2 + 1, :] * (nfx * acq.dx * acq.dt)
     f = torch.arange(nft // 2 + 1, dtype=v.dtype, device=v.device) / (nft * acq.dt)
     k = torch.arange(nfx // 2 + 1, dtype=v.dtype, device=v.device) * (2 * math.pi / (nfx * acq.dx))
@@ -178,8 +189,8 @@ def _smooth(mag: Tensor, width_bins: float) -> Tensor:
     return torch.nn.functional.conv1d(flat, w).reshape(shape)
 
 
-def _refined_argmax(mag: Tensor, lo: int) -> Tensor:
-    """Sub-bin position of the maximum along the last axis, searched over indices >= lo.
+def refined_argmax(mag: Tensor, lo: int) -> Tensor:
+    """Sub-bin position (in bins) of the maximum along the last axis, searched over indices >= lo.
 
     A 3-point parabola through the maximum and its neighbours gives an offset in [-0.5, 0.5]
     that moves continuously with the data (no refinement at the array's upper end).
@@ -228,15 +239,15 @@ def twin_peaks(
     f_idx, k_idx, df, dk = peak_bins(acq, tuple(float(r) for r in f_range), tuple(float(r) for r in k_range))
     nfx, nft = acq.fft_shape
     ar, ai, cr, ci = _dft_matrices(acq, tuple(int(i) for i in k_idx), tuple(int(i) for i in f_idx), v.dtype, v.device)
-    vt = _tapered(v, acq)
+    vt = tapered(v, acq)
     # f(k): spatial DFT at the few k bins inside k_range, then a padded FFT over every frequency
     rows = torch.fft.fft(torch.complex(torch.matmul(ar, vt), torch.matmul(ai, vt)), n=nft, dim=-1)
     sm = acq.peak_smoothing
-    f_of_k = _refined_argmax(_smooth(rows[..., : nft // 2 + 1].abs(), sm * nft / acq.nt), lo=1) * df
+    f_of_k = refined_argmax(_smooth(rows[..., : nft // 2 + 1].abs(), sm * nft / acq.nt), lo=1) * df
     # k(f): temporal DFT at the few f bins inside f_range, then a padded FFT over every wavenumber
     cols = torch.complex(torch.matmul(vt, cr), torch.matmul(vt, ci)).transpose(-1, -2)  # [..., Nf, nx]
     cols = torch.fft.ifft(cols, n=nfx, dim=-1)
-    k_of_f = _refined_argmax(_smooth(cols[..., : nfx // 2 + 1].abs(), sm * nfx / acq.nx), lo=1) * dk
+    k_of_f = refined_argmax(_smooth(cols[..., : nfx // 2 + 1].abs(), sm * nfx / acq.nx), lo=1) * dk
     k_axis = torch.as_tensor(k_idx * dk, dtype=v.dtype, device=v.device)
     f_axis = torch.as_tensor(f_idx * df, dtype=v.dtype, device=v.device)
     return TwinPeaks(k=k_axis, f_of_k=f_of_k, f=f_axis, k_of_f=k_of_f)
@@ -252,3 +263,30 @@ def _dft_matrices(acq: Acquisition, k_idx: tuple[int, ...], f_idx: tuple[int, ..
     # cached tensors must stay usable by autograd even when first built under inference_mode
     with torch.inference_mode(False):
         return tuple(torch.as_tensor(m, dtype=dtype, device=device) for m in mats)
+
+
+def outward_fraction(v: Tensor, acquisition: Acquisition, f_range: Sequence[float]) -> Tensor:
+    """Share of the spectral energy at the frequencies of ``f_range`` that travels away from the push.
+
+    sum |V(k, f)|^2 over k > 0 divided by the sum over k != 0, for the FFT frequency bins inside
+    ``f_range``. An outward wave gives values near 1, noise about 0.5, and data mirrored the wrong
+    way (or x counted towards the push) values near 0.
+
+    Returns
+    -------
+    Tensor [...]
+    """
+    acq = acquisition
+    v = check_data(v, acq)
+    nfx, nft = acq.fft_shape
+    lo, hi = check_range(f_range, "f_range", "Hz", acq.f_nyquist)
+    df = 1.0 / (nft * acq.dt)
+    f_idx = np.arange(max(1, math.ceil(lo / df - 1e-9)), min(nft // 2, math.floor(hi / df + 1e-9)) + 1)
+    if f_idx.size == 0:
+        f_idx = np.array([max(1, min(nft // 2, round(0.5 * (lo + hi) / df)))])
+    spec_t = torch.fft.rfft(tapered(v, acq), n=nft, dim=-1)[..., torch.as_tensor(f_idx, device=v.device)]
+    power = torch.fft.ifft(spec_t, n=nfx, dim=-2).abs().square().sum(-1)  # [..., nfx], e^{+ikx}
+    half = nfx // 2
+    outward = power[..., 1:half].sum(-1)
+    inward = power[..., half + 1 :].sum(-1)
+    return outward / (outward + inward).clamp_min(torch.finfo(power.dtype).tiny)

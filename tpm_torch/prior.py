@@ -244,12 +244,21 @@ class LearnedPrior:
         return (est, valid, spread) if return_spread else (est, valid)
 
     def predict_data(
-        self, datasets, f_range, k_range, push_duration: float, push_sigma: float, density: float = 1000.0
+        self,
+        datasets,
+        f_range,
+        k_range,
+        push_duration: float,
+        push_sigma: float,
+        density: float = 1000.0,
+        push_sigma_z: float | None = None,
     ):
         """Estimates for a list of SWEData: (params [B], valid [B], spread [B]) in SI."""
         ests, valids, spreads = [], [], []
         for d in datasets:
-            acq = d.acquisition(push_duration=push_duration, push_sigma=push_sigma, density=density)
+            acq = d.acquisition(
+                push_duration=push_duration, push_sigma=push_sigma, push_sigma_z=push_sigma_z, density=density
+            )
             e, ok, sp = self.predict(d.v, acq, f_range, k_range, return_spread=True)
             ests.append(e)
             valids.append(ok)

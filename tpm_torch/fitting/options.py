@@ -1,0 +1,167 @@
+"""Validated settings of a TPM fit (one dataclass for ``fit``, ``fit_batch`` and the driver)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from ..acquisition import Acquisition, positive
+from ..io import SWEData
+
+__all__ = ["FitOptions", "SPECTRUM_FIELDS", "UNCERTAINTY_METHODS"]
+
+#: Acquisition fields that set the f-k processing; measured and simulated peaks share them.
+SPECTRUM_FIELDS = ("pad_factor", "nfft_x", "nfft_t", "df", "dk", "taper", "peak_smoothing")
+UNCERTAINTY_METHODS = ("curvature", "none")
+_INITS = ("auto", "grid", "learned")
+
+
+def _pair(value: Any, name: str, unit: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a pair (min, max) in {unit}; got {value!r}") from exc
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{name} must be finite; got ({lo}, {hi}) {unit}")
+    if lo < 0:
+        raise ValueError(f"{name} lower limit must be >= 0 {unit}; got {lo:g}")
+    if not hi > lo:
+        raise ValueError(f"{name} must satisfy min < max; got ({lo:g}, {hi:g}) {unit}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Settings of a TPM fit; every physical field is in SI units.
+
+    Attributes
+    ----------
+    f_range : (float, float)
+        Frequencies (Hz) at which k(f) peaks are matched.
+    k_range : (float, float)
+        Wavenumbers (rad/m) at which f(k) peaks are matched.
+    push_duration : float
+        Push duration T, s.
+    push_sigma : float
+        Lateral Gaussian std of the push, m.
+    push_sigma_z : float or None
+        Axial Gaussian std of the push, m (``None``: infinitely long push; needed for ``dims=3``).
+    dims : {2, 3}
+        Forward model: 2D line push or 3D finite push.
+    density : float
+        Mass density, kg/m^3.
+    init : "auto", "grid", "learned" or dict
+        Start: a coarse grid over the bounds, the learned prior, explicit parameters (SI), or
+        ``"auto"`` (the learned prior when its checkpoint exists and the data lie in its domain).
+    bounds : dict or None
+        ``{name: (lower, upper)}`` overriding the model's bounds (SI).
+    max_iter : int
+        L-BFGS iterations per run.
+    n_starts : int or None
+        Starts refined per problem (in parallel); ``None`` = 2 from the grid, 1 from the prior.
+    uncertainty : {"curvature", "none"}
+        How ``FitResult.std`` is computed (``True``/``False`` are accepted for curvature/none).
+    polish : bool
+        Compass-search polish after L-BFGS (escapes the shallow minima of noisy peaks).
+    pad_factor, nfft_x, nfft_t, df, dk, taper, peak_smoothing
+        f-k processing (see :class:`tpm_torch.Acquisition`), the same for measured and simulated peaks.
+    max_wave_speed : float or None
+        Largest wave speed the simulator represents, m/s; ``None`` = the speed of the upper bound
+        on the elastic modulus (so no fitted medium carries wrap-around).
+    """
+
+    f_range: tuple[float, float] = (100.0, 500.0)
+    k_range: tuple[float, float] = (500.0, 1500.0)
+    push_duration: float = 400e-6
+    push_sigma: float = 0.3e-3
+    push_sigma_z: float | None = None
+    dims: int = 2
+    density: float = 1000.0
+    init: Any = "auto"
+    bounds: Mapping[str, tuple[float, float]] | None = None
+    max_iter: int = 60
+    n_starts: int | None = None
+    uncertainty: Any = "curvature"
+    polish: bool = True
+    pad_factor: float = 4.0
+    nfft_x: int | None = None
+    nfft_t: int | None = None
+    df: float | None = None
+    dk: float | None = None
+    taper: str | None = None
+    peak_smoothing: float = 0.0
+    max_wave_speed: float | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "f_range", _pair(self.f_range, "f_range", "Hz"))
+        set_(self, "k_range", _pair(self.k_range, "k_range", "rad/m"))
+        positive(self.push_duration, "push_duration", "s", upper=0.1)
+        positive(self.push_sigma, "push_sigma", "m", upper=0.05)
+        if self.push_sigma_z is not None:
+            positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)
+        positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
+        if self.dims not in (2, 3):
+            raise ValueError(f"dims must be 2 (line push) or 3 (finite push); got {self.dims!r}")
+        if self.dims == 3 and self.push_sigma_z is None:
+            raise ValueError("dims=3 needs push_sigma_z (axial Gaussian std of the push, m)")
+        if isinstance(self.init, Mapping):
+            try:
+                set_(self, "init", {str(k): float(v) for k, v in self.init.items()})
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"init parameters must be numbers (SI); got {self.init!r}") from exc
+        elif self.init not in _INITS:
+            raise ValueError(f"init must be 'auto', 'grid', 'learned' or a dict of parameters; got {self.init!r}")
+        if self.bounds is not None:
+            if not isinstance(self.bounds, Mapping):
+                raise ValueError(f"bounds must be a dict {{name: (lower, upper)}}; got {self.bounds!r}")
+            set_(self, "bounds", {str(k): tuple(v) for k, v in self.bounds.items()})
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"max_iter must be an integer >= 1; got {self.max_iter!r}")
+        if self.n_starts is not None and not (isinstance(self.n_starts, int) and self.n_starts >= 1):
+            raise ValueError(f"n_starts must be None or an integer >= 1; got {self.n_starts!r}")
+        unc = {True: "curvature", False: "none", None: "none"}.get(self.uncertainty, self.uncertainty)
+        if unc not in UNCERTAINTY_METHODS:
+            raise ValueError(f"uncertainty must be one of {UNCERTAINTY_METHODS}; got {self.uncertainty!r}")
+        set_(self, "uncertainty", unc)
+        if self.max_wave_speed is not None:
+            positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
+        # the spectrum settings are validated by Acquisition itself (same messages everywhere)
+        Acquisition.paper(**self.spectrum())
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def build(cls, options: FitOptions | None = None, **overrides: Any) -> FitOptions:
+        """``options`` (or the defaults) with keyword overrides; unknown names raise ``TypeError``."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(k for k in overrides if k not in names)
+        if unknown:
+            raise TypeError(f"unknown fit option(s) {unknown}; the options are {sorted(names)}")
+        if options is not None and not isinstance(options, FitOptions):
+            raise TypeError(f"options must be a FitOptions; got {type(options).__name__}")
+        base = options or cls()
+        return replace(base, **overrides) if overrides else base
+
+    def replace(self, **overrides: Any) -> FitOptions:
+        return FitOptions.build(self, **overrides)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    # ------------------------------------------------------------------ derived
+    def spectrum(self) -> dict[str, Any]:
+        """The f-k processing settings as :class:`Acquisition` keyword arguments."""
+        return {k: getattr(self, k) for k in SPECTRUM_FIELDS}
+
+    def acquisition(self, data: SWEData, max_wave_speed: float) -> Acquisition:
+        """The acquisition of ``data`` with this push, density and processing."""
+        return data.acquisition(
+            push_duration=self.push_duration,
+            push_sigma=self.push_sigma,
+            push_sigma_z=self.push_sigma_z,
+            density=self.density,
+            max_wave_speed=max_wave_speed,
+            **self.spectrum(),
+        )

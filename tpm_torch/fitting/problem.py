@@ -1,0 +1,187 @@
+"""The fit's objective: measured peaks of every dataset against simulated peaks, batched over problems.
+
+A *problem* is one independent fit (one dataset, or several datasets sharing their parameters in a
+joint fit). Datasets on a common grid share one simulator and one batched term, so a batch of
+problems costs one simulation per acquisition group and evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..acquisition import Acquisition
+from ..forward import Simulator, get_simulator
+from ..io import SWEData
+from ..objective import objective
+from ..peaks import TwinPeaks, outward_fraction, twin_peaks
+from ..rheology import RheologyModel
+from .options import FitOptions
+
+__all__ = [
+    "Term",
+    "Objective",
+    "build_objective",
+    "as_datasets",
+    "split_batch",
+    "wave_speed_needed",
+    "DTYPE",
+    "OUTWARD_MIN",
+]
+
+DTYPE = torch.float64
+DEFAULT_WAVE_SPEED = Acquisition.__dataclass_fields__["max_wave_speed"].default
+#: Below this share of outward spectral energy the data are refused (the wave runs towards -x).
+OUTWARD_MIN = 0.4
+
+
+@dataclass
+class Term:
+    """Datasets on one grid: one simulator, their measured peaks [n] and the problem of each."""
+
+    sim: Simulator
+    f_range: tuple[float, float]
+    k_range: tuple[float, float]
+    measured: TwinPeaks  # batch [n]
+    problem: Tensor  # [n] problem index of each measured entry
+    weight: float
+    outward: Tensor  # [n] outward energy fraction of each dataset
+
+
+class Objective:
+    """Sum over terms of weight * F^2 (paper eq. 23 squared) for each problem row (B problems)."""
+
+    def __init__(self, model: RheologyModel, bounds: dict, terms: list[Term], n_problems: int) -> None:
+        self.model, self.bounds, self.terms, self.n = model, bounds, terms, n_problems
+        self._copies: dict[int, Objective] = {}
+
+    def params(self, u: Tensor) -> dict[str, Tensor]:
+        return self.model.from_unconstrained(u, self.bounds)
+
+    def simulated_peaks(self, term: Term, u: Tensor) -> TwinPeaks:
+        v = term.sim(self.params(u))
+        return twin_peaks(v, term.sim.acquisition, term.f_range, term.k_range)
+
+    def loss(self, u: Tensor, rows: Tensor) -> Tensor:
+        """Squared objective [n] at points u [n, P] of the problem rows ``rows`` [n]."""
+        pos = torch.full((self.n,), -1, dtype=torch.long)
+        pos[rows] = torch.arange(rows.numel())
+        total = u.new_zeros(rows.numel())
+        for term in self.terms:
+            where = pos[term.problem]
+            sel = where >= 0
+            if not sel.any():
+                continue
+            tgt = where[sel]
+            sim = self.simulated_peaks(term, u[tgt])
+            f2 = objective(term.measured[sel], sim, squared=True)
+            total = total.index_add(0, tgt, term.weight * f2)
+        return total
+
+    def closure(self, u: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """Loss and its gradient (autograd through the simulator and the peak refinement)."""
+        u = u.detach().requires_grad_(True)
+        with torch.enable_grad():
+            f = self.loss(u, rows)
+            (g,) = torch.autograd.grad(f.sum(), u)
+        return f.detach(), g.detach()
+
+    def residuals(self, u: Tensor) -> Tensor:
+        """Residual vector r [B, N] with sum(r^2) = loss (for the curvature uncertainty)."""
+        parts = []
+        for term in self.terms:
+            sim = self.simulated_peaks(term, u[term.problem])
+            m = term.measured
+            rk = (sim.k_of_f - m.k_of_f) / m.k_of_f.norm(dim=-1, keepdim=True)
+            rf = (sim.f_of_k - m.f_of_k) / m.f_of_k.norm(dim=-1, keepdim=True)
+            r = torch.cat([rk, rf], -1) * math.sqrt(term.weight)
+            full = u.new_zeros(self.n, r.shape[-1])
+            full[term.problem] = r
+            parts.append(full)
+        return torch.cat(parts, -1)
+
+    def expanded(self, copies: int) -> Objective:
+        """The objective with ``copies`` independent rows per problem (row i * copies + j is copy j of i)."""
+        if copies in self._copies:
+            return self._copies[copies]
+        terms = []
+        for t in self.terms:
+            prob = (t.problem[:, None] * copies + torch.arange(copies)[None, :]).reshape(-1)
+            idx = torch.arange(t.problem.numel()).repeat_interleave(copies)
+            m = t.measured
+            meas = TwinPeaks(m.k, m.f_of_k[idx], m.f, m.k_of_f[idx])
+            terms.append(Term(t.sim, t.f_range, t.k_range, meas, prob, t.weight, t.outward[idx]))
+        self._copies[copies] = Objective(self.model, self.bounds, terms, self.n * copies)
+        return self._copies[copies]
+
+    def entries(self, i: int) -> list[tuple[Term, int]]:
+        """(term, entry index) of every dataset of problem ``i``, in dataset order."""
+        return [(t, int(j)) for t in self.terms for j in torch.nonzero(t.problem == i).flatten()]
+
+
+def as_datasets(data: SWEData | Sequence[SWEData]) -> list[SWEData]:
+    """A non-empty list of SWEData, each holding a wave (constant data are refused)."""
+    if isinstance(data, SWEData):
+        items = [data]
+    else:
+        items = list(data) if isinstance(data, (list, tuple)) else []
+    if not items or not all(isinstance(d, SWEData) for d in items):
+        raise TypeError("data must be an SWEData or a non-empty list of SWEData (see tpm_torch.load)")
+    for d in items:
+        d.check_signal()
+    return items
+
+
+def split_batch(data: SWEData) -> list[SWEData]:
+    """One SWEData per acquisition of a batched v [..., nx, nt]."""
+    v = data.v.reshape(-1, data.x.size, data.t.size)
+    return [SWEData(v[i], data.x, data.t, dict(data.meta)) for i in range(v.shape[0])]
+
+
+def wave_speed_needed(model: RheologyModel, params: dict[str, Tensor], options: FitOptions) -> float:
+    """The simulator's ``max_wave_speed`` for media ``params`` (dict of [n]): the option if given, else
+    the acquisition default, raised to 2 % above the fastest of those media (never lowered, since the
+    speed also sets the quadrature's margin)."""
+    if options.max_wave_speed is not None:
+        return float(options.max_wave_speed)
+    c = math.sqrt(float(model.elastic_modulus(params).max()) / options.density)
+    return max(DEFAULT_WAVE_SPEED, 1.02 * c)
+
+
+def build_objective(problems: list[list[SWEData]], model: RheologyModel, options: FitOptions) -> Objective:
+    """Measure the peaks of every dataset once and group datasets by acquisition."""
+    bnd = model.bounds(options.bounds)
+    c_max = wave_speed_needed(model, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
+    groups: dict[tuple, dict] = {}
+    for pi, datasets in enumerate(problems):
+        for slot, d in enumerate(datasets):
+            acq = options.acquisition(d, c_max)
+            grp = groups.setdefault((acq.key(), slot), {"acq": acq, "v": [], "prob": [], "n_sets": len(datasets)})
+            grp["v"].append(torch.as_tensor(d.v, dtype=DTYPE))
+            grp["prob"].append(pi)
+    terms = []
+    for grp in groups.values():
+        acq = grp["acq"]
+        sim = get_simulator(acq, model, options.dims, "auto", DTYPE)
+        v = torch.stack(grp["v"])
+        meas = twin_peaks(v, acq, options.f_range, options.k_range)
+        outward = outward_fraction(v, acq, options.f_range)
+        _check_direction(outward, options.f_range)
+        weight = 1.0 / grp["n_sets"]
+        terms.append(Term(sim, options.f_range, options.k_range, meas, torch.tensor(grp["prob"]), weight, outward))
+    return Objective(model, bnd, terms, len(problems))
+
+
+def _check_direction(outward: Tensor, f_range: tuple[float, float]) -> None:
+    bad = outward < OUTWARD_MIN
+    if bool(bad.any()):
+        frac = float(outward[bad][0])
+        raise ValueError(
+            f"the data carry more spectral energy towards the push (-x) than away from it in f_range "
+            f"{f_range} Hz (outward share {frac:.2f}, below {OUTWARD_MIN}): data mirrored the wrong way, "
+            "or x counted towards the push? Reverse v along x (or use mirror for x < 0 data)"
+        )

@@ -1,0 +1,64 @@
+"""How well a fitted model explains the data: objective, coherence of the peaks, wave direction."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import Tensor
+
+from ..peaks import TwinPeaks
+
+__all__ = ["peak_jump_fraction", "assess_quality", "POOR_OBJECTIVE", "POOR_JUMPS", "POOR_OUTWARD"]
+
+#: eq. 23 above this: the model does not reproduce the measured peaks.
+POOR_OBJECTIVE = 0.3
+#: more than this share of peak-curve steps are jumps: the measured peaks are not one coherent wave.
+POOR_JUMPS = 0.2
+#: less than this share of the spectral energy travels away from the push: no dominant outward wave.
+POOR_OUTWARD = 0.6
+
+
+def peak_jump_fraction(measured: Tensor, fitted: Tensor, bin_width: float) -> float:
+    """Share of steps of a measured peak curve larger than 3x the fitted curve's largest step plus 2 bins.
+
+    A coherent wave gives a smooth measured curve (no such jumps); noise gives peaks that jump
+    between unrelated maxima.
+    """
+    if measured.numel() < 2:
+        return 0.0
+    dm = measured.diff().abs()
+    limit = 3 * fitted.diff().abs().max() + 2 * bin_width
+    return float((dm > limit).double().mean())
+
+
+def assess_quality(
+    measured: list[TwinPeaks], fitted: list[TwinPeaks], fun: float, outward: list[float]
+) -> dict[str, Any]:
+    """Quality summary of one problem (one or several datasets)."""
+    jf = max(peak_jump_fraction(m.f_of_k, s.f_of_k, _step(m.f)) for m, s in zip(measured, fitted))
+    jk = max(peak_jump_fraction(m.k_of_f, s.k_of_f, _step(m.k)) for m, s in zip(measured, fitted))
+    out_min = min(outward)
+    notes = []
+    if fun > POOR_OBJECTIVE:
+        notes.append(f"eq. 23 objective {fun:.3g} > {POOR_OBJECTIVE}: the model does not reproduce the peaks")
+    if max(jf, jk) > POOR_JUMPS:
+        notes.append(
+            f"measured peaks jump in {100 * jf:.0f} % (f(k)) / {100 * jk:.0f} % (k(f)) of their steps: "
+            "no coherent wave in the ranges"
+        )
+    if out_min < POOR_OUTWARD:
+        notes.append(
+            f"only {100 * out_min:.0f} % of the spectral energy travels away from the push: no dominant outward wave"
+        )
+    return {
+        "objective": fun,
+        "outward_fraction": out_min,
+        "jumps": {"f_of_k": jf, "k_of_f": jk},
+        "poor": bool(notes),
+        "notes": notes,
+    }
+
+
+def _step(axis: Tensor) -> float:
+    """FFT bin spacing along an axis of the peaks (``f`` for frequencies, ``k`` for wavenumbers)."""
+    return float(axis[1] - axis[0]) if axis.numel() > 1 else 0.0

@@ -1,0 +1,291 @@
+"""The fit driver: starts, batched L-BFGS, compass polish, verification of the end point, results.
+
+Every (problem, start) pair is an independent row of the batched optimiser; rows never share a
+line search, a curvature memory or a stopping decision, so a fit gives the same result alone and
+inside a batch.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..io import SWEData
+from ..optim import STATUS, batched_lbfgs
+from ..rheology import RheologyModel, get_model
+from .options import FitOptions
+from .problem import DTYPE, Objective, build_objective
+from .quality import assess_quality
+from .result import FitResult
+from .starts import starts, theta_of_u, u_of_theta
+from .uncertainty import CURVATURE_NOTE, curvature_std
+
+__all__ = ["run", "compass", "verify", "assess", "VERIFY_STEP", "POLISH_STEPS"]
+
+_BOUND_TOL = 1e-4  # sigmoid within this of 0 or 1 counts as "on a bound"
+#: compass steps of the polish, in search coordinates (log-parameters: 0.3 = 30 %)
+POLISH_STEPS = (0.3, 0.12, 0.05, 0.02)
+#: step of the final verification (1 % in log-parameters)
+VERIFY_STEP = 0.01
+#: eq. 23 squared below this is a noise-free match: no rough minima for the polish to escape
+_SMOOTH_LOSS = 1e-6
+#: relative decrease a compass neighbour needs to count as lower (rounding of a float64 objective)
+_LOWER = 1e-9
+
+
+@dataclass
+class Verification:
+    """Compass check of end points u [B, P]: whether each passed, and what it saw."""
+
+    u: Tensor
+    f: Tensor
+    passed: Tensor  # [B] no neighbour lower, all finite
+    flat: Tensor  # [B] every neighbour equal to the end point
+    finite: Tensor  # [B] every neighbour finite
+    lowest: Tensor  # [B] lowest neighbour loss
+    moves: Tensor  # [B] moves made (each to a lower neighbour)
+    nfev: Tensor  # [B]
+    n_neighbours: int
+
+
+def _offsets(p: int) -> Tensor:
+    offs = torch.stack(torch.meshgrid(*([torch.tensor([-1.0, 0.0, 1.0], dtype=DTYPE)] * p), indexing="ij"), -1)
+    offs = offs.reshape(-1, p)
+    return offs[offs.abs().sum(-1) > 0]
+
+
+@torch.no_grad()
+def _neighbour_losses(obj: Objective, u: Tensor, rows: Tensor, h: float) -> tuple[Tensor, Tensor]:
+    """Losses [n, M] and points [n, M, P] of the 3^P - 1 compass neighbours (search-coordinate step h)
+    of the problem rows ``rows`` [n] at u [n, P]."""
+    mdl, bnd = obj.model, obj.bounds
+    n, p = u.shape
+    offs = _offsets(p)
+    m = offs.shape[0]
+    theta = theta_of_u(mdl, bnd, u)
+    cand = u_of_theta(mdl, bnd, (theta[:, None, :] + h * offs[None]).reshape(-1, p))
+    exp_rows = (rows[:, None] * m + torch.arange(m)[None, :]).reshape(-1)
+    return obj.expanded(m).loss(cand, exp_rows).view(n, m), cand.view(n, m, p)
+
+
+def compass(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, h: float, passes: int, final_check: bool):
+    """Compass search at step h for the rows selected by the mask ``rows`` [B].
+
+    Each pass evaluates the neighbours of the active rows and moves each to its lowest neighbour
+    where that is lower; rows that did not move drop out. With ``final_check`` the last pass only
+    evaluates. Returns (u, f, moves [B], nfev [B], neighbour losses of each row's last pass [B, M]).
+    """
+    n = u.shape[0]
+    u, f = u.clone(), f.clone()
+    moved = torch.zeros(n, dtype=torch.long)
+    nfev = torch.zeros(n, dtype=torch.long)
+    m = _offsets(u.shape[1]).shape[0]
+    last = torch.full((n, m), math.nan, dtype=DTYPE)
+    active = rows.clone()
+    for k in range(passes):
+        idx = torch.nonzero(active).flatten()
+        if idx.numel() == 0:
+            break
+        fc, cand = _neighbour_losses(obj, u[idx], idx, h)
+        nfev[idx] += m
+        last[idx] = fc
+        if final_check and k == passes - 1:
+            break
+        fc_ok = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, math.inf))
+        j = torch.argmin(fc_ok, 1)
+        fbest = fc_ok[torch.arange(idx.numel()), j]
+        better = fbest < f[idx] * (1 - _LOWER)
+        go = idx[better]
+        u[go] = cand[better, j[better]]
+        f[go] = fbest[better]
+        moved[go] += 1
+        active = torch.zeros(n, dtype=torch.bool)
+        active[go] = True
+    return u, f, moved, nfev, last
+
+
+def verify(obj: Objective, u: Tensor, f: Tensor, h: float = VERIFY_STEP, moves: int = 4) -> Verification:
+    """Compass check at step h: move to a lower neighbour (at most ``moves`` times), then check."""
+    n = u.shape[0]
+    u2, f2, moved, nfev, last = compass(obj, u, f, torch.ones(n, dtype=torch.bool), h, moves + 1, True)
+    finite = torch.isfinite(last).all(1)
+    lowest = torch.where(torch.isfinite(last), last, torch.full_like(last, math.inf)).min(1).values
+    passed = finite & (lowest >= f2 * (1 - _LOWER)) & torch.isfinite(f2)
+    scale = f2.abs().clamp_min(1e-300)
+    flat = finite & ((last - f2[:, None]).abs() <= 1e-12 * scale[:, None]).all(1)
+    return Verification(u2, f2, passed & ~flat, flat, finite, lowest, moved, nfev, last.shape[1])
+
+
+def polish(obj: Objective, u: Tensor, f: Tensor, max_iter: int):
+    """Escape the shallow local minima that peak-bin jumps leave in noisy objectives.
+
+    A compass search in the search coordinates at the steps :data:`POLISH_STEPS` (at most 3 moves
+    each); rows that moved are refined by L-BFGS again, whose end point is kept where lower still.
+    Returns (u, f, moves [B], nfev [B], L-BFGS status of the rows' last run or -1 [B]).
+    """
+    n = u.shape[0]
+    rough = f > _SMOOTH_LOSS
+    moves = torch.zeros(n, dtype=torch.long)
+    nfev = torch.zeros(n, dtype=torch.long)
+    status = torch.full((n,), -1, dtype=torch.long)
+    nit = torch.zeros(n, dtype=torch.long)
+    for h in POLISH_STEPS:
+        u, f, mv, ev, _ = compass(obj, u, f, rough, h, passes=3, final_check=False)
+        moves += mv
+        nfev += ev
+    idx = torch.nonzero(moves > 0).flatten()
+    if idx.numel():
+        res = batched_lbfgs(lambda x, r: obj.closure(x, idx[r]), u[idx].clone(), max_iter=max_iter)
+        nit[idx] += res.nit
+        nfev[idx] += res.nfev
+        keep = res.fun < f[idx]
+        u[idx[keep]] = res.x[keep]
+        f[idx[keep]] = res.fun[keep]
+        status[idx[keep]] = res.status[keep]
+    return u, f, moves + nit, nfev, status
+
+
+def assess(
+    lbfgs_status: int,
+    max_iter: int,
+    ver_passed: bool,
+    ver_flat: bool,
+    ver_finite: bool,
+    f_final: float,
+    on_bound: Sequence[str],
+    ver_moves: int,
+    h: float,
+) -> tuple[bool, str, str]:
+    """(success, status word, message) from the checks of one end point (see SUCCESS_DEFINITION)."""
+    step = f"+-{100 * h:.3g} %"
+    if not math.isfinite(f_final):
+        return False, "non_finite", "failed: the objective is not finite at the end point"
+    if lbfgs_status == 4:
+        return False, "non_finite", "failed: objective or gradient not finite along the search direction"
+    if lbfgs_status == 2:
+        extra = " (the end point passed the compass check)" if ver_passed else ""
+        return False, "max_iter", f"not converged: L-BFGS reached max_iter={max_iter}{extra}"
+    if on_bound:
+        return (
+            False,
+            "on_bound",
+            (f"not converged: ended on the bound of {', '.join(on_bound)} (widen bounds or check the ranges)"),
+        )
+    if not ver_finite:
+        return False, "non_finite", f"not converged: the objective is not finite at a compass neighbour ({step})"
+    if ver_flat:
+        return (
+            False,
+            "flat",
+            (
+                f"not converged: the objective is flat around the end point (equal at every compass neighbour, {step}): "
+                "the peaks do not determine the parameters"
+            ),
+        )
+    if not ver_passed:
+        return (
+            False,
+            "not_verified",
+            (f"not converged: a compass neighbour ({step}) is still lower after {ver_moves} moves"),
+        )
+    return True, "converged", f"converged: verified local minimum (no compass neighbour at {step} is lower)"
+
+
+def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitOptions) -> list[FitResult]:
+    """Fit every problem (a list of datasets sharing parameters) independently, in one batch."""
+    t_start = time.perf_counter()
+    mdl = get_model(model)
+    obj = build_objective(problems, mdl, options)
+    bnd = obj.bounds
+    n_prob, p = obj.n, len(mdl.parameters)
+    u0, methods = starts(obj, problems, options)
+    n_s = u0.shape[1]
+    expanded = obj.expanded(n_s)
+    res = batched_lbfgs(expanded.closure, u0.reshape(-1, p).clone(), max_iter=options.max_iter)
+    fun = res.fun.view(n_prob, n_s)
+    best = torch.argmin(torch.where(torch.isfinite(fun), fun, torch.full_like(fun, math.inf)), dim=1)
+    pick = torch.arange(n_prob) * n_s + best
+    u, f = res.x[pick].clone(), res.fun[pick].clone()
+    status = res.status[pick].clone()
+    nit, nfev = res.nit[pick].clone(), res.nfev[pick].clone()
+    if options.polish:
+        u, f, it_p, ev_p, st_p = polish(obj, u, f, options.max_iter)
+        nit += it_p
+        nfev += ev_p
+        status = torch.where(st_p >= 0, st_p, status)
+    ver = verify(obj, u, f)
+    u, f = ver.u, ver.f
+    nit += ver.moves
+    nfev += ver.nfev
+    std = curvature_std(obj, u) if options.uncertainty == "curvature" else None
+    with torch.no_grad():
+        fitted = [obj.simulated_peaks(t, u[t.problem]) for t in obj.terms]
+    params = mdl.from_unconstrained(u, bnd)
+    init_params = mdl.from_unconstrained(u0.reshape(-1, p)[pick], bnd)
+    elapsed = time.perf_counter() - t_start
+    out = []
+    for i in range(n_prob):
+        sig = torch.sigmoid(u[i])
+        on_bound = [mdl.names[j] for j in range(p) if sig[j] < _BOUND_TOL or sig[j] > 1 - _BOUND_TOL]
+        fun_i = float(torch.sqrt(f[i]))
+        success, word, msg = assess(
+            int(status[i]),
+            options.max_iter,
+            bool(ver.passed[i]),
+            bool(ver.flat[i]),
+            bool(ver.finite[i]),
+            fun_i,
+            on_bound,
+            int(ver.moves[i]),
+            VERIFY_STEP,
+        )
+        msg += f"; L-BFGS: {STATUS[int(status[i])]}"
+        entries = obj.entries(i)
+        meas_i = [t.measured[j] for t, j in entries]
+        fit_i = [fitted[next(k for k, tt in enumerate(obj.terms) if tt is t)][j] for t, j in entries]
+        quality = assess_quality(meas_i, fit_i, fun_i, [float(t.outward[j]) for t, j in entries])
+        if quality["poor"]:
+            msg += "; poor match: " + "; ".join(quality["notes"])
+        single = len(problems[i]) == 1
+        out.append(
+            FitResult(
+                model=mdl.name,
+                params={k: float(v[i]) for k, v in params.items()},
+                fun=fun_i,
+                success=success,
+                message=msg,
+                status=word,
+                nit=int(nit[i]),
+                nfev=int(nfev[i]),
+                init={"method": methods[i], "params": {k: float(v[i]) for k, v in init_params.items()}},
+                measured=meas_i[0] if single else meas_i,
+                fitted=fit_i[0] if single else fit_i,
+                time_s=elapsed / n_prob,
+                std={k: float(v[i]) for k, v in std.items()} if std else {},
+                uncertainty=CURVATURE_NOTE if std else "not computed",
+                x=u[i].tolist(),
+                dims=options.dims,
+                f_range=options.f_range,
+                k_range=options.k_range,
+                on_bound=on_bound,
+                quality=quality,
+                verification={
+                    "step": VERIFY_STEP,
+                    "neighbours": ver.n_neighbours,
+                    "lowest_neighbour": math.sqrt(float(ver.lowest[i]))
+                    if math.isfinite(float(ver.lowest[i]))
+                    else None,
+                    "passed": bool(ver.passed[i]),
+                },
+            )
+        )
+    for r in out:
+        if r.quality["poor"]:
+            warnings.warn(f"poor fit (objective {r.fun:.3g}): " + "; ".join(r.quality["notes"]), stacklevel=3)
+    return out

@@ -1,0 +1,121 @@
+"""The result of a TPM fit, shaped like ``scipy.optimize.OptimizeResult``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..peaks import TwinPeaks
+
+__all__ = ["FitResult", "SUCCESS_DEFINITION"]
+
+SUCCESS_DEFINITION = """\
+``success`` is True only for a verified local minimum inside the bounds: after the refinement, the
+objective at each of the 3^P - 1 compass neighbours of the end point (every parameter moved by -h, 0
+or +h in its search coordinate: the logarithm for positive parameters, h = 0.01, i.e. +-1 %; the
+value itself for bounded ones such as alpha, h = 0.01) is finite and no lower than at the end point.
+Anything else is ``success=False`` with a message that says which: a neighbour still lower after the
+last allowed move, the objective flat around the end point (the peaks do not determine the
+parameters), the L-BFGS iteration limit, a non-finite objective, or an end point on a bound."""
+
+
+@dataclass
+class FitResult:
+    """Outcome of a TPM fit, shaped like ``scipy.optimize.OptimizeResult``.
+
+    Attributes
+    ----------
+    model : str
+        Rheology model name.
+    params : dict
+        Fitted parameters, SI units (Pa, s, ...).
+    fun : float
+        Objective (paper eq. 23) at ``params``; for a joint fit, the root mean square over datasets.
+    success : bool
+        Whether the end point is a verified local minimum inside the bounds (see
+        :data:`SUCCESS_DEFINITION`; ``converged`` in JSON).
+    message : str
+        How the fit stopped, and why it is or is not a success.
+    status : str
+        One word for the outcome: ``"converged"``, ``"not_verified"``, ``"flat"``, ``"max_iter"``,
+        ``"non_finite"`` or ``"on_bound"``.
+    nit, nfev : int
+        Iterations (L-BFGS iterations and compass moves) and objective evaluations (line searches
+        and compass neighbours included; the grid of starts excluded).
+    init : dict
+        ``{"method": "grid" | "learned" | "explicit", "params": {...}}``: the start that led to the result.
+    measured, fitted : TwinPeaks or list of TwinPeaks
+        Peaks of the data and of the fitted model (a list for joint fits).
+    time_s : float
+        Wall time of the fit, s (for a batch: the batch's time divided by its size).
+    std : dict
+        One-sigma uncertainty per parameter (SI), see ``uncertainty``.
+    uncertainty : str
+        How ``std`` was obtained.
+    quality : dict
+        How well the model explains the data: ``objective``, ``outward_fraction`` (share of the
+        spectral energy travelling away from the push), ``jumps`` (share of steps of each measured
+        peak curve far larger than the fitted curve's), ``poor`` and ``notes`` (why it is poor).
+    verification : dict
+        The compass check of the end point: ``step`` (h), ``neighbours``, ``lowest_neighbour``
+        (objective, eq. 23), ``passed``.
+    """
+
+    model: str
+    params: dict[str, float]
+    fun: float
+    success: bool
+    message: str
+    nit: int
+    nfev: int
+    init: dict[str, Any]
+    measured: TwinPeaks | list[TwinPeaks]
+    fitted: TwinPeaks | list[TwinPeaks]
+    time_s: float
+    std: dict[str, float] = field(default_factory=dict)
+    uncertainty: str = ""
+    status: str = ""
+    x: list[float] = field(default_factory=list)
+    dims: int = 2
+    f_range: tuple[float, float] = (0.0, 0.0)
+    k_range: tuple[float, float] = (0.0, 0.0)
+    on_bound: list[str] = field(default_factory=list)
+    quality: dict[str, Any] = field(default_factory=dict)
+    verification: dict[str, Any] = field(default_factory=dict)
+
+    def __getitem__(self, key: str) -> Any:
+        return getattr(self, key)
+
+    def keys(self) -> list[str]:
+        return list(self.__dataclass_fields__)
+
+    def to_dict(self, peaks: bool = False) -> dict[str, Any]:
+        """JSON-friendly summary (``peaks=True`` adds measured and fitted peaks)."""
+        out = {
+            "model": self.model,
+            "params": dict(self.params),
+            "objective": self.fun,
+            "converged": bool(self.success),
+            "status": self.status,
+            "message": self.message,
+            "n_iter": int(self.nit),
+            "n_eval": int(self.nfev),
+            "time_s": self.time_s,
+            "init": self.init,
+            "std": dict(self.std),
+            "uncertainty": self.uncertainty,
+            "dims": self.dims,
+            "f_range": list(self.f_range),
+            "k_range": list(self.k_range),
+            "on_bound": list(self.on_bound),
+            "quality": self.quality,
+            "verification": self.verification,
+        }
+        if peaks:
+
+            def conv(p):
+                return [q.as_dict() for q in p] if isinstance(p, list) else p.as_dict()
+
+            out["measured_peaks"] = conv(self.measured)
+            out["fitted_peaks"] = conv(self.fitted)
+        return out

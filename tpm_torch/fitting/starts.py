@@ -1,0 +1,178 @@
+"""Starting points: a coarse grid over the bounds, the learned prior, or explicit parameters."""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import Tensor
+
+from ..io import SWEData
+from ..peaks import TwinPeaks
+from ..objective import objective
+from ..rheology import RheologyModel
+from .options import FitOptions
+from .problem import DTYPE, Objective
+
+__all__ = ["grid_u", "grid_losses", "distinct_starts", "starts", "resolve_init", "theta_of_u", "u_of_theta"]
+
+_GRID_POINTS = {1: 24, 2: 12, 3: 6, 4: 4}
+
+
+def theta_of_u(model: RheologyModel, bounds: dict, u: Tensor) -> Tensor:
+    """Unconstrained u [B, P] -> search coordinates theta (log of log-scaled parameters, else the value)."""
+    vals = model.from_unconstrained(u, bounds)
+    return torch.stack([torch.log(vals[p.name]) if p.log else vals[p.name] for p in model.parameters], -1)
+
+
+def u_of_theta(model: RheologyModel, bounds: dict, theta: Tensor) -> Tensor:
+    """Inverse of :func:`theta_of_u` (clamped inside the bounds)."""
+    vals = {p.name: (torch.exp(theta[:, j]) if p.log else theta[:, j]) for j, p in enumerate(model.parameters)}
+    return model.to_unconstrained(vals, bounds)
+
+
+def grid_u(model: RheologyModel, n_per: int | None = None) -> tuple[Tensor, int]:
+    """A regular grid in the unconstrained space, 4 % to 96 % of each bound interval: ([G, P], n per axis)."""
+    p = len(model.parameters)
+    n = n_per or _GRID_POINTS.get(p, 3)
+    s = torch.linspace(0.04, 0.96, n, dtype=DTYPE)
+    axis = torch.log(s) - torch.log1p(-s)
+    mesh = torch.meshgrid(*([axis] * p), indexing="ij")
+    return torch.stack([m.reshape(-1) for m in mesh], -1), n
+
+
+@torch.no_grad()
+def grid_losses(obj: Objective, grid: Tensor) -> Tensor:
+    """Loss of every problem at every grid point [B, G]; each term is simulated once per point."""
+    out = grid.new_zeros(obj.n, grid.shape[0])
+    chunk = 64
+    for term in obj.terms:
+        for i in range(0, grid.shape[0], chunk):
+            sim = obj.simulated_peaks(term, grid[i : i + chunk])  # batch [g]
+            meas = term.measured
+            f2 = objective(
+                TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None]),
+                sim,
+                squared=True,
+            )  # [n, g]
+            out[:, i : i + chunk].index_add_(0, term.problem, term.weight * f2)
+    return out
+
+
+def distinct_starts(losses: Tensor, n_axis: int, p: int, n_starts: int) -> Tensor:
+    """Per problem, the best grid point and the best ones farther than one cell from those chosen."""
+    b, g = losses.shape
+    order = torch.argsort(losses, dim=1)
+    coords = torch.stack(torch.unravel_index(torch.arange(g), (n_axis,) * p), -1)  # [G, P]
+    out = torch.zeros(b, n_starts, dtype=torch.long)
+    for i in range(b):
+        chosen: list[int] = []
+        for j in order[i].tolist():
+            if all((coords[j] - coords[c]).abs().max() > 1 for c in chosen):
+                chosen.append(j)
+            if len(chosen) == n_starts:
+                break
+        while len(chosen) < n_starts:
+            chosen.append(chosen[-1])
+        out[i] = torch.tensor(chosen)
+    return out
+
+
+def resolve_init(init, model: RheologyModel) -> str | dict:
+    """``"grid"``, ``"learned"`` or a parameter dict; ``"auto"`` warns once when no checkpoint exists."""
+    if isinstance(init, dict) or init in ("grid", "learned"):
+        if init == "learned":
+            from ..prior import LearnedPrior
+
+            if not LearnedPrior.available(model.name):
+                raise ValueError(f"no learned prior checkpoint for model {model.name!r}; use init='grid'")
+        return init
+    from ..prior import LearnedPrior
+
+    if LearnedPrior.available(model.name):
+        return "learned"
+    _warn_no_checkpoint(model.name)
+    return "grid"
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_no_checkpoint(name: str) -> None:
+    if name in _WARNED:
+        return
+    _WARNED.add(name)
+    warnings.warn(
+        f"init='auto': no learned prior checkpoint for model {name!r}; starting from the grid",
+        stacklevel=4,
+    )
+
+
+def _grid_starts(obj: Objective, n_starts: int) -> Tensor:
+    grid, n_axis = grid_u(obj.model)
+    losses = grid_losses(obj, grid)
+    return grid[distinct_starts(losses, n_axis, len(obj.model.parameters), n_starts)]  # [B, S, P]
+
+
+def starts(obj: Objective, problems: list[list[SWEData]], options: FitOptions) -> tuple[Tensor, list[str]]:
+    """Starting points u0 [B, S, P] and the method that produced each problem's starts."""
+    mdl, bnd = obj.model, obj.bounds
+    how = resolve_init(options.init, mdl)
+    b, p = obj.n, len(mdl.parameters)
+    if isinstance(how, dict):
+        start = mdl.to_unconstrained(mdl.check_params(how, dtype=DTYPE), bnd)
+        return start.expand(b, p)[:, None, :].clone(), ["explicit"] * b
+    if how == "grid":
+        return _grid_starts(obj, options.n_starts or 2), ["grid"] * b
+    return _learned_starts(obj, problems, options)
+
+
+def _learned_starts(obj: Objective, problems: list[list[SWEData]], options: FitOptions) -> tuple[Tensor, list[str]]:
+    """The prior's estimate (joint fits: inverse-variance mean over their datasets) and, for
+    ``n_starts`` > 1, points one predicted sigma away along the diagonals of the search space."""
+    from ..prior import LearnedPrior
+
+    mdl, bnd = obj.model, obj.bounds
+    prior = LearnedPrior.load(mdl.name)
+    flat = [d for ds in problems for d in ds]
+    owner = torch.tensor([i for i, ds in enumerate(problems) for _ in ds])
+    est, valid, spread = prior.predict_data(
+        flat,
+        options.f_range,
+        options.k_range,
+        options.push_duration,
+        options.push_sigma,
+        options.density,
+        push_sigma_z=options.push_sigma_z,
+    )
+    # per dataset: search coordinates theta and their sigmas (delta method for log parameters)
+    theta = torch.stack([torch.log(est[q.name]) if q.log else est[q.name] for q in mdl.parameters], -1)
+    sd = torch.stack([spread[q.name] / est[q.name] if q.log else spread[q.name] for q in mdl.parameters], -1).clamp_min(
+        1e-6
+    )
+    w = 1.0 / sd**2
+    b, p = obj.n, len(mdl.parameters)
+    num = torch.zeros(b, p, dtype=DTYPE).index_add_(0, owner, w * theta)
+    den = torch.zeros(b, p, dtype=DTYPE).index_add_(0, owner, w)
+    theta_b, sd_b = num / den, den.rsqrt()
+    ok = torch.ones(b, dtype=torch.bool).index_put_((owner[~valid],), torch.tensor(False))
+    n_s = options.n_starts or 1
+    offsets = _offsets(p, n_s)  # [S, P]
+    u0 = torch.stack([u_of_theta(mdl, bnd, theta_b + o * sd_b) for o in offsets], 1)  # [B, S, P]
+    if not bool(ok.all()):
+        # outside the prior's domain: grid starts for those problems
+        grid_u0 = _grid_starts(obj, n_s)
+        u0 = torch.where(ok[:, None, None], u0, grid_u0)
+    return u0, ["learned" if bool(v) else "grid" for v in ok]
+
+
+def _offsets(p: int, n: int) -> list[Tensor]:
+    """0, then +-1 along the diagonal, then +-1 along each axis (in predicted sigmas)."""
+    cand = [torch.zeros(p, dtype=DTYPE), torch.ones(p, dtype=DTYPE), -torch.ones(p, dtype=DTYPE)]
+    for j in range(p):
+        e = torch.zeros(p, dtype=DTYPE)
+        e[j] = 1.0
+        cand += [e, -e]
+    while len(cand) < n:
+        cand += [c * 2 for c in cand[1 : 1 + n - len(cand)]]
+    return cand[:n]
