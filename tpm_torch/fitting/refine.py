@@ -184,8 +184,8 @@ def assess(
             False,
             "flat",
             (
-                f"not converged: the objective is flat around the end point (equal at every compass neighbour, {step}): "
-                "the peaks do not determine the parameters"
+                "not converged: the objective is flat around the end point (equal at every compass "
+                f"neighbour, {step}): the peaks do not determine the parameters"
             ),
         )
     if not ver_passed:

@@ -8,8 +8,8 @@ import torch
 from torch import Tensor
 
 from ..io import SWEData
-from ..peaks import TwinPeaks
 from ..objective import objective
+from ..peaks import TwinPeaks
 from ..rheology import RheologyModel
 from .options import FitOptions
 from .problem import DTYPE, Objective
