@@ -54,3 +54,16 @@ def test_hashable_and_equal(paper_acq):
 def test_bad_acquisitions(kw, match):
     with pytest.raises(ValueError, match=match):
         Acquisition(**kw)
+
+
+def test_equal_acquisitions_hash_alike():
+    """Grids rebuilt from start/step/count and read back from arrays differ in the last bits only."""
+    a = Acquisition.from_grid(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150)
+    x = 0.25e-3 * np.arange(1, 121) * (1 + 1e-15)
+    t = np.arange(150) * 0.1e-3
+    b = Acquisition(x=x, t=t)
+    assert a.dx != b.dx or a.x0 != b.x0  # really different floats
+    assert a == b and hash(a) == hash(b)
+    assert len({a, b}) == 1 and {a: 1}[b] == 1
+    c = Acquisition.from_grid(0.25e-3, 0.2501e-3, 120, 0.0, 0.1e-3, 150)
+    assert c != a

@@ -79,3 +79,38 @@ def test_cli_moduli_json(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "amuse" and len(out["f"]) == len(out["storage"]) == len(out["loss"])
     assert out["post_fit"]["params"]["G0"] == pytest.approx(2000.0, rel=0.2)
+
+
+def test_k_profiles_apply_the_taper(paper_acq, kv_data):
+    from scipy.signal import windows
+
+    from tpm_torch.baselines import _k_profiles
+
+    tap = paper_acq.replace(taper="hann")
+    _, _, with_taper = _k_profiles(kv_data, tap, (150, 400), sqrt_r=False)
+    w = windows.hann(paper_acq.nx, sym=True)[:, None] * windows.hann(paper_acq.nt, sym=True)[None, :]
+    _, _, by_hand = _k_profiles(kv_data * w, paper_acq, (150, 400), sqrt_r=False)
+    np.testing.assert_allclose(with_taper, by_hand, rtol=1e-9, atol=1e-12 * by_hand.max())
+    _, _, plain = _k_profiles(kv_data, paper_acq, (150, 400), sqrt_r=False)
+    assert not np.allclose(plain, with_taper)
+
+
+def test_tpm_moduli_keep_the_spectrum_settings(paper_acq, kv_data):
+    from tpm_torch import SWEData, fit
+
+    acq = paper_acq.replace(pad_factor=2.0, taper="tukey", peak_smoothing=0.5)
+    m = moduli("tpm", kv_data, acq, (100, 500), (500, 1500))
+    r = fit(
+        SWEData(kv_data, acq.x_array(), acq.t_array()),
+        "kv",
+        (100, 500),
+        (500, 1500),
+        pad_factor=2.0,
+        taper="tukey",
+        peak_smoothing=0.5,
+        uncertainty="none",
+    )
+    assert m.extra["params"] == pytest.approx(r.params, rel=1e-9)
+    # the f bins of the moduli are those of the acquisition's own padding
+    nft = acq.fft_shape[1]
+    assert m.f[1] - m.f[0] == pytest.approx(1 / (nft * acq.dt))

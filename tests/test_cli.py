@@ -195,3 +195,19 @@ def test_generate_command(tmp_path, capsys):
     assert rc == 0
     assert "wrote 32 samples" in capsys.readouterr().out
     assert len(list((tmp_path / "ds").glob("shard_*.h5"))) == 2
+
+
+def test_warnings_reach_stderr_once_and_quiet_silences_them(tmp_path):
+    argv = ["simulate", "--param", "G0=60000", "--param", "tau=1e-4", "--out", str(tmp_path / "stiff.npz")]
+    proc = subprocess.run([sys.executable, "-m", "tpm_torch.cli", *argv], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    warn = [ln for ln in proc.stderr.splitlines() if ln.startswith("warning: ")]
+    assert len(warn) == 1 and "max_wave_speed" in warn[0], proc.stderr
+    quiet = subprocess.run([sys.executable, "-m", "tpm_torch.cli", "--quiet", *argv], capture_output=True, text=True)
+    assert quiet.returncode == 0 and quiet.stderr == ""
+
+
+def test_fit_that_does_not_converge_exits_3_with_its_json(phantom, capsys):
+    rc = main(["fit", str(phantom), "--init", "grid", "--max-iter", "1", "--json", "--quiet"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 3 and out["converged"] is False

@@ -168,3 +168,45 @@ def test_zero_data_is_refused(paper_acq):
     d = SWEData(np.zeros((paper_acq.nx, paper_acq.nt)), paper_acq.x_array(), paper_acq.t_array())
     with pytest.raises(ValueError, match="identically zero"):
         fit(d)
+
+
+def test_landscape_of_a_stiff_medium_has_no_wrap_around(paper_acq):
+    """G0 45 kPa (6.7 m/s, above the default max_wave_speed): the landscape raises the limit to its grid."""
+    truth = (45000.0, 2e-4)
+    # data from a finer quadrature (10 m/s margin): an independent route to the same v
+    d = _data(paper_acq.replace(max_wave_speed=10.0), G0=truth[0], tau=truth[1])
+    grid = {"G0": np.array([40000.0, 45000.0, 50000.0]), "tau": np.array([1.5e-4, 2e-4, 2.5e-4])}
+    land = landscape(d, "kv", grid, (100, 500), (150, 600))
+    assert land["objective"][1, 1] < 5e-3, land["objective"]
+    assert land["objective"][1, 1] == land["objective"].min()
+    # a limit forced below the grid's speeds is the user's choice: wrap-around, and not silently
+    with pytest.warns(UserWarning, match="max_wave_speed"):
+        forced = landscape(d, "kv", grid, (100, 500), (150, 600), max_wave_speed=6.0)
+    assert forced["objective"][1, 1] > 1e-2
+
+
+def test_data_travelling_towards_the_push_are_refused(paper_acq):
+    d = _data(paper_acq, G0=2000.0, tau=5e-4)
+    flipped = SWEData(d.v[::-1].copy(), d.x, d.t)
+    with pytest.raises(ValueError, match="towards the push"):
+        fit(flipped, "kv", F_RANGE, K_RANGE, init="grid")
+
+
+def test_options_are_validated_once():
+    from tpm_torch import FitOptions
+
+    with pytest.raises(TypeError, match="unknown fit option"):
+        FitOptions.build(n_start=3)
+    with pytest.raises(ValueError, match="uncertainty"):
+        FitOptions(uncertainty="guess")
+    with pytest.raises(ValueError, match="taper"):
+        FitOptions(taper="blackman")
+    o = FitOptions(uncertainty=False, bounds={"G0": [1e3, 1e4]})
+    assert o.uncertainty == "none" and o.bounds == {"G0": (1e3, 1e4)}
+    assert o.replace(dims=3, push_sigma_z=5e-3).dims == 3
+
+
+def test_constant_data_are_refused(paper_acq):
+    d = SWEData(np.full((paper_acq.nx, paper_acq.nt), 0.01), paper_acq.x_array(), paper_acq.t_array())
+    with pytest.raises(ValueError, match="constant"):
+        fit(d)

@@ -1,4 +1,5 @@
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -352,3 +353,34 @@ def test_simulators_are_cached_per_model_settings(paper_acq):
     assert a is b and a is not c
     p = {"G0": torch.tensor([2000.0], dtype=torch.float64), "alpha": torch.tensor([0.4], dtype=torch.float64)}
     assert not torch.allclose(a(p), c(p))
+
+
+@pytest.mark.parametrize(
+    "model, sample, companions",
+    [
+        ("kv", {"G0": 2000.0, "tau": 5e-4}, {"G0": [150.0, 48000.0, 3000.0], "tau": [5e-3, 1e-6, 0.0]}),
+        ("springpot", {"G0": 2000.0, "alpha": 0.4}, {"G0": [120.0, 45000.0, 900.0], "alpha": [0.98, 0.02, 0.6]}),
+        # G' of this sample at the reference frequency is below 1e-6 of the companion's |G*|
+        ("springpot", {"G0": 100.0, "alpha": 0.99}, {"G0": [1e8, 3000.0], "alpha": [0.5, 0.3]}),
+        (
+            "zener",
+            {"G0": 3000.0, "Ginf": 1000.0, "beta": 400.0},
+            {"G0": [1e5, 200.0], "Ginf": [50.0, 150.0], "beta": [1e6, 10.0]},
+        ),
+    ],
+)
+def test_a_sample_does_not_depend_on_its_batch_mates(paper_acq, model, sample, companions):
+    """float64: alone and inside a batch of extreme companions agree to 1e-12 relative."""
+    acq = paper_acq.replace(max_wave_speed=8.0)
+    alone = {k: torch.tensor([v], dtype=torch.float64) for k, v in sample.items()}
+    batch = {k: torch.tensor([*companions[k][:1], sample[k], *companions[k][1:]], dtype=torch.float64) for k in sample}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the stiff companions are over max_wave_speed on purpose
+        v1 = simulate(model, alone, acq)[0]
+        vb = simulate(model, batch, acq)[1]
+    scale = v1.abs().max()
+    assert float((v1 - vb).abs().max() / scale) < 1e-12
+    p1 = twin_peaks(v1, acq, (100, 500), (500, 1500))
+    pb = twin_peaks(vb, acq, (100, 500), (500, 1500))
+    torch.testing.assert_close(pb.f_of_k, p1.f_of_k, rtol=1e-12, atol=0)
+    torch.testing.assert_close(pb.k_of_f, p1.k_of_f, rtol=1e-12, atol=0)

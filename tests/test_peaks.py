@@ -175,3 +175,26 @@ def test_peak_smoothing_keeps_clean_peaks_and_cuts_noise_scatter(paper_acq):
     assert scatter_sm < 0.9 * scatter_raw, (scatter_sm, scatter_raw)
     with pytest.raises(ValueError, match="peak_smoothing"):
         paper_acq.replace(peak_smoothing=-1.0)
+
+
+def test_outward_fraction_tells_the_direction(paper_acq):
+    from tpm_torch import simulate
+    from tpm_torch.peaks import outward_fraction
+
+    v = simulate("kv", {"G0": torch.tensor([2000.0]), "tau": torch.tensor([5e-4])}, paper_acq).double()
+    out = float(outward_fraction(v, paper_acq, (100, 500))[0])
+    back = float(outward_fraction(v.flip(-2), paper_acq, (100, 500))[0])
+    noise = float(outward_fraction(torch.randn(1, 120, 150, dtype=torch.float64), paper_acq, (100, 500))[0])
+    assert out > 0.7 and back < 0.3 and 0.4 < noise < 0.6
+    assert back == pytest.approx(1 - out, abs=0.05)
+
+
+def test_peaks_do_not_depend_on_the_scale_of_v(paper_acq):
+    from tpm_torch import simulate
+
+    v = simulate("kv", {"G0": torch.tensor([2000.0]), "tau": torch.tensor([5e-4])}, paper_acq).double()
+    ref = twin_peaks(v, paper_acq, (100, 500), (500, 1500))
+    for s in (1e-300, 1e300):
+        p = twin_peaks(v * s, paper_acq, (100, 500), (500, 1500))
+        torch.testing.assert_close(p.f_of_k, ref.f_of_k, rtol=1e-10, atol=0)
+        torch.testing.assert_close(p.k_of_f, ref.k_of_f, rtol=1e-10, atol=0)

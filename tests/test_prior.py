@@ -100,3 +100,23 @@ def test_training_smoke(tmp_path):
     out = run(cfg, fast_dev_run=True)
     assert set(out["metrics"]["test_median_rel_error"]) == {"G0", "tau"}
     assert np.isfinite(list(out["metrics"]["test_median_rel_error"].values())).all()
+
+
+def test_learned_start_of_a_joint_fit_uses_every_dataset(paper_acq):
+    a2 = Acquisition.from_grid(1e-3, 0.2e-3, 100, 0.0, 0.1e-3, 150)
+    d1 = SWEData(simulate("kv", kv(2500.0, 4e-4), paper_acq)[0].numpy(), paper_acq.x_array(), paper_acq.t_array())
+    d2 = SWEData(simulate("kv", kv(2500.0, 4e-4), a2)[0].numpy(), a2.x_array(), a2.t_array())
+    from tpm_torch.prior import LearnedPrior
+
+    prior = LearnedPrior.load("kv")
+    e1, _, _ = prior.predict_data([d1], (100, 500), (500, 1500), 400e-6, 0.3e-3)
+    e2, _, _ = prior.predict_data([d2], (100, 500), (500, 1500), 400e-6, 0.3e-3)
+    r12 = fit([d1, d2], "kv", (100, 500), (500, 1500), init="learned", uncertainty="none")
+    r21 = fit([d2, d1], "kv", (100, 500), (500, 1500), init="learned", uncertainty="none")
+    g12, g21 = r12.init["params"]["G0"], r21.init["params"]["G0"]
+    assert g12 == pytest.approx(g21, rel=1e-9)  # symmetric in the datasets
+    lo, hi = sorted([float(e1["G0"][0]), float(e2["G0"][0])])
+    assert lo < hi and lo <= g12 <= hi  # between the two single estimates, i.e. both are used
+    r3 = fit([d1, d2], "kv", (100, 500), (500, 1500), init="learned", n_starts=3, uncertainty="none")
+    assert r3.init["n_starts"] == 3 and r12.init["n_starts"] == 1
+    assert r3.params["G0"] == pytest.approx(2500.0, rel=5e-3)

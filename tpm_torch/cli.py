@@ -117,9 +117,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tpm", description="Twin-peak method for shear wave viscoelasticity.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     parser.add_argument("--quiet", action="store_true", help="do not print warnings")
+    # the same two flags after the command name (SUPPRESS keeps the top-level value otherwise)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+    common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="do not print warnings")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("fit", help="fit rheology parameters to x-t data (several files = one joint fit)")
+    p = sub.add_parser(
+        "fit", parents=[common], help="fit rheology parameters to x-t data (several files = one joint fit)"
+    )
     p.add_argument("files", nargs="+", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
     p.add_argument("--model", default="kv")
     _add_ranges(p)
@@ -139,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="RESULT.json", help="write the full result as JSON")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
 
-    p = sub.add_parser("simulate", help="simulate x-t data and write it in the loader's format")
+    p = sub.add_parser("simulate", parents=[common], help="simulate x-t data and write it in the loader's format")
     p.add_argument("--model", default="kv")
     p.add_argument(
         "--param",
@@ -160,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="FILE", help="output .npz, .mat or .h5")
 
-    p = sub.add_parser("landscape", help="objective (eq. 23) on a 2D parameter grid")
+    p = sub.add_parser("landscape", parents=[common], help="objective (eq. 23) on a 2D parameter grid")
     p.add_argument("files", nargs="+")
     p.add_argument("--model", default="kv")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=LO:HI:N", help="an axis, given twice")
@@ -172,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="OUT.png")
     p.add_argument("--json", action="store_true")
 
-    p = sub.add_parser("plot", help="figures of a data file: x-t, f-k maps, twin peaks, moduli")
+    p = sub.add_parser("plot", parents=[common], help="figures of a data file: x-t, f-k maps, twin peaks, moduli")
     p.add_argument("file")
     p.add_argument("--result", metavar="RESULT.json", help="a result written by 'tpm fit --out' to overlay")
     p.add_argument("--out", required=True, metavar="OUT.png")
@@ -180,12 +186,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_push(p)
     _add_data(p)
 
-    p = sub.add_parser("demo", help="simulate a noisy phantom, fit it, print a table, write figures")
+    p = sub.add_parser("demo", parents=[common], help="simulate a noisy phantom, fit it, print a table, write figures")
     p.add_argument("--out", default="tpm-demo", metavar="DIR")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dims", type=int, choices=(2, 3), default=3, help="dims of the phantom's simulation")
 
-    p = sub.add_parser("moduli", help="storage and loss moduli G'(f), G''(f) by TPM or a model-free baseline")
+    p = sub.add_parser(
+        "moduli", parents=[common], help="storage and loss moduli G'(f), G''(f) by TPM or a model-free baseline"
+    )
     p.add_argument("file")
     p.add_argument("--method", default="tpm", choices=("tpm", "amuse", "fw2dft", "phase-velocity"))
     p.add_argument("--model", default="kv", help="rheology model for --method tpm")
@@ -199,7 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data(p)
     p.add_argument("--json", action="store_true")
 
-    p = sub.add_parser("generate", help="synthetic twin-peak dataset (HDF5 shards, resumable, deterministic)")
+    p = sub.add_parser(
+        "generate", parents=[common], help="synthetic twin-peak dataset (HDF5 shards, resumable, deterministic)"
+    )
     p.add_argument("--model", default="kv")
     p.add_argument("--n", type=int, required=True, help="number of samples")
     p.add_argument("--out", required=True, metavar="DIR")

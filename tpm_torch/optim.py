@@ -93,6 +93,8 @@ def batched_lbfgs(
         f [n], g [n, P] the objectives and gradients there.
     x0 : Tensor [B, P]
         Starting points.
+    max_iter : int
+        Iterations per row (status 2 when reached).
     history : int
         Curvature pairs kept per row.
     gtol : float

@@ -239,7 +239,9 @@ def twin_peaks(
     f_idx, k_idx, df, dk = peak_bins(acq, tuple(float(r) for r in f_range), tuple(float(r) for r in k_range))
     nfx, nft = acq.fft_shape
     ar, ai, cr, ci = _dft_matrices(acq, tuple(int(i) for i in k_idx), tuple(int(i) for i in f_idx), v.dtype, v.device)
-    vt = tapered(v, acq)
+    # peaks do not depend on the scale of v: unit peak magnitude keeps any input away from
+    # overflow and subnormals (the scale is a constant for autograd)
+    vt = tapered(v / _scale(v), acq)
     # f(k): spatial DFT at the few k bins inside k_range, then a padded FFT over every frequency
     rows = torch.fft.fft(torch.complex(torch.matmul(ar, vt), torch.matmul(ai, vt)), n=nft, dim=-1)
     sm = acq.peak_smoothing
@@ -251,6 +253,12 @@ def twin_peaks(
     k_axis = torch.as_tensor(k_idx * dk, dtype=v.dtype, device=v.device)
     f_axis = torch.as_tensor(f_idx * df, dtype=v.dtype, device=v.device)
     return TwinPeaks(k=k_axis, f_of_k=f_of_k, f=f_axis, k_of_f=k_of_f)
+
+
+def _scale(v: Tensor) -> Tensor:
+    """max |v| per acquisition [..., 1, 1] (1 where v is zero), detached."""
+    m = v.detach().abs().amax(dim=(-2, -1), keepdim=True)
+    return torch.where(m > 0, m, torch.ones_like(m))
 
 
 @lru_cache(maxsize=64)
@@ -284,7 +292,7 @@ def outward_fraction(v: Tensor, acquisition: Acquisition, f_range: Sequence[floa
     f_idx = np.arange(max(1, math.ceil(lo / df - 1e-9)), min(nft // 2, math.floor(hi / df + 1e-9)) + 1)
     if f_idx.size == 0:
         f_idx = np.array([max(1, min(nft // 2, round(0.5 * (lo + hi) / df)))])
-    spec_t = torch.fft.rfft(tapered(v, acq), n=nft, dim=-1)[..., torch.as_tensor(f_idx, device=v.device)]
+    spec_t = torch.fft.rfft(tapered(v / _scale(v), acq), n=nft, dim=-1)[..., torch.as_tensor(f_idx, device=v.device)]
     power = torch.fft.ifft(spec_t, n=nfx, dim=-2).abs().square().sum(-1)  # [..., nfx], e^{+ikx}
     half = nfx // 2
     outward = power[..., 1:half].sum(-1)

@@ -263,7 +263,11 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
                 status=word,
                 nit=int(nit[i]),
                 nfev=int(nfev[i]),
-                init={"method": methods[i], "params": {k: float(v[i]) for k, v in init_params.items()}},
+                init={
+                    "method": methods[i],
+                    "params": {k: float(v[i]) for k, v in init_params.items()},
+                    "n_starts": n_s,
+                },
                 measured=meas_i[0] if single else meas_i,
                 fitted=fit_i[0] if single else fit_i,
                 time_s=elapsed / n_prob,

@@ -43,7 +43,8 @@ class FitResult:
         Iterations (L-BFGS iterations and compass moves) and objective evaluations (line searches
         and compass neighbours included; the grid of starts excluded).
     init : dict
-        ``{"method": "grid" | "learned" | "explicit", "params": {...}}``: the start that led to the result.
+        ``{"method": "grid" | "learned" | "explicit", "params": {...}, "n_starts": S}``: the start that
+        led to the result, and how many starts were refined.
     measured, fitted : TwinPeaks or list of TwinPeaks
         Peaks of the data and of the fitted model (a list for joint fits).
     time_s : float

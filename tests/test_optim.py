@@ -1,0 +1,165 @@
+"""Every way the batched L-BFGS and the fit's verification can end, each with its status and message."""
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tpm_torch import SWEData, fit, simulate
+from tpm_torch.fitting.refine import assess, verify
+from tpm_torch.optim import STATUS, batched_lbfgs
+
+D = torch.float64
+
+
+def _quadratic(x, rows):
+    return (x**2).sum(-1), 2 * x
+
+
+def test_convex_problem_converges_on_the_gradient():
+    res = batched_lbfgs(_quadratic, torch.tensor([[3.0, -2.0]], dtype=D), gtol=1e-9)
+    assert int(res.status[0]) == 0 and bool(res.converged[0])
+    assert res.messages[0] == STATUS[0]
+    torch.testing.assert_close(res.x, torch.zeros(1, 2, dtype=D), atol=1e-9, rtol=0)
+
+
+def test_wrong_sign_gradient_is_a_failed_line_search_not_convergence():
+    def wrong(x, rows):
+        return (x**2).sum(-1), -2 * x
+
+    x0 = torch.tensor([[3.0, -2.0]], dtype=D)
+    res = batched_lbfgs(wrong, x0)
+    assert int(res.status[0]) == 5, res.messages
+    assert not bool(res.converged[0])
+    assert "line search" in res.messages[0]
+    torch.testing.assert_close(res.x, x0)  # no step was accepted: every trial went uphill
+
+
+def test_nan_objective_mid_run_is_reported_non_finite():
+    calls = {"n": 0}
+
+    def closure(x, rows):
+        calls["n"] += 1
+        f, g = _quadratic(x - 5.0, rows)
+        if calls["n"] > 3:
+            return torch.full_like(f, math.nan), torch.full_like(g, math.nan)
+        return f, g
+
+    res = batched_lbfgs(closure, torch.zeros(1, 2, dtype=D))
+    assert int(res.status[0]) == 4 and not bool(res.converged[0])
+    assert "not finite" in res.messages[0]
+    assert torch.isfinite(res.fun).all()  # the last finite point is kept
+
+
+def test_nan_at_the_start_is_reported_non_finite():
+    res = batched_lbfgs(lambda x, r: (x.sum(-1) * math.nan, x * math.nan), torch.zeros(2, 2, dtype=D))
+    assert res.status.tolist() == [4, 4] and int(res.nit.max()) == 0
+
+
+def test_flat_objective_stops_at_once_with_zero_gradient():
+    res = batched_lbfgs(lambda x, r: (torch.ones(x.shape[0], dtype=D), torch.zeros_like(x)), torch.ones(1, 2, dtype=D))
+    assert int(res.status[0]) == 0 and int(res.nit[0]) == 0
+
+
+def test_iteration_limit():
+    def rosenbrock(x, rows):
+        a, b = x[:, 0], x[:, 1]
+        f = (1 - a) ** 2 + 100 * (b - a * a) ** 2
+        g = torch.stack([-2 * (1 - a) - 400 * a * (b - a * a), 200 * (b - a * a)], -1)
+        return f, g
+
+    res = batched_lbfgs(rosenbrock, torch.tensor([[-1.2, 1.0]], dtype=D), max_iter=3)
+    assert int(res.status[0]) == 2 and int(res.nit[0]) == 3 and not bool(res.converged[0])
+    full = batched_lbfgs(rosenbrock, torch.tensor([[-1.2, 1.0]], dtype=D), max_iter=200, gtol=1e-8)
+    assert bool(full.converged[0])
+    torch.testing.assert_close(full.x, torch.ones(1, 2, dtype=D), atol=1e-5, rtol=0)
+
+
+def test_documented_options_exist():
+    params = set(inspect.signature(batched_lbfgs).parameters)
+    doc = batched_lbfgs.__doc__ + " ".join(STATUS.values())
+    for word in ("gtol", "ftol", "max_iter", "max_ls", "max_step", "history"):
+        assert word in params and word in doc
+    assert "ftol_ls" not in doc
+
+
+class _FlatObjective:
+    """Stand-in for the fit's Objective whose loss is the same everywhere."""
+
+    def __init__(self, n, value=0.25):
+        from tpm_torch.rheology import get_model
+
+        self.model = get_model("kv")
+        self.bounds = self.model.bounds()
+        self.n, self.value = n, value
+
+    def expanded(self, copies):
+        return _FlatObjective(self.n * copies, self.value)
+
+    def loss(self, u, rows):
+        return torch.full((rows.numel(),), self.value, dtype=D)
+
+
+def test_verification_flags_a_flat_objective_and_assess_refuses_it():
+    obj = _FlatObjective(2)
+    u = torch.zeros(2, 2, dtype=D)
+    ver = verify(obj, u, torch.full((2,), 0.25, dtype=D))
+    assert ver.flat.all() and not ver.passed.any() and ver.moves.sum() == 0
+    ok, word, msg = assess(1, 60, False, True, True, 0.5, [], 0, 0.01)
+    assert (ok, word) == (False, "flat") and "flat" in msg
+
+
+@pytest.mark.parametrize(
+    "args, word",
+    [
+        ((1, 60, True, False, True, 0.01, [], 0, 0.01), "converged"),
+        ((5, 60, True, False, True, 0.01, [], 1, 0.01), "converged"),  # stalled at a kink, verified
+        ((5, 60, False, False, True, 0.01, [], 4, 0.01), "not_verified"),  # stalled off a minimum
+        ((2, 60, True, False, True, 0.01, [], 0, 0.01), "max_iter"),
+        ((4, 60, False, False, False, 0.01, [], 0, 0.01), "non_finite"),
+        ((1, 60, True, False, True, math.nan, [], 0, 0.01), "non_finite"),
+        ((1, 60, True, False, False, 0.01, [], 0, 0.01), "non_finite"),
+        ((0, 60, True, False, True, 0.01, ["G0"], 0, 0.01), "on_bound"),
+    ],
+)
+def test_assess_every_outcome(args, word):
+    ok, got, msg = assess(*args)
+    assert got == word and ok == (word == "converged"), msg
+
+
+@pytest.fixture(scope="module")
+def kv_data(paper_acq):
+    v = simulate("kv", {"G0": torch.tensor([2000.0], dtype=D), "tau": torch.tensor([5e-4], dtype=D)}, paper_acq)[0]
+    return SWEData(v.numpy(), paper_acq.x_array(), paper_acq.t_array())
+
+
+def test_fit_success_is_a_verified_minimum(kv_data):
+    r = fit(kv_data, "kv", init="grid", uncertainty="none")
+    assert r.success and r.status == "converged" and r.verification["passed"]
+    # checkable: every compass neighbour at +-1 % is higher than the end point
+    assert r.verification["lowest_neighbour"] >= r.fun
+    assert r.verification["neighbours"] == 8
+
+
+@pytest.mark.filterwarnings("ignore:poor fit")
+def test_fit_iteration_limit_is_not_success(kv_data):
+    r = fit(kv_data, "kv", init={"G0": 900.0, "tau": 2e-3}, max_iter=1, polish=False, uncertainty="none")
+    assert not r.success and r.status == "max_iter" and "max_iter=1" in r.message
+
+
+def test_fit_on_a_bound_is_not_success(kv_data):
+    r = fit(kv_data, "kv", init="grid", bounds={"G0": (2500.0, 4000.0)}, uncertainty="none")
+    assert not r.success and r.status == "on_bound" and r.on_bound == ["G0"]
+
+
+def test_fit_of_pure_noise_says_how_poor_it_is(paper_acq):
+    rng = np.random.default_rng(3)
+    d = SWEData(rng.standard_normal((paper_acq.nx, paper_acq.nt)), paper_acq.x_array(), paper_acq.t_array())
+    with pytest.warns(UserWarning, match="poor fit"):
+        r = fit(d, "kv", init="grid", uncertainty="none")
+    q = r.quality
+    assert q["poor"] and q["objective"] > 0.3 and max(q["jumps"].values()) > 0.2 and q["outward_fraction"] < 0.6
+    assert "poor match" in r.message and len(q["notes"]) == 3
+    assert r.to_dict()["quality"]["poor"] is True
