@@ -114,3 +114,64 @@ def test_bad_generation_input(tmp_path):
     with pytest.raises(ValueError, match="manifest"):
         TwinPeakDataset(tmp_path / "missing")
     assert set(PRIORS) >= {"kv", "springpot"}
+
+
+def test_generation_survives_sigkill_and_resumes_byte_identical(tmp_path):
+    """A real ``tpm generate`` process killed mid-computation and mid-write; no partial shard is ever
+    readable, and the resumed dataset equals an uninterrupted run byte for byte."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import h5py
+
+    from tpm_torch.datasets import TwinPeakDataset
+
+    def cmd(out):
+        return [
+            sys.executable, "-m", "tpm_torch", "generate", "--model", "kv", "--n", "768", "--shard-size", "256",
+            "--group-size", "64", "--workers", "1", "--seed", "5", "--keep-xt", "--no-progress", "--out", str(out),
+        ]  # fmt: skip
+
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    subprocess.run(cmd(ref), check=True, capture_output=True)
+
+    def start_and_kill(until):
+        proc = subprocess.Popen(cmd(run), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        t_end = time.time() + 120
+        while proc.poll() is None and not until() and time.time() < t_end:
+            time.sleep(0.001)
+        alive = proc.poll() is None
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        return alive
+
+    def no_partial_shard_is_readable():
+        with pytest.raises(ValueError, match="incomplete"):
+            TwinPeakDataset(run)
+        for tmp in run.glob("*.tmp"):
+            try:
+                with h5py.File(tmp, "r") as f:
+                    assert int(f.attrs.get("complete", 0)) != 1
+            except OSError:
+                pass  # not even an HDF5 file yet
+        for shard in run.glob("shard_*.h5"):
+            with h5py.File(shard, "r") as f:  # a shard under its final name is always complete
+                assert int(f.attrs["complete"]) == 1
+
+    # 1: killed while computing shard 1 (shard 0 done, no temporary file yet)
+    assert start_and_kill(lambda: (run / "shard_00000.h5").exists())
+    no_partial_shard_is_readable()
+    # 2: killed while shard 1 is being written to its temporary file
+    assert start_and_kill(lambda: (run / "shard_00001.h5.tmp").exists())
+    assert (run / "shard_00001.h5.tmp").exists() and not (run / "shard_00001.h5").exists()
+    no_partial_shard_is_readable()
+    # resume
+    subprocess.run(cmd(run), check=True, capture_output=True)
+    assert not list(run.glob("*.tmp"))
+    assert _hashes(ref) == _hashes(run) and len(_hashes(run)) == 3
+    m_ref, m_run = (json.loads((d / "manifest.json").read_text()) for d in (ref, run))
+    assert m_ref["shards"] == m_run["shards"]
+    assert len(TwinPeakDataset(run)) == 768

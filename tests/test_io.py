@@ -45,10 +45,9 @@ def test_qiba_aliases_and_units(tmp_path, data):
     np.testing.assert_allclose(back.t, data.t)
     np.testing.assert_allclose(back.v, data.v)
     assert back.meta["variables"] == {"v": "arfidata", "x": "lat", "t": "t"}
-    # without the unit option, mm positions are refused downstream as implausible
-    raw = load(p)
-    with pytest.raises(ValueError, match="metres"):
-        raw.acquisition()
+    # without the unit option, mm positions are refused at once as implausible
+    with pytest.raises(ValueError, match="did you pass mm"):
+        load(p)
 
 
 def test_windows(tmp_path, data):

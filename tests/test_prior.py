@@ -120,3 +120,58 @@ def test_learned_start_of_a_joint_fit_uses_every_dataset(paper_acq):
     r3 = fit([d1, d2], "kv", (100, 500), (500, 1500), init="learned", n_starts=3, uncertainty="none")
     assert r3.init["n_starts"] == 3 and r12.init["n_starts"] == 1
     assert r3.params["G0"] == pytest.approx(2500.0, rel=5e-3)
+
+
+def _copy_checkpoint(tmp_path, name="kv"):
+    import shutil
+
+    src = LearnedPrior.find(name)
+    for suf in (".json", ".safetensors"):
+        shutil.copy(src.with_suffix(suf), tmp_path / f"c{suf}")
+    return tmp_path / "c"
+
+
+def test_checkpoint_integrity(tmp_path, monkeypatch):
+    stem = _copy_checkpoint(tmp_path)
+    weights, meta = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+    good = weights.read_bytes()
+    cfg = json.loads(meta.read_text())
+    # loading never unpickles
+    import pickle
+
+    def no_pickle(*a, **k):
+        raise AssertionError("a checkpoint load must not unpickle")
+
+    monkeypatch.setattr(pickle, "load", no_pickle)
+    monkeypatch.setattr(pickle, "loads", no_pickle)
+    monkeypatch.setattr(torch, "load", no_pickle)
+    LearnedPrior.load(stem)
+    # one flipped byte, a truncated file
+    weights.write_bytes(good[:-100] + bytes([good[-100] ^ 1]) + good[-99:])
+    with pytest.raises(ValueError, match="SHA-256"):
+        LearnedPrior.load(stem)
+    weights.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="SHA-256"):
+        LearnedPrior.load(stem)
+    weights.write_bytes(good)
+    # another architecture in the JSON (the hash matches, the shapes do not)
+    meta.write_text(json.dumps(dict(cfg, architecture=dict(cfg["architecture"], hidden=[64, 64]))))
+    with pytest.raises(ValueError, match="do not fit the architecture"):
+        LearnedPrior.load(stem)
+    # another format version
+    meta.write_text(json.dumps(dict(cfg, format=1)))
+    with pytest.raises(ValueError, match="format 1"):
+        LearnedPrior.load(stem)
+    # the weights of another model under this JSON
+    sp = LearnedPrior.find("springpot").with_suffix(".safetensors").read_bytes()
+    meta.write_text(json.dumps(cfg))
+    weights.write_bytes(sp)
+    with pytest.raises(ValueError, match="SHA-256"):
+        LearnedPrior.load(stem)
+    # a kv checkpoint asked for by another model's name
+    weights.write_bytes(good)
+    (tmp_path / "springpot.json").write_text(meta.read_text())
+    (tmp_path / "springpot.safetensors").write_bytes(good)
+    monkeypatch.setenv("TPM_CHECKPOINTS", str(tmp_path))
+    with pytest.raises(ValueError, match="not 'springpot'"):
+        LearnedPrior.load("springpot")

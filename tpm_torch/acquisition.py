@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Acquisition", "uniform_grid", "next_fast_len", "positive"]
+__all__ = ["Acquisition", "uniform_grid", "next_fast_len", "positive", "check_units"]
 
 _TAPERS = (None, "hann", "tukey")
 
@@ -134,15 +134,7 @@ class Acquisition:
                 f"x must be > 0 (lateral distance from the push axis, m); got x[0]={x0:.6g} m. "
                 "Mirror data from the other side of the push (tpm_torch.io.mirror) first."
             )
-        if x0 + (nx - 1) * dx > 1.0:
-            raise ValueError(f"x reaches {x0 + (nx - 1) * dx:.3g} m; positions must be in metres (did you pass mm?)")
-        if dx < 1e-6:
-            raise ValueError(f"x step {dx:.3g} m is below 1 um; positions must be in metres")
-        if t0 + (nt - 1) * dt > 1.0 or dt > 0.01:
-            raise ValueError(
-                f"t spans up to {t0 + (nt - 1) * dt:.3g} s with step {dt:.3g} s; times must be in "
-                "seconds (did you pass ms?)"
-            )
+        check_units(x0, dx, nx, t0, dt, nt)
         if t0 + (nt - 1) * dt <= 0:
             raise ValueError("t must reach past the push start (t = 0)")
         object.__setattr__(self, "x", tuple(float(x0 + i * dx) for i in range(nx)))
@@ -265,6 +257,22 @@ class Acquisition:
         d = dict(d)
         grid = {k: d.pop(k) for k in ("x0", "dx", "nx", "t0", "dt", "nt")}
         return cls.from_grid(**grid, **d)
+
+
+def check_units(x0: float, dx: float, nx: int, t0: float, dt: float, nt: int) -> None:
+    """Refuse grids that cannot be in metres and seconds (lateral lines of mm to cm, windows of ms)."""
+    x_far = max(abs(x0), abs(x0 + (nx - 1) * dx))
+    if x_far > 1.0:
+        raise ValueError(f"x reaches {x_far:.3g} m; positions must be in metres (did you pass mm?)")
+    if dx < 1e-6:
+        raise ValueError(f"x step {dx:.3g} m is below 1 um; positions must be in metres")
+    if t0 + (nt - 1) * dt > 1.0 or dt > 0.01 or t0 < -1.0:
+        raise ValueError(
+            f"t spans {t0:.3g} to {t0 + (nt - 1) * dt:.3g} s with step {dt:.3g} s; times must be in "
+            "seconds (did you pass ms?)"
+        )
+    if dt < 1e-8:
+        raise ValueError(f"t step {dt:.3g} s is below 10 ns; times must be in seconds")
 
 
 def _canonical(v: Any) -> Any:

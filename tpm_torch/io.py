@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .acquisition import Acquisition, uniform_grid
+from .acquisition import Acquisition, check_units, uniform_grid
 
 __all__ = ["SWEData", "load", "save", "save_json", "mirror", "UNIT_SCALE"]
 
@@ -79,8 +79,9 @@ class SWEData:
             )
         if not np.all(np.isfinite(v)):
             raise ValueError(f"v contains {int(np.sum(~np.isfinite(v)))} NaN or inf values")
-        uniform_grid(self.x, "x", "m")
-        uniform_grid(self.t, "t", "s")
+        x0, dx, nx = uniform_grid(self.x, "x", "m")
+        t0, dt, nt = uniform_grid(self.t, "t", "s")
+        check_units(x0, dx, nx, t0, dt, nt)
         self.v = v
 
     def check_signal(self) -> None:

@@ -11,6 +11,7 @@ model name, prior and protocol domain, dataset size, metrics, version).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -25,18 +26,34 @@ from torch import Tensor, nn
 
 from .features import FeatureGrid, acquisition_descriptors, peak_features
 
-__all__ = ["PriorNet", "LearnedPrior", "checkpoint_dirs", "descriptor_features", "to_box", "from_box"]
+__all__ = [
+    "PriorNet",
+    "LearnedPrior",
+    "checkpoint_dirs",
+    "descriptor_features",
+    "to_box",
+    "from_box",
+    "save_checkpoint",
+    "CHECKPOINT_FORMAT",
+]
 
 _N_DESCRIPTORS = 8
+#: Version of the checkpoint layout (JSON fields and weight names) this release reads and writes.
+CHECKPOINT_FORMAT = 2
 
 
 def checkpoint_dirs() -> list[Path]:
-    """Where checkpoints are looked up: $TPM_CHECKPOINTS, then the repository's checkpoints/."""
+    """Where checkpoints are looked up: $TPM_CHECKPOINTS, the installed ``tpm_torch/checkpoints``
+    (what ``pip install .`` carries), then the repository's top-level ``checkpoints/``."""
     dirs = []
     env = os.environ.get("TPM_CHECKPOINTS")
     if env:
         dirs.append(Path(env))
-    dirs.append(Path(__file__).resolve().parent.parent / "checkpoints")
+    installed = Path(__file__).resolve().parent / "checkpoints"
+    repo = Path(__file__).resolve().parent.parent / "checkpoints"
+    for d in (installed, repo):
+        if d not in dirs:
+            dirs.append(d)
     return dirs
 
 
@@ -149,25 +166,25 @@ class LearnedPrior:
 
     @classmethod
     def load(cls, model_or_path: str | os.PathLike) -> LearnedPrior:
-        """Load by model name (searched in :func:`checkpoint_dirs`) or by path stem."""
-        from safetensors.torch import load_file
+        """Load by model name (searched in :func:`checkpoint_dirs`) or by path stem.
 
+        The JSON is read first; the weights must match its SHA-256, its format version, its model
+        (when loaded by name) and its architecture, else ``ValueError`` says which. Weights are read
+        with safetensors only: loading never unpickles or runs code.
+        """
         stem = Path(model_or_path)
+        by_name = None
         if not (stem.with_suffix(".json").is_file() and stem.with_suffix(".safetensors").is_file()):
             found = cls.find(str(model_or_path))
             if found is None:
                 raise ValueError(
                     f"no learned prior checkpoint {model_or_path!r} (looked in {[str(d) for d in checkpoint_dirs()]})"
                 )
-            stem = found
-        try:
-            config = json.loads(stem.with_suffix(".json").read_text())
-            arch = config["architecture"]
-            net = PriorNet(arch["n_features"], arch["n_params"], arch["hidden"])
-            net.load_state_dict(load_file(str(stem.with_suffix(".safetensors"))), strict=True)
-        except (OSError, KeyError, json.JSONDecodeError, RuntimeError) as exc:
-            raise ValueError(f"{stem}: unreadable prior checkpoint ({type(exc).__name__}: {exc})") from exc
-        return cls(net, config)
+            stem, by_name = found, str(model_or_path)
+        config = read_checkpoint_config(stem)
+        if by_name is not None and config.get("model") != by_name:
+            raise ValueError(f"{stem}.json is a prior for model {config.get('model')!r}, not {by_name!r}")
+        return cls(load_checkpoint_net(stem, config), config)
 
     def save(self, stem: str | os.PathLike) -> None:
         save_checkpoint(self.net, self.config, stem)
@@ -268,15 +285,71 @@ class LearnedPrior:
         return params, torch.cat(valids), spread
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def read_checkpoint_config(stem: str | os.PathLike) -> dict[str, Any]:
+    """The JSON of a checkpoint, checked for the fields and format version this release reads."""
+    stem = Path(stem)
+    try:
+        config = json.loads(stem.with_suffix(".json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{stem}.json: unreadable prior checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(config, dict):
+        raise ValueError(f"{stem}.json: unreadable prior checkpoint (not a JSON object)")
+    fmt = config.get("format")
+    if fmt != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{stem}.json: checkpoint format {fmt!r}, this tpm-torch reads format {CHECKPOINT_FORMAT} "
+            "(retrain it, or use the tpm-torch version that wrote it)"
+        )
+    missing = [k for k in ("model", "parameter_names", "prior", "architecture", "weights_sha256") if k not in config]
+    if missing:
+        raise ValueError(f"{stem}.json: unreadable prior checkpoint (missing {missing})")
+    return config
+
+
+def load_checkpoint_net(stem: str | os.PathLike, config: dict[str, Any]) -> PriorNet:
+    """The network of a checkpoint: SHA-256 checked, safetensors weights, strict state dict."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    stem = Path(stem)
+    weights = stem.with_suffix(".safetensors")
+    try:
+        digest = _sha256(weights)
+    except OSError as exc:
+        raise ValueError(f"{weights}: unreadable prior weights ({exc})") from exc
+    if digest != config["weights_sha256"]:
+        raise ValueError(
+            f"{weights}: SHA-256 {digest[:12]}... does not match {config['weights_sha256'][:12]}... recorded in "
+            f"{stem.name}.json (the weights were altered, truncated or belong to another checkpoint)"
+        )
+    arch = config["architecture"]
+    try:
+        net = PriorNet(**arch)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{stem}.json: bad architecture {arch!r} ({exc})") from exc
+    try:
+        state = load_file(str(weights))
+        net.load_state_dict(state, strict=True)
+    except (SafetensorError, RuntimeError, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{weights}: weights do not fit the architecture {arch} in its JSON ({first})") from exc
+    return net
+
+
 def save_checkpoint(net: PriorNet, config: dict[str, Any], stem: str | os.PathLike) -> tuple[Path, Path]:
-    """Write ``stem.safetensors`` (weights and normalisation buffers) and ``stem.json``."""
+    """Write ``stem.safetensors`` (weights and normalisation buffers) and ``stem.json`` (with their SHA-256)."""
     from safetensors.torch import save_file
 
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    cfg = dict(config)
-    cfg["architecture"] = net.config()
+    weights = stem.with_suffix(".safetensors")
     state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    save_file(state, str(stem.with_suffix(".safetensors")))
+    save_file(state, str(weights))
+    cfg = dict(config)
+    cfg.update(format=CHECKPOINT_FORMAT, architecture=net.config(), weights_sha256=_sha256(weights))
     stem.with_suffix(".json").write_text(json.dumps(cfg, indent=2))
-    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+    return weights, stem.with_suffix(".json")

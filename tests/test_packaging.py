@@ -1,0 +1,44 @@
+"""A plain (non-editable) install carries everything a user needs, the learned priors included."""
+
+import hashlib
+import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_wheel_carries_the_checkpoints(tmp_path):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    if proc.returncode != 0:
+        pytest.skip(f"cannot build a wheel here: {proc.stderr.strip().splitlines()[-1:]}")
+    (whl,) = tmp_path.glob("*.whl")
+    with zipfile.ZipFile(whl) as z:
+        names = set(z.namelist())
+        shipped = sorted(p.stem for p in (ROOT / "checkpoints").glob("*.safetensors"))
+        assert shipped, "no checkpoints in the repository"
+        for stem in shipped:
+            cfg = json.loads(z.read(f"tpm_torch/checkpoints/{stem}.json"))
+            weights = z.read(f"tpm_torch/checkpoints/{stem}.safetensors")
+            assert hashlib.sha256(weights).hexdigest() == cfg["weights_sha256"]
+        assert "training/configs/kv.yaml" in names
+        assert {"tpm_torch/fitting/__init__.py", "tpm_torch/cli.py", "tpm_torch/py.typed"} <= names
