@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import torch
+from machine import machine_line
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, objective, simulate, twin_peaks
 from tpm_torch.forward import get_simulator
@@ -139,6 +140,22 @@ def section_springpot():
             f"| {label} | 2D | {r.params['G0']:.1f} | {r.params['alpha']:.4f} | {pct(r.params['G0'], 2000):+.2f}% | "
             f"{pct(r.params['alpha'], 0.4):+.2f}% | {r.time_s:.2f} | {paper} |"
         )
+    print()
+    draws = 10
+    print(f"Spring-pot, {draws} noise draws (0.30 / 0.007), 2D model; mean |error| (min-max over draws):\n")
+    print("| data | peaks | G0 | alpha | converged |")
+    print("|---|---|---|---|---|")
+    for dims in (2, 3):
+        d = make(acq, "springpot", dims, n=draws, noise=(0.30, 0.007), seed=11, G0=2000.0, alpha=0.4)
+        for smoothing in (0.0, 0.5):
+            rs = fit_batch(d, "springpot", fr, kr, dims=2, init="grid", uncertainty=False, peak_smoothing=smoothing)
+            eg = np.abs([pct(r.params["G0"], 2000) for r in rs])
+            ea = np.abs([pct(r.params["alpha"], 0.4) for r in rs])
+            label = "raw (paper)" if smoothing == 0 else f"peak_smoothing={smoothing}"
+            print(
+                f"| {dims}D | {label} | {eg.mean():.1f} % ({eg.min():.1f}-{eg.max():.1f}) | "
+                f"{ea.mean():.1f} % ({ea.min():.1f}-{ea.max():.1f}) | {sum(r.success for r in rs)}/{draws} |"
+            )
     print()
 
 
@@ -265,7 +282,7 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", choices=sorted(SECTIONS), help="sections to run (default: all)")
     ap.add_argument("--robustness-draws", type=int, default=200)
     args = ap.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads\n")
+    print(machine_line() + "\n")
     for name in args.only or list(SECTIONS):
         t0 = time.perf_counter()
         if name == "robustness":

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import statistics
 import time
 
 import numpy as np
 import torch
+from machine import machine_line
 
 from tpm_torch import Acquisition, Simulator, twin_peaks
 from tpm_torch.forward import radial_kernel, wavenumber_grid
@@ -140,8 +140,7 @@ def main() -> None:
     dev_k = np.abs(pk.k_of_f[0].numpy() - k_np).max()
     t_kern = _timeit(lambda: radial_kernel(acq3, quad3), 1)
 
-    cpu = platform.processor() or platform.machine()
-    print(f"Device: {dev} ({cpu}, {torch.get_num_threads()} threads), torch {torch.__version__}")
+    print(machine_line(str(dev)))
     print(f"Grid: {acq.nx} x {acq.nt} (paper), FFT {acq.fft_shape}, f {F_RANGE} Hz, k {K_RANGE} rad/m\n")
     print(
         "| implementation | dtype | batch | modes | simulate + twin_peaks (ms/sample) | simulate only (ms/sample) "

@@ -18,6 +18,7 @@ import warnings
 
 import numpy as np
 import torch
+from machine import machine_line
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, simulate
 from tpm_torch.datasets import PRIORS, draw_group, draw_parameters
@@ -39,6 +40,7 @@ def main() -> None:
     ap.add_argument("--fits", type=int, default=40)
     ap.add_argument("--groups", type=int, default=24)
     args = ap.parse_args()
+    print(machine_line() + "\n")
     prior = LearnedPrior.load(args.model)
     names = prior.names
     cfg = prior.config

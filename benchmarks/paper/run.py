@@ -10,6 +10,7 @@ tau), Figs. 5/7 (TPM vs AMUSE vs fw2DFT moduli and errors), Fig. 8 (spring-pot).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -26,6 +27,9 @@ from tpm_torch.peaks import twin_peaks  # noqa: E402
 from tpm_torch.plots import plot_fk, plot_landscape, plot_twin_peaks  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from machine import compare, machine_line  # noqa: E402
+
 FIG = ROOT / "docs" / "figures"
 SIGMA_Z = 5e-3
 TAUS = (0.1, 0.3, 0.5, 0.7, 1.0)
@@ -69,9 +73,11 @@ def fig2(out):
     out.append(f"![fig2]({save(fig, 'fig2_fk_twin_peaks.png')})\n")
     c_kf = (2 * np.pi * pk.f / pk.k_of_f).mean().item()
     c_fk = (2 * np.pi * pk.f_of_k / pk.k).mean().item()
+    gap = 100 * (c_kf / c_fk - 1)
     out.append(
         f"Mean phase speed along k(f) {c_kf:.2f} m/s and along f(k) {c_fk:.2f} m/s (sqrt(G0/rho) = 1.41 m/s): "
-        "the two peak curves diverge with viscosity, as in the paper's Fig. 2d.\n"
+        f"the k(f) curve is {abs(gap):.0f} % {'faster' if gap > 0 else 'slower'} than the f(k) curve "
+        f"({'the divergence of the paper' if gap > 0 else 'unlike the paper'}'s Fig. 2d).\n"
     )
 
 
@@ -81,6 +87,7 @@ def fig3(out):
     out.append("|---|---|---|")
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     p = {"G0": torch.tensor([2000.0], dtype=torch.float64), "tau": torch.tensor([5e-4], dtype=torch.float64)}
+    objs = []
     for i, (xmax, tmax) in enumerate(((30e-3, 15e-3), (90e-3, 45e-3))):
         acq = Acquisition.from_grid(
             0.25e-3, 0.25e-3, int(round(xmax / 0.25e-3)), 0.0, 0.1e-3, int(round(tmax / 0.1e-3))
@@ -90,15 +97,18 @@ def fig3(out):
         pt, pf = twin_peaks(vt, acq, (100, 500), (500, 1500)), twin_peaks(vf, acq, (100, 500), (500, 1500))
         plot_twin_peaks(pt, pf, ax=ax[i], label="frequency route")
         ax[i].set_title(f"x_max {xmax * 1e3:.0f} mm, t_max {tmax * 1e3:.0f} ms (dashed: time route)")
+        objs.append(objective(pt, pf).item())
         out.append(
-            f"| {xmax * 1e3:.0f} mm / {tmax * 1e3:.0f} ms | {objective(pt, pf).item():.2e} | "
+            f"| {xmax * 1e3:.0f} mm / {tmax * 1e3:.0f} ms | {objs[-1]:.2e} | "
             f"{((vt - vf).norm() / vt.norm()).item():.2e} |"
         )
     out.append(f"\n![fig3]({save(fig, 'fig3_time_vs_frequency.png')})\n")
+    ratio = objs[0] / objs[1]
     out.append(
-        "Both routes share the wavenumber quadrature, chosen from the window so that it is converged; "
-        "the paper's low-frequency deviation at the smaller window came from its frequency-domain "
-        "model's finite spatial box, which ours does not have, so both windows agree here.\n"
+        "Both routes share the wavenumber quadrature, chosen from the window. The peak mismatch between the "
+        f"routes is {objs[0]:.1e} at the small window and {objs[1]:.1e} at the large one (ratio {ratio:.2f}); "
+        "the paper saw a larger deviation at the small window, from its frequency-domain model's finite "
+        f"spatial box, which ours does not have{'' if ratio < 2 else ', yet ours also deviates more there'}.\n"
     )
 
 
@@ -109,12 +119,15 @@ def table1(out):
         "| tau (ms) | 2D: G0 (kPa) | 2D: tau (ms) | 2D err G0 / tau | paper: G0, tau | paper err | 3D: err G0 / tau |"
     )
     out.append("|---|---|---|---|---|---|---|")
+    err2, err3 = [], []
     for tau in TAUS:
         fr, kr = ranges_for(tau)
         d = data_of(sim(acq, G0=2000.0, tau=tau * 1e-3)[0], acq)
         r2 = fit(d, "kv", fr, kr, dims=2, init="grid", uncertainty=False)
         r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", uncertainty=False)
         pg, pt = PAPER_T1[tau]
+        for errs, r in ((err2, r2), (err3, r3)):
+            errs += [abs(r.params["G0"] / 2000 - 1), abs(r.params["tau"] / (tau * 1e-3) - 1)]
         out.append(
             f"| {tau:.1f} | {r2.params['G0'] / 1e3:.3f} | {r2.params['tau'] * 1e3:.3f} | "
             f"{100 * (r2.params['G0'] / 2000 - 1):+.1f}% / {100 * (r2.params['tau'] / (tau * 1e-3) - 1):+.1f}% | "
@@ -123,8 +136,9 @@ def table1(out):
         )
     out.append(
         "\nDifferences from the paper: its 3D data came from a Field II push (F/N 1.25, 0.5 dB/cm/MHz) "
-        "whose axial profile is not our 5 mm Gaussian, so the 2D-model bias differs in size; with the "
-        "right push_sigma_z our 3D model removes it.\n"
+        "whose axial profile is not our 5 mm Gaussian, so the 2D-model bias differs in size. Largest "
+        f"|error| over both parameters: 2D model {100 * max(err2):.2f} %, 3D model with the right "
+        f"push_sigma_z {100 * max(err3):.3f} %.\n"
     )
 
 
@@ -182,9 +196,12 @@ def fig6(out, draws):
         ax[j].set_xlabel("tau (ms)")
         ax[j].set_ylabel(f"|{name} error| (%)")
     out.append(f"\n![fig6]({save(fig, 'fig6cd_noise_errors.png')})\n")
+    g_mean = [np.abs(s[0]).mean() for s in stats]
+    trend = "grow" if all(b >= a for a, b in zip(g_mean, g_mean[1:])) else "vary"
     out.append(
-        "Our G0 errors on 3D data grow with tau (the 2D-model bias of Table 1 adds to the noise); "
-        "on 2D data the noise alone gives < 5 % (README).\n"
+        f"Mean |G0 error| on 3D data goes from {g_mean[0]:.1f} % at tau {TAUS[0]} ms to {g_mean[-1]:.1f} % at "
+        f"{TAUS[-1]} ms (they {trend} with tau; the 2D-model bias of Table 1 adds to the noise); "
+        f"{sum(g < 5 for g in g_mean)} of {len(TAUS)} tau values are below the paper's 5 %.\n"
     )
     return stats
 
@@ -195,11 +212,18 @@ def fig5_7(out, draws):
     f_true = np.linspace(100, 500, 41)
     w = 2 * np.pi * f_true
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    rows = []
+    rows, band_err = [], {}
     for col, noise in enumerate((None, (0.30, 0.007))):
         d = data_of(sim(acq, noise=noise, seed=42, G0=2000.0, tau=5e-4)[0], acq)
         r = fit(d, "kv", (100, 500), (500, 1500), init="grid", uncertainty=False)
         mods = [tpm_moduli(r, f_true), amuse(d.v, acq, (100, 500)), fw2dft(d.v, acq, (100, 500))]
+        if noise is None:
+            # relative error of |G*| in the lower and upper halves of the band, per method (Fig. 5)
+            g_true = 2000.0 * np.abs(1 + 1j * w * 5e-4)
+            for m in mods:
+                gm = np.interp(f_true, m.f, np.abs(m.storage + 1j * m.loss))
+                e = np.abs(gm / g_true - 1)
+                band_err[m.method] = (np.nanmedian(e[f_true < 300]), np.nanmedian(e[f_true >= 300]))
         for m, style in zip(mods, ("r-", "b:o", "g:s")):
             ax[col].plot(m.f, m.storage / 1e3, style, ms=3, label=f"G' {m.method}")
             ax[col].plot(m.f, m.loss / 1e3, style, ms=3, alpha=0.5, label=f"G'' {m.method}")
@@ -228,6 +252,7 @@ def fig5_7(out, draws):
         "| tau (ms) | TPM 2D G0 | TPM 3D G0 | AMUSE G0 | fw2DFT G0 | TPM 2D tau | TPM 3D tau | AMUSE tau | fw2DFT tau |"
     )
     out.append("|---|---|---|---|---|---|---|---|---|")
+    means = {m: [] for m in ("tpm", "tpm3", "amuse", "fw2dft")}
     for tau in TAUS:
         fr, kr = ranges_for(tau)
         v = sim(acq, n=draws, noise=(0.30, 0.007), seed=int(tau * 1000) + 7, G0=2000.0, tau=tau * 1e-3)
@@ -244,12 +269,27 @@ def fig5_7(out, draws):
                 errs[name][0].append(abs(p["G0"] / 2000 - 1) * 100)
                 errs[name][1].append(abs(p["tau"] / (tau * 1e-3) - 1) * 100)
         cells = [f"{np.nanmean(errs[m][0]):.1f}%" for m in errs] + [f"{np.nanmean(errs[m][1]):.1f}%" for m in errs]
+        for m in errs:
+            means[m].append((np.nanmean(errs[m][0]), np.nanmean(errs[m][1])))
         out.append(f"| {tau:.1f} | " + " | ".join(cells) + " |")
+    band = "; ".join(
+        f"{m} {100 * lo:.1f} % below 300 Hz and {100 * hi:.1f} % above" for m, (lo, hi) in band_err.items()
+    )
+    avg = {m: (np.mean([a for a, _ in v]), np.mean([b for _, b in v])) for m, v in means.items()}
+    names = {"tpm": "TPM 2D", "tpm3": "TPM 3D", "amuse": "AMUSE", "fw2dft": "fw2DFT"}
+    best_g = min(avg, key=lambda m: avg[m][0])
+    best_t = min(avg, key=lambda m: avg[m][1])
     out.append(
-        "\nAs in the paper (Fig. 5), AMUSE's moduli degrade at low frequencies and fw2DFT's at high frequencies, "
-        "while TPM's follow the model across the band. After a Kelvin-Voigt post-fit, though, fw2DFT's G0 is "
-        "closer than 2D TPM's in our runs: 2D TPM carries the 2D-model bias on 3D data (Table 1), which the 3D "
-        "model removes; see the TPM 3D columns. This differs from the paper's Fig. 7, where TPM was best.\n"
+        f"\nNoise-free moduli (Fig. 5), median |G*| error: {band}. Mean |error| over all tau: "
+        + ", ".join(f"{names[m]} G0 {g:.1f} % / tau {t:.1f} %" for m, (g, t) in avg.items())
+        + f". Lowest G0 error: {names[best_g]}; lowest tau error: {names[best_t]}"
+        + (
+            " (the paper's Fig. 7 found TPM best for both)."
+            if {best_g, best_t} - {"tpm", "tpm3"}
+            else ", as in the paper's Fig. 7."
+        )
+        + f" 2D TPM's G0 error is {compare(avg['tpm'][0], avg['fw2dft'][0], 'lower than', 'higher than', 'equal to')}"
+        " fw2DFT's; on 3D data 2D TPM carries the 2D-model bias of Table 1, which the 3D model removes.\n"
     )
 
 
@@ -276,7 +316,9 @@ def fig8(out):
         f"{100 * (r.params['alpha'] / 0.4 - 1):+.2f}% |"
     )
     out.append("| paper | 1975.2 | 0.4070 | -1.24% | +1.75% |\n")
-    out.append("A single noise draw: the alpha error varies from draw to draw by several percent (README).\n")
+    out.append(
+        "One noise draw (seed 8); the spread over draws is in `python benchmarks/accuracy.py --only springpot`.\n"
+    )
     return d
 
 
@@ -288,7 +330,7 @@ def main() -> None:
     t0 = time.perf_counter()
     out = [
         "# Reproduction of the paper's in silico results\n",
-        "Generated by `python benchmarks/paper/run.py` (2-core CPU, torch CPU). Paper numbers beside ours.\n",
+        f"Generated by `python benchmarks/paper/run.py`. {machine_line()} Paper numbers beside ours.\n",
     ]
     fig2(out)
     fig3(out)
