@@ -107,3 +107,22 @@ def test_save_json_handles_nan(tmp_path):
 
     p = save_json(tmp_path / "r.json", {"a": float("nan"), "b": np.arange(3)})
     assert json.loads(p.read_text()) == {"a": None, "b": [0, 1, 2]}
+
+
+def test_a_mat_file_that_crashes_scipys_reader_is_an_error(tmp_path):
+    """An invalid element type code makes scipy's MATLAB v5 reader segfault; here it is one ValueError."""
+    import io
+    import struct
+
+    buf = io.BytesIO()
+    t = 0.25e-3 * np.arange(40)
+    savemat(buf, {"v": np.ones((16, 40)), "x": 1e-3 + 0.5e-3 * np.arange(16), "t": t})
+    raw = bytearray(buf.getvalue())
+    tag = struct.pack("<II", 9, t.size * 8)  # miDOUBLE tag of t's real part
+    i = raw.rfind(tag)
+    assert i > 0
+    raw[i] = 251  # no such MATLAB data type
+    bad = tmp_path / "crash.mat"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="cannot read file"):
+        load(bad)

@@ -156,18 +156,73 @@ def _read_raw(path: Path) -> dict[str, np.ndarray]:
             return {k: np.asarray(z[k]) for k in z.files}
     if suffix == ".mat":
         import h5py
-        from scipy.io import loadmat
 
         if h5py.is_hdf5(path):  # MATLAB v7.3
             return _read_h5(path, matlab=True)
-        try:
-            raw = loadmat(path)
-            return {k: np.asarray(v) for k, v in raw.items() if not k.startswith("__")}
-        except NotImplementedError:  # MATLAB v7.3 files are HDF5
-            return _read_h5(path, matlab=True)
+        return _loadmat_isolated(path)
     if suffix in (".h5", ".hdf5"):
         return _read_h5(path, matlab=False)
     raise ValueError(f"{path}: unsupported file type {suffix!r}; use .npz, .mat, .h5 or .hdf5")
+
+
+def _loadmat(path: str) -> tuple[bool, Any]:
+    """(True, arrays) or (False, reason) from scipy's MATLAB v5 reader."""
+    from scipy.io import loadmat
+
+    try:
+        raw = loadmat(path)
+    except NotImplementedError:
+        return False, "v7.3"
+    except Exception as exc:  # corrupt file: the reason travels back as text
+        return False, f"{type(exc).__name__}: {exc}"
+    return True, {k: np.asarray(v) for k, v in raw.items() if not k.startswith("__")}
+
+
+def _loadmat_child(path: str, conn) -> None:
+    import faulthandler
+
+    faulthandler.disable()  # a crash here is reported by the parent, in one line
+    conn.send(_loadmat(path))
+    conn.close()
+
+
+def _loadmat_isolated(path: Path) -> dict[str, np.ndarray]:
+    """scipy's MATLAB v5 reader in a forked child process.
+
+    Some corrupt files (e.g. an invalid element type code) crash that reader with a segmentation
+    fault; in a child process the crash becomes an error message instead of the end of the caller.
+    Where ``fork`` is not available the reader runs in this process.
+    """
+    import multiprocessing as mp
+    import warnings
+
+    if "fork" not in mp.get_all_start_methods():
+        ok, out = _loadmat(str(path))
+    else:
+        ctx = mp.get_context("fork")
+        recv, send = ctx.Pipe(duplex=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # fork of a multi-threaded process
+            proc = ctx.Process(target=_loadmat_child, args=(str(path), send), daemon=True)
+            proc.start()
+        send.close()
+        try:
+            ok, out = recv.recv()
+        except EOFError:
+            ok, out = None, None
+        finally:
+            recv.close()
+            proc.join()
+        if ok is None:
+            raise ValueError(
+                f"{path}: cannot read file (the MATLAB v5 reader crashed on it, exit code "
+                f"{proc.exitcode}; corrupt file?)"
+            )
+    if ok:
+        return out
+    if out == "v7.3":  # MATLAB v7.3 files are HDF5
+        return _read_h5(path, matlab=True)
+    raise ValueError(f"{path}: cannot read file ({out})")
 
 
 def _read_h5(path: Path, matlab: bool) -> dict[str, np.ndarray]:
