@@ -242,10 +242,13 @@ def test_modal_response_limits():
 def test_buffers_and_device_moves(paper_acq):
     sim = Simulator(paper_acq, "kv", 2, "time", torch.float32)
     names = set(dict(sim.named_buffers()))
-    assert {"kappa", "kernel_t", "eval_times", "idx_on", "idx_off"} <= names
-    sim64 = Simulator(paper_acq, "kv", 2, "time", torch.float32).double()
+    assert {"kappa", "kernel_t", "row_gather"} <= names
+    sim.twin_peaks(kv(2000.0, 5e-4, torch.float32), (100, 500), (500, 1500))  # caches float32 operators
+    sim64 = sim.double()
     v = sim64(kv(2000.0, 5e-4))
     assert v.dtype == torch.float64
+    pk = sim64.twin_peaks(kv(2000.0, 5e-4), (100, 500), (500, 1500))
+    assert pk.f_of_k.dtype == torch.float64
 
 
 def test_unaligned_push_and_late_window():
@@ -384,3 +387,98 @@ def test_a_sample_does_not_depend_on_its_batch_mates(paper_acq, model, sample, c
     pb = twin_peaks(vb, acq, (100, 500), (500, 1500))
     torch.testing.assert_close(pb.f_of_k, p1.f_of_k, rtol=1e-12, atol=0)
     torch.testing.assert_close(pb.k_of_f, p1.k_of_f, rtol=1e-12, atol=0)
+
+
+_WINDOWS = {
+    "paper": (Acquisition.paper(), (100, 500), (500, 1500)),
+    "ex_vivo": (Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40), (20, 200), (100, 1200)),
+    "pre_push_samples_taper": (
+        Acquisition.from_grid(1e-3, 0.2e-3, 50, -1e-3, 0.13e-3, 90, push_duration=333e-6, taper="hann"),
+        (50, 400),
+        (300, 2000),
+    ),
+    "smoothing_padding": (Acquisition.paper(peak_smoothing=0.7, pad_factor=2.5), (100, 500), (500, 1500)),
+}
+
+
+@pytest.mark.parametrize("window", sorted(_WINDOWS))
+def test_factorised_modal_velocity_matches_the_closed_form(window):
+    """The block factorisation (addition formula and recurrences) against g(t) - g(t - T) evaluated at every
+    sample from the closed form, for every damping regime."""
+    from tpm_torch.forward import get_simulator, kv_modal_velocity
+
+    acq = _WINDOWS[window][0]
+    sim = get_simulator(acq, "kv", 2, "auto", torch.float64)
+    c2 = torch.tensor([0.5, 2.0, 8.0, 45.0, 2.0, 2.0], dtype=torch.float64)
+    tau = torch.tensor([2e-3, 5e-4, 1e-4, 1e-6, 0.0, 1e-2], dtype=torch.float64)
+    t = torch.tensor(acq.t_array())
+
+    def g(tt):
+        return kv_impulse_response(sim.kappa, c2, tau, tt.clamp_min(0)) * (tt > 0)[None, :, None]
+
+    ref = g(t) - g(t - acq.push_duration)
+    got = kv_modal_velocity(sim.kappa, c2, tau, sim.blocks)
+    scale = ref.abs().amax(dim=(1, 2), keepdim=True)
+    assert float(((got - ref).abs() / scale).max()) < 1e-12
+
+
+@pytest.mark.parametrize("window", sorted(_WINDOWS))
+@pytest.mark.parametrize(
+    "model, params",
+    [
+        ("kv", {"G0": [800.0, 2500.0, 9000.0], "tau": [1.5e-3, 4e-4, 5e-5]}),
+        ("springpot", {"G0": [1500.0, 4000.0], "alpha": [0.2, 0.6]}),
+    ],
+)
+def test_fused_twin_peaks_equal_the_peaks_of_v(window, model, params):
+    """Simulator.twin_peaks (no v formed) gives the peaks of twin_peaks(simulate(...)) to rounding."""
+    from tpm_torch.forward import get_simulator
+
+    acq, fr, kr = _WINDOWS[window]
+    sim = get_simulator(acq, model, 2, "auto", torch.float64)
+    p = {k: torch.tensor(v, dtype=torch.float64) for k, v in params.items()}
+    fused = sim.twin_peaks(p, fr, kr)
+    direct = twin_peaks(sim(p), acq, fr, kr)
+    torch.testing.assert_close(fused.f_of_k, direct.f_of_k, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(fused.k_of_f, direct.k_of_f, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(fused.k, direct.k)
+    # float32 agrees with float64 to well below a bin
+    sim32 = get_simulator(acq, model, 2, "auto", torch.float32)
+    p32 = {k: v.float() for k, v in p.items()}
+    f32 = sim32.twin_peaks(p32, fr, kr)
+    df, dk = float(fused.f[1] - fused.f[0]), float(fused.k[1] - fused.k[0])
+    assert float((f32.f_of_k.double() - fused.f_of_k).abs().max()) < 2e-3 * df
+    assert float((f32.k_of_f.double() - fused.k_of_f).abs().max()) < 2e-3 * dk
+
+
+def test_fused_3d_peaks_equal_the_peaks_of_v():
+    from tpm_torch.forward import get_simulator
+
+    acq = Acquisition.paper(push_sigma_z=5e-3)
+    sim = get_simulator(acq, "kv", 3, "auto", torch.float64)
+    p = kv([1500.0, 6000.0], [6e-4, 2e-4])
+    fused = sim.twin_peaks(p, F_RANGE, K_RANGE)
+    direct = twin_peaks(sim(p), acq, F_RANGE, K_RANGE)
+    torch.testing.assert_close(fused.f_of_k, direct.f_of_k, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(fused.k_of_f, direct.k_of_f, rtol=1e-9, atol=1e-9)
+
+
+def test_fused_peak_gradients_match_finite_differences(paper_acq):
+    from tpm_torch.forward import get_simulator
+
+    sim = get_simulator(paper_acq, "kv", 2, "auto", torch.float64)
+    G0 = torch.tensor([2000.0], dtype=torch.float64, requires_grad=True)
+    tau = torch.tensor([5e-4], dtype=torch.float64, requires_grad=True)
+    pk = sim.twin_peaks({"G0": G0, "tau": tau}, F_RANGE, K_RANGE)
+    w = torch.linspace(0.5, 1.5, pk.f_of_k.shape[-1], dtype=torch.float64)
+    (pk.f_of_k * w).sum().backward()
+
+    def val(g0, t):
+        with torch.no_grad():
+            return float((sim.twin_peaks(kv(g0, t), F_RANGE, K_RANGE).f_of_k * w).sum())
+
+    h = 1e-4
+    fd_g = (val(2000.0 * (1 + h), 5e-4) - val(2000.0 * (1 - h), 5e-4)) / (2 * 2000.0 * h)
+    fd_t = (val(2000.0, 5e-4 * (1 + h)) - val(2000.0, 5e-4 * (1 - h))) / (2 * 5e-4 * h)
+    assert float(G0.grad) == pytest.approx(fd_g, rel=2e-2)
+    assert float(tau.grad) == pytest.approx(fd_t, rel=2e-2)

@@ -24,8 +24,9 @@ Discretisation rule (:func:`wavenumber_grid`): a midpoint rule in kappa with ste
 dkappa = 2 pi / R where R = 1.2 (x_max + c_max t_max + 4 sigma [+ min(4 sigma_z, c_max t_max)]),
 so the spurious images of a uniform radial quadrature (which sit R away) cannot reach the window
 before t_max for any wave speed up to ``Acquisition.max_wave_speed`` (c_max); the sum stops where the
-push spectrum has decayed to 1e-7 (kappa_max = 5.68 / sigma, and sqrt(that^2 + (5.68/sigma_z)^2) in
-3D).
+push spectrum has decayed to 1e-4 (kappa_max = 4.29 / sigma, and sqrt(that^2 + (4.29/sigma_z)^2) in
+3D): on the paper grid, a cut-off at 1e-7 instead changes v by < 2e-5 and the twin peaks by < 5e-6
+in eq. 23 terms, far below the error of the wavenumber step.
 
 Two temporal routes share K:
 
@@ -53,7 +54,9 @@ import torch
 from scipy import special
 from torch import Tensor, nn
 
+from ._batching import in_chunks
 from .acquisition import Acquisition, next_fast_len
+from .peaks import CrossPlan, TwinPeaks, cross_plan
 from .rheology import KelvinVoigt, RheologyModel, get_model
 
 __all__ = [
@@ -61,12 +64,14 @@ __all__ = [
     "wavenumber_grid",
     "radial_kernel",
     "kv_impulse_response",
-    "in_chunks",
+    "kv_modal_velocity",
+    "damped_pair",
+    "time_blocks",
     "Simulator",
     "simulate",
 ]
 
-_SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e7))  # exp(-(k sigma)^2 / 2) = 1e-7
+_SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
 _GL_NODES = 96
 _CHUNK_ELEMENTS = 2**19
@@ -137,18 +142,6 @@ def _check_dims(acq: Acquisition, dims: int) -> None:
 # modal responses
 
 
-def in_chunks(fn, n: int, per: int, *args: Tensor) -> Tensor:
-    """``fn(*[a[i:i + per] for a in args])`` over row chunks of the batch, concatenated along dim 0.
-
-    The forward model evaluates a few samples at a time so that its [b, times, kappa]
-    intermediates stay in cache; every row is computed from its own inputs only.
-    """
-    per = max(1, int(per))
-    if n <= per:
-        return fn(*args)
-    return torch.cat([fn(*(a[i : i + per] for a in args)) for i in range(0, n, per)])
-
-
 def kv_impulse_response(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> Tensor:
     """Impulse response g(kappa, t) of u'' + c^2 kappa^2 tau u' + c^2 kappa^2 u = delta(t).
 
@@ -193,22 +186,209 @@ def kv_impulse_response(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -
     return decay * torch.where(under[:, None, :], osc_under, osc_over)
 
 
-@lru_cache(maxsize=32)
-def _time_plan(t0: float, dt: float, nt: int, push_duration: float):
-    """Evaluation times (>= 0) covering t_n and t_n - T, with gather indices for both."""
+def damped_pair(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> tuple[Tensor, Tensor]:
+    """The two fundamental solutions of u'' + 2 a u' + wn^2 u = 0 on ``times`` (>= 0), per mode.
+
+    With wn^2 = c^2 kappa^2, a = wn^2 tau / 2 and b = wn^2 - a^2, returns
+    C(t) = e^{-a t} cos(q t) and S(t) = e^{-a t} sin(q t) / q (q = sqrt(b); cosh and sinh with
+    s = sqrt(-b) when overdamped; 1 and t at critical damping), so that S is the impulse response g
+    and, for any t1, t2 >= 0, S(t1 + t2) = S(t1) C(t2) + C(t1) S(t2) in every damping regime. The
+    overdamped forms use lambda_s = wn^2 / (a + s) and expm1, so no value overflows or cancels.
+
+    Parameters
+    ----------
+    kappa : Tensor [nk]
+    c2, tau : Tensor [B]
+    times : Tensor [nT]
+
+    Returns
+    -------
+    (C, S) : Tensor [B, nT, nk] each (S in s)
+    """
+    k2 = kappa * kappa
+    wn2 = c2[:, None, None] * k2[None, None, :]  # [B, 1, nk]
+    a = 0.5 * wn2 * tau[:, None, None]
+    b = wn2 - a * a
+    under = b > 0
+    one = torch.ones_like(b)
+    q = torch.sqrt(torch.where(under, b, one))
+    s = torch.sqrt(torch.where(under, one, -b))
+    s_pos = s > 0
+    s_safe = torch.where(s_pos, s, one)
+    lam_s = wn2 / (a + s)  # slow overdamped rate, cancellation-free form of a - s
+    t = times[None, :, None]
+    # exponents below -40 are clamped: the factor is then < 5e-18 (negligible) instead of a
+    # subnormal float, whose arithmetic is orders of magnitude slower on CPUs
+    decay = torch.exp(torch.clamp(-torch.where(under, a, lam_s) * t, min=-40.0))
+    qt = q * t
+    e2 = torch.exp(torch.clamp(-2.0 * s * t, min=-40.0))
+    sinh_part = torch.where(s_pos, -torch.expm1(-2.0 * s_safe * t) / (2.0 * s_safe), t)
+    c_part = torch.where(under, torch.cos(qt), 0.5 * (1.0 + e2))
+    s_part = torch.where(under, torch.sin(qt) / q, sinh_part)
+    return decay * c_part, decay * s_part
+
+
+@dataclass(frozen=True)
+class TimeBlocks:
+    """How the acquisition times split into blocks for the factorised modal response.
+
+    Samples at t <= 0 are zero; the others fall in a *push-on* range (0 < t <= T: only g(t)) and a
+    *push-off* range (t > T: g(t) - g(t - T)). Each range is cut into ``counts[r]`` blocks of
+    ``length`` consecutive samples from ``range_starts[r]``; within a block t = start + beta dt.
+    The blocks, flattened, form a padded time axis of ``n_padded`` rows; ``gather`` [nt - n_zero]
+    gives the row of each sample on it and ``valid`` [n_padded] marks the rows that are samples.
+    """
+
+    length: int
+    range_starts: tuple[float, ...]
+    counts: tuple[int, ...]
+    off: tuple[bool, ...]
+    gather: np.ndarray
+    valid: np.ndarray
+    n_zero: int
+    dt: float
+    push_duration: float
+
+    @property
+    def n_padded(self) -> int:
+        return sum(self.counts) * self.length
+
+
+@lru_cache(maxsize=64)
+def time_blocks(t0: float, dt: float, nt: int, push_duration: float) -> TimeBlocks:
+    """The :class:`TimeBlocks` of a uniform time grid (block length about sqrt(nt))."""
     t = t0 + dt * np.arange(nt)
-    cand = np.concatenate([t[t > 0], (t - push_duration)[t > push_duration]])
-    # merge times that coincide to within a millionth of a sample
-    keys = np.round(cand / (dt * 1e-6)).astype(np.int64)
-    uniq, inv = np.unique(keys, return_inverse=True)
-    te = uniq * (dt * 1e-6)
-    zero = len(te)  # index of an appended zero row
-    n_on = int(np.sum(t > 0))
-    idx_on = np.full(nt, zero)
-    idx_on[t > 0] = inv[:n_on]
-    idx_off = np.full(nt, zero)
-    idx_off[t > push_duration] = inv[n_on:]
-    return te, idx_on, idx_off
+    tol = 1e-9 * dt
+    n_zero = int(np.sum(t <= tol))
+    n_on_end = int(np.sum(t <= push_duration + tol))
+    length = max(2, int(math.ceil(math.sqrt(nt))))
+    starts, counts, off, gather = [], [], [], []
+    for lo, hi, is_off in ((n_zero, n_on_end, False), (n_on_end, nt, True)):
+        if hi <= lo:
+            continue
+        first = sum(counts) * length
+        starts.append(float(t[lo]))
+        counts.append(int(math.ceil((hi - lo) / length)))
+        off.append(is_off)
+        gather.extend(first + np.arange(hi - lo))
+    gather = np.asarray(gather, np.int64)
+    valid = np.zeros(sum(counts) * length, bool)
+    valid[gather] = True
+    return TimeBlocks(length, tuple(starts), tuple(counts), tuple(off), gather, valid, n_zero, dt, push_duration)
+
+
+def _series(c0: Tensor, s0: Tensor, ch: Tensor, sh: Tensor, b: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """(C, S) at t0, t0 + h, ..., t0 + (n - 1) h: two [n, B, nk] tensors, from (C, S)(t0) and
+    (C, S)(h) [B, nk] by the addition formula of :func:`damped_pair`,
+    C(t + h) = C(t) C(h) - b S(t) S(h) and S(t + h) = S(t) C(h) + C(t) S(h).
+
+    The known points are advanced by the span known so far (doubling), so n points take log2(n)
+    batched steps.
+    """
+    if _needs_grad(c0, s0, ch, sh, b):
+        cs, ss = [c0[None]], [s0[None]]
+        known = 1
+        while known < n:
+            take = min(known, n - known)
+            c, s_ = torch.cat(cs)[:take], torch.cat(ss)[:take]
+            cs.append(c * ch - b * s_ * sh)
+            ss.append(s_ * ch + c * sh)
+            known += take
+            if known < n:
+                ch, sh = ch * ch - b * sh * sh, 2.0 * ch * sh
+        return torch.cat(cs), torch.cat(ss)
+    # no autograd: write into preallocated outputs (no concatenation copies)
+    cs = c0.new_empty(n, *c0.shape)
+    ss = c0.new_empty(n, *c0.shape)
+    cs[0], ss[0] = c0, s0
+    known = 1
+    while known < n:
+        take = min(known, n - known)
+        c, s_ = cs[:take], ss[:take]
+        bsh = b * sh
+        torch.mul(c, ch, out=cs[known : known + take]).addcmul_(s_, bsh, value=-1.0)
+        torch.mul(s_, ch, out=ss[known : known + take]).addcmul_(c, sh)
+        known += take
+        if known < n:  # (C, S) of twice the span
+            ch, sh = ch * ch - bsh * sh, 2.0 * ch * sh
+    return cs, ss
+
+
+def _needs_grad(*tensors: Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def kv_modal_factors(
+    kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Factors of the Kelvin-Voigt modal velocity on the padded block time axis.
+
+    m(kappa, start_a + beta dt) = U[a] C(beta dt) + W[a] S(beta dt), with U, W the values of
+    g(t) - g(t - T) H(t - T) and of its C-companion at the block starts. The transcendental
+    functions are evaluated at five times (dt, the block step, the range starts and those minus T);
+    every other value follows from the addition formula, whose step matrix has eigenvalues
+    e^{-lambda h} <= 1 in every damping regime (no growth of rounding errors).
+
+    Returns
+    -------
+    (U, W, C_in, S_in) : Tensors [NA, B, nk], [NA, B, nk], [L, B, nk], [L, B, nk] (time outermost)
+    """
+    ln, dt = blocks.length, blocks.dt
+    times = [dt, ln * dt]
+    for start, is_off in zip(blocks.range_starts, blocks.off):
+        times.append(start)
+        if is_off:
+            times.append(start - blocks.push_duration)
+    cd, sd = damped_pair(kappa, c2, tau, torch.tensor(times, dtype=kappa.dtype, device=kappa.device))
+    cd, sd = cd.transpose(0, 1).contiguous(), sd.transpose(0, 1).contiguous()  # [times, B, nk]
+    wn2 = c2[:, None] * (kappa * kappa)[None, :]
+    half = 0.5 * wn2 * tau[:, None]
+    bq = wn2 - half * half  # [B, nk]
+    c_in, s_in = _series(torch.ones_like(bq), torch.zeros_like(bq), cd[0], sd[0], bq, ln)
+    # every block series shares the step L dt: one call advances all of them together
+    cb, sb = _series(cd[2:], sd[2:], cd[1], sd[1], bq, max(blocks.counts))  # [n, series, B, nk]
+    us, ws, j = [], [], 0
+    for count, is_off in zip(blocks.counts, blocks.off):
+        c_a, s_a = cb[:count, j], sb[:count, j]
+        j += 1
+        if is_off:
+            c_a, s_a = c_a - cb[:count, j], s_a - sb[:count, j]
+            j += 1
+        us.append(s_a)
+        ws.append(c_a)
+    return torch.cat(us), torch.cat(ws), c_in, s_in
+
+
+def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor) -> Tensor:
+    """m on the padded block time axis [B, NA * L, nk] (one contiguous matrix per sample), from the
+    factors of :func:`kv_modal_factors`."""
+    na, b, nk = u.shape
+    ln = c_in.shape[0]
+    u, w = u.transpose(0, 1), w.transpose(0, 1)  # [B, NA, nk]
+    c_in, s_in = c_in.transpose(0, 1).contiguous(), s_in.transpose(0, 1).contiguous()  # [B, L, nk]
+    if b <= 4 or _needs_grad(u, w, c_in, s_in):
+        # one broadcast expression: fewest operations (small batches, autograd)
+        m = torch.addcmul(u[:, :, None] * c_in[:, None], w[:, :, None], s_in[:, None])
+        return m.reshape(b, na * ln, nk)
+    m = u.new_empty(b, na, ln, nk)
+    # one block at a time: each operation broadcasts a single row of factors (a fast path)
+    for a in range(na):
+        torch.mul(c_in, u[:, a : a + 1], out=m[:, a])
+        m[:, a].addcmul_(s_in, w[:, a : a + 1])
+    return m.view(b, na * ln, nk)
+
+
+def _to_sample_times(y: Tensor, blocks: TimeBlocks) -> Tensor:
+    """[B, n_padded, ...] on the padded block axis -> [B, nt, ...] on the samples (zeros for t <= 0)."""
+    y = y.index_select(1, torch.as_tensor(blocks.gather, device=y.device))
+    if blocks.n_zero:
+        y = torch.cat([y.new_zeros(y.shape[0], blocks.n_zero, *y.shape[2:]), y], 1)
+    return y
+
+
+def kv_modal_velocity(kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks) -> Tensor:
+    """Modal velocity m(kappa, t_n) = g(t_n) - g(t_n - T) H(t_n - T) [B, nt, nk] (Kelvin-Voigt)."""
+    return _to_sample_times(kv_modal_blocks(*kv_modal_factors(kappa, c2, tau, blocks)), blocks)
 
 
 class Simulator(nn.Module):
@@ -265,10 +445,14 @@ class Simulator(nn.Module):
         kern = radial_kernel(acquisition, quad)
         self.register_buffer("kappa", torch.tensor(quad.kappa, dtype=dtype, device=device))
         self.register_buffer("kernel_t", torch.tensor(kern.T.copy(), dtype=dtype, device=device))
-        te, idx_on, idx_off = _time_plan(acquisition.t0, acquisition.dt, acquisition.nt, acquisition.push_duration)
-        self.register_buffer("eval_times", torch.tensor(te, dtype=dtype, device=device))
-        self.register_buffer("idx_on", torch.tensor(idx_on, dtype=torch.long, device=device))
-        self.register_buffer("idx_off", torch.tensor(idx_off, dtype=torch.long, device=device))
+        self._cross_cache: dict[tuple, tuple] = {}
+        self.blocks = time_blocks(acquisition.t0, acquisition.dt, acquisition.nt, acquisition.push_duration)
+        if self.method == "time":
+            # the time route works on the padded block axis; the frequency route on the samples
+            self.n_rows, self.n_zero, gather = self.blocks.n_padded, self.blocks.n_zero, self.blocks.gather
+        else:
+            self.n_rows, self.n_zero, gather = acquisition.nt, 0, np.arange(acquisition.nt)
+        self.register_buffer("row_gather", torch.tensor(gather, dtype=torch.long, device=device))
         if self.method == "frequency":
             self._build_frequency_plan(dtype, device)
 
@@ -305,7 +489,7 @@ class Simulator(nn.Module):
     def modal_velocity(self, params: Mapping[str, Tensor]) -> Tensor:
         """m(kappa, t_n) [B, nt, n_kappa] for the acquisition times."""
         if self.method == "time":
-            return self._kv_modal(params["G0"] / self.acquisition.density, params["tau"])
+            return kv_modal_velocity(self.kappa, params["G0"] / self.acquisition.density, params["tau"], self.blocks)
         return self._frequency_modal(params)
 
     def _frequency_modal(self, params: Mapping[str, Tensor]) -> Tensor:
@@ -328,14 +512,18 @@ class Simulator(nn.Module):
                 diff = diff - 1.0 / (wn2 * (1 + iw * tau_b[:, None, None]) - (w * w))
             sig = torch.fft.irfft(num * diff, n=self.freq_n, dim=-1)  # [b, nk, n]
             sig = sig[..., : acq.nt * self.freq_sub : self.freq_sub]
-            return sig.transpose(1, 2) * self.undo_weight[None, :, None]
+            return sig.transpose(1, 2) * self.undo_weight[None, :, None]  # [b, nt, nk]
 
         # the frequency grid times kappa is large: a few samples at a time
         per = 2.5e5 // (w.numel() * k2.numel())
-        corr = in_chunks(modal, gstar.shape[0], per, gstar, c2_ref, tau_ref)
+        chunks = [
+            modal(gstar[i : i + int(per or 1)], c2_ref[i : i + int(per or 1)], tau_ref[i : i + int(per or 1)])
+            for i in range(0, gstar.shape[0], int(per or 1))
+        ]
+        corr = torch.cat(chunks)
         if not self.frequency_reference:
             return corr
-        return corr + self._kv_modal(c2_ref, tau_ref)
+        return corr + kv_modal_velocity(self.kappa, c2_ref, tau_ref, self.blocks)
 
     def _kv_reference(self, params: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Kelvin-Voigt oscillator matching G* at the fine grid's Nyquist frequency (per sample)."""
@@ -346,42 +534,92 @@ class Simulator(nn.Module):
         tau = (g.imag.clamp_min(0.0) / (w_ref * gp)).to(self.kappa.dtype)
         return (gp / self.acquisition.density).to(self.kappa.dtype), tau
 
-    def _kv_modal(self, c2: Tensor, tau: Tensor) -> Tensor:
-        def modal(c2_b: Tensor, tau_b: Tensor) -> Tensor:
-            return self._push_off(kv_impulse_response(self.kappa, c2_b, tau_b, self.eval_times))
-
-        return in_chunks(modal, c2.shape[0], self._chunk_rows(), c2, tau)
-
     def forward(self, params: Mapping[str, Tensor]) -> Tensor:
+        """v [B, nx, nt] for a dict of [B] parameter tensors."""
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
-        if self.method == "time":
-            return self._time_forward(p)
-        m = self.modal_velocity(p)  # [B, nt, nk]
-        b, nt, nk = m.shape
-        return torch.mm(m.reshape(-1, nk), self.kernel_t).view(b, nt, -1).transpose(1, 2).contiguous()
 
-    def _time_forward(self, p: Mapping[str, Tensor]) -> Tensor:
-        # the elementwise chain, the push-off subtraction and the radial sum run a few samples at a
-        # time, so the [b, nte, nk] intermediates stay in cache
-        nk, nt, nx = self.kappa.numel(), self.acquisition.nt, self.acquisition.nx
+        def velocity(m: Tensor) -> Tensor:
+            v = torch.bmm(m, self.kernel_t.expand(m.shape[0], *self.kernel_t.shape))  # [b, rows, nx]
+            return self._to_samples(v).transpose(1, 2)
 
-        def velocity(c2: Tensor, tau: Tensor) -> Tensor:
-            m = self._push_off(kv_impulse_response(self.kappa, c2, tau, self.eval_times))  # [b, nt, nk]
-            # one 2-D GEMM (b*nt, nk) x (nk, nx): far faster than a broadcast batched matmul
-            return torch.mm(m.reshape(-1, nk), self.kernel_t).view(-1, nt, nx).transpose(1, 2)
+        return self._per_chunk(p, velocity).contiguous()
 
-        c2 = p["G0"] / self.acquisition.density
-        out = in_chunks(velocity, c2.shape[0], self._chunk_rows(), c2, p["tau"])
-        return out.contiguous()
+    def twin_peaks(self, params: Mapping[str, Tensor], f_range, k_range) -> TwinPeaks:
+        """Twin peaks of the simulated v, without forming v.
+
+        The same two lines of the f-k plane as :func:`tpm_torch.twin_peaks` on ``self(params)``
+        (same bins, taper, padding, smoothing and refinement), reached from the modal response:
+        the spatial DFT at the k bins and the taper along x are folded into the radial kernel, and
+        the temporal DFT at the f bins is applied to the modal response before the radial sum.
+        """
+        p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
+        self._check_speed(p)
+        plan = cross_plan(self.acquisition, f_range, k_range)
+        h_rows, k_cols, e_cols, w_t = self._cross_operators(plan)
+
+        def lines(m: Tensor) -> tuple[Tensor, Tensor]:
+            b = m.shape[0]
+            # f(k) lines: the spatial DFT at the k bins is folded into the radial kernel
+            rows = torch.bmm(m, h_rows.expand(b, *h_rows.shape))[..., : 2 * plan.n_k]
+            rows = self._to_samples(rows) * w_t[None, :, None]
+            # k(f) lines: the temporal DFT of every mode at the f bins, then the radial sum
+            modal_f = torch.bmm(e_cols.expand(b, *e_cols.shape), m)  # [b, 2 Nf, nk]
+            cols = torch.bmm(modal_f, k_cols.expand(b, *k_cols.shape))  # [b, 2 Nf, nx]
+            return rows.transpose(1, 2), cols  # [b, 2 Nk, nt], [b, 2 Nf, nx]
+
+        rows, cols = self._per_chunk(p, lines)
+        return plan.peaks(rows, cols)
+
+    def _to_samples(self, y: Tensor) -> Tensor:
+        """[b, n_rows, ...] on the modal time axis -> [b, nt, ...] on the acquisition samples."""
+        return _to_sample_times(y, self.blocks) if self.method == "time" else y
+
+    def _per_chunk(self, p: Mapping[str, Tensor], fn):
+        """fn(m) over chunks of the batch, m the modal velocity [b, n_rows, nk] of each chunk.
+
+        Every product is a batched GEMM of one sample's matrices, so a sample's result does not
+        depend on the size or the other members of its batch (bit for bit).
+        """
+        if self.method == "frequency":
+            return fn(self._frequency_modal(p))
+        # the factors are small: computed for the whole batch, m chunk by chunk
+        factors = kv_modal_factors(self.kappa, p["G0"] / self.acquisition.density, p["tau"], self.blocks)
+        n = factors[0].shape[1]
+
+        def chunk(index: Tensor):
+            lo, size = int(index[0]), index.numel()
+            return fn(kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors)))
+
+        return in_chunks(chunk, n, self._chunk_rows(), torch.arange(n))
+
+    def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Kernels of :meth:`twin_peaks` for one plan, cached on the simulator: K^T diag(wx) Ax
+        [nk, 2 Nk], K^T diag(wx) [nk, nx], the tapered temporal DFT on the modal time axis
+        [2 Nf, n_rows] (zero at padding rows), and wt [nt]."""
+        key = (id(plan), self.kernel_t.dtype, self.kernel_t.device)
+        hit = self._cross_cache.get(key)
+        if hit is not None and hit[0] is plan:
+            return hit[1]
+        ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
+        with torch.inference_mode(False):
+            k_cols = self.kernel_t * wx[None, :]  # [nk, nx]
+            e_samples = (et * wt[:, None]).T  # [2 Nf, nt]
+            e_rows = e_samples.new_zeros(e_samples.shape[0], self.n_rows)
+            e_rows[:, self.row_gather] = e_samples[:, self.n_zero :]
+            e_rows = e_rows.contiguous()
+            h_rows = k_cols @ ax
+            # a multiple of 8 columns keeps MKL on its fast kernels (38 -> 40: 55 -> 75 GFLOP/s here)
+            pad = (-h_rows.shape[1]) % 8
+            h_rows = torch.cat([h_rows, h_rows.new_zeros(h_rows.shape[0], pad)], 1) if pad else h_rows
+            ops = (h_rows, k_cols, e_rows, wt)
+        if len(self._cross_cache) > 16:
+            self._cross_cache.clear()
+        self._cross_cache[key] = (plan, ops)
+        return ops
 
     def _chunk_rows(self) -> int:
-        return int(_CHUNK_ELEMENTS // (self.kappa.numel() * self.eval_times.numel()))
-
-    def _push_off(self, g: Tensor) -> Tensor:
-        """m(t_n) = g(t_n) - g(t_n - T) H(t_n - T) from g on the evaluation times [b, nte, nk]."""
-        g = torch.cat([g, g.new_zeros(g.shape[0], 1, g.shape[2])], dim=1)
-        return g[:, self.idx_on] - g[:, self.idx_off]
+        return int(_CHUNK_ELEMENTS // (self.kappa.numel() * self.n_rows))
 
     def _check_speed(self, p: Mapping[str, Tensor]) -> None:
         c = torch.sqrt(self.model.elastic_modulus(p).detach().max() / self.acquisition.density).item()

@@ -6,6 +6,7 @@ run in one set of batched objective evaluations without influencing each other.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -83,6 +84,9 @@ def batched_lbfgs(
     c2: float = 0.9,
     max_ls: int = 20,
     max_step: float = 2.0,
+    value: Callable[[Tensor, Tensor], Tensor] | None = None,
+    line_search: str = "armijo",
+    xtol: float = 1e-6,
 ) -> BatchedLBFGSResult:
     """Minimise B independent problems.
 
@@ -102,11 +106,22 @@ def batched_lbfgs(
     ftol : float
         Convergence when an accepted step changes the objective by <= ftol relative (status 1).
     c1, c2 : float
-        Strong Wolfe constants (sufficient decrease, curvature).
+        Sufficient-decrease (Armijo) constant; curvature constant of the strong Wolfe search.
     max_ls : int
         Objective evaluations per line search.
     max_step : float
         Largest step (inf-norm, in x units) of the first trial of each line search.
+    value : callable, optional
+        ``value(x, rows) -> f`` without the gradient (cheaper); defaults to the closure's f.
+    line_search : {"armijo", "wolfe"}
+        ``"armijo"`` (default): the first trial with its gradient, then backtracking by safeguarded
+        quadratic interpolation on values only, and one gradient at the accepted point; suited to
+        objectives with kinks, where curvature conditions often cannot be met. ``"wolfe"``: a
+        strong Wolfe search (Nocedal & Wright, alg. 3.5/3.6), every trial with its gradient.
+    xtol : float
+        The Armijo search gives up (a failed search) once its trial step is below xtol (inf-norm,
+        x units): at a kink of a piecewise-smooth objective, descent continues only in ever
+        smaller steps that no longer move the point.
 
     Returns
     -------
@@ -115,6 +130,13 @@ def batched_lbfgs(
         steepest descent with the memory cleared; a second failure ends the row with status 5, and
         a search whose every trial was non-finite ends it with status 4.
     """
+    if line_search not in ("armijo", "wolfe"):
+        raise ValueError(f"line_search must be 'armijo' or 'wolfe'; got {line_search!r}")
+    if value is None:
+
+        def value(xv: Tensor, rows: Tensor) -> Tensor:
+            return closure(xv, rows)[0]
+
     x = x0.clone()
     bsz, p = x.shape
     dev, dt = x.device, x.dtype
@@ -145,9 +167,14 @@ def batched_lbfgs(
         dn = d.abs().amax(-1)
         a0 = torch.where(first, torch.clamp(1.0 / dn, max=1.0), torch.ones_like(dn))
         a0 = torch.minimum(a0, max_step / dn.clamp_min(1e-300))
-        step, f_new, g_new, ok, evals, all_nonfinite = _strong_wolfe(
-            closure, idx, x[idx], f[idx], gd, d, a0, c1, c2, max_ls
-        )
+        if line_search == "armijo":
+            step, f_new, g_new, ok, evals, all_nonfinite = _armijo(
+                closure, value, idx, x[idx], f[idx], gd, d, a0, c1, max_ls, xtol
+            )
+        else:
+            step, f_new, g_new, ok, evals, all_nonfinite = _strong_wolfe(
+                closure, idx, x[idx], f[idx], gd, d, a0, c1, c2, max_ls
+            )
         nfev[idx] += evals
         nit[idx] += 1
         s = step[:, None] * d
@@ -179,6 +206,62 @@ def batched_lbfgs(
     status[status < 0] = 2
     msgs = [STATUS[int(s)] for s in status.tolist()]
     return BatchedLBFGSResult(x=x, fun=f, grad=g, nit=nit, nfev=nfev, status=status, messages=msgs)
+
+
+def _armijo(closure, value, idx, x, f0, gd0, d, a0, c1, max_ls, xtol):
+    """Backtracking search for sufficient decrease, per row.
+
+    Returns (step, f, g, accepted, evaluations, every trial non-finite) for the rows ``idx``.
+    """
+    n = idx.shape[0]
+    a = a0.clone()
+    f1, g1 = closure(x + a[:, None] * d, idx)
+    evals = torch.ones(n, dtype=torch.long, device=x.device)
+    finite = torch.isfinite(f1) & torch.all(torch.isfinite(g1), -1)
+    n_finite = finite.long()
+    ok = finite & (f1 <= f0 + c1 * a * gd0)
+    best_a = torch.where(ok, a, torch.zeros_like(a))
+    best_f = torch.where(ok, f1, f0)
+    best_g = torch.where(ok[:, None], g1, torch.zeros_like(g1))
+    fa = torch.where(finite, f1, torch.full_like(f1, math.inf))
+    pending = ~ok
+    need_grad = torch.zeros(n, dtype=torch.bool, device=x.device)
+    dn = d.abs().amax(-1)
+    for _ in range(max_ls - 1):
+        if not pending.any():
+            break
+        li = torch.nonzero(pending).squeeze(-1)
+        al, fl, f0l, gdl = a[li], fa[li], f0[li], gd0[li]
+        # minimiser of the quadratic through f0, slope gd0 and f(a), kept within [0.1 a, 0.5 a]
+        denom = 2.0 * (fl - f0l - gdl * al)
+        quad = torch.where(torch.isfinite(denom) & (denom > 0), -gdl * al * al / denom.clamp_min(1e-300), 0.5 * al)
+        a_new = torch.minimum(torch.maximum(quad, 0.1 * al), 0.5 * al)
+        # steps below xtol would not move the point: the search has failed there
+        too_small = a_new * dn[li] < xtol
+        if bool(too_small.any()):
+            pending[li[too_small]] = False
+            keep = ~too_small
+            li, a_new, f0l, gdl = li[keep], a_new[keep], f0l[keep], gdl[keep]
+            if li.numel() == 0:
+                break
+        ft = value(x[li] + a_new[:, None] * d[li], idx[li])
+        evals[li] += 1
+        fin = torch.isfinite(ft)
+        n_finite[li] += fin.long()
+        acc = fin & (ft <= f0l + c1 * a_new * gdl)
+        a[li] = a_new
+        fa[li] = torch.where(fin, ft, torch.full_like(ft, math.inf))
+        hit = li[acc]
+        best_a[hit], best_f[hit] = a_new[acc], ft[acc]
+        pending[hit] = False
+        need_grad[hit] = True
+    gi = torch.nonzero(need_grad).squeeze(-1)
+    if gi.numel():
+        fg, gg = closure(x[gi] + best_a[gi, None] * d[gi], idx[gi])
+        evals[gi] += 1
+        best_f[gi], best_g[gi] = fg, gg
+    accepted = (best_a > 0) & torch.isfinite(best_f) & torch.all(torch.isfinite(best_g), -1)
+    return best_a, best_f, best_g, accepted & (best_f <= f0), evals, (n_finite == 0)
 
 
 def _cubic_min(a, fa, ga, b, fb, gb):

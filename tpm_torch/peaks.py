@@ -17,6 +17,7 @@ import torch
 from scipy.signal import windows
 from torch import Tensor
 
+from ._batching import in_chunks
 from .acquisition import Acquisition
 
 __all__ = [
@@ -29,6 +30,8 @@ __all__ = [
     "refined_argmax",
     "outward_fraction",
     "tapered",
+    "CrossPlan",
+    "cross_plan",
 ]
 
 
@@ -63,6 +66,10 @@ class TwinPeaks:
     def detach(self) -> TwinPeaks:
         return TwinPeaks(self.k, self.f_of_k.detach(), self.f, self.k_of_f.detach())
 
+    def reshape(self, batch_shape) -> TwinPeaks:
+        """The same peaks with the batch dimensions ``batch_shape``."""
+        return TwinPeaks(self.k, self.f_of_k.reshape(*batch_shape, -1), self.f, self.k_of_f.reshape(*batch_shape, -1))
+
     def to(self, *args, **kwargs) -> TwinPeaks:
         return TwinPeaks(*(getattr(self, n).to(*args, **kwargs) for n in ("k", "f_of_k", "f", "k_of_f")))
 
@@ -82,9 +89,11 @@ def check_data(v: Tensor, acq: Acquisition, name: str = "v") -> Tensor:
             f"{name} must have shape [..., nx, nt] = [..., {acq.nx}, {acq.nt}] to match the acquisition; "
             f"got {tuple(v.shape)}"
         )
-    if not torch.all(torch.isfinite(v.detach())):
+    # a sum is NaN or inf when any value is (one cheap pass); only then count them
+    if not bool(torch.isfinite(v.detach().sum())):
         n_bad = int((~torch.isfinite(v.detach())).sum())
-        raise ValueError(f"{name} contains {n_bad} NaN or inf values")
+        if n_bad:
+            raise ValueError(f"{name} contains {n_bad} NaN or inf values")
     return v
 
 
@@ -197,14 +206,9 @@ def refined_argmax(mag: Tensor, lo: int) -> Tensor:
     """
     n = mag.shape[-1]
     idx = torch.argmax(mag[..., lo:], dim=-1) + lo
-    prev = torch.gather(mag, -1, (idx - 1).clamp_min(0)[..., None])[..., 0]
-    cur = torch.gather(mag, -1, idx[..., None])[..., 0]
-    nxt = torch.gather(mag, -1, (idx + 1).clamp_max(n - 1)[..., None])[..., 0]
-    denom = prev - 2 * cur + nxt
-    ok = (denom < 0) & (idx < n - 1) & (idx > 0)
-    safe = torch.where(ok, denom, torch.full_like(denom, -1.0))
-    delta = torch.where(ok, 0.5 * (prev - nxt) / safe, torch.zeros_like(denom)).clamp(-0.5, 0.5)
-    return idx.to(mag.dtype) + delta
+    three = torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(n - 1)], -1)
+    prev, cur, nxt = torch.gather(mag, -1, three).unbind(-1)
+    return _parabola(idx, prev, cur, nxt, n, mag.dtype)
 
 
 def twin_peaks(
@@ -233,44 +237,163 @@ def twin_peaks(
         ``k_of_f`` [..., Nf] the argmax over all positive k (rad/m) for each f bin in ``f_range``;
         both refined below the bin spacing by a 3-point parabola on |V|. With
         ``acquisition.peak_smoothing`` > 0, |V| is first smoothed along the search axis.
+
+    Only the cross-shaped part of the f-k plane that the two searches read is computed: the
+    spatial DFT at the k bins of ``k_range`` followed by a padded FFT over time, and the temporal
+    DFT at the f bins of ``f_range`` followed by a padded FFT over x. :meth:`tpm_torch.Simulator.twin_peaks`
+    reaches the same two lines from the modal response without forming v.
     """
     acq = acquisition
     v = check_data(v, acq)
-    f_idx, k_idx, df, dk = peak_bins(acq, tuple(float(r) for r in f_range), tuple(float(r) for r in k_range))
+    plan = cross_plan(acq, f_range, k_range)
+    ax, et, _, _ = plan.tensors(v.dtype, v.device)
+    shape = v.shape[:-2]
+    # peaks do not depend on the scale of v; magnitudes whose squared transforms could overflow or
+    # reach subnormals are brought to a unit peak first (the scale is a constant for autograd)
+    scale = _scale(v)
+    lo, hi = _SAFE_SCALE[v.dtype]
+    if not bool(((scale >= lo) & (scale <= hi)).all()):
+        v = v / scale
+    vt = tapered(v, acq).reshape(-1, acq.nx, acq.nt)
+    b = vt.shape[0]
+    # f(k) lines: spatial DFT at the k bins, one GEMM over every (sample, time)
+    rows = torch.mm(vt.transpose(1, 2).reshape(b * acq.nt, acq.nx), ax).view(b, acq.nt, -1).transpose(1, 2)
+    # k(f) lines: temporal DFT at the f bins, one GEMM over every (sample, position)
+    cols = torch.mm(vt.reshape(b * acq.nx, acq.nt), et).view(b, acq.nx, -1).transpose(1, 2)
+    peaks = plan.peaks(rows, cols)
+    return peaks.reshape(shape)
+
+
+@dataclass(frozen=True, eq=False)
+class CrossPlan:
+    """The two lines of FFT bins the peak searches read, for one acquisition and pair of ranges.
+
+    ``ax`` [nx, 2 Nk] holds exp(+i k x) at the k bins of ``k_range`` (real parts, then imaginary
+    parts), ``et`` [nt, 2 Nf] exp(-i 2 pi f t) at the f bins of ``f_range``; ``wx`` [nx] and ``wt``
+    [nt] are the taper (ones without one).
+    """
+
+    acquisition: Acquisition
+    f_bins: np.ndarray
+    k_bins: np.ndarray
+    df: float
+    dk: float
+    ax: np.ndarray
+    et: np.ndarray
+    wx: np.ndarray
+    wt: np.ndarray
+
+    @property
+    def n_k(self) -> int:
+        return int(self.k_bins.size)
+
+    @property
+    def n_f(self) -> int:
+        return int(self.f_bins.size)
+
+    def tensors(self, dtype: torch.dtype, device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(ax, et, wx, wt) as tensors (cached per dtype and device)."""
+        return _plan_tensors(self, dtype, torch.device(device) if device is not None else torch.device("cpu"))
+
+    def peaks(self, rows: Tensor, cols: Tensor) -> TwinPeaks:
+        """Twin peaks from the two lines of partial transforms.
+
+        Parameters
+        ----------
+        rows : Tensor [B, 2 Nk, nt]
+            sum_x exp(+i k x) v(x, t) (tapered v) at each k bin: real parts, then imaginary parts.
+        cols : Tensor [B, 2 Nf, nx]
+            sum_t exp(-i 2 pi f t) v(x, t) (tapered v) at each f bin, likewise.
+        """
+        acq = self.acquisition
+        nfx, nft = acq.fft_shape
+        nk, nf = self.n_k, self.n_f
+        sm = acq.peak_smoothing
+
+        def f_of_k(r: Tensor) -> Tensor:
+            line = torch.complex(r[:, :nk], r[:, nk:])  # [b, Nk, nt], contiguous along t
+            spec = torch.fft.fft(line, n=nft, dim=-1)[..., : nft // 2 + 1]
+            return _line_argmax(spec, sm * nft / acq.nt) * self.df
+
+        def k_of_f(c: Tensor) -> Tensor:
+            line = torch.complex(c[:, :nf], c[:, nf:])  # [b, Nf, nx], contiguous along x
+            spec = torch.fft.ifft(line, n=nfx, dim=-1)[..., : nfx // 2 + 1]  # e^{+ikx}: outward quadrant
+            return _line_argmax(spec, sm * nfx / acq.nx) * self.dk
+
+        # a few samples at a time: the padded spectra stay in cache and their memory is reused
+        out_f = in_chunks(f_of_k, rows.shape[0], _PEAK_CHUNK // max(1, nk * nft), rows)
+        out_k = in_chunks(k_of_f, cols.shape[0], _PEAK_CHUNK // max(1, nf * nfx), cols)
+        dtype, dev = rows.dtype, rows.device
+        k_axis = torch.as_tensor(self.k_bins * self.dk, dtype=dtype, device=dev)
+        f_axis = torch.as_tensor(self.f_bins * self.df, dtype=dtype, device=dev)
+        return TwinPeaks(k=k_axis, f_of_k=out_f, f=f_axis, k_of_f=out_k)
+
+
+_PEAK_CHUNK = 2**20  # complex spectrum elements per chunk
+
+
+def _line_argmax(spec: Tensor, smoothing_bins: float) -> Tensor:
+    """Refined argmax (bins >= 1) of |spec| along the last axis.
+
+    Without smoothing the search runs on |spec|^2 (same maximum) and only the three values the
+    parabola needs are square-rooted.
+    """
+    if smoothing_bins > 0:
+        return refined_argmax(_smooth(spec.abs(), smoothing_bins), lo=1)
+    re, im = spec.real, spec.imag
+    return _refined_argmax_of_sqrt(torch.addcmul(re * re, im, im), lo=1)
+
+
+def _refined_argmax_of_sqrt(power: Tensor, lo: int) -> Tensor:
+    """:func:`refined_argmax` of sqrt(power), evaluating the square root at three points only."""
+    n = power.shape[-1]
+    idx = torch.argmax(power[..., lo:], dim=-1) + lo
+    three = torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(n - 1)], -1)
+    prev, cur, nxt = torch.gather(power, -1, three).clamp_min(0).sqrt().unbind(-1)
+    return _parabola(idx, prev, cur, nxt, n, power.dtype)
+
+
+def _parabola(idx: Tensor, prev: Tensor, cur: Tensor, nxt: Tensor, n: int, dtype) -> Tensor:
+    denom = prev - 2 * cur + nxt
+    ok = (denom < 0) & (idx < n - 1) & (idx > 0)
+    safe = torch.where(ok, denom, torch.full_like(denom, -1.0))
+    delta = torch.where(ok, 0.5 * (prev - nxt) / safe, torch.zeros_like(denom)).clamp(-0.5, 0.5)
+    return idx.to(dtype) + delta
+
+
+@lru_cache(maxsize=64)
+def _cross_plan(acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float]) -> CrossPlan:
+    f_idx, k_idx, df, dk = peak_bins(acq, f_range, k_range)
     nfx, nft = acq.fft_shape
-    ar, ai, cr, ci = _dft_matrices(acq, tuple(int(i) for i in k_idx), tuple(int(i) for i in f_idx), v.dtype, v.device)
-    # peaks do not depend on the scale of v: unit peak magnitude keeps any input away from
-    # overflow and subnormals (the scale is a constant for autograd)
-    vt = tapered(v / _scale(v), acq)
-    # f(k): spatial DFT at the few k bins inside k_range, then a padded FFT over every frequency
-    rows = torch.fft.fft(torch.complex(torch.matmul(ar, vt), torch.matmul(ai, vt)), n=nft, dim=-1)
-    sm = acq.peak_smoothing
-    f_of_k = refined_argmax(_smooth(rows[..., : nft // 2 + 1].abs(), sm * nft / acq.nt), lo=1) * df
-    # k(f): temporal DFT at the few f bins inside f_range, then a padded FFT over every wavenumber
-    cols = torch.complex(torch.matmul(vt, cr), torch.matmul(vt, ci)).transpose(-1, -2)  # [..., Nf, nx]
-    cols = torch.fft.ifft(cols, n=nfx, dim=-1)
-    k_of_f = refined_argmax(_smooth(cols[..., : nfx // 2 + 1].abs(), sm * nfx / acq.nx), lo=1) * dk
-    k_axis = torch.as_tensor(k_idx * dk, dtype=v.dtype, device=v.device)
-    f_axis = torch.as_tensor(f_idx * df, dtype=v.dtype, device=v.device)
-    return TwinPeaks(k=k_axis, f_of_k=f_of_k, f=f_axis, k_of_f=k_of_f)
+    px = 2 * np.pi * np.outer(np.arange(acq.nx), k_idx) / nfx  # [nx, Nk]
+    pt = 2 * np.pi * np.outer(np.arange(acq.nt), f_idx) / nft  # [nt, Nf]
+    ax = np.concatenate([np.cos(px), np.sin(px)], 1)
+    et = np.concatenate([np.cos(pt), -np.sin(pt)], 1)
+    w = _taper(acq)
+    wx, wt = (np.ones(acq.nx), np.ones(acq.nt)) if w is None else w
+    return CrossPlan(acq, f_idx, k_idx, df, dk, ax, et, np.asarray(wx, float), np.asarray(wt, float))
+
+
+def cross_plan(acq: Acquisition, f_range: Sequence[float], k_range: Sequence[float]) -> CrossPlan:
+    """The :class:`CrossPlan` of ``acq`` for the two ranges (validated, cached)."""
+    return _cross_plan(acq, tuple(float(r) for r in f_range), tuple(float(r) for r in k_range))
+
+
+@lru_cache(maxsize=128)
+def _plan_tensors(plan: CrossPlan, dtype, device):
+    # cached tensors must stay usable by autograd even when first built under inference_mode
+    with torch.inference_mode(False):
+        return tuple(torch.as_tensor(a, dtype=dtype, device=device) for a in (plan.ax, plan.et, plan.wx, plan.wt))
+
+
+#: per dtype, the range of max|v| for which |V|^2 of the padded transforms stays normal and finite
+_SAFE_SCALE = {torch.float32: (1e-12, 1e12), torch.float64: (1e-100, 1e100), torch.float16: (1e-2, 1e2)}
 
 
 def _scale(v: Tensor) -> Tensor:
     """max |v| per acquisition [..., 1, 1] (1 where v is zero), detached."""
     m = v.detach().abs().amax(dim=(-2, -1), keepdim=True)
     return torch.where(m > 0, m, torch.ones_like(m))
-
-
-@lru_cache(maxsize=64)
-def _dft_matrices(acq: Acquisition, k_idx: tuple[int, ...], f_idx: tuple[int, ...], dtype, device):
-    """Real and imaginary parts of exp(+i k x) [Nk, nx] and exp(-i 2 pi f t) [nt, Nf] (bin units)."""
-    nfx, nft = acq.fft_shape
-    px = 2 * np.pi * np.outer(np.asarray(k_idx), np.arange(acq.nx)) / nfx
-    pt = 2 * np.pi * np.outer(np.arange(acq.nt), np.asarray(f_idx)) / nft
-    mats = (np.cos(px), np.sin(px), np.cos(pt), -np.sin(pt))
-    # cached tensors must stay usable by autograd even when first built under inference_mode
-    with torch.inference_mode(False):
-        return tuple(torch.as_tensor(m, dtype=dtype, device=device) for m in mats)
 
 
 def outward_fraction(v: Tensor, acquisition: Acquisition, f_range: Sequence[float]) -> Tensor:

@@ -136,15 +136,20 @@ class RheologyModel:
         if not sizes <= {1, b}:
             raise ValueError(f"parameter batch sizes differ: { {k: v.shape[0] for k, v in out.items()} }")
         out = {k: v.expand(b) for k, v in out.items()}
-        for n, v in out.items():
-            vd = v.detach()
-            if not torch.all(torch.isfinite(vd)):
-                raise ValueError(f"parameter {n} contains NaN or inf")
-            p = self.parameter(n)
-            lo, hi = p.physical
-            if torch.any(vd < lo) or torch.any(vd > hi):
-                bad = vd[(vd < lo) | (vd > hi)][0].item()
-                raise ValueError(f"parameter {n} must lie in [{lo:g}, {hi:g}] {p.unit}; got {bad:.6g}")
+        # one fused test (NaN fails every comparison); the loop below only names the culprit
+        stacked = torch.stack([v.detach() for v in out.values()])
+        lo = stacked.new_tensor([self.parameter(n).physical[0] for n in out])[:, None]
+        hi = stacked.new_tensor([self.parameter(n).physical[1] for n in out])[:, None]
+        if not bool(((stacked >= lo) & (stacked <= hi)).all()):
+            for n, v in out.items():
+                vd = v.detach()
+                if not torch.all(torch.isfinite(vd)):
+                    raise ValueError(f"parameter {n} contains NaN or inf")
+                p = self.parameter(n)
+                lo_n, hi_n = p.physical
+                if torch.any(vd < lo_n) or torch.any(vd > hi_n):
+                    bad = vd[(vd < lo_n) | (vd > hi_n)][0].item()
+                    raise ValueError(f"parameter {n} must lie in [{lo_n:g}, {hi_n:g}] {p.unit}; got {bad:.6g}")
         return out
 
     def to_unconstrained(

@@ -79,7 +79,7 @@ def landscape(
         sim = get_simulator(acq, mdl, opts.dims, "auto", DTYPE)
         for i in range(0, ga.numel(), 64):
             p = {k: v[i : i + 64] for k, v in points.items()}
-            peaks = twin_peaks(sim(p), acq, opts.f_range, opts.k_range)
+            peaks = sim.twin_peaks(p, opts.f_range, opts.k_range)
             total[i : i + 64] += objective(meas, peaks, squared=True)
     obj = torch.sqrt(total / len(items)).reshape(ga.shape)
     return {"names": (na, nb), "a": va.numpy(), "b": vb.numpy(), "objective": obj.numpy()}

@@ -63,8 +63,7 @@ class Objective:
         return self.model.from_unconstrained(u, self.bounds)
 
     def simulated_peaks(self, term: Term, u: Tensor) -> TwinPeaks:
-        v = term.sim(self.params(u))
-        return twin_peaks(v, term.sim.acquisition, term.f_range, term.k_range)
+        return term.sim.twin_peaks(self.params(u), term.f_range, term.k_range)
 
     def loss(self, u: Tensor, rows: Tensor) -> Tensor:
         """Squared objective [n] at points u [n, P] of the problem rows ``rows`` [n]."""
@@ -81,6 +80,11 @@ class Objective:
             f2 = objective(term.measured[sel], sim, squared=True)
             total = total.index_add(0, tgt, term.weight * f2)
         return total
+
+    @torch.no_grad()
+    def value(self, u: Tensor, rows: Tensor) -> Tensor:
+        """The loss without its gradient (line-search trials, compass neighbours)."""
+        return self.loss(u, rows)
 
     def closure(self, u: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
         """Loss and its gradient (autograd through the simulator and the peak refinement)."""

@@ -141,7 +141,12 @@ def polish(obj: Objective, u: Tensor, f: Tensor, max_iter: int):
         nfev += ev
     idx = torch.nonzero(moves > 0).flatten()
     if idx.numel():
-        res = batched_lbfgs(lambda x, r: obj.closure(x, idx[r]), u[idx].clone(), max_iter=max_iter)
+        res = batched_lbfgs(
+            lambda x, r: obj.closure(x, idx[r]),
+            u[idx].clone(),
+            max_iter=max_iter,
+            value=lambda x, r: obj.value(x, idx[r]),
+        )
         nit[idx] += res.nit
         nfev[idx] += res.nfev
         keep = res.fun < f[idx]
@@ -207,7 +212,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     u0, methods = starts(obj, problems, options)
     n_s = u0.shape[1]
     expanded = obj.expanded(n_s)
-    res = batched_lbfgs(expanded.closure, u0.reshape(-1, p).clone(), max_iter=options.max_iter)
+    res = batched_lbfgs(expanded.closure, u0.reshape(-1, p).clone(), max_iter=options.max_iter, value=expanded.value)
     fun = res.fun.view(n_prob, n_s)
     best = torch.argmin(torch.where(torch.isfinite(fun), fun, torch.full_like(fun, math.inf)), dim=1)
     pick = torch.arange(n_prob) * n_s + best
