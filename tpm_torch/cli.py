@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 import warnings
@@ -211,7 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
         "generate", parents=[common], help="synthetic twin-peak dataset (HDF5 shards, resumable, deterministic)"
     )
     p.add_argument("--model", default="kv")
-    p.add_argument("--n", type=int, required=True, help="number of samples")
+    p.add_argument(
+        "--samples", "--n", dest="n", type=int, required=True, metavar="N", help="number of samples (alias --n)"
+    )
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shard-size", type=int, default=8192)
@@ -268,6 +271,8 @@ def cmd_generate(args) -> int:
         progress=not args.no_progress,
     )
     rate = args.n / max(m["generation_time_s"], 1e-9)
+    if os.environ.get("RANK", "0") != "0":  # under torchrun, rank 0 reports for all
+        return 0
     print(
         f"wrote {args.n} samples ({m['n_shards']} shards) to {args.out} in {m['generation_time_s']:.1f} s "
         f"({rate:.0f} samples/s)"

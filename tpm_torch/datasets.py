@@ -367,7 +367,12 @@ def generate_dataset(
     group_size : int
         Samples sharing one acquisition (one batched simulation).
     workers : int
-        Processes (default: the number of CPU cores); each computes whole shards with one thread.
+        Processes per rank (default: the CPU cores divided by the number of ranks); each computes
+        whole shards with one thread.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1, or an initialised ``torch.distributed`` group), rank r
+    computes the shards s with s % world_size == r into the shared directory ``out``; rank 0 writes
+    the manifest. The files are those one process would write, byte for byte.
     device : str
         ``"cpu"`` or ``"cuda"`` (CUDA runs in this process).
     keep_xt : bool
@@ -398,6 +403,9 @@ def generate_dataset(
         "keep_xt": keep_xt,
         "versions": _versions(),
     }
+    rank, world, dist = _distributed()
+    if dist is not None and device.startswith("cuda") and ":" not in device:
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}"
     mpath = root / "manifest.json"
     if mpath.exists():
         old = json.loads(mpath.read_text())
@@ -410,15 +418,20 @@ def generate_dataset(
         if same != new:
             diff = [k for k in same if same[k] != new[k]]
             raise ValueError(f"{root} holds a different dataset (differs in {diff}); use another directory")
-    _write_json(mpath, manifest)
+    if rank == 0:
+        _write_json(mpath, manifest)
+    # under torchrun every rank computes the shards s with s % world == rank (shards depend only on
+    # the seed and their index, so the files equal those of one process bit for bit)
     jobs = [
-        _Job(model, seed, s, gps, group_size, n, str(root), protocol, grid, device, keep_xt) for s in range(n_shards)
+        _Job(model, seed, s, gps, group_size, n, str(root), protocol, grid, device, keep_xt)
+        for s in range(n_shards)
+        if s % world == rank
     ]
-    workers = workers or os.cpu_count() or 1
+    workers = workers or (os.cpu_count() or 1) // world or 1
     t0 = time.perf_counter()
-    bar = _progress(n_shards, progress)
+    bar = _progress(len(jobs), progress and rank == 0)
     infos: list[dict | None] = [None] * n_shards
-    if device != "cpu" or workers == 1 or n_shards == 1:
+    if device != "cpu" or workers == 1 or len(jobs) <= 1:
         threads = torch.get_num_threads()
         try:
             for j in jobs:
@@ -432,17 +445,40 @@ def generate_dataset(
         # fork: no re-import of the caller's script; each worker computes with one thread
         # (as DataLoader workers do), which keeps intra-op thread pools out of forked children
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
-        with ctx.Pool(min(workers, n_shards), initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        with ctx.Pool(min(workers, len(jobs)), initializer=torch.set_num_threads, initargs=(1,)) as pool:
             for info in pool.imap_unordered(_write_shard, jobs):
                 infos[int(info["file"][6:11])] = info
                 bar(1)
     bar(0, close=True)
+    if dist is not None:
+        gathered: list = [None] * world
+        dist.all_gather_object(gathered, infos)
+        infos = [next((part[i] for part in gathered if part[i] is not None), None) for i in range(n_shards)]
     manifest["shards"] = infos
     manifest["generation_time_s"] = round(time.perf_counter() - t0, 2)
-    _write_json(mpath, manifest)
+    if rank == 0:
+        _write_json(mpath, manifest)
+    if dist is not None:
+        dist.barrier()
     if log:
         log(f"wrote {n} samples in {n_shards} shards to {root} in {manifest['generation_time_s']} s")
     return manifest
+
+
+def _distributed():
+    """(rank, world size, torch.distributed) under torchrun (a gloo group is started from its
+    environment variables when none exists), else (0, 1, None)."""
+    import torch.distributed as dist
+
+    if not dist.is_available():
+        return 0, 1, None
+    if not dist.is_initialized():
+        if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+            return 0, 1, None
+        dist.init_process_group(backend="gloo")
+    if dist.get_world_size() <= 1:
+        return 0, 1, None
+    return dist.get_rank(), dist.get_world_size(), dist
 
 
 def _write_json(path: Path, obj: dict) -> None:

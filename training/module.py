@@ -49,7 +49,8 @@ class PriorModule(L.LightningModule):
     def validation_step(self, batch, batch_idx):
         feats, desc, target, phys = batch
         mean, logvar = self(feats, desc)
-        self.log("val_nll", self.nll(mean, logvar, target), prog_bar=True, on_epoch=True)
+        # sync_dist: under DDP the logged value is the mean over ranks, as one process would see
+        self.log("val_nll", self.nll(mean, logvar, target), prog_bar=True, on_epoch=True, sync_dist=True)
         self._val.append((mean.detach().cpu(), phys.detach().cpu()))
 
     def on_validation_epoch_end(self):

@@ -125,6 +125,7 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
     med = median_relative_errors(mean, phys, dm.names, dm.prior, 0.5)
     p90 = median_relative_errors(mean, phys, dm.names, dm.prior, 0.9)
     train_time = time.perf_counter() - t_start - (gen_time or 0.0)
+    val_nll = trainer.callback_metrics.get("val_nll")
     config = {
         "model": model,
         "parameter_names": list(dm.names),
@@ -142,13 +143,15 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
             "test_median_rel_error": med,
             "test_p90_rel_error": p90,
             "n_test": int(f.shape[0]),
+            "val_nll": None if val_nll is None else float(val_nll),
+            "world_size": int(trainer.world_size),
             "epochs": int(trainer.current_epoch),
             "train_time_s": round(train_time, 1),
         },
         "version": tpm_torch.__version__,
         "torch": torch.__version__,
     }
-    if not fast_dev_run:
+    if not fast_dev_run and trainer.is_global_zero:
         out = Path(cfg["export"]["path"]) / model
         save_checkpoint(net, config, out)
         print(f"exported {out}.safetensors and {out}.json; test median relative error {med}, p90 {p90}")
