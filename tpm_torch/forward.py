@@ -35,7 +35,7 @@ Two temporal routes share K:
   underdamped e^{-a t} sin(q t) / q; overdamped e^{-lambda_s t} (1 - e^{-2 s t}) / (2 s) with
   lambda_s = omega_n^2 / (a + s) (no cancellation); critical t e^{-a t}.
 * ``method="frequency"`` (any model): M(kappa, omega) = (1 - e^{-i omega T}) / (G*(omega) kappa^2 / rho
-  - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P = 4 t_max, eta set so
+  - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P = 3 t_max, eta set so
   wrap-around is damped by 1e-5), inverse real FFT, undo the e^{-eta t} weight, and sample at the
   acquisition times (the time step resolves c_max kappa_max, so content above the acquisition Nyquist
   aliases exactly as it does in sampled data).
@@ -75,6 +75,7 @@ _SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
 _GL_NODES = 96
 _CHUNK_ELEMENTS = 2**19
+_FREQ_CHUNK_ELEMENTS = 2**18
 
 
 @dataclass(frozen=True)
@@ -460,7 +461,9 @@ class Simulator(nn.Module):
     def _build_frequency_plan(self, dtype, device) -> None:
         acq = self.acquisition
         t_end = max(acq.t_max, acq.push_duration)
-        period_min = 4.0 * t_end
+        # a period of 3 t_end: the e^{eta t} that undoes the wrap-around damping amplifies rounding
+        # by 1e5^(1/2) at t_end; 4 t_end instead changes spring-pot peaks by < 5e-5 in eq. 23 (float32)
+        period_min = 3.0 * t_end
         if self.frequency_reference:
             # the closed-form reference carries the content above the acquisition's Nyquist
             # frequency (it matches G* there), so the difference needs no finer time step
@@ -493,34 +496,38 @@ class Simulator(nn.Module):
         return self._frequency_modal(params)
 
     def _frequency_modal(self, params: Mapping[str, Tensor]) -> Tensor:
+        """m(kappa, t_n) [B, nt, nk] of any model by the frequency route (see the module docstring)."""
         acq = self.acquisition
         w = self.omega_c  # [nf], complex, omega - i eta
+        w2 = w * w
         p = {k: v[:, None] for k, v in params.items()}
-        gstar = self.model.complex_modulus(w, p)  # [B, nf]
+        g = self.model.complex_modulus(w, p) / acq.density  # [B, nf]: G*(omega) / rho
         c2_ref, tau_ref = self._kv_reference(params)
-        k2 = (self.kappa * self.kappa).to(w.dtype)  # [nk]
-        iw = 1j * w
-        num = (1 - torch.exp(-iw * acq.push_duration)) * self.shift  # [nf]
+        num = (1 - torch.exp(-1j * w * acq.push_duration)) * self.shift  # [nf]
+        x = (self.kappa * self.kappa).to(w.real.dtype)  # [nk]: kappa^2 (the model enters as x g)
+        if self.frequency_reference:
+            r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])  # [B, nf]: the reference's G* / rho
+            # 1/(x g - w^2) - 1/(x r - w^2) = x (r - g) / P with P = x^2 g r - x w^2 (g + r) + w^4:
+            # a polynomial in x whose coefficients are per frequency, and a single division
+            coef2, coef1, coef0 = g * r, w2 * (g + r), (w2 * w2).expand_as(g)
+            lead = num * (r - g)
+        else:
+            coef2, coef1, coef0 = torch.zeros_like(g), -g, -w2.expand_as(g)  # 1 / (x g - w^2)
+            lead = num.expand_as(g)
 
-        def modal(gstar_b: Tensor, c2_b: Tensor, tau_b: Tensor) -> Tensor:
-            gs = gstar_b[:, None, :] * k2[None, :, None] / acq.density
+        def modal(c2_: Tensor, c1_: Tensor, c0_: Tensor, lead_: Tensor) -> Tensor:
+            xx = x[None, :, None]
+            poly = (c2_[:, None, :] * xx - c1_[:, None, :]) * xx + c0_[:, None, :]  # [b, nk, nf]
+            top = lead_[:, None, :] * (xx if self.frequency_reference else torch.ones_like(xx))
+            spec = top * torch.reciprocal(poly)  # a reciprocal and a product: faster than a division
             # only the difference to the closed-form reference goes through the FFT; it is smooth
             # in time, so the truncated Fourier series converges fast
-            diff = 1.0 / (gs - (w * w))
-            if self.frequency_reference:
-                wn2 = (c2_b[:, None, None] * k2[None, :, None]).to(w.dtype)
-                diff = diff - 1.0 / (wn2 * (1 + iw * tau_b[:, None, None]) - (w * w))
-            sig = torch.fft.irfft(num * diff, n=self.freq_n, dim=-1)  # [b, nk, n]
-            sig = sig[..., : acq.nt * self.freq_sub : self.freq_sub]
+            sig = torch.fft.irfft(spec, n=self.freq_n, dim=-1)[..., : acq.nt * self.freq_sub : self.freq_sub]
             return sig.transpose(1, 2) * self.undo_weight[None, :, None]  # [b, nt, nk]
 
         # the frequency grid times kappa is large: a few samples at a time
-        per = 2.5e5 // (w.numel() * k2.numel())
-        chunks = [
-            modal(gstar[i : i + int(per or 1)], c2_ref[i : i + int(per or 1)], tau_ref[i : i + int(per or 1)])
-            for i in range(0, gstar.shape[0], int(per or 1))
-        ]
-        corr = torch.cat(chunks)
+        per = int(_FREQ_CHUNK_ELEMENTS // (w.numel() * x.numel())) or 1
+        corr = in_chunks(modal, g.shape[0], per, coef2, coef1, coef0, lead)
         if not self.frequency_reference:
             return corr
         return corr + kv_modal_velocity(self.kappa, c2_ref, tau_ref, self.blocks)
