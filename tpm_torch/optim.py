@@ -48,8 +48,11 @@ STATUS = {
 }
 
 
-def _two_loop(g: Tensor, s_hist: Tensor, y_hist: Tensor, count: Tensor) -> Tensor:
-    """L-BFGS direction -H g for each row; histories [B, m, P], newest last; count [B]."""
+def _two_loop(g: Tensor, s_hist: Tensor, y_hist: Tensor, count: Tensor, h0: Tensor | None = None) -> Tensor:
+    """L-BFGS direction -H g for each row; histories [B, m, P], newest last; count [B].
+
+    The initial inverse Hessian is ``h0`` [B, P, P] when given, else the usual scaled identity.
+    """
     b, m, _ = s_hist.shape
     q = g.clone()
     ys = (y_hist * s_hist).sum(-1)  # [B, m]
@@ -66,7 +69,7 @@ def _two_loop(g: Tensor, s_hist: Tensor, y_hist: Tensor, count: Tensor) -> Tenso
         ys[:, -1] / torch.where(valid[:, -1], yy, torch.ones_like(yy)),
         torch.ones_like(yy),
     )
-    r = gamma[:, None] * q
+    r = gamma[:, None] * q if h0 is None else (h0 @ q[:, :, None])[:, :, 0]
     for i in range(m):
         beta = rho[:, i] * (y_hist[:, i] * r).sum(-1)
         r = r + s_hist[:, i] * (alpha[:, i] - beta)[:, None]
@@ -87,6 +90,7 @@ def batched_lbfgs(
     value: Callable[[Tensor, Tensor], Tensor] | None = None,
     line_search: str = "armijo",
     xtol: float = 1e-6,
+    h0: Tensor | None = None,
 ) -> BatchedLBFGSResult:
     """Minimise B independent problems.
 
@@ -118,6 +122,9 @@ def batched_lbfgs(
         quadratic interpolation on values only, and one gradient at the accepted point; suited to
         objectives with kinks, where curvature conditions often cannot be met. ``"wolfe"``: a
         strong Wolfe search (Nocedal & Wright, alg. 3.5/3.6), every trial with its gradient.
+    h0 : Tensor [B, P, P], optional
+        Initial inverse Hessian of each row (symmetric positive definite), e.g. the inverse of a
+        Gauss-Newton matrix: the first step is then a Gauss-Newton step, and curvature pairs refine it.
     xtol : float
         The Armijo search gives up (a failed search) once its trial step is below xtol (inf-norm,
         x units): at a kink of a piecewise-smooth objective, descent continues only in ever
@@ -157,13 +164,15 @@ def batched_lbfgs(
         if not act.any():
             break
         idx = rows_all[act]
-        d = _two_loop(g[idx], s_hist[idx], y_hist[idx], count[idx])
+        d = _two_loop(g[idx], s_hist[idx], y_hist[idx], count[idx], None if h0 is None else h0[idx])
         gd = (g[idx] * d).sum(-1)
         # fall back to steepest descent where the direction is not a descent direction
         not_desc = ~(gd < 0)
         d[not_desc] = -g[idx][not_desc]
         gd = (g[idx] * d).sum(-1)
-        first = count[idx] == 0
+        # without curvature information the first step is scaled to at most 1 in x; with h0 it is a
+        # Newton-like step already
+        first = (count[idx] == 0) & (h0 is None)
         dn = d.abs().amax(-1)
         a0 = torch.where(first, torch.clamp(1.0 / dn, max=1.0), torch.ones_like(dn))
         a0 = torch.minimum(a0, max_step / dn.clamp_min(1e-300))

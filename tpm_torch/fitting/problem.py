@@ -94,19 +94,26 @@ class Objective:
             (g,) = torch.autograd.grad(f.sum(), u)
         return f.detach(), g.detach()
 
-    def residuals(self, u: Tensor) -> Tensor:
-        """Residual vector r [B, N] with sum(r^2) = loss (for the curvature uncertainty)."""
+    def residuals(self, u: Tensor, rows: Tensor | None = None) -> Tensor:
+        """Residual vector r [B, N] with sum(r^2) = loss, at u [B, P] (B = every problem row).
+
+        With ``rows``, only those problems are simulated (the others' residuals are zero).
+        """
         parts = []
         for term in self.terms:
-            sim = self.simulated_peaks(term, u[term.problem])
+            sel = torch.ones_like(term.problem, dtype=torch.bool) if rows is None else torch.isin(term.problem, rows)
             m = term.measured
-            rk = (sim.k_of_f - m.k_of_f) / m.k_of_f.norm(dim=-1, keepdim=True)
-            rf = (sim.f_of_k - m.f_of_k) / m.f_of_k.norm(dim=-1, keepdim=True)
-            r = torch.cat([rk, rf], -1) * math.sqrt(term.weight)
-            full = u.new_zeros(self.n, r.shape[-1])
-            full[term.problem] = r
+            n_res = m.k_of_f.shape[-1] + m.f_of_k.shape[-1]
+            full = u.new_zeros(self.n, n_res)
+            if bool(sel.any()):
+                prob = term.problem[sel]
+                sim = self.simulated_peaks(term, u[prob])
+                rk = (sim.k_of_f - m.k_of_f[sel]) / m.k_of_f[sel].norm(dim=-1, keepdim=True)
+                rf = (sim.f_of_k - m.f_of_k[sel]) / m.f_of_k[sel].norm(dim=-1, keepdim=True)
+                full[prob] = torch.cat([rk, rf], -1) * math.sqrt(term.weight)
             parts.append(full)
-        return torch.cat(parts, -1)
+        out = torch.cat(parts, -1)
+        return out if rows is None else out[rows]
 
     def expanded(self, copies: int) -> Objective:
         """The objective with ``copies`` independent rows per problem (row i * copies + j is copy j of i)."""

@@ -30,13 +30,16 @@ __all__ = ["run", "compass", "verify", "assess", "VERIFY_STEP", "POLISH_STEPS"]
 
 _BOUND_TOL = 1e-4  # sigmoid within this of 0 or 1 counts as "on a bound"
 #: compass steps of the polish, in search coordinates (log-parameters: 0.3 = 30 %)
-POLISH_STEPS = (0.3, 0.12, 0.05, 0.02)
+POLISH_STEPS = (0.05,)
 #: step of the final verification (1 % in log-parameters)
 VERIFY_STEP = 0.01
 #: eq. 23 squared below this is a noise-free match: no rough minima for the polish to escape
 _SMOOTH_LOSS = 1e-6
 #: relative decrease a compass neighbour needs to count as lower (rounding of a float64 objective)
 _LOWER = 1e-9
+#: L-BFGS iterations before the polish; trials per line search
+_FIRST_STAGE = 12
+_MAX_LS = 10
 
 
 @dataclass
@@ -122,38 +125,87 @@ def verify(obj: Objective, u: Tensor, f: Tensor, h: float = VERIFY_STEP, moves: 
     return Verification(u2, f2, passed & ~flat, flat, finite, lowest, moved, nfev, last.shape[1])
 
 
-def polish(obj: Objective, u: Tensor, f: Tensor, max_iter: int):
+@torch.no_grad()
+def gauss_newton_inverse(obj: Objective, u: Tensor, h: float = 0.01) -> Tensor:
+    """Inverse of the Gauss-Newton matrix 2 J^T J of the loss at u [B, P], per row: [B, P, P].
+
+    J is the Jacobian of the peak residuals (sum r^2 = loss) by central differences of step h in
+    the unconstrained coordinates, evaluated for all rows and directions in one batch. Given to
+    L-BFGS as its initial inverse Hessian, it makes the first step a Gauss-Newton step.
+    """
+    b, p = u.shape
+    e = torch.eye(p, dtype=u.dtype) * h
+    pts = torch.cat([u[:, None, :] + e[None], u[:, None, :] - e[None]], 1).reshape(-1, p)
+    r = obj.expanded(2 * p).residuals(pts).view(b, 2 * p, -1)
+    jac = (r[:, :p] - r[:, p:]) / (2 * h)  # [B, P, N]
+    gn = 2.0 * jac @ jac.transpose(1, 2)
+    # a floor for directions the peaks do not see (flat objective), relative to the curvature
+    floor = 1e-6 * torch.diagonal(gn, dim1=1, dim2=2).mean(-1).clamp_min(1e-12)
+    gn = gn + floor[:, None, None] * torch.eye(p, dtype=u.dtype)
+    return torch.linalg.inv(gn)
+
+
+def polish(obj: Objective, u: Tensor, f: Tensor, steps: Sequence[float] = POLISH_STEPS):
     """Escape the shallow local minima that peak-bin jumps leave in noisy objectives.
 
-    A compass search in the search coordinates at the steps :data:`POLISH_STEPS` (at most 3 moves
-    each); rows that moved are refined by L-BFGS again, whose end point is kept where lower still.
-    Returns (u, f, moves [B], nfev [B], L-BFGS status of the rows' last run or -1 [B]).
+    A compass search in the search coordinates at the given steps (at most 3 moves each), for the
+    rows whose objective is not a noise-free match. Returns (u, f, moves [B], nfev [B]).
     """
     n = u.shape[0]
     rough = f > _SMOOTH_LOSS
     moves = torch.zeros(n, dtype=torch.long)
     nfev = torch.zeros(n, dtype=torch.long)
-    status = torch.full((n,), -1, dtype=torch.long)
-    nit = torch.zeros(n, dtype=torch.long)
-    for h in POLISH_STEPS:
+    for h in steps:
         u, f, mv, ev, _ = compass(obj, u, f, rough, h, passes=3, final_check=False)
         moves += mv
         nfev += ev
-    idx = torch.nonzero(moves > 0).flatten()
-    if idx.numel():
-        res = batched_lbfgs(
-            lambda x, r: obj.closure(x, idx[r]),
-            u[idx].clone(),
-            max_iter=max_iter,
-            value=lambda x, r: obj.value(x, idx[r]),
-        )
-        nit[idx] += res.nit
-        nfev[idx] += res.nfev
-        keep = res.fun < f[idx]
-        u[idx[keep]] = res.x[keep]
-        f[idx[keep]] = res.fun[keep]
-        status[idx[keep]] = res.status[keep]
-    return u, f, moves + nit, nfev, status
+    return u, f, moves, nfev
+
+
+def refine(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, max_iter: int):
+    """L-BFGS again from u for the rows ``rows`` (a mask): its end point is kept where no higher.
+
+    Returns (u, f, iterations [B], nfev [B], L-BFGS status of the refined rows or -1 [B]).
+    """
+    n = u.shape[0]
+    nit = torch.zeros(n, dtype=torch.long)
+    nfev = torch.zeros(n, dtype=torch.long)
+    status = torch.full((n,), -1, dtype=torch.long)
+    idx = torch.nonzero(rows).flatten()
+    if idx.numel() == 0 or max_iter < 1:
+        return u, f, nit, nfev, status
+    sub_u = u[idx].clone()
+    res = batched_lbfgs(
+        lambda x, r: obj.closure(x, idx[r]),
+        sub_u,
+        max_iter=max_iter,
+        value=lambda x, r: obj.value(x, idx[r]),
+        max_ls=_MAX_LS,
+        h0=gauss_newton_inverse(_RowView(obj, idx), sub_u),
+    )
+    u, f = u.clone(), f.clone()
+    nit[idx], nfev[idx] = res.nit, res.nfev
+    keep = res.fun <= f[idx]
+    u[idx[keep]] = res.x[keep]
+    f[idx[keep]] = res.fun[keep]
+    status[idx] = torch.where(keep, res.status, status[idx])
+    return u, f, nit, nfev, status
+
+
+class _RowView:
+    """The residuals of some problem rows of an objective, as if they were an objective of their own."""
+
+    def __init__(self, obj: Objective, idx: Tensor) -> None:
+        self.obj, self.idx = obj, idx
+
+    def expanded(self, copies: int) -> _RowView:
+        rows = (self.idx[:, None] * copies + torch.arange(copies)[None, :]).reshape(-1)
+        return _RowView(self.obj.expanded(copies), rows)
+
+    def residuals(self, u: Tensor) -> Tensor:
+        full = u.new_zeros(self.obj.n, u.shape[1])
+        full[self.idx] = u
+        return self.obj.residuals(full, rows=self.idx)
 
 
 def assess(
@@ -212,18 +264,36 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     u0, methods = starts(obj, problems, options)
     n_s = u0.shape[1]
     expanded = obj.expanded(n_s)
-    res = batched_lbfgs(expanded.closure, u0.reshape(-1, p).clone(), max_iter=options.max_iter, value=expanded.value)
+    x0 = u0.reshape(-1, p).clone()
+    # a first stage of at most _FIRST_STAGE iterations: the few rows that need more continue
+    # after the polish, together with the rows it moved (one batch instead of a long tail)
+    first = min(options.max_iter, _FIRST_STAGE)
+    res = batched_lbfgs(
+        expanded.closure,
+        x0,
+        max_iter=first,
+        value=expanded.value,
+        max_ls=_MAX_LS,
+        h0=gauss_newton_inverse(expanded, x0),
+    )
     fun = res.fun.view(n_prob, n_s)
     best = torch.argmin(torch.where(torch.isfinite(fun), fun, torch.full_like(fun, math.inf)), dim=1)
     pick = torch.arange(n_prob) * n_s + best
     u, f = res.x[pick].clone(), res.fun[pick].clone()
     status = res.status[pick].clone()
     nit, nfev = res.nit[pick].clone(), res.nfev[pick].clone()
+    unfinished = status == 2
+    moved = torch.zeros_like(unfinished)
     if options.polish:
-        u, f, it_p, ev_p, st_p = polish(obj, u, f, options.max_iter)
-        nit += it_p
-        nfev += ev_p
-        status = torch.where(st_p >= 0, st_p, status)
+        u, f, mv, ev = polish(obj, u, f, POLISH_STEPS)
+        moved = mv > 0
+        nit += mv
+        nfev += ev
+    budget = options.max_iter - first if bool(unfinished.any()) else options.max_iter
+    u, f, it_r, ev_r, st_r = refine(obj, u, f, moved | (unfinished & (options.max_iter > first)), budget)
+    nit += it_r
+    nfev += ev_r
+    status = torch.where(st_r >= 0, st_r, status)
     ver = verify(obj, u, f)
     u, f = ver.u, ver.f
     nit += ver.moves
