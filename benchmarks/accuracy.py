@@ -5,8 +5,10 @@
     python benchmarks/accuracy.py --robustness-draws 50   # a quicker robustness run
 
 Sections: inverse crime (2D data, 2D model); the paper's Table 1 analogue (3D data, 2D and 3D
-models); near field (the paper's ex vivo window); noise (eq. 24, 10 draws per tau); spring-pot;
-speed (single and batched fits); robustness from grid init against a dense grid.
+models); near field (the paper's ex vivo window); noise (eq. 24, 10 draws per tau) with the paper's
+processing and with the fit's defaults; spring-pot; speed (single and batched fits); robustness
+from grid init against a dense grid. Every section but ``noise_defaults`` uses the paper's raw
+processing (``RAW_PROCESSING``: no window, raw argmax) and its hand-picked ranges, as the paper did.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 from machine import machine_line
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, objective, simulate, twin_peaks
+from tpm_torch.fitting import RAW_PROCESSING as RAW
 from tpm_torch.forward import get_simulator
 
 PAPER_T1 = {0.1: (2.05, 0.125), 0.3: (2.02, 0.29), 0.5: (2.04, 0.51), 0.7: (1.97, 0.68), 1.0: (2.03, 0.96)}
@@ -51,7 +54,7 @@ def section_inverse_crime():
     print("|---|---|---|---|---|---|---|---|---|")
     for tau in (0.1e-3, 0.3e-3, 0.5e-3, 0.7e-3, 1.0e-3):
         fr, kr = ranges_for(tau)
-        r = fit(make(acq, "kv", 2, G0=2000.0, tau=tau), "kv", fr, kr, init="grid")
+        r = fit(make(acq, "kv", 2, G0=2000.0, tau=tau), "kv", fr, kr, init="grid", **RAW)
         print(
             f"| 2.00 | {tau * 1e3:.1f} | {r.params['G0'] / 1e3:.4f} | {r.params['tau'] * 1e3:.4f} | "
             f"{pct(r.params['G0'], 2000):+.3f}% | {pct(r.params['tau'], tau):+.3f}% | {r.fun:.1e} | {r.nit} | "
@@ -72,8 +75,8 @@ def section_table1():
         tau = tau_ms * 1e-3
         fr, kr = ranges_for(tau)
         d = make(acq, "kv", 3, G0=2000.0, tau=tau)
-        r2 = fit(d, "kv", fr, kr, dims=2, init="grid")
-        r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid")
+        r2 = fit(d, "kv", fr, kr, dims=2, init="grid", **RAW)
+        r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", **RAW)
         print(
             f"| {tau_ms:.1f} | {pct(r2.params['G0'], 2000):+.2f}% | {pct(r2.params['tau'], tau):+.2f}% | "
             f"{pct(pg, 2.0):+.1f}% | {pct(pt, tau_ms):+.1f}% | {pct(r3.params['G0'], 2000):+.3f}% | "
@@ -93,8 +96,8 @@ def section_near_field():
     print("|---|---|---|---|---|---|---|")
     for g0, tau in ((2000.0, 0.5e-3), (2000.0, 1.0e-3), (4000.0, 0.5e-3), (1000.0, 0.3e-3)):
         d = make(acq, "kv", 3, G0=g0, tau=tau)
-        r2 = fit(d, "kv", fr, kr, dims=2, init="grid")
-        r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid")
+        r2 = fit(d, "kv", fr, kr, dims=2, init="grid", **RAW)
+        r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", **RAW)
         print(
             f"| {g0 / 1e3:.1f} | {tau * 1e3:.1f} | {pct(r2.params['G0'], g0):+.1f}% | "
             f"{pct(r2.params['tau'], tau):+.1f}% | {pct(r3.params['G0'], g0):+.2f}% | "
@@ -103,18 +106,24 @@ def section_near_field():
     print()
 
 
-def section_noise(draws: int = 10, smoothing: float = 0.0):
-    extra = f", peak_smoothing {smoothing}" if smoothing else ", raw peaks"
-    print(f"## Noise (eq. 24, 0.30 / 0.007), {draws} draws per tau, G0 2 kPa, paper grid{extra}\n")
+def section_noise(draws: int = 10, processing: str = "raw"):
+    """Noisy fits with the 2D model: the paper's processing and ranges, or the fit's defaults."""
+    what = (
+        "the paper's raw peaks and ranges"
+        if processing == "raw"
+        else "the fit's defaults (automatic ranges, Tukey window, 1 cell of peak smoothing)"
+    )
+    print(f"## Noise (eq. 24, 0.30 / 0.007), {draws} draws per tau, G0 2 kPa, paper grid, 2D model, {what}\n")
     print("| data / model | tau (ms) | mean abs G0 err | sd G0 err | mean abs tau err | sd tau err | converged |")
     print("|---|---|---|---|---|---|---|")
     for label, dims_data in (("2D / 2D", 2), ("3D / 2D", 3)):
         acq = Acquisition.paper(push_sigma_z=SIGMA_Z)
         for tau_ms in (0.1, 0.3, 0.5, 0.7, 1.0):
             tau = tau_ms * 1e-3
-            fr, kr = ranges_for(tau)
+            rng = ranges_for(tau) if processing == "raw" else ("auto", "auto")
+            kw = RAW if processing == "raw" else {}
             d = make(acq, "kv", dims_data, n=draws, noise=(0.30, 0.007), seed=int(tau_ms * 1000), G0=2000.0, tau=tau)
-            rs = fit_batch(d, "kv", fr, kr, dims=2, init="grid", uncertainty=False, peak_smoothing=smoothing)
+            rs = fit_batch(d, "kv", *rng, dims=2, init="grid", uncertainty=False, **kw)
             eg = np.array([pct(r.params["G0"], 2000.0) for r in rs])
             et = np.array([pct(r.params["tau"], tau) for r in rs])
             ok = sum(r.success for r in rs)
@@ -134,7 +143,7 @@ def section_springpot():
     cases = (("2D, noise-free", 2, None), ("3D, noise-free", 3, None), ("3D, noise 0.30/0.007", 3, (0.30, 0.007)))
     for label, dims, noise in cases:
         d = make(acq, "springpot", dims, noise=noise, seed=5, G0=2000.0, alpha=0.4)
-        r = fit(d, "springpot", fr, kr, dims=2, init="grid")
+        r = fit(d, "springpot", fr, kr, dims=2, init="grid", **RAW)
         paper = "1975.2 Pa, 0.4070 (1.2%, 1.75%)" if noise else ""
         print(
             f"| {label} | 2D | {r.params['G0']:.1f} | {r.params['alpha']:.4f} | {pct(r.params['G0'], 2000):+.2f}% | "
@@ -148,7 +157,9 @@ def section_springpot():
     for dims in (2, 3):
         d = make(acq, "springpot", dims, n=draws, noise=(0.30, 0.007), seed=11, G0=2000.0, alpha=0.4)
         for smoothing in (0.0, 0.5):
-            rs = fit_batch(d, "springpot", fr, kr, dims=2, init="grid", uncertainty=False, peak_smoothing=smoothing)
+            rs = fit_batch(
+                d, "springpot", fr, kr, dims=2, init="grid", uncertainty=False, **{**RAW, "peak_smoothing": smoothing}
+            )
             eg = np.abs([pct(r.params["G0"], 2000) for r in rs])
             ea = np.abs([pct(r.params["alpha"], 0.4) for r in rs])
             label = "raw (paper)" if smoothing == 0 else f"peak_smoothing={smoothing}"
@@ -163,11 +174,11 @@ def section_speed(n_batch: int = 100):
     acq = Acquisition.paper()
     fr, kr = (100.0, 500.0), (500.0, 1500.0)
     d = make(acq, "kv", 2, G0=2000.0, tau=5e-4)
-    fit(d, "kv", fr, kr, init="grid")  # warm caches
+    fit(d, "kv", fr, kr, init="grid", **RAW)  # warm caches
     times = []
     for _ in range(3):
         t0 = time.perf_counter()
-        r = fit(d, "kv", fr, kr, init="grid")
+        r = fit(d, "kv", fr, kr, init="grid", **RAW)
         times.append(time.perf_counter() - t0)
     rng = np.random.default_rng(1)
     g0 = np.exp(rng.uniform(np.log(1000), np.log(8000), n_batch))
@@ -176,7 +187,7 @@ def section_speed(n_batch: int = 100):
     v = add_noise(v, 0.30, 0.007, generator=torch.Generator().manual_seed(2))
     data = SWEData(v.numpy(), acq.x_array(), acq.t_array())
     t0 = time.perf_counter()
-    rs = fit_batch(data, "kv", fr, kr, init="grid", uncertainty=False)
+    rs = fit_batch(data, "kv", fr, kr, init="grid", uncertainty=False, **RAW)
     t_batch = time.perf_counter() - t0
     eg = np.median([abs(pct(r.params["G0"], g)) for r, g in zip(rs, g0)])
     print(f"## Speed ({torch.get_num_threads()} CPU threads)\n")
@@ -227,7 +238,9 @@ def section_robustness(draws: int = 200, noise=(0.30, 0.007)):
             best_p[better] = np.stack([gpar[i + j].numpy(), tpar[i + j].numpy()], -1)[better]
     t_grid = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rs = fit_batch(SWEData(v.numpy(), acq.x_array(), acq.t_array()), "kv", fr, kr, init="grid", uncertainty=False)
+    rs = fit_batch(
+        SWEData(v.numpy(), acq.x_array(), acq.t_array()), "kv", fr, kr, init="grid", uncertainty=False, **RAW
+    )
     t_fit = time.perf_counter() - t0
     fun = np.array([r.fun for r in rs])
     fitted = np.array([[r.params["G0"], r.params["tau"]] for r in rs])
@@ -270,7 +283,7 @@ SECTIONS = {
     "table1": section_table1,
     "nearfield": section_near_field,
     "noise": section_noise,
-    "noise_smoothed": lambda: section_noise(smoothing=0.5),
+    "noise_defaults": lambda: section_noise(processing="defaults"),
     "springpot": section_springpot,
     "speed": section_speed,
     "robustness": section_robustness,

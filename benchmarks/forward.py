@@ -1,7 +1,9 @@
-"""Forward-model throughput: simulate + twin_peaks for Kelvin-Voigt on the paper's grid.
+"""Forward-model throughput on the paper's grid: twin peaks of simulated data, every route.
 
-Prints a markdown table: per-sample time single and batched (B = 256), float32 and float64, the
-dims=3 cost, and, in the same run, a plain numpy/scipy implementation of the same computation
+Prints a markdown table: per-sample time of the fused path (``Simulator.twin_peaks``, no v
+formed), of v followed by ``twin_peaks`` and of v alone, single and batched (B = 256), float32 and
+float64, 2D and 3D Kelvin-Voigt and the frequency route of every other model; the gradient cost a
+fit pays; and, in the same run, a plain numpy/scipy implementation of the same computation
 (complex-arithmetic modal response, J0 kernel, padded 2D FFT, argmax + parabola).
 
     python benchmarks/forward.py [--batch 256] [--repeats 5] [--device cpu|cuda]
@@ -87,40 +89,65 @@ def main() -> None:
     acq = Acquisition.paper()
     acq3 = acq.replace(push_sigma_z=5e-3)
     rng = np.random.default_rng(0)
+    b_big = args.batch
 
-    def params(b, dtype):
+    def kv_params(b, dtype):
         g0 = torch.as_tensor(np.exp(rng.uniform(np.log(1000), np.log(8000), b)), dtype=dtype, device=dev)
         tau = torch.as_tensor(np.exp(rng.uniform(np.log(1e-4), np.log(1e-3), b)), dtype=dtype, device=dev)
         return {"G0": g0, "tau": tau}
+
+    def time_sim(sim, p, a):
+        b = next(iter(p.values())).numel()
+
+        def fused():
+            with torch.inference_mode():
+                sim.twin_peaks(p, F_RANGE, K_RANGE)
+
+        def via_v():
+            with torch.inference_mode():
+                twin_peaks(sim(p), a, F_RANGE, K_RANGE)
+
+        def v_only():
+            with torch.inference_mode():
+                sim(p)
+
+        return _timeit(fused, args.repeats) / b, _timeit(via_v, args.repeats) / b, _timeit(v_only, args.repeats) / b
 
     rows = []
     for dims, a in ((2, acq), (3, acq3)):
         for dtype in (torch.float32, torch.float64):
             sim = Simulator(a, "kv", dims, "time", dtype, dev)
-            for b in (1, args.batch):
-                p = params(b, dtype)
-
-                def run(sim=sim, p=p, a=a):
-                    with torch.inference_mode():
-                        twin_peaks(sim(p), a, F_RANGE, K_RANGE)
-
-                def sim_only(sim=sim, p=p):
-                    with torch.inference_mode():
-                        sim(p)
-
-                t = _timeit(run, args.repeats)
-                ts = _timeit(sim_only, args.repeats)
-                rows.append((f"torch {dims}D", str(dtype).replace("torch.", ""), b, sim.kappa.numel(), t / b, ts / b))
-    # gradient cost (what a fit pays per evaluation)
+            for b in (1, b_big):
+                rows.append(
+                    (f"kv {dims}D (time route)", dtype, b, sim.kappa.numel(), *time_sim(sim, kv_params(b, dtype), a))
+                )
+    model_params = {
+        "springpot": lambda b: {
+            "G0": np.exp(rng.uniform(np.log(1000), np.log(8000), b)),
+            "alpha": rng.uniform(0.1, 0.8, b),
+        },
+        "zener": lambda b: {"G0": np.full(b, 4000.0), "Ginf": np.full(b, 1500.0), "beta": np.exp(rng.uniform(5, 8, b))},
+        "fkv": lambda b: {"G0": np.full(b, 2000.0), "tau": np.full(b, 5e-4), "alpha": rng.uniform(0.3, 0.9, b)},
+        "maxwell": lambda b: {"G0": np.full(b, 3000.0), "tau": np.exp(rng.uniform(np.log(2e-3), np.log(3e-2), b))},
+    }
+    for model, make in model_params.items():
+        sim = Simulator(acq, model, 2, "frequency", torch.float32, dev)
+        p = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in make(b_big).items()}
+        rows.append((f"{model} 2D (frequency route)", torch.float32, b_big, sim.kappa.numel(), *time_sim(sim, p, acq)))
+    # gradient cost (what a fit pays per evaluation of one row)
     sim = Simulator(acq, "kv", 2, "time", torch.float64, dev)
-    p = params(1, torch.float64)
 
-    def with_grad():
+    def with_grad(b):
+        p = kv_params(b, torch.float64)
         q = {k: v.clone().requires_grad_(True) for k, v in p.items()}
-        pk = twin_peaks(sim(q), acq, F_RANGE, K_RANGE)
-        (pk.f_of_k.sum() + pk.k_of_f.sum()).backward()
 
-    t_grad = _timeit(with_grad, args.repeats)
+        def run():
+            pk = sim.twin_peaks(q, F_RANGE, K_RANGE)
+            (pk.f_of_k.sum() + pk.k_of_f.sum()).backward()
+
+        return _timeit(run, args.repeats) / b
+
+    t_grad1, t_grad64 = with_grad(1), with_grad(64)
     # the numpy/scipy reference, same quadrature
     quad = wavenumber_grid(acq, 2)
     kern = radial_kernel(acq, quad)
@@ -128,39 +155,55 @@ def main() -> None:
     kern3 = radial_kernel(acq3, quad3)
     t_np = _timeit(lambda: numpy_reference(acq, 2000.0, 5e-4, quad, kern), args.repeats)
     t_np3 = _timeit(lambda: numpy_reference(acq3, 2000.0, 5e-4, quad3, kern3), args.repeats)
-    # agreement of the numpy reference with torch (peaks, Hz and rad/m)
     f_np, k_np = numpy_reference(acq, 2000.0, 5e-4, quad, kern)
-    pk = twin_peaks(
-        Simulator(acq, "kv", 2, "time", torch.float64)({"G0": torch.tensor([2000.0]), "tau": torch.tensor([5e-4])}),
-        acq,
-        F_RANGE,
-        K_RANGE,
-    )
+    sim64 = Simulator(acq, "kv", 2, "time", torch.float64)
+    p1 = {"G0": torch.tensor([2000.0], dtype=torch.float64), "tau": torch.tensor([5e-4], dtype=torch.float64)}
+    pk = sim64.twin_peaks(p1, F_RANGE, K_RANGE)
     dev_f = np.abs(pk.f_of_k[0].numpy() - f_np).max()
     dev_k = np.abs(pk.k_of_f[0].numpy() - k_np).max()
     t_kern = _timeit(lambda: radial_kernel(acq3, quad3), 1)
 
     print(machine_line(str(dev)))
-    print(f"Grid: {acq.nx} x {acq.nt} (paper), FFT {acq.fft_shape}, f {F_RANGE} Hz, k {K_RANGE} rad/m\n")
     print(
-        "| implementation | dtype | batch | modes | simulate + twin_peaks (ms/sample) | simulate only (ms/sample) "
-        "| samples/s |"
+        f"Grid: {acq.nx} x {acq.nt} (paper), FFT {acq.fft_shape}, f {F_RANGE} Hz, k {K_RANGE} rad/m, "
+        "push_sigma 0.3 mm\n"
     )
-    print("|---|---|---|---|---|---|---|")
-    for name, dt, b, nk, t, ts in rows:
-        print(f"| {name} | {dt} | {b} | {nk} | {t * 1e3:.3f} | {ts * 1e3:.3f} | {1 / t:.0f} |")
-    print(f"| numpy/scipy 2D | float64 | 1 | {quad.n} | {t_np * 1e3:.2f} | | {1 / t_np:.0f} |")
-    print(f"| numpy/scipy 3D | float64 | 1 | {quad3.n} | {t_np3 * 1e3:.2f} | | {1 / t_np3:.0f} |")
+    print(
+        "| forward | dtype | batch | modes | fused peaks (ms/sample) | v then twin_peaks (ms/sample) "
+        "| v only (ms/sample) | fused samples/s |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for name, dt, b, nk, tf, tv, ts in rows:
+        dts = str(dt).replace("torch.", "")
+        print(f"| {name} | {dts} | {b} | {nk} | {tf * 1e3:.3f} | {tv * 1e3:.3f} | {ts * 1e3:.3f} | {1 / tf:.0f} |")
+    print(f"| numpy/scipy kv 2D (v then peaks) | float64 | 1 | {quad.n} | | {t_np * 1e3:.2f} | | |")
+    print(f"| numpy/scipy kv 3D (v then peaks) | float64 | 1 | {quad3.n} | | {t_np3 * 1e3:.2f} | | |")
     print()
-    b2 = next(r for r in rows if r[0] == "torch 2D" and r[1] == "float32" and r[2] == args.batch)
-    b3 = next(r for r in rows if r[0] == "torch 3D" and r[1] == "float32" and r[2] == args.batch)
-    s2 = next(r for r in rows if r[0] == "torch 2D" and r[1] == "float32" and r[2] == 1)
-    print(f"- batched float32 2D throughput: {1 / b2[4]:.0f} samples/s (target >= 1000)")
-    print(f"- one forward (B=1, float32, 2D): {s2[4] * 1e3:.2f} ms (target <= 10 ms)")
+
+    def row(name, dtype, b):
+        return next(r for r in rows if r[0] == name and r[1] == dtype and r[2] == b)
+
+    b2, b3 = row("kv 2D (time route)", torch.float32, b_big), row("kv 3D (time route)", torch.float32, b_big)
+    s2 = row("kv 2D (time route)", torch.float32, 1)
+    freq = [r for r in rows if "frequency" in r[0]]
     print(
-        f"- 3D / 2D cost (batched float32): {b3[4] / b2[4]:.2f}x (target <= 20x); 3D kernel build {t_kern:.2f} s once"
+        f"- forward + twin peaks, float32 2D batch {b_big}: {1 / b2[4]:.0f} samples/s fused "
+        f"({1 / b2[5]:.0f} samples/s through v); target >= 2500: {'met' if 1 / b2[4] >= 2500 else 'missed'}"
     )
-    print(f"- one float64 forward + backward (what a fit pays per evaluation): {t_grad * 1e3:.1f} ms")
+    print(
+        f"- 3D / 2D cost (fused, batched float32): {b3[4] / b2[4]:.2f}x (target <= 1.3x); 3D kernel {t_kern:.2f} s once"
+    )
+    print(
+        "- frequency route (fused, float32, batch "
+        + f"{b_big}): "
+        + ", ".join(f"{r[0].split()[0]} {1 / r[4]:.0f}" for r in freq)
+        + f" samples/s; target >= 1500: {'met' if min(1 / r[4] for r in freq) >= 1500 else 'missed'}"
+    )
+    print(f"- one forward (B=1, float32, 2D, fused): {s2[4] * 1e3:.2f} ms")
+    print(
+        f"- float64 fused peaks with gradient (a fit's evaluation): {t_grad1 * 1e3:.1f} ms for one row, "
+        f"{t_grad64 * 1e3:.2f} ms per row in a batch of 64"
+    )
     print(
         f"- torch vs numpy/scipy reference: max |f(k)| difference {dev_f:.2e} Hz, max |k(f)| difference "
         f"{dev_k:.2e} rad/m; speed-up {t_np / s2[4]:.0f}x single, {t_np / b2[4]:.0f}x batched"

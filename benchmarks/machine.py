@@ -21,13 +21,17 @@ def cpu_model() -> str:
 
 
 def machine_line(device: str = "cpu") -> str:
-    """CPU model, cores, torch threads, torch version, the device used and the date."""
+    """CPU model, cores, torch threads, torch version, the device, the load at start and the date."""
     dev = "CPU"
     if str(device).startswith("cuda") and torch.cuda.is_available():
         dev = f"CUDA {torch.cuda.get_device_name(0)}"
+    try:
+        load = f", 1-minute load average {os.getloadavg()[0]:.1f} at start"
+    except OSError:
+        load = ""
     return (
         f"Machine: {cpu_model()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads, "
-        f"torch {torch.__version__}, Python {platform.python_version()}, device {dev}; "
+        f"torch {torch.__version__}, Python {platform.python_version()}, device {dev}{load}; "
         f"run {datetime.date.today().isoformat()}."
     )
 

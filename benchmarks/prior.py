@@ -1,13 +1,15 @@
-"""Learned prior evaluation (markdown tables).
+"""Learned prior evaluation (markdown tables): accuracy, calibration, validity, refinement, speed.
 
-    python benchmarks/prior.py [--model kv] [--fits 40]
+    python benchmarks/prior.py [--model kv] [--cases 60] [--refine 200]
 
-1. Prior-only error on fresh noisy synthetic data from the training protocol with another seed.
-2. Prior-only error on another protocol: the paper's grid (0.25-30 mm, 0-15 ms), random parameters
-   from the prior box and random eq. 24 noise.
-3. Fits of the paper-grid data from learned vs grid init: final error, objective, iterations,
-   wall time (single fits and one batched call).
-4. Inference time.
+Held-out cases drawn like real acquisitions: three protocols (the paper's grid, the paper's ex vivo
+window, the in vivo window) with finite pushes (axial std 2-10 mm, log-uniform), eq. 24 noise
+0.30 / 0.007, G0 1-10 kPa and tau 0.1-1.2 ms (log-uniform) for Kelvin-Voigt (spring-pot: G0 1-10
+kPa, alpha 0.1-0.8); plus fresh draws from the training protocol itself. For each: the prior alone
+with the axial push length told and unknown (median / p90 relative error, 1-, 2- and 3-sigma
+coverage in the prior's box space, how many estimates are flagged valid, and how many valid ones lie
+within 3 sigmas), beside the scatter of the full 3D TPM fit on the same cases. Then refinement from
+the prior against the grid start, out-of-domain inputs, and inference throughput.
 """
 
 from __future__ import annotations
@@ -20,124 +22,210 @@ import numpy as np
 import torch
 from machine import machine_line
 
-from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, simulate
-from tpm_torch.datasets import PRIORS, draw_group, draw_parameters
-from tpm_torch.prior import LearnedPrior
+from tpm_torch import Acquisition, SWEData, add_noise, fit_batch, simulate
+from tpm_torch.fitting.starts import grid_u
+from tpm_torch.prior import LearnedPrior, to_box
+from tpm_torch.protocol import Protocol
+from tpm_torch.rheology import get_model
+
+#: name -> (acquisition grid (x0, dx, nx, t0, dt, nt), f_range, k_range)
+PROTOCOLS = {
+    "paper grid": ((0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150), (100.0, 500.0), (500.0, 1500.0)),
+    "ex vivo window": ((4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40), (20.0, 200.0), (100.0, 1200.0)),
+    "in vivo window": ((5e-3, 0.2e-3, 51, 0.0, 0.1e-3, 201), (60.0, 170.0), (300.0, 800.0)),
+}
 
 
-def _errors(est, truth, names):
-    return {n: np.abs(np.asarray(est[n]) / np.asarray(truth[n]) - 1) for n in names}
+def draw_truth(model: str, n: int, rng) -> dict[str, np.ndarray]:
+    g0 = np.exp(rng.uniform(np.log(1000), np.log(10000), n))
+    if model == "kv":
+        return {"G0": g0, "tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n))}
+    return {"G0": g0, "alpha": rng.uniform(0.1, 0.8, n)}
 
 
-def _row(label, err, names):
-    cells = " | ".join(f"{100 * np.median(err[n]):.1f}% / {100 * np.quantile(err[n], 0.9):.1f}%" for n in names)
-    return f"| {label} | {cells} |"
+def simulate_cases(model, grid, n, seed):
+    """n noisy acquisitions on one grid, each with its own axial push std (2-10 mm)."""
+    rng = np.random.default_rng(seed)
+    truth = draw_truth(model, n, rng)
+    sz = np.exp(rng.uniform(np.log(2e-3), np.log(10e-3), n))
+    vs, acqs = [], []
+    for i in range(n):
+        acq = Acquisition.from_grid(*grid, push_sigma_z=float(sz[i]), max_wave_speed=6.0)
+        p = {k: torch.tensor([v[i]], dtype=torch.float64) for k, v in truth.items()}
+        v = simulate(model, p, acq, dims=3)
+        v = add_noise(v, 0.30, 0.007, generator=torch.Generator().manual_seed(seed * 1000 + i))
+        vs.append(v[0])
+        acqs.append(acq)
+    return truth, sz, vs, acqs
+
+
+def prior_metrics(prior, truth, vs, acqs, known: bool):
+    est, usig, umean, valid = {n: [] for n in prior.names}, [], [], []
+    for v, a in zip(vs, acqs):
+        e = prior.predict(v, a, push_sigma_z_known=known, warn=False)
+        for n in prior.names:
+            est[n].append(float(e.params[n][0]))
+        usig.append(e.u_sigma[0])
+        umean.append(e.u_mean[0])
+        valid.append(bool(e.valid[0]))
+    usig, umean, valid = torch.stack(usig), torch.stack(umean), np.array(valid)
+    ut = to_box({n: torch.as_tensor(truth[n]) for n in prior.names}, prior.prior, prior.names)
+    z = ((ut - umean) / usig).abs().numpy()
+    err = {n: np.abs(np.array(est[n]) / truth[n] - 1) for n in prior.names}
+    return err, z, valid
+
+
+def fit_scatter(model, truth, vs, acqs):
+    """3D TPM fits with the true axial push std, the fit's defaults (automatic ranges), grid start."""
+    errs = {n: np.zeros(len(vs)) for n in truth}
+    for i, (v, a) in enumerate(zip(vs, acqs)):
+        d = SWEData(v.numpy(), a.x_array(), a.t_array())
+        r = fit_batch(d, model, dims=3, push_sigma_z=a.push_sigma_z, init="grid", uncertainty="none")[0]
+        for n in truth:
+            errs[n][i] = abs(r.params[n] / truth[n][i] - 1)
+    return errs
+
+
+def pct(a, q):
+    return f"{100 * np.quantile(a, q):.1f}"
+
+
+def table_rows(label, names, err, z, valid, fit_err=None):
+    cells = [label]
+    cells.append(" / ".join(f"{pct(err[n], 0.5)}" for n in names) + " %")
+    cells.append(" / ".join(f"{pct(err[n], 0.9)}" for n in names) + " %")
+    for j in range(len(names)):
+        cells.append(" / ".join(f"{100 * np.mean(z[:, j] <= k):.0f}" for k in (1, 2, 3)) + " %")
+    within = np.all(z[valid] <= 3, axis=1).mean() if valid.any() else float("nan")
+    cells.append(f"{valid.sum()}/{valid.size}")
+    cells.append(f"{100 * within:.1f} %")
+    if fit_err is not None:
+        cells.append(" / ".join(f"{pct(fit_err[n], 0.5)}" for n in names) + " %")
+        cells.append(" / ".join(f"{pct(fit_err[n], 0.9)}" for n in names) + " %")
+    else:
+        cells += ["", ""]
+    return "| " + " | ".join(cells) + " |"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="kv")
-    ap.add_argument("--fits", type=int, default=40)
-    ap.add_argument("--groups", type=int, default=24)
+    ap.add_argument("--cases", type=int, default=60)
+    ap.add_argument("--refine", type=int, default=200)
+    ap.add_argument("--no-fits", action="store_true", help="skip the 3D TPM fits beside the prior")
     args = ap.parse_args()
-    print(machine_line() + "\n")
+    warnings.simplefilter("ignore")
     prior = LearnedPrior.load(args.model)
     names = prior.names
     cfg = prior.config
+    print(machine_line() + "\n")
     print(
-        f"Learned prior {args.model!r}: trained on {cfg['dataset']['n']} samples "
-        f"(test median relative error {cfg['metrics']['test_median_rel_error']})\n"
+        f"Learned prior {args.model!r}: trained on {cfg['dataset']['n']} samples (seed {cfg['dataset']['seed']}), "
+        f"calibration: {cfg['calibration']['method']} (scales {np.round(cfg['calibration']['sigma_scale'], 3)}).\n"
     )
+    head = (
+        "| cases | median abs error " + "/".join(names) + " | p90 " + "/".join(names)
+        + "".join(f" | coverage 1/2/3 sigma {n}" for n in names)
+        + " | flagged valid | valid within 3 sigma | 3D TPM fit median " + "/".join(names)
+        + " | 3D TPM fit p90 " + "/".join(names) + " |"
+    )  # fmt: skip
+    print("## Prior alone on held-out cases (noise 0.30 / 0.007, finite push 2-10 mm)\n")
+    print(
+        "Beside it, the 3D TPM fit of the same cases with the true axial push length and the fit's "
+        "defaults (automatic ranges, Tukey window, one cell of peak smoothing; grid start).\n"
+    )
+    print(head)
+    print("|" + "---|" * (7 + len(names)))
+    all_z, all_valid = [], []
+    for i, (label, (grid, _fr, _kr)) in enumerate(PROTOCOLS.items()):
+        truth, _, vs, acqs = simulate_cases(args.model, grid, args.cases, 100 + i)
+        fit_err = None if args.no_fits else fit_scatter(args.model, truth, vs, acqs)
+        for known in (True, False):
+            err, z, valid = prior_metrics(prior, truth, vs, acqs, known)
+            all_z.append(z)
+            all_valid.append(valid)
+            tag = f"{label}, push length {'told' if known else 'unknown'}"
+            print(table_rows(tag, names, err, z, valid, fit_err if known else None))
+    # fresh draws from the training protocol (another seed than any training group)
+    proto = Protocol.from_dict(cfg["protocol"])
+    from tpm_torch.datasets import draw_group
 
-    # 1. fresh synthetic data, same protocol, other seed
-    feats, desc, truth = [], [], {n: [] for n in names}
-    for g in range(args.groups):
-        grp = draw_group(args.model, 987654, g, 64)
-        feats.append(torch.as_tensor(grp.features))
-        from tpm_torch.features import acquisition_descriptors
-
-        desc.append(torch.as_tensor(acquisition_descriptors(grp.acquisition))[None].expand(64, -1))
+    errs, zs, vals = {n: [] for n in names}, [], []
+    for g in range(args.cases // 4 + 1):
+        grp = draw_group(args.model, 987654, g, 4, proto, prior.grid, keep_xt=True)
+        e = prior.predict(torch.as_tensor(grp.xt), grp.acquisition, warn=False)
+        truth = grp.params
         for n in names:
-            truth[n].append(grp.params[n])
-    feats, desc = torch.cat(feats), torch.cat(desc)
-    truth = {n: np.concatenate(v) for n, v in truth.items()}
-    t0 = time.perf_counter()
-    est, _ = prior.predict_features(feats, desc)
-    t_inf = (time.perf_counter() - t0) / feats.shape[0]
-    err_syn = _errors({n: est[n].numpy() for n in names}, truth, names)
-
-    # 2. another protocol: the paper's grid
-    acq = Acquisition.paper()
-    rng = np.random.default_rng(4321)
-    n_paper = 256
-    p = draw_parameters(args.model, n_paper, rng)
-    v = simulate(args.model, {k: torch.as_tensor(x) for k, x in p.items()}, acq)
-    noise = np.stack([rng.uniform(0, 0.35, n_paper), rng.uniform(0, 0.01, n_paper)], -1)
-    v = add_noise(
-        v, torch.as_tensor(noise[:, 0]), torch.as_tensor(noise[:, 1]), generator=torch.Generator().manual_seed(5)
-    )
-    fr, kr = (100.0, 500.0), (500.0, 1500.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        est_p, valid = prior.predict(v, acq, fr, kr)
-    err_paper = _errors({n: est_p[n].numpy() for n in names}, p, names)
-
-    print("## Prior-only relative error (median / 90th percentile)\n")
-    print("| data | " + " | ".join(names) + " |")
-    print("|---|" + "---|" * len(names))
-    print(_row(f"training protocol, fresh seed ({feats.shape[0]} samples, noisy and clean)", err_syn, names))
-    print(_row(f"paper grid, f 100-500 Hz, k 500-1500 rad/m ({n_paper} samples)", err_paper, names))
+            errs[n].append(np.abs(e.params[n].numpy() / truth[n] - 1))
+        ut = to_box({n: torch.as_tensor(truth[n]) for n in names}, prior.prior, names)
+        zs.append(((ut - e.u_mean) / e.u_sigma).abs().numpy())
+        vals.append(e.valid.numpy())
+    err = {n: np.concatenate(v) for n, v in errs.items()}
+    print(table_rows("training protocol, fresh seed (noise 0-0.4 / 0-0.012)", names, err, np.concatenate(zs),
+                     np.concatenate(vals)))  # fmt: skip
+    z_all, v_all = np.concatenate(all_z), np.concatenate(all_valid)
     print(
-        f"\n{int(valid.sum())}/{n_paper} paper-grid estimates inside the prior's domain; "
-        f"inference {t_inf * 1e6:.1f} us per sample (batch {feats.shape[0]}, CPU).\n"
+        f"\nOver the three protocols: {v_all.sum()}/{v_all.size} estimates flagged valid, "
+        f"{100 * np.all(z_all[v_all] <= 3, axis=1).mean():.1f} % of them within 3 sigmas of the truth "
+        "(both parameters).\n"
     )
 
-    # 3. fits from learned vs grid init on paper-grid data
-    n_fit = args.fits
-    sel = np.arange(n_fit)
-    datas = [SWEData(v[i].numpy(), acq.x_array(), acq.t_array()) for i in sel]
-    rows = {}
-    for how in ("grid", "learned"):
-        times, its, funs, errs = [], [], [], {n: [] for n in names}
-        for i, d in enumerate(datas):
-            t0 = time.perf_counter()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                r = fit(d, args.model, fr, kr, init=how, uncertainty=False)
-            times.append(time.perf_counter() - t0)
-            its.append(r.nit)
-            funs.append(r.fun)
-            for n in names:
-                errs[n].append(abs(r.params[n] / p[n][sel[i]] - 1))
-        rows[how] = (np.array(times), np.array(its), np.array(funs), {n: np.array(e) for n, e in errs.items()})
-    t_b = {}
+    # out of the domain: each flagged with its reason
+    print("## Inputs outside the training domain\n")
+    odd = {
+        "dx 1.2 mm (coarse grid)": Acquisition.from_grid(1.2e-3, 1.2e-3, 20, 0.0, 0.1e-3, 150),
+        "window from 8 ms": Acquisition.from_grid(1e-3, 0.25e-3, 60, 8e-3, 0.1e-3, 100),
+        "8 x 150 samples": Acquisition.from_grid(1e-3, 0.25e-3, 8, 0.0, 0.1e-3, 150),
+        "axial std 40 mm": Acquisition.paper(push_sigma_z=40e-3),
+    }
+    for label, a in odd.items():
+        v = simulate(args.model, {n: torch.tensor([float(np.sqrt(b[0] * b[1]))]) for n, b in prior.prior.items()}, a,
+                     dims=3 if a.push_sigma_z else 2)  # fmt: skip
+        e = prior.predict(v, a, warn=False)
+        print(f"- {label}: valid {bool(e.valid[0])}; reason: {'; '.join(e.reasons[0])}")
+
+    # refinement from the prior against the grid start, paper grid, noisy, finite push unknown to the fit
+    n = args.refine
+    grid, fr, kr = PROTOCOLS["paper grid"]
+    rng = np.random.default_rng(5)
+    truth = draw_truth(args.model, n, rng)
+    acq = Acquisition.from_grid(*grid)
+    v = simulate(args.model, {k: torch.tensor(x) for k, x in truth.items()}, acq)
+    v = add_noise(v, 0.30, 0.007, generator=torch.Generator().manual_seed(6))
+    data = SWEData(v.numpy(), acq.x_array(), acq.t_array())
+    res = {}
     for how in ("grid", "learned"):
         t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            fit_batch(datas, args.model, fr, kr, init=how, uncertainty=False)
-        t_b[how] = time.perf_counter() - t0
-    g, lrn = rows["grid"], rows["learned"]
-    worse = int(np.sum(lrn[2] > g[2] * (1 + 1e-3) + 1e-6))
-    other_basin = int(np.sum(lrn[2] > g[2] * 1.01 + 1e-6))
-    print(f"## Refinement from learned vs grid init ({n_fit} noisy paper-grid acquisitions)\n")
+        rs = fit_batch(data, args.model, fr, kr, init=how, uncertainty="none")
+        res[how] = (rs, time.perf_counter() - t0)
+    n_grid = grid_u(get_model(args.model))[0].shape[0]
+    fg = np.array([r.fun for r in res["grid"][0]])
+    fl = np.array([r.fun for r in res["learned"][0]])
+    evals_g = np.array([r.nfev for r in res["grid"][0]]) + n_grid
+    evals_l = np.array([r.nfev for r in res["learned"][0]])
+    ok = fl <= fg * 1.001 + 1e-12
+    print(f"\n## Refinement from the prior vs the grid start ({n} noisy paper-grid fits, 2D data)\n")
+    print("| start | median objective | median evaluations (grid points included) | time per fit (batched) |")
+    print("|---|---|---|---|")
+    for how, f, e in (("grid", fg, evals_g), ("learned", fl, evals_l)):
+        print(f"| {how} | {np.median(f):.4f} | {np.median(e):.0f} | {res[how][1] / n * 1e3:.0f} ms |")
     print(
-        "| init | median time per fit | total (single fits) | batched fit_batch total | median iterations | "
-        "median objective | " + " | ".join(f"median {n} error" for n in names) + " |"
+        f"\nLearned start no higher than the grid start's objective (+0.1 %) in {ok.sum()}/{n} "
+        f"({100 * ok.mean():.1f} %); {np.median(evals_g) / np.median(evals_l):.1f}x fewer evaluations (median)."
     )
-    print("|---|---|---|---|---|---|" + "---|" * len(names))
-    for how, (t, it, fu, er) in rows.items():
-        cells = " | ".join(f"{100 * np.median(er[n]):.1f}%" for n in names)
-        print(
-            f"| {how} | {np.median(t):.2f} s | {t.sum():.1f} s | {t_b[how]:.1f} s | {np.median(it):.0f} | "
-            f"{np.median(fu):.4f} | {cells} |"
-        )
+
+    # throughput: predict on a batch of paper-grid acquisitions, peak extraction included
+    b = 2048
+    g0 = torch.tensor(np.exp(np.random.default_rng(9).uniform(np.log(1000), np.log(10000), b)), dtype=torch.float32)
+    other = {"tau": torch.full((b,), 4e-4)} if args.model == "kv" else {"alpha": torch.full((b,), 0.4)}
+    vb = simulate(args.model, {"G0": g0, **other}, acq)
+    prior.predict(vb[:64], acq, warn=False)
+    t0 = time.perf_counter()
+    prior.predict(vb, acq, warn=False)
+    dt = time.perf_counter() - t0
     print(
-        f"\nLearned init: {np.median(g[0]) / np.median(lrn[0]):.2f}x faster per single fit "
-        f"({g[0].sum() / lrn[0].sum():.2f}x in total, {t_b['grid'] / t_b['learned']:.2f}x batched); "
-        f"final objective higher than from grid init by > 0.1 % in {worse}/{n_fit} fits, by > 1 % (another "
-        f"basin) in {other_basin}/{n_fit}; "
-        f"prior domain {PRIORS[args.model]}."
+        f"\nInference: {b / dt:.0f} acquisitions/s for a batch of {b} paper-grid acquisitions (x-t data in, "
+        f"peak extraction and the network included, {torch.get_num_threads()} threads; target >= 5000)."
     )
 
 

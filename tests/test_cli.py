@@ -57,7 +57,8 @@ def test_fit_json_is_one_object(phantom, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     obj = json.loads(out)
-    assert set(obj) == {"model", "params", "objective", "converged", "n_iter", "time_s", "init"}
+    assert set(obj) == {"model", "params", "objective", "converged", "n_iter", "time_s", "init", "ranges"}
+    assert obj["ranges"]["f"] == [100.0, 500.0] and obj["ranges"]["how"] == "given"
     assert obj["params"]["G0"] == pytest.approx(2000.0, rel=5e-3)
     assert obj["params"]["tau"] == pytest.approx(5e-4, rel=5e-3)
     assert obj["converged"] is True and obj["init"]["method"] == "grid"
@@ -211,3 +212,38 @@ def test_fit_that_does_not_converge_exits_3_with_its_json(phantom, capsys):
     rc = main(["fit", str(phantom), "--init", "grid", "--max-iter", "1", "--json", "--quiet"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 3 and out["converged"] is False
+
+
+def test_processing_flags_reach_the_fit(phantom, tmp_path, capsys):
+    out = {}
+    for name, flags in (("default", []), ("raw", ["--raw"]), ("taper", ["--taper", "none", "--peak-smoothing", "0"])):
+        res = tmp_path / f"{name}.json"
+        rc = main(["fit", str(phantom), "--init", "grid", "--quiet", "--json", "--out", str(res), *flags])
+        assert rc == 0
+        capsys.readouterr()
+        out[name] = json.loads(res.read_text())
+    proc = {k: v["processing"] for k, v in out.items()}
+    assert proc["default"]["taper"] == "tukey" and proc["default"]["peak_smoothing"] == 1.0
+    assert proc["raw"]["taper"] is None and proc["raw"]["peak_smoothing"] == 0.0
+    assert proc["taper"] == proc["raw"]
+    assert out["default"]["ranges"]["how"].startswith("one acquisition")
+
+
+def test_predict_reports_automatic_ranges(phantom, capsys):
+    rc = main(["predict", str(phantom), "--push-sigma-z", "line", "--f-range", "auto", "--k-range", "auto", "--json"])
+    assert rc == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert set(obj["ranges"]) == {"f", "k", "how"} and obj["ranges"]["f"][0] < obj["ranges"]["f"][1]
+    with pytest.raises(SystemExit) as exc:  # only "auto" is a choice here
+        main(["predict", str(phantom), "--f-range", "100"])
+    assert exc.value.code == 2
+
+
+def test_plot_draws_the_candidates_of_a_model_selection(phantom, tmp_path, capsys):
+    res = tmp_path / "sel.json"
+    rc = main(["fit", str(phantom), "--model", "kv,springpot", "--init", "grid", "--quiet", "--out", str(res)])
+    assert rc in (0, 3)
+    saved = json.loads(res.read_text())
+    assert {c["model"] for c in saved["candidates"]} == {"kv", "springpot"}
+    assert main(["plot", str(phantom), "--result", str(res), "--out", str(tmp_path / "sel.png")]) == 0
+    assert (tmp_path / "sel.png").stat().st_size > 10_000

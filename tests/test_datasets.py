@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from tpm_torch.datasets import PRIORS, Protocol, TwinPeakDataset, draw_group, generate_dataset
-from tpm_torch.features import peak_features
+from tpm_torch import Acquisition, simulate
+from tpm_torch.datasets import TwinPeakDataset, draw_group, generate_dataset
+from tpm_torch.protocol import DEFAULT_GRID, PRIORS, Protocol, descriptors, draw_parameters, prior_features
 
 SMALL = dict(n=96, shard_size=32, group_size=16, progress=False)
 
@@ -41,21 +42,26 @@ def test_reader_and_contents(tmp_path):
     root = tmp_path / "d"
     m = generate_dataset(root, "kv", seed=3, workers=1, keep_xt=True, **SMALL)
     manifest = json.loads((root / "manifest.json").read_text())
-    assert manifest["n"] == 96 and manifest["prior"]["G0"] == [500.0, 20000.0, True]
+    assert manifest["n"] == 96 and manifest["prior"]["G0"] == [500.0, 20000.0, True] and manifest["schema"] == 2
     assert set(manifest["versions"]) >= {"tpm_torch", "torch", "numpy", "h5py"}
     ds = TwinPeakDataset(root)
     assert len(ds) == 96
     item = ds[50]
-    assert item["features"].shape == (192,) and item["params"].shape == (2,)
+    assert item["features"].shape == (DEFAULT_GRID.n_features,) and item["params"].shape == (2,)
+    assert item["descriptors"].shape == (10,)
     arr = ds.arrays()
     g0, tau = arr["params"][:, 0], arr["params"][:, 1]
     assert g0.min() >= 500 and g0.max() <= 20000 and tau.min() >= 0.02e-3 and tau.max() <= 2e-3
-    # ranges consistent with the grid: below the Nyquist limits of each sample's acquisition
-    dx, dt = arr["descriptors"][:, 0], arr["descriptors"][:, 3]
-    assert np.all(arr["ranges"][:, 1] <= 0.5 / dt) and np.all(arr["ranges"][:, 3] <= np.pi / dx)
-    assert np.all(arr["ranges"][:, 0] < arr["ranges"][:, 1]) and np.all(arr["ranges"][:, 2] < arr["ranges"][:, 3])
     assert (arr["noise"][:, 0] == 0).any() and (arr["noise"][:, 0] > 0).any()
     assert np.isfinite(arr["features"]).all()
+    # every stored acquisition lies in the protocol it was drawn from
+    proto = Protocol()
+    for d in arr["descriptors"][::16]:
+        dx, x0, xl, dt, t0, tl = d[:6]
+        acq = Acquisition.from_grid(x0, dx, int(round(xl / dx)) + 1, t0, dt, int(round(tl / dt)) + 1,
+                                    push_sigma=d[6], push_duration=d[7],
+                                    push_sigma_z=None if d[8] == 0 else 1 / d[8])  # fmt: skip
+        assert proto.check(acq) == []
     import h5py
 
     with h5py.File(root / "shard_00000.h5") as f:
@@ -67,47 +73,62 @@ def test_reader_and_contents(tmp_path):
     assert m["shards"][0]["n"] == 32
 
 
-def test_group_peaks_match_direct_extraction():
-    """Peaks stored for each sample equal a direct extraction on its own x-t data and ranges."""
-    from tpm_torch import twin_peaks
-
+def test_group_features_match_direct_extraction():
+    """The features stored for each sample equal the prior's features of its own x-t data."""
     g = draw_group("kv", 0, 4, 8, keep_xt=True)
-    for i in (0, 5):
-        fr, kr = tuple(g.ranges[i, :2]), tuple(g.ranges[i, 2:])
-        pk = twin_peaks(torch.as_tensor(g.xt[i]), g.acquisition, fr, kr)
-        ok_k = np.isin(g.peaks["k"], pk.k.numpy())
-        ok_f = np.isin(g.peaks["f"], pk.f.numpy())
-        np.testing.assert_allclose(g.peaks["f_of_k"][i, ok_k], pk.f_of_k.numpy(), rtol=1e-5)
-        np.testing.assert_allclose(g.peaks["k_of_f"][i, ok_f], pk.k_of_f.numpy(), rtol=1e-5)
-        assert np.isnan(g.peaks["f_of_k"][i, ~ok_k]).all()
+    direct = prior_features(torch.as_tensor(g.xt), g.acquisition)
+    np.testing.assert_allclose(g.features, direct.numpy(), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(g.descriptors[0], descriptors(g.acquisition))
 
 
-def test_features_resample_and_mask():
-    k = torch.tensor([100.0, 200.0, 400.0, 800.0])
-    f_of_k = 2 * np.pi / 2.0 * k[None]  # f = c k / (2 pi) with c = 2 m/s... written as f = pi k
-    f_of_k = (2.0 * k / (2 * np.pi))[None]
-    f = torch.tensor([50.0, 100.0, 200.0])
-    k_of_f = (2 * np.pi * f / 2.0)[None]
-    feats = peak_features(k, f_of_k, f, k_of_f, torch.tensor([[60.0, 150.0]]), torch.tensor([[150.0, 700.0]]))
-    from tpm_torch.features import DEFAULT_GRID as G
+def test_prior_features_read_the_wave_speed():
+    """An elastic wave: both peak curves give the shear wave speed at the grid points in the band."""
+    acq = Acquisition.paper()
+    v = simulate("kv", {"G0": torch.tensor([4000.0]), "tau": torch.tensor([0.0])}, acq)
+    feats = prior_features(v, acq)[0]
+    g = DEFAULT_GRID
+    speed_f, mask_f = feats[: g.n_f], feats[2 * g.n_f : 3 * g.n_f]
+    o = 3 * g.n_f
+    speed_k, mask_k = feats[o : o + g.n_k], feats[o + 2 * g.n_k : o + 3 * g.n_k]
+    c = np.log(2.0)  # sqrt(4000 / 1000) m/s
+    # mid-band, where the elastic peaks follow c k = 2 pi f within a few per cent
+    mid_f = mask_f.bool() & torch.as_tensor((g.f > 150) & (g.f < 600))
+    mid_k = mask_k.bool() & torch.as_tensor((g.k > 600) & (g.k < 2500))
+    assert mid_f.sum() >= 5 and mid_k.sum() >= 5
+    assert float((speed_f[mid_f] - c).abs().max()) < 0.06
+    assert float((speed_k[mid_k] - c).abs().max()) < 0.06
+    # levels are at most 0 (relative to the largest peak) and masks are 0 or 1
+    assert float(feats[g.n_f : 2 * g.n_f].max()) <= 1e-9
+    assert set(torch.unique(mask_f).tolist()) <= {0.0, 1.0}
 
-    vf, mf = feats[0, : G.n_f], feats[0, G.n_f : 2 * G.n_f]
-    vk, mk = feats[0, 2 * G.n_f : 2 * G.n_f + G.n_k], feats[0, 2 * G.n_f + G.n_k :]
-    inside_f = (G.f >= 60) & (G.f <= 150)
-    inside_k = (G.k >= 150) & (G.k <= 700)
-    assert torch.equal(mf.bool(), torch.as_tensor(inside_f)) and torch.equal(mk.bool(), torch.as_tensor(inside_k))
-    torch.testing.assert_close(vf[mf.bool()], torch.full((int(inside_f.sum()),), np.log(2.0), dtype=vf.dtype))
-    torch.testing.assert_close(vk[mk.bool()], torch.full((int(inside_k.sum()),), np.log(2.0), dtype=vk.dtype))
-    assert (vf[~mf.bool()] == 0).all()
+
+def test_protocol_domain_check_names_what_is_outside(paper_acq):
+    proto = Protocol()
+    assert proto.check(paper_acq) == []
+    ex_vivo = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40, push_sigma_z=5e-3)
+    in_vivo = Acquisition.from_grid(5e-3, 0.2e-3, 51, 0.0, 0.1e-3, 201, push_sigma_z=5e-3)
+    assert proto.check(ex_vivo) == [] and proto.check(in_vivo) == []
+    coarse = paper_acq.replace(x=np.arange(1, 40) * 1e-3)
+    assert any(r.startswith("dx 1 mm") for r in proto.check(coarse))
+    late = Acquisition.from_grid(1e-3, 0.25e-3, 60, 8e-3, 0.1e-3, 100)
+    assert any(r.startswith("first t") for r in proto.check(late))
+    long_push = paper_acq.replace(push_sigma_z=0.1)
+    assert any("push_sigma_z" in r for r in proto.check(long_push))
+    assert proto.check(long_push, push_sigma_z_known=False) == []
 
 
-def test_protocol_domain_check(paper_acq):
-    assert Protocol().contains(paper_acq) == []
-    assert "dx" in Protocol().contains(paper_acq.replace(x=np.arange(1, 40) * 1e-3))
+def test_parameter_boxes_and_zener_order():
+    rng = np.random.default_rng(0)
+    for model, box in PRIORS.items():
+        p = draw_parameters(model, 2000, rng)
+        for n, (lo, hi, _) in box.items():
+            assert p[n].min() >= lo * (1 - 1e-9) and p[n].max() <= hi * (1 + 1e-9), (model, n)
+    z = draw_parameters("zener", 2000, rng)
+    assert np.all(z["Ginf"] < z["G0"])  # a physical solid: relaxed modulus below the instantaneous one
 
 
 def test_bad_generation_input(tmp_path):
-    with pytest.raises(ValueError, match="no dataset prior"):
+    with pytest.raises(ValueError, match="no prior box"):
         generate_dataset(tmp_path, "nope", n=10)
     with pytest.raises(ValueError, match=">= 1"):
         generate_dataset(tmp_path, "kv", n=0)

@@ -12,7 +12,9 @@ F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
 
 def _data(acq, model="kv", dims=2, **params):
     p = {k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()}
-    v = simulate(model, p, acq, dims=dims)[0]
+    # represented up to 8 m/s (the fit's simulator stops at 7.2): the stiff viscous case has phase
+    # speeds above 6 m/s inside the band, which the default representation would truncate
+    v = simulate(model, p, acq.replace(max_wave_speed=8.0), dims=dims)[0]
     return SWEData(v.numpy(), acq.x_array(), acq.t_array())
 
 

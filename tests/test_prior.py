@@ -7,13 +7,20 @@ from conftest import kv
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, simulate
 from tpm_torch.prior import LearnedPrior, PriorNet, from_box, save_checkpoint, to_box
+from tpm_torch.protocol import DEFAULT_GRID, descriptors
+
+F = DEFAULT_GRID.n_features
+
+
+def _desc(n):
+    return torch.as_tensor(descriptors(Acquisition.paper(push_sigma_z=5e-3)), dtype=torch.float32)[None].expand(n, -1)
 
 
 def test_network_size_and_shapes():
-    net = PriorNet(192, 2)
+    net = PriorNet(F, 2)
     n_weights = sum(p.numel() for p in net.parameters())
     assert n_weights <= 1_000_000
-    mean, logvar = net(torch.zeros(5, 192), torch.full((5, 8), 1e-3))
+    mean, logvar = net(torch.zeros(5, F), _desc(5))
     assert mean.shape == (5, 2) and logvar.shape == (5, 2)
     assert {"in_mean", "in_std"} <= set(dict(net.named_buffers()))
 
@@ -30,12 +37,12 @@ def test_box_transform_round_trip():
 
 
 def test_checkpoint_round_trip_and_errors(tmp_path):
-    net = PriorNet(192, 2, (32, 16))
+    net = PriorNet(F, 2, (32, 16))
     torch.nn.init.normal_(net.head.weight)
     cfg = json.loads((LearnedPrior.find("kv").with_suffix(".json")).read_text())
     save_checkpoint(net, cfg, tmp_path / "x")
     back = LearnedPrior.load(tmp_path / "x")
-    f, d = torch.randn(3, 192), torch.full((3, 8), 1e-3)
+    f, d = torch.randn(3, F), _desc(3)
     torch.testing.assert_close(back.net(f, d)[0], net(f, d)[0])
     (tmp_path / "bad.json").write_text("{not json")
     (tmp_path / "bad.safetensors").write_bytes(b"junk")
@@ -49,28 +56,75 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
 def test_shipped_checkpoint_metadata(model):
     cfg = json.loads(LearnedPrior.find(model).with_suffix(".json").read_text())
     assert cfg["model"] == model
-    assert {"prior", "protocol", "dataset", "metrics", "version", "architecture", "feature_grid"} <= set(cfg)
-    assert cfg["dataset"]["n"] >= 50_000
+    keys = {"prior", "protocol", "dataset", "metrics", "version", "architecture", "feature_grid", "calibration"}
+    assert keys <= set(cfg)
+    assert cfg["dataset"]["n"] >= (1_000_000 if model == "kv" else 200_000)
+    assert len(cfg["calibration"]["sigma_scale"]) == len(cfg["parameter_names"])
     assert LearnedPrior.load(model).net.training is False
 
 
-def test_shipped_kv_prior_estimates(paper_acq):
-    prior = LearnedPrior.load("kv")
-    truths = [(1500.0, 2e-4), (3000.0, 5e-4), (8000.0, 1e-3)]
-    v = simulate(
-        "kv",
-        {
-            "G0": torch.tensor([t[0] for t in truths], dtype=torch.float64),
-            "tau": torch.tensor([t[1] for t in truths], dtype=torch.float64),
-        },
-        paper_acq,
+def _held_out(model, n, seed, grid=(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150)):
+    """Noisy cases with finite pushes (2-10 mm), drawn like the benchmark's (another seed)."""
+    rng = np.random.default_rng(seed)
+    g0 = np.exp(rng.uniform(np.log(1000), np.log(10000), n))
+    other = (
+        {"tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n))}
+        if model == "kv"
+        else {"alpha": rng.uniform(0.1, 0.8, n)}
     )
-    v = add_noise(v, 0.1, 0.003, generator=torch.Generator().manual_seed(0))
-    est, valid = prior.predict(v, paper_acq, (100, 500), (500, 1500))
-    assert valid.all()
-    for i, (g, t) in enumerate(truths):
-        assert est["G0"][i].item() == pytest.approx(g, rel=0.25)
-        assert est["tau"][i].item() == pytest.approx(t, rel=0.6)
+    truth = {"G0": g0, **other}
+    sz = np.exp(rng.uniform(np.log(2e-3), np.log(10e-3), n))
+    cases = []
+    for i in range(n):
+        acq = Acquisition.from_grid(*grid, push_sigma_z=float(sz[i]))
+        v = simulate(model, {k: torch.tensor([x[i]], dtype=torch.float64) for k, x in truth.items()}, acq, dims=3)
+        cases.append((add_noise(v, 0.30, 0.007, generator=torch.Generator().manual_seed(seed + i))[0], acq))
+    return truth, cases
+
+
+@pytest.mark.parametrize(
+    "grid",
+    [(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150), (4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40)],
+    ids=["paper_grid", "ex_vivo_window"],
+)
+def test_shipped_kv_prior_accuracy_and_coverage(grid):
+    """64 held-out noisy finite-push cases: accuracy and a calibrated one-sigma interval."""
+    prior = LearnedPrior.load("kv")
+    truth, cases = _held_out("kv", 64, 321, grid)
+    est = [prior.predict(v, a, warn=False) for v, a in cases]
+    g = np.array([float(e.params["G0"][0]) for e in est])
+    t = np.array([float(e.params["tau"][0]) for e in est])
+    eg, et = np.abs(g / truth["G0"] - 1), np.abs(t / truth["tau"] - 1)
+    assert np.median(eg) < 0.05 and np.median(et) < 0.15, (np.median(eg), np.median(et))
+    ut = to_box({k: torch.as_tensor(v) for k, v in truth.items()}, prior.prior, prior.names)
+    um = torch.stack([e.u_mean[0] for e in est])
+    us = torch.stack([e.u_sigma[0] for e in est])
+    cover = ((ut - um).abs() <= us).double().mean(0)
+    assert bool(((cover > 0.5) & (cover < 0.9)).all()), cover
+    assert all(bool(e.valid[0]) for e in est)
+
+
+def test_unknown_push_length_widens_the_interval(paper_acq):
+    prior = LearnedPrior.load("kv")
+    truth, cases = _held_out("kv", 16, 11)
+    told = [prior.predict(v, a, warn=False) for v, a in cases]
+    unknown = [prior.predict(v, a, push_sigma_z_known=False, warn=False) for v, a in cases]
+    s_told = np.median([float(e.u_sigma[0, 0]) for e in told])
+    s_unknown = np.median([float(e.u_sigma[0, 0]) for e in unknown])
+    assert s_unknown >= s_told * 0.95  # marginal over the push lengths: at least as wide
+    # and still an estimate: the hidden descriptor is an input the network was trained on
+    for name, limit in (("G0", 0.06), ("tau", 0.2)):
+        err = np.median([abs(float(e.params[name][0]) / truth[name][i] - 1) for i, e in enumerate(unknown)])
+        assert err < limit, (name, err)
+
+
+def test_prior_flags_data_outside_its_domain_with_the_reason():
+    prior = LearnedPrior.load("kv")
+    coarse = Acquisition.from_grid(1.2e-3, 1.2e-3, 20, 0.0, 0.1e-3, 150)
+    v = simulate("kv", kv(2500.0, 4e-4), coarse)
+    with pytest.warns(UserWarning, match="not valid"):
+        e = prior.predict(v, coarse)
+    assert not bool(e.valid[0]) and any(r.startswith("dx 1.2 mm") for r in e.reasons[0])
 
 
 def test_learned_init_in_fit_and_fallback(paper_acq):
@@ -83,9 +137,34 @@ def test_learned_init_in_fit_and_fallback(paper_acq):
     # outside the training protocol (dx 1.2 mm): a warning, and grid init instead
     coarse = Acquisition.from_grid(1.2e-3, 1.2e-3, 20, 0.0, 0.1e-3, 150)
     vc = simulate("kv", kv(2500.0, 4e-4), coarse)[0]
-    with pytest.warns(UserWarning, match="outside its training domain"):
+    with pytest.warns(UserWarning, match="not valid"):
         r2 = fit(SWEData(vc.numpy(), coarse.x_array(), coarse.t_array()), "kv", (100, 400), (200, 1200), init="auto")
     assert r2.init["method"] == "grid"
+
+
+def test_cli_predict_json(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    from tpm_torch.cli import main
+
+    f = tmp_path / "p.npz"
+    assert (
+        main(["simulate", "--param", "G0=3000", "--param", "tau=4e-4", "--noise", "0.1", "0.003", "--out", str(f)]) == 0
+    )
+    capsys.readouterr()
+    assert main(["predict", str(f), "--json", "--push-sigma-z", "line"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"file", "model", "params", "std", "interval_1sigma", "valid", "reason"}
+    assert out["valid"] is True and out["reason"] == ""
+    assert out["params"]["G0"] == pytest.approx(3000.0, rel=0.25)
+    lo, hi = out["interval_1sigma"]["G0"]
+    assert lo < out["params"]["G0"] < hi
+    assert main(["predict", str(f), str(f), "--json"]) == 0
+    assert len(json.loads(capsys.readouterr().out)) == 2
+    proc = subprocess.run([sys.executable, "-m", "tpm_torch", "predict", str(tmp_path / "none.npz")],
+                          capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
 
 
 def test_training_smoke(tmp_path):
@@ -99,6 +178,8 @@ def test_training_smoke(tmp_path):
     cfg["trainer"].update(default_root_dir=str(tmp_path / "runs"), accelerator="cpu")
     out = run(cfg, fast_dev_run=True)
     assert set(out["metrics"]["test_median_rel_error"]) == {"G0", "tau"}
+    assert set(out["metrics"]["test_median_rel_error_unknown_push"]) == {"G0", "tau"}
+    assert len(out["calibration"]["sigma_scale_unknown_push"]) == 2
     assert np.isfinite(list(out["metrics"]["test_median_rel_error"].values())).all()
 
 
@@ -109,8 +190,8 @@ def test_learned_start_of_a_joint_fit_uses_every_dataset(paper_acq):
     from tpm_torch.prior import LearnedPrior
 
     prior = LearnedPrior.load("kv")
-    e1, _, _ = prior.predict_data([d1], (100, 500), (500, 1500), 400e-6, 0.3e-3)
-    e2, _, _ = prior.predict_data([d2], (100, 500), (500, 1500), 400e-6, 0.3e-3)
+    push = {"push_duration": 400e-6, "push_sigma": 0.3e-3, "push_sigma_z": None, "density": 1000.0}
+    e1, e2 = prior.predict_data([d1], push).params, prior.predict_data([d2], push).params
     r12 = fit([d1, d2], "kv", (100, 500), (500, 1500), init="learned", uncertainty="none")
     r21 = fit([d2, d1], "kv", (100, 500), (500, 1500), init="learned", uncertainty="none")
     g12, g21 = r12.init["params"]["G0"], r21.init["params"]["G0"]

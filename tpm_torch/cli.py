@@ -47,6 +47,12 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _sigma_z(text: str):
+    if text in ("unknown", "line"):
+        return text
+    return _positive_float(text)
+
+
 def _add_push(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("push and model geometry (SI units)")
     g.add_argument(
@@ -74,23 +80,87 @@ def _add_push(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dims", type=int, choices=(2, 3), default=2, help="2D line push or 3D finite push")
 
 
+class _RangeAction(argparse.Action):
+    """``--f-range LO HI`` or ``--f-range auto``."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if len(values) == 1 and values[0] == "auto":
+            setattr(namespace, self.dest, "auto")
+            return
+        if len(values) != 2:
+            parser.error(f"{option_string} expects two numbers (MIN MAX) or 'auto'; got {' '.join(values)!r}")
+        try:
+            setattr(namespace, self.dest, tuple(_float(v) for v in values))
+        except argparse.ArgumentTypeError as exc:
+            parser.error(f"{option_string}: {exc}")
+
+
 def _add_ranges(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--f-range",
-        nargs=2,
-        type=_float,
-        metavar=("FMIN", "FMAX"),
-        default=(100.0, 500.0),
-        help="frequencies (Hz) where k(f) peaks are matched (default 100 500)",
+        nargs="+",
+        action=_RangeAction,
+        metavar="FMIN FMAX|auto",
+        default="auto",
+        help="frequencies (Hz) where k(f) peaks are matched, or 'auto' (default: auto; the paper used 100 500)",
     )
     p.add_argument(
         "--k-range",
-        nargs=2,
-        type=_float,
-        metavar=("KMIN", "KMAX"),
-        default=(500.0, 1500.0),
-        help="wavenumbers (rad/m) where f(k) peaks are matched (default 500 1500)",
+        nargs="+",
+        action=_RangeAction,
+        metavar="KMIN KMAX|auto",
+        default="auto",
+        help="wavenumbers (rad/m) where f(k) peaks are matched, or 'auto' (default: auto; the paper used 500 1500)",
     )
+
+
+def _add_processing(p: argparse.ArgumentParser) -> None:
+    from .fitting.options import DEFAULT_PROCESSING
+
+    g = p.add_argument_group("f-k processing (the same for measured and simulated data)")
+    g.add_argument(
+        "--peak-smoothing",
+        type=_float,
+        default=None,
+        metavar="CELLS",
+        help="Gaussian smoothing of |V| along each search line, in native resolution cells "
+        f"(default {DEFAULT_PROCESSING['peak_smoothing']:g}; 0 = raw peaks)",
+    )
+    g.add_argument(
+        "--taper",
+        choices=("tukey", "hann", "none"),
+        default=None,
+        help=f"window along x and t before the FFT (default {DEFAULT_PROCESSING['taper']})",
+    )
+    g.add_argument(
+        "--raw",
+        action="store_true",
+        help="the method paper's raw processing: no window, raw argmax (same as --taper none --peak-smoothing 0)",
+    )
+
+
+def _processing(args) -> dict:
+    """taper and peak_smoothing of the command (defaults, --raw, then the explicit flags)."""
+    from .fitting.options import DEFAULT_PROCESSING, RAW_PROCESSING
+
+    out = dict(RAW_PROCESSING if getattr(args, "raw", False) else DEFAULT_PROCESSING)
+    if getattr(args, "taper", None) is not None:
+        out["taper"] = None if args.taper == "none" else args.taper
+    if getattr(args, "peak_smoothing", None) is not None:
+        out["peak_smoothing"] = args.peak_smoothing
+    return out
+
+
+def _resolve_ranges(args, datasets: list) -> tuple:
+    """(f_range, k_range, how) for commands that need numbers: 'auto' chosen from the data."""
+    from .fitting import FitOptions
+    from .fitting.problem import problem_ranges
+
+    push = {k: v for k, v in _push_kwargs(args).items() if k != "dims"}  # ranges need no model
+    opts = FitOptions(f_range=args.f_range, k_range=args.k_range, **push, **_processing(args))
+    acqs = [opts.acquisition(d, 6.0) for d in datasets]
+    choice = problem_ranges(datasets, acqs, opts)
+    return choice.f_range, choice.k_range, choice.how
 
 
 def _add_data(p: argparse.ArgumentParser) -> None:
@@ -128,19 +198,20 @@ def build_parser() -> argparse.ArgumentParser:
         "fit", parents=[common], help="fit rheology parameters to x-t data (several files = one joint fit)"
     )
     p.add_argument("files", nargs="+", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
-    p.add_argument("--model", default="kv")
+    p.add_argument("--model", default="kv", help="rheology model, or a comma-separated list to select one (lowest BIC)")
     _add_ranges(p)
     _add_push(p)
     _add_data(p)
     p.add_argument("--init", default="auto", choices=("auto", "grid", "learned"))
-    p.add_argument(
-        "--peak-smoothing",
-        type=_float,
-        default=0.0,
-        metavar="CELLS",
-        help="Gaussian smoothing of |V| along each search line, in native resolution cells (0 = raw peaks)",
-    )
+    _add_processing(p)
     p.add_argument("--max-iter", type=int, default=60, help="L-BFGS iterations per run")
+    p.add_argument(
+        "--bootstrap",
+        type=int,
+        default=0,
+        metavar="N",
+        help="uncertainty from N parametric bootstrap refits (std and a 95 %% interval in the JSON)",
+    )
     p.add_argument("--batch", action="store_true", help="fit the files independently (one result each)")
     p.add_argument("--plot", metavar="OUT.png", help="write a figure of the fit")
     p.add_argument("--out", metavar="RESULT.json", help="write the full result as JSON")
@@ -173,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", action="append", default=[], metavar="NAME=LO:HI:N", help="an axis, given twice")
     p.add_argument("--fixed", action="append", default=[], metavar="NAME=VALUE")
     _add_ranges(p)
+    _add_processing(p)
     _add_push(p)
     _add_data(p)
     p.add_argument("--out", metavar="FILE.npz", help="write the grid and objective")
@@ -184,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--result", metavar="RESULT.json", help="a result written by 'tpm fit --out' to overlay")
     p.add_argument("--out", required=True, metavar="OUT.png")
     _add_ranges(p)
+    _add_processing(p)
     _add_push(p)
     _add_data(p)
 
@@ -204,9 +277,34 @@ def build_parser() -> argparse.ArgumentParser:
         help="also fit this model to the moduli (least squares)",
     )
     _add_ranges(p)
+    _add_processing(p)
     _add_push(p)
     _add_data(p)
     p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("predict", parents=[common], help="learned-prior estimates (no fit), one per file")
+    p.add_argument("files", nargs="+", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
+    p.add_argument("--model", default="kv")
+    p.add_argument("--push-duration", type=_positive_float, default=400e-6, metavar="S", help="push duration, s")
+    p.add_argument("--push-sigma", type=_positive_float, default=0.3e-3, metavar="M", help="lateral push std, m")
+    p.add_argument(
+        "--push-sigma-z",
+        type=_sigma_z,
+        default="unknown",
+        metavar="M|line|unknown",
+        help="axial push std in m, 'line' for an infinitely long push, or 'unknown' (default: the "
+        "estimate is marginal over the axial lengths the prior was trained on)",
+    )
+    p.add_argument("--density", type=_positive_float, default=1000.0, metavar="KG_M3")
+    p.add_argument(
+        "--f-range",
+        choices=("auto",),
+        help="also report the automatic f range a fit would use (the estimate itself needs no range)",
+    )
+    p.add_argument("--k-range", choices=("auto",), help="likewise for the k range")
+    _add_processing(p)
+    _add_data(p)
+    p.add_argument("--json", action="store_true", help="print JSON (a list for several files)")
 
     p = sub.add_parser(
         "generate", parents=[common], help="synthetic twin-peak dataset (HDF5 shards, resumable, deterministic)"
@@ -235,7 +333,8 @@ def cmd_moduli(args) -> int:
         raise CLIError(f"moduli takes one acquisition [nx, nt]; the file holds {data.v.shape}")
     data.check_signal()
     acq = _acquisition(data, args)
-    mod = moduli(args.method, data.v, acq, args.f_range, args.k_range, model=args.model, dims=args.dims)
+    f_range, k_range, _ = _resolve_ranges(args, [data])
+    mod = moduli(args.method, data.v, acq, f_range, k_range, model=args.model, dims=args.dims)
     out = mod.as_dict()
     if args.post_fit:
         out["post_fit"] = {"model": args.post_fit, "params": post_fit(mod, args.post_fit)}
@@ -247,6 +346,65 @@ def cmd_moduli(args) -> int:
             print(f"{f:8.1f} {gs / 1e3:16.4f} {gl / 1e3:13.4f}")
         if args.post_fit:
             print(f"post-fit {args.post_fit}: {out['post_fit']['params']}")
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from .prior import LearnedPrior
+
+    prior = LearnedPrior.load(args.model)
+    known = args.push_sigma_z != "unknown"
+    sigma_z = args.push_sigma_z if isinstance(args.push_sigma_z, float) else None
+    out = []
+    for path, data in zip(args.files, _load_all(args)):
+        if data.v.ndim != 2:
+            raise CLIError(f"{path}: predict takes one acquisition [nx, nt] per file; the file holds {data.v.shape}")
+        data.check_signal()
+        acq = data.acquisition(
+            push_duration=args.push_duration, push_sigma=args.push_sigma, push_sigma_z=sigma_z, density=args.density
+        )
+        est = prior.predict(data.v, acq, push_sigma_z_known=known)
+        extra = {}
+        if args.f_range or args.k_range:
+            from .fitting.ranges import auto_ranges
+
+            choice = auto_ranges([data.v], acq.replace(**_processing(args)), bool(args.f_range), bool(args.k_range))
+            extra["ranges"] = {
+                **({"f": list(choice.f_range)} if args.f_range else {}),
+                **({"k": list(choice.k_range)} if args.k_range else {}),
+                "how": choice.how,
+            }
+        out.append(
+            {
+                "file": str(path),
+                "model": prior.model,
+                "params": {n: float(est.params[n][0]) for n in prior.names},
+                "std": {n: float(est.std[n][0]) for n in prior.names},
+                "interval_1sigma": {
+                    n: [float(est.interval[n][0][0]), float(est.interval[n][1][0])] for n in prior.names
+                },
+                "valid": bool(est.valid[0]),
+                "reason": "; ".join(est.reasons[0]),
+                **extra,
+            }
+        )
+    if args.json:
+        print(json.dumps(out if len(out) > 1 else out[0]))
+    else:
+        from .rheology import get_model
+
+        units = get_model(prior.model).units
+        for o in out:
+            cells = ", ".join(
+                f"{n} {_fmt(n, o['params'][n], units[n])} (+- {_fmt(n, o['std'][n], units[n])})" for n in prior.names
+            )
+            flag = "valid" if o["valid"] else f"NOT valid: {o['reason']}"
+            print(f"{o['file']}: {cells}; {flag}")
+            if "ranges" in o:
+                rng = ", ".join(
+                    f"{a} {o['ranges'][a][0]:.0f}-{o['ranges'][a][1]:.0f}" for a in ("f", "k") if a in o["ranges"]
+                )
+                print(f"  automatic ranges {rng} ({o['ranges']['how']})")
     return 0
 
 
@@ -312,12 +470,13 @@ def _load_all(args) -> list:
 
 
 def _acquisition(data, args):
-    """The acquisition of ``data`` with the command's push settings."""
+    """The acquisition of ``data`` with the command's push settings and f-k processing."""
     return data.acquisition(
         push_duration=args.push_duration,
         push_sigma=args.push_sigma,
         push_sigma_z=args.push_sigma_z,
         density=args.density,
+        **(_processing(args) if hasattr(args, "raw") else {}),
     )
 
 
@@ -338,13 +497,17 @@ def cmd_fit(args) -> int:
     datasets = _load_all(args)
     if args.max_iter < 1:
         raise CLIError(f"--max-iter must be >= 1; got {args.max_iter}")
+    if args.bootstrap and args.bootstrap < 2:
+        raise CLIError(f"--bootstrap needs at least 2 replicas; got {args.bootstrap}")
+    boot = {"uncertainty": "bootstrap", "n_boot": args.bootstrap} if args.bootstrap else {}
     kw = dict(
         model=args.model,
         f_range=args.f_range,
         k_range=args.k_range,
         init=args.init,
-        peak_smoothing=args.peak_smoothing,
         max_iter=args.max_iter,
+        **_processing(args),
+        **boot,
         **_push_kwargs(args),
     )
     if args.batch:
@@ -363,8 +526,7 @@ def cmd_fit(args) -> int:
         from .plots import fit_report
 
         r = results[0]
-        acq = _acquisition(datasets[0], args).replace(peak_smoothing=args.peak_smoothing)
-        fit_report(r, datasets[0], acq, args.plot)
+        fit_report(r, datasets[0], _acquisition(datasets[0], args), args.plot)
     if args.json:
         print(json.dumps(summaries if args.batch else summaries[0]))
     else:
@@ -374,7 +536,7 @@ def cmd_fit(args) -> int:
 
 
 def _summary(r) -> dict:
-    return {
+    out = {
         "model": r.model,
         "params": r.params,
         "objective": r.fun,
@@ -382,7 +544,13 @@ def _summary(r) -> dict:
         "n_iter": r.nit,
         "time_s": r.time_s,
         "init": r.init,
+        "ranges": r.ranges,
     }
+    if r.candidates:
+        out["candidates"] = r.candidates
+    if r.bootstrap:
+        out.update(std=r.std, interval95=r.interval95, std_curvature=r.std_curvature)
+    return out
 
 
 def _fmt(name: str, value: float, unit: str) -> str:
@@ -403,7 +571,17 @@ def _table(r, label: str) -> str:
     ]
     for k, v in r.params.items():
         sd = r.std.get(k)
-        lines.append(f"  {k:6s} = {_fmt(k, v, units[k])}" + (f"  (+- {_fmt(k, sd, units[k])})" if sd else ""))
+        iv = r.interval95.get(k)
+        cell = f"  {k:6s} = {_fmt(k, v, units[k])}" + (f"  (+- {_fmt(k, sd, units[k])})" if sd else "")
+        if iv:
+            cell += f", 95 % interval {_fmt(k, iv[0], units[k])} to {_fmt(k, iv[1], units[k])}"
+        lines.append(cell)
+    if r.ranges:
+        f_lo, f_hi = r.ranges["f"]
+        k_lo, k_hi = r.ranges["k"]
+        lines.append(f"  ranges f {f_lo:.0f}-{f_hi:.0f} Hz, k {k_lo:.0f}-{k_hi:.0f} rad/m ({r.ranges['how']})")
+    for c in r.candidates:
+        lines.append(f"  candidate {c['model']}: objective {c['objective']:.4g}, BIC {c['criterion']:.1f}")
     return "\n".join(lines)
 
 
@@ -480,6 +658,7 @@ def cmd_landscape(args) -> int:
         args.k_range,
         fixed=_parse_params(args.fixed, "--fixed"),
         **_push_kwargs(args),
+        **_processing(args),
     )
     if args.out:
         np.savez(
@@ -529,13 +708,14 @@ def cmd_plot(args) -> int:
     import torch
 
     from .peaks import TwinPeaks, twin_peaks
-    from .plots import plot_fk, plot_moduli, plot_twin_peaks, plot_xt
+    from .plots import plot_candidate_moduli, plot_fk, plot_moduli, plot_twin_peaks, plot_xt
 
     args.files = [args.file]
     data = _load_all(args)[0]
     acq = _acquisition(data, args)
     v = torch.as_tensor(data.v if data.v.ndim == 2 else data.v.reshape(-1, acq.nx, acq.nt)[0])
-    meas = twin_peaks(v, acq, args.f_range, args.k_range)
+    f_range, k_range, _ = _resolve_ranges(args, [data])
+    meas = twin_peaks(v, acq, f_range, k_range)
     fitted, result = None, None
     if args.result:
         try:
@@ -547,10 +727,10 @@ def cmd_plot(args) -> int:
             fitted = TwinPeaks(*(torch.tensor(fp[n]) for n in ("k", "f_of_k", "f", "k_of_f")))
     fig, axes = plt.subplots(2, 3, figsize=(15, 9))
     axes = axes.ravel()
-    fmax, kmax = 2 * args.f_range[1], 2 * args.k_range[1]
+    fmax, kmax = 2 * f_range[1], 2 * k_range[1]
     plot_xt(v, acq, ax=axes[0])
-    plot_fk(v, acq, "k", f_max=fmax, k_max=kmax, peaks=meas, ax=axes[1])
-    plot_fk(v, acq, "f", f_max=fmax, k_max=kmax, peaks=meas, ax=axes[2])
+    plot_fk(v, acq, "k", f_max=fmax, k_max=kmax, peaks=meas, ax=axes[1], ranges=(f_range, k_range))
+    plot_fk(v, acq, "f", f_max=fmax, k_max=kmax, peaks=meas, ax=axes[2], ranges=(f_range, k_range))
     if fitted is not None and fitted.k.shape == meas.k.shape:
         plot_twin_peaks(meas, fitted, ax=axes[3])
     else:
@@ -559,12 +739,15 @@ def cmd_plot(args) -> int:
         plot_moduli(
             result["model"],
             result["params"],
-            (max(1.0, args.f_range[0]), args.f_range[1]),
+            (max(1.0, f_range[0]), f_range[1]),
             ax=axes[4],
         )
     else:
         axes[4].axis("off")
-    axes[5].axis("off")
+    if result and result.get("candidates"):
+        plot_candidate_moduli(result["candidates"], (max(1.0, f_range[0]), f_range[1]), result.get("model"), axes[5])
+    else:
+        axes[5].axis("off")
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
     plt.close(fig)
@@ -576,7 +759,7 @@ def cmd_demo(args) -> int:
     import torch
 
     from .acquisition import Acquisition
-    from .fitting import fit, landscape
+    from .fitting import DEFAULT_PROCESSING, PAPER_RANGES, RAW_PROCESSING, fit, landscape
     from .forward import simulate
     from .io import SWEData, save, save_json
     from .noise import add_noise
@@ -605,38 +788,29 @@ def cmd_demo(args) -> int:
     rows = []
     results = {}
     for dims in (2, 3):
-        r = fit(
-            data,
-            "kv",
-            (100.0, 500.0),
-            (500.0, 1500.0),
-            push_sigma_z=sigma_z if dims == 3 else None,
-            dims=dims,
-            init="auto",
-        )
+        r = fit(data, "kv", push_sigma_z=sigma_z if dims == 3 else None, dims=dims, init="auto")
         results[dims] = r
         rows.append((f"TPM {dims}D", r))
-    # the same 3D fit with the optional smoothing of |V| before the argmax (lower noise scatter)
-    r_sm = fit(
-        data, "kv", (100.0, 500.0), (500.0, 1500.0), push_sigma_z=sigma_z, dims=3, init="auto", peak_smoothing=0.5
-    )
-    rows.append(("TPM 3D, peak_smoothing 0.5", r_sm))
+    # the paper's raw processing and hand-picked ranges, for comparison
+    r_raw = fit(data, "kv", *PAPER_RANGES, push_sigma_z=sigma_z, dims=3, init="auto", **RAW_PROCESSING)
+    rows.append(("TPM 3D, paper's raw processing and ranges", r_raw))
     land = landscape(
         data,
         "kv",
         {"G0": np.linspace(1500, 2600, 23), "tau": np.linspace(0.25e-3, 0.8e-3, 23)},
-        (100.0, 500.0),
-        (500.0, 1500.0),
+        results[2].f_range,
+        results[2].k_range,
     )
-    fit_report(results[2], data, acq, out / "fit_2d.png", land=land, truth=truth)
-    fit_report(results[3], data, acq.replace(push_sigma_z=sigma_z), out / "fit_3d.png", truth=truth)
+    shown = acq.replace(**DEFAULT_PROCESSING)
+    fit_report(results[2], data, shown, out / "fit_2d.png", land=land, truth=truth)
+    fit_report(results[3], data, shown, out / "fit_3d.png", truth=truth)
     save_json(
         out / "results.json",
         {
             "truth": truth,
             "fits": {
                 **{f"{d}D": r.to_dict(peaks=True) for d, r in results.items()},
-                "3D_smoothed": r_sm.to_dict(peaks=True),
+                "3D_raw": r_raw.to_dict(peaks=True),
             },
         },
     )
@@ -665,6 +839,7 @@ COMMANDS = {
     "plot": cmd_plot,
     "demo": cmd_demo,
     "generate": cmd_generate,
+    "predict": cmd_predict,
     "moduli": cmd_moduli,
 }
 

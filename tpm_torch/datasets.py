@@ -1,10 +1,11 @@
 """Synthetic twin-peak datasets at scale: seeded generation into HDF5 shards, and a reader.
 
 Generation works in *groups* of ``group_size`` samples that share one acquisition (so they are
-simulated in one batch); each group draws its acquisition from the :class:`Protocol`, and each
-sample its parameters from the model's prior (:data:`PRIORS`), its matching ranges and its noise
-levels. Group ``g`` uses the random streams ``SeedSequence([seed, g])``, and every shard is computed
-with one CPU thread, so the same seed gives identical shards whatever the number of workers.
+simulated in one batch); each group draws its acquisition and push from the
+:class:`tpm_torch.protocol.Protocol`, and each sample its parameters from the model's box
+(:data:`tpm_torch.protocol.PRIORS`) and its noise levels. Group ``g`` uses the random streams
+``SeedSequence([seed, g])``, and every shard is computed with one CPU thread, so the same seed gives
+identical shards whatever the number of workers or ranks.
 
 Layout of ``DIR``: ``manifest.json`` (schema, seeds, versions, prior, protocol, feature grid, shard
 list with SHA-256) and ``shard_00000.h5`` ... written atomically (temporary file, then rename);
@@ -19,8 +20,8 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,149 +29,36 @@ import numpy as np
 import torch
 
 from .acquisition import Acquisition
-from .features import DEFAULT_GRID, DESCRIPTOR_NAMES, FeatureGrid, acquisition_descriptors, peak_features
 from .forward import Simulator
 from .noise import add_noise
-from .peaks import twin_peaks
+from .protocol import (
+    DEFAULT_GRID,
+    DEFAULT_PROTOCOL,
+    DESCRIPTOR_NAMES,
+    PRIORS,
+    FeatureGrid,
+    Protocol,
+    descriptors,
+    draw_parameters,
+    prior_features,
+)
 from .rheology import get_model
 
-__all__ = [
-    "PRIORS",
-    "Protocol",
-    "generate_dataset",
-    "TwinPeakDataset",
-    "draw_group",
-    "SCHEMA_VERSION",
-    "PRIOR_PAD_FACTOR",
-]
+__all__ = ["generate_dataset", "TwinPeakDataset", "draw_group", "Group", "SCHEMA_VERSION"]
 
-SCHEMA_VERSION = 1
-# zero padding used for the prior's peaks (generation and inference alike); 2x keeps the parabola
-# refinement accurate at half the FFT cost of the fit's default
-PRIOR_PAD_FACTOR = 2.0
-
-# parameter priors: name -> (low, high, log-uniform?)
-PRIORS: dict[str, dict[str, tuple[float, float, bool]]] = {
-    "kv": {"G0": (500.0, 20000.0, True), "tau": (0.02e-3, 2e-3, True)},
-    "springpot": {"G0": (500.0, 20000.0, True), "alpha": (0.05, 0.95, False)},
-    "fkv": {"G0": (500.0, 20000.0, True), "tau": (0.02e-3, 2e-3, True), "alpha": (0.2, 0.95, False)},
-    "maxwell": {"G0": (500.0, 20000.0, True), "tau": (0.5e-3, 50e-3, True)},
-    # Ginf is drawn as a fraction (0.2-0.95) of G0 so that G0 > Ginf
-    "zener": {"G0": (700.0, 30000.0, True), "Ginf": (0.2, 0.95, False), "beta": (50.0, 5000.0, True)},
-}
-
-
-@dataclass(frozen=True)
-class Protocol:
-    """Distribution of acquisitions (uniform draws; SI units).
-
-    The first lateral position is ``x_start + dx``; the time window starts at the push (t = 0).
-    Matching ranges are drawn per sample from the grid and the sample's wave speed c = sqrt(G0/rho):
-    f_range = [f_lo, f_hi] with f_lo ~ U(f_low) but >= 2 / t_length, f_hi = f_lo * U(f_span) capped at
-    ``f_cap * Nyquist``; k_range brackets 2 pi f / c over that band (times U(k_pad)) and is capped at
-    ``k_cap * Nyquist`` and floored at 2 pi / x_length.
-    """
-
-    dx: tuple[float, float] = (0.1e-3, 0.6e-3)
-    x_start: tuple[float, float] = (0.0, 6e-3)
-    x_length: tuple[float, float] = (5e-3, 35e-3)
-    dt: tuple[float, float] = (0.05e-3, 0.3e-3)
-    t_length: tuple[float, float] = (5e-3, 30e-3)
-    push_sigma: tuple[float, float] = (0.15e-3, 0.8e-3)
-    push_duration: tuple[float, float] = (50e-6, 800e-6)
-    noise_multiplicative: tuple[float, float] = (0.0, 0.4)
-    noise_additive: tuple[float, float] = (0.0, 0.012)
-    p_noise_free: float = 0.2
-    f_low: tuple[float, float] = (40.0, 150.0)
-    f_span: tuple[float, float] = (2.0, 5.0)
-    f_cap: float = 0.4
-    k_pad: tuple[float, float] = (0.7, 1.3)
-    k_cap: float = 0.6
-    density: float = 1000.0
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def contains(self, acq: Acquisition, tol: float = 0.02) -> list[str]:
-        """Names of the acquisition descriptors outside the protocol (relative tolerance ``tol``)."""
-        d = dict(zip(DESCRIPTOR_NAMES, acquisition_descriptors(acq)))
-        checks = {
-            "dx": self.dx,
-            "x0": (self.x_start[0] + self.dx[0], self.x_start[1] + self.dx[1]),
-            "x_length": self.x_length,
-            "dt": self.dt,
-            "t_length": self.t_length,
-            "push_sigma": self.push_sigma,
-            "push_duration": self.push_duration,
-        }
-        out = [k for k, (lo, hi) in checks.items() if not (lo * (1 - tol) <= d[k] <= hi * (1 + tol))]
-        if not (-tol * self.dt[1] <= d["t0"] <= 0.6 * d["t_length"]):
-            out.append("t0")
-        return out
-
-
-def _u(rng: np.random.Generator, rng_pair: Sequence[float], size=None):
-    return rng.uniform(rng_pair[0], rng_pair[1], size)
-
-
-def draw_parameters(model: str, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """n parameter draws from the model's prior (SI)."""
-    prior = PRIORS[model]
-    out = {}
-    for name, (lo, hi, log) in prior.items():
-        out[name] = np.exp(rng.uniform(math.log(lo), math.log(hi), n)) if log else rng.uniform(lo, hi, n)
-    if model == "zener":
-        out["Ginf"] = out["Ginf"] * out["G0"]
-    return out
-
-
-def draw_acquisition(protocol: Protocol, rng: np.random.Generator) -> Acquisition:
-    dx = _u(rng, protocol.dx)
-    x0 = _u(rng, protocol.x_start) + dx
-    nx = max(8, int(round(_u(rng, protocol.x_length) / dx)) + 1)
-    dt = _u(rng, protocol.dt)
-    nt = max(16, int(round(_u(rng, protocol.t_length) / dt)) + 1)
-    return Acquisition.from_grid(
-        x0,
-        dx,
-        nx,
-        0.0,
-        dt,
-        nt,
-        push_sigma=_u(rng, protocol.push_sigma),
-        push_duration=_u(rng, protocol.push_duration),
-        density=protocol.density,
-    )
-
-
-def draw_ranges(protocol: Protocol, acq: Acquisition, c: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Per-sample (f_lo, f_hi, k_lo, k_hi) [n, 4], consistent with the grid and the wave speed c."""
-    n = c.size
-    df = 1.0 / (acq.t_max - acq.t0 + acq.dt)
-    dk = 2 * math.pi / (acq.x_max - acq.x0 + acq.dx)
-    f_cap = protocol.f_cap * acq.f_nyquist
-    k_cap = protocol.k_cap * acq.k_nyquist
-    f_lo = np.maximum(_u(rng, protocol.f_low, n), 2 * df)
-    f_hi = np.minimum(f_lo * _u(rng, protocol.f_span, n), f_cap)
-    # keep the k band inside the grid: lower the top frequency where 2 pi f / c would exceed it
-    f_hi = np.minimum(f_hi, k_cap * c / (2 * math.pi) / protocol.k_pad[1])
-    f_lo = np.minimum(f_lo, 0.5 * f_hi)
-    k_lo = np.maximum(2 * math.pi * f_lo / c * _u(rng, protocol.k_pad, n), 2 * dk)
-    k_hi = np.minimum(2 * math.pi * f_hi / c * _u(rng, protocol.k_pad, n), k_cap)
-    k_lo = np.minimum(k_lo, 0.5 * k_hi)
-    return np.stack([f_lo, f_hi, k_lo, k_hi], -1)
+SCHEMA_VERSION = 2
 
 
 @dataclass
 class Group:
-    """One simulated group: shared acquisition, per-sample parameters, ranges, noise and peaks."""
+    """One simulated group: a shared acquisition, per-sample parameters, noise levels and features."""
 
     acquisition: Acquisition
+    line_push: bool
     params: dict[str, np.ndarray]
-    ranges: np.ndarray
     noise: np.ndarray
     features: np.ndarray
-    peaks: dict[str, np.ndarray]
+    descriptors: np.ndarray
     xt: np.ndarray | None = None
 
 
@@ -179,25 +67,27 @@ def draw_group(
     seed: int,
     index: int,
     group_size: int,
-    protocol: Protocol = Protocol(),
+    protocol: Protocol = DEFAULT_PROTOCOL,
     grid: FeatureGrid = DEFAULT_GRID,
     device: str | torch.device = "cpu",
     keep_xt: bool = False,
 ) -> Group:
-    """Simulate group ``index`` of the dataset with base seed ``seed`` (deterministic)."""
+    """Simulate group ``index`` of the dataset with base seed ``seed`` (deterministic).
+
+    The acquisition comes from ``protocol`` (a finite push is simulated with the 3D model, a line
+    push with the 2D one), the parameters from :data:`tpm_torch.protocol.PRIORS`, the noise levels
+    per sample; the features are :func:`tpm_torch.protocol.prior_features` of the noisy data.
+    """
     ss = np.random.SeedSequence([int(seed), int(index)])
     rng = np.random.default_rng(ss)
-    acq = draw_acquisition(protocol, rng)
+    acq, line = protocol.draw(rng)
     params = draw_parameters(model, group_size, rng)
-    c = np.sqrt(params["G0"] / protocol.density)
-    ranges = draw_ranges(protocol, acq, c, rng)
-    clean = rng.uniform(size=group_size) < protocol.p_noise_free
-    noise = np.stack(
-        [_u(rng, protocol.noise_multiplicative, group_size), _u(rng, protocol.noise_additive, group_size)], -1
-    )
-    noise[clean] = 0.0
-    acq = acq.replace(max_wave_speed=max(1.0, 1.05 * float(c.max())), pad_factor=PRIOR_PAD_FACTOR)
-    sim = Simulator(acq, model, 2, "auto", torch.float32, device)
+    noise = protocol.draw_noise(rng, group_size)
+    mdl = get_model(model)
+    g = mdl.elastic_modulus({k: torch.as_tensor(v) for k, v in params.items()})
+    c = float(np.sqrt(float(g.max()) / protocol.density))
+    acq = acq.replace(max_wave_speed=max(acq.max_wave_speed, 1.05 * c))
+    sim = Simulator(acq, mdl, 2 if line else 3, "auto", torch.float32, device)
     p = {k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in params.items()}
     gen = torch.Generator(device=device).manual_seed(int(ss.generate_state(1)[0]))
     with torch.no_grad():
@@ -205,21 +95,10 @@ def draw_group(
         v = add_noise(
             v, torch.as_tensor(noise[:, 0], device=device), torch.as_tensor(noise[:, 1], device=device), generator=gen
         )
-        union_f = (float(ranges[:, 0].min()), float(ranges[:, 1].max()))
-        union_k = (float(ranges[:, 2].min()), float(ranges[:, 3].max()))
-        pk = twin_peaks(v, acq, union_f, union_k)
-        rt = torch.as_tensor(ranges, dtype=torch.float64, device=device)
-        feats = peak_features(pk.k, pk.f_of_k, pk.f, pk.k_of_f, rt[:, :2], rt[:, 2:], grid)
-    # peaks outside each sample's own ranges are stored as NaN
-    f_mask = (pk.f[None, :].cpu().numpy() >= ranges[:, :1]) & (pk.f[None, :].cpu().numpy() <= ranges[:, 1:2])
-    k_mask = (pk.k[None, :].cpu().numpy() >= ranges[:, 2:3]) & (pk.k[None, :].cpu().numpy() <= ranges[:, 3:4])
-    peaks = {
-        "k": pk.k.cpu().numpy(),
-        "f_of_k": np.where(k_mask, pk.f_of_k.cpu().numpy(), np.nan),
-        "f": pk.f.cpu().numpy(),
-        "k_of_f": np.where(f_mask, pk.k_of_f.cpu().numpy(), np.nan),
-    }
-    return Group(acq, params, ranges, noise, feats.float().cpu().numpy(), peaks, v.cpu().numpy() if keep_xt else None)
+        feats = prior_features(v, acq, grid)
+    desc = np.repeat(descriptors(acq, True)[None], group_size, 0)
+    xt = v.cpu().numpy() if keep_xt else None
+    return Group(acq, line, params, noise, feats.float().cpu().numpy(), desc, xt)
 
 
 # --------------------------------------------------------------------------------------------
@@ -239,15 +118,6 @@ class _Job:
     grid: FeatureGrid = DEFAULT_GRID
     device: str = "cpu"
     keep_xt: bool = False
-
-
-def _pad(rows: list[np.ndarray], width: int) -> np.ndarray:
-    out = np.full((sum(r.shape[0] for r in rows), width), np.nan, dtype=np.float32)
-    i = 0
-    for r in rows:
-        out[i : i + r.shape[0], : r.shape[1]] = r
-        i += r.shape[0]
-    return out
 
 
 def _write_shard(job: _Job) -> dict[str, Any]:
@@ -286,25 +156,9 @@ def _write_shard(job: _Job) -> dict[str, Any]:
         cat = lambda key: np.concatenate([key(grp)[:take] for _, take, grp in groups])  # noqa: E731
         f.create_dataset("params", data=np.stack([cat(lambda gr, n=n: gr.params[n]) for n in names], -1))
         f.create_dataset("features", data=cat(lambda gr: gr.features).astype(np.float32))
-        f.create_dataset(
-            "acquisition",
-            data=np.concatenate(
-                [np.repeat(acquisition_descriptors(grp.acquisition)[None], take, 0) for _, take, grp in groups]
-            ),
-        )
-        f.create_dataset("ranges", data=cat(lambda gr: gr.ranges))
+        f.create_dataset("descriptors", data=cat(lambda gr: gr.descriptors))
         f.create_dataset("noise", data=cat(lambda gr: gr.noise))
         f.create_dataset("group", data=np.concatenate([np.full(take, g) for g, take, _ in groups]))
-        lk = max(grp.peaks["k"].size for _, _, grp in groups)
-        lf = max(grp.peaks["f"].size for _, _, grp in groups)
-        f.create_dataset(
-            "peaks_k", data=_pad([np.repeat(grp.peaks["k"][None], take, 0) for _, take, grp in groups], lk)
-        )
-        f.create_dataset("peaks_f_of_k", data=_pad([grp.peaks["f_of_k"][:take] for _, take, grp in groups], lk))
-        f.create_dataset(
-            "peaks_f", data=_pad([np.repeat(grp.peaks["f"][None], take, 0) for _, take, grp in groups], lf)
-        )
-        f.create_dataset("peaks_k_of_f", data=_pad([grp.peaks["k_of_f"][:take] for _, take, grp in groups], lf))
         if job.keep_xt:
             xt = f.create_group("xt")
             for g, take, grp in groups:
@@ -353,7 +207,7 @@ def generate_dataset(
     workers: int | None = None,
     device: str = "cpu",
     keep_xt: bool = False,
-    protocol: Protocol = Protocol(),
+    protocol: Protocol = DEFAULT_PROTOCOL,
     grid: FeatureGrid = DEFAULT_GRID,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
@@ -379,7 +233,7 @@ def generate_dataset(
         Also store the noisy x-t data (float32, gzip), one dataset per group.
     """
     if model not in PRIORS:
-        raise ValueError(f"no dataset prior for model {model!r}; available: {sorted(PRIORS)}")
+        raise ValueError(f"no prior box for model {model!r}; available: {sorted(PRIORS)}")
     if n < 1 or group_size < 1 or shard_size < 1:
         raise ValueError(f"n, shard_size and group_size must be >= 1; got {n}, {shard_size}, {group_size}")
     root = Path(out)
@@ -521,8 +375,9 @@ def _progress(total: int, enabled: bool):
 class TwinPeakDataset(torch.utils.data.Dataset):
     """Samples of a generated dataset directory.
 
-    Each item is a dict with ``features`` [F] (float32), ``descriptors`` [8] (SI), ``params`` [P] (SI),
-    ``ranges`` [4] and ``noise`` [2]. HDF5 files are opened lazily in each process, so the dataset is
+    Each item is a dict with ``features`` [F] (float32), ``descriptors`` [10] (SI,
+    :data:`tpm_torch.protocol.DESCRIPTOR_NAMES`), ``params`` [P] (SI)
+    and ``noise`` [2]. HDF5 files are opened lazily in each process, so the dataset is
     safe with DataLoader workers.
     """
 
@@ -566,22 +421,21 @@ class TwinPeakDataset(torch.utils.data.Dataset):
         f = self._file(s)
         return {
             "features": torch.as_tensor(f["features"][j]),
-            "descriptors": torch.as_tensor(f["acquisition"][j]),
+            "descriptors": torch.as_tensor(f["descriptors"][j]),
             "params": torch.as_tensor(f["params"][j]),
-            "ranges": torch.as_tensor(f["ranges"][j]),
             "noise": torch.as_tensor(f["noise"][j]),
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Every sample in memory: features, descriptors, params, ranges, noise (numpy)."""
+        """Every sample in memory: features, descriptors, params, noise, group (numpy)."""
         import h5py
 
         keys = {
             "features": "features",
-            "descriptors": "acquisition",
+            "descriptors": "descriptors",
             "params": "params",
-            "ranges": "ranges",
             "noise": "noise",
+            "group": "group",
         }
         parts: dict[str, list] = {k: [] for k in keys}
         for path in self.files:

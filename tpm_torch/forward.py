@@ -73,7 +73,7 @@ __all__ = [
 
 _SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
-_GL_NODES = 96
+_GL_NODES = 48  # 48 nodes agree with 128 to 1e-15 in v (1.5-20 mm axial stds, paper grid)
 _CHUNK_ELEMENTS = 2**19
 _FREQ_CHUNK_ELEMENTS = 2**18
 

@@ -32,6 +32,8 @@ __all__ = [
     "tapered",
     "CrossPlan",
     "cross_plan",
+    "cross_plan_bins",
+    "measured_lines",
 ]
 
 
@@ -204,11 +206,7 @@ def refined_argmax(mag: Tensor, lo: int) -> Tensor:
     A 3-point parabola through the maximum and its neighbours gives an offset in [-0.5, 0.5]
     that moves continuously with the data (no refinement at the array's upper end).
     """
-    n = mag.shape[-1]
-    idx = torch.argmax(mag[..., lo:], dim=-1) + lo
-    three = torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(n - 1)], -1)
-    prev, cur, nxt = torch.gather(mag, -1, three).unbind(-1)
-    return _parabola(idx, prev, cur, nxt, n, mag.dtype)
+    return _refined(mag, lo, sqrt=False)[0]
 
 
 def twin_peaks(
@@ -246,22 +244,28 @@ def twin_peaks(
     acq = acquisition
     v = check_data(v, acq)
     plan = cross_plan(acq, f_range, k_range)
+    return plan.peaks(*measured_lines(v, plan)).reshape(v.shape[:-2])
+
+
+def measured_lines(v: Tensor, plan: CrossPlan) -> tuple[Tensor, Tensor]:
+    """The two lines of partial transforms of x-t data v [..., nx, nt] for :meth:`CrossPlan.peaks`.
+
+    Peaks do not depend on the scale of v; magnitudes whose squared transforms could overflow or
+    reach subnormals are brought to a unit peak first (the scale is a constant for autograd).
+    """
+    acq = plan.acquisition
     ax, et, _, _ = plan.tensors(v.dtype, v.device)
-    shape = v.shape[:-2]
-    # peaks do not depend on the scale of v; magnitudes whose squared transforms could overflow or
-    # reach subnormals are brought to a unit peak first (the scale is a constant for autograd)
     scale = _scale(v)
     lo, hi = _SAFE_SCALE[v.dtype]
     if not bool(((scale >= lo) & (scale <= hi)).all()):
         v = v / scale
     vt = tapered(v, acq).reshape(-1, acq.nx, acq.nt)
     b = vt.shape[0]
-    # f(k) lines: spatial DFT at the k bins, one GEMM over every (sample, time)
-    rows = torch.mm(vt.transpose(1, 2).reshape(b * acq.nt, acq.nx), ax).view(b, acq.nt, -1).transpose(1, 2)
+    # f(k) lines: spatial DFT at the k bins, [2 Nk, nx] x [nx, nt] per sample (no transposed copy)
+    rows = torch.matmul(plan.tensors_t(v.dtype, v.device), vt)  # [b, 2 Nk, nt]
     # k(f) lines: temporal DFT at the f bins, one GEMM over every (sample, position)
     cols = torch.mm(vt.reshape(b * acq.nx, acq.nt), et).view(b, acq.nx, -1).transpose(1, 2)
-    peaks = plan.peaks(rows, cols)
-    return peaks.reshape(shape)
+    return rows, cols
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,7 +299,11 @@ class CrossPlan:
         """(ax, et, wx, wt) as tensors (cached per dtype and device)."""
         return _plan_tensors(self, dtype, torch.device(device) if device is not None else torch.device("cpu"))
 
-    def peaks(self, rows: Tensor, cols: Tensor) -> TwinPeaks:
+    def tensors_t(self, dtype: torch.dtype, device) -> Tensor:
+        """ax transposed, [2 Nk, nx], contiguous (cached)."""
+        return _plan_tensor_t(self, dtype, torch.device(device) if device is not None else torch.device("cpu"))
+
+    def peaks(self, rows: Tensor, cols: Tensor, levels: bool = False):
         """Twin peaks from the two lines of partial transforms.
 
         Parameters
@@ -304,53 +312,60 @@ class CrossPlan:
             sum_x exp(+i k x) v(x, t) (tapered v) at each k bin: real parts, then imaginary parts.
         cols : Tensor [B, 2 Nf, nx]
             sum_t exp(-i 2 pi f t) v(x, t) (tapered v) at each f bin, likewise.
+        levels : bool
+            Also return |V| at each peak: (peaks, level_f_of_k [B, Nk], level_k_of_f [B, Nf]).
         """
         acq = self.acquisition
         nfx, nft = acq.fft_shape
         nk, nf = self.n_k, self.n_f
         sm = acq.peak_smoothing
 
-        def f_of_k(r: Tensor) -> Tensor:
+        def f_of_k(r: Tensor) -> tuple[Tensor, Tensor]:
             line = torch.complex(r[:, :nk], r[:, nk:])  # [b, Nk, nt], contiguous along t
             spec = torch.fft.fft(line, n=nft, dim=-1)[..., : nft // 2 + 1]
-            return _line_argmax(spec, sm * nft / acq.nt) * self.df
+            pos, top = _line_argmax(spec, sm * nft / acq.nt)
+            return pos * self.df, top
 
-        def k_of_f(c: Tensor) -> Tensor:
+        def k_of_f(c: Tensor) -> tuple[Tensor, Tensor]:
             line = torch.complex(c[:, :nf], c[:, nf:])  # [b, Nf, nx], contiguous along x
             spec = torch.fft.ifft(line, n=nfx, dim=-1)[..., : nfx // 2 + 1]  # e^{+ikx}: outward quadrant
-            return _line_argmax(spec, sm * nfx / acq.nx) * self.dk
+            pos, top = _line_argmax(spec, sm * nfx / acq.nx)
+            return pos * self.dk, top * nfx  # undo ifft's 1/n: levels on the scale of the f(k) lines
 
         # a few samples at a time: the padded spectra stay in cache and their memory is reused
-        out_f = in_chunks(f_of_k, rows.shape[0], _PEAK_CHUNK // max(1, nk * nft), rows)
-        out_k = in_chunks(k_of_f, cols.shape[0], _PEAK_CHUNK // max(1, nf * nfx), cols)
+        out_f, lev_f = in_chunks(f_of_k, rows.shape[0], _PEAK_CHUNK // max(1, nk * nft), rows)
+        out_k, lev_k = in_chunks(k_of_f, cols.shape[0], _PEAK_CHUNK // max(1, nf * nfx), cols)
         dtype, dev = rows.dtype, rows.device
         k_axis = torch.as_tensor(self.k_bins * self.dk, dtype=dtype, device=dev)
         f_axis = torch.as_tensor(self.f_bins * self.df, dtype=dtype, device=dev)
-        return TwinPeaks(k=k_axis, f_of_k=out_f, f=f_axis, k_of_f=out_k)
+        peaks = TwinPeaks(k=k_axis, f_of_k=out_f, f=f_axis, k_of_f=out_k)
+        return (peaks, lev_f, lev_k) if levels else peaks
 
 
 _PEAK_CHUNK = 2**20  # complex spectrum elements per chunk
 
 
-def _line_argmax(spec: Tensor, smoothing_bins: float) -> Tensor:
-    """Refined argmax (bins >= 1) of |spec| along the last axis.
+def _line_argmax(spec: Tensor, smoothing_bins: float) -> tuple[Tensor, Tensor]:
+    """Refined argmax (bins >= 1) of |spec| along the last axis, and |spec| there (smoothed if so).
 
     Without smoothing the search runs on |spec|^2 (same maximum) and only the three values the
     parabola needs are square-rooted.
     """
     if smoothing_bins > 0:
-        return refined_argmax(_smooth(spec.abs(), smoothing_bins), lo=1)
+        return _refined(_smooth(spec.abs(), smoothing_bins), lo=1, sqrt=False)
     re, im = spec.real, spec.imag
-    return _refined_argmax_of_sqrt(torch.addcmul(re * re, im, im), lo=1)
+    return _refined(torch.addcmul(re * re, im, im), lo=1, sqrt=True)
 
 
-def _refined_argmax_of_sqrt(power: Tensor, lo: int) -> Tensor:
-    """:func:`refined_argmax` of sqrt(power), evaluating the square root at three points only."""
-    n = power.shape[-1]
-    idx = torch.argmax(power[..., lo:], dim=-1) + lo
+def _refined(values: Tensor, lo: int, sqrt: bool) -> tuple[Tensor, Tensor]:
+    """(refined argmax, value at the maximum) of ``values`` (or of their square roots) along the
+    last axis, searched over indices >= lo; square roots are taken at three points only."""
+    n = values.shape[-1]
+    idx = torch.argmax(values[..., lo:], dim=-1) + lo
     three = torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(n - 1)], -1)
-    prev, cur, nxt = torch.gather(power, -1, three).clamp_min(0).sqrt().unbind(-1)
-    return _parabola(idx, prev, cur, nxt, n, power.dtype)
+    pts = torch.gather(values, -1, three)
+    prev, cur, nxt = (pts.clamp_min(0).sqrt() if sqrt else pts).unbind(-1)
+    return _parabola(idx, prev, cur, nxt, n, values.dtype), cur
 
 
 def _parabola(idx: Tensor, prev: Tensor, cur: Tensor, nxt: Tensor, n: int, dtype) -> Tensor:
@@ -363,8 +378,16 @@ def _parabola(idx: Tensor, prev: Tensor, cur: Tensor, nxt: Tensor, n: int, dtype
 
 @lru_cache(maxsize=64)
 def _cross_plan(acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float]) -> CrossPlan:
-    f_idx, k_idx, df, dk = peak_bins(acq, f_range, k_range)
+    f_idx, k_idx, _, _ = peak_bins(acq, f_range, k_range)
+    return cross_plan_bins(acq, tuple(int(i) for i in f_idx), tuple(int(i) for i in k_idx))
+
+
+@lru_cache(maxsize=256)
+def cross_plan_bins(acq: Acquisition, f_bins: tuple[int, ...], k_bins: tuple[int, ...]) -> CrossPlan:
+    """The :class:`CrossPlan` for explicit FFT bin indices (>= 1) of the padded f and k axes."""
+    f_idx, k_idx = np.asarray(f_bins, dtype=np.int64), np.asarray(k_bins, dtype=np.int64)
     nfx, nft = acq.fft_shape
+    df, dk = 1.0 / (nft * acq.dt), 2 * math.pi / (nfx * acq.dx)
     px = 2 * np.pi * np.outer(np.arange(acq.nx), k_idx) / nfx  # [nx, Nk]
     pt = 2 * np.pi * np.outer(np.arange(acq.nt), f_idx) / nft  # [nt, Nf]
     ax = np.concatenate([np.cos(px), np.sin(px)], 1)
@@ -377,6 +400,12 @@ def _cross_plan(acq: Acquisition, f_range: tuple[float, float], k_range: tuple[f
 def cross_plan(acq: Acquisition, f_range: Sequence[float], k_range: Sequence[float]) -> CrossPlan:
     """The :class:`CrossPlan` of ``acq`` for the two ranges (validated, cached)."""
     return _cross_plan(acq, tuple(float(r) for r in f_range), tuple(float(r) for r in k_range))
+
+
+@lru_cache(maxsize=128)
+def _plan_tensor_t(plan: CrossPlan, dtype, device):
+    with torch.inference_mode(False):
+        return torch.as_tensor(plan.ax.T.copy(), dtype=dtype, device=device)
 
 
 @lru_cache(maxsize=128)

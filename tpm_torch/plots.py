@@ -15,7 +15,15 @@ from .acquisition import Acquisition
 from .peaks import TwinPeaks, fk_spectrum
 from .rheology import get_model
 
-__all__ = ["plot_xt", "plot_fk", "plot_twin_peaks", "plot_landscape", "plot_moduli", "fit_report"]
+__all__ = [
+    "plot_xt",
+    "plot_fk",
+    "plot_twin_peaks",
+    "plot_landscape",
+    "plot_moduli",
+    "plot_candidate_moduli",
+    "fit_report",
+]
 
 
 def _axes(ax):
@@ -52,8 +60,12 @@ def plot_fk(
     k_max: float | None = None,
     peaks: TwinPeaks | None = None,
     ax=None,
+    ranges: tuple | None = None,
 ):
-    """|V(k, f)| normalised per k (``"k"``: shows f(k)), per f (``"f"``: shows k(f)) or globally."""
+    """|V(k, f)| normalised per k (``"k"``: shows f(k)), per f (``"f"``: shows k(f)) or globally.
+
+    ``ranges`` ((f_lo, f_hi), (k_lo, k_hi)) draws the matching ranges as dotted lines.
+    """
     ax = _axes(ax)
     f, k, mag = fk_spectrum(torch.as_tensor(_np(v)), acq)
     f, k, mag = _np(f), _np(k), _np(mag)
@@ -67,6 +79,12 @@ def plot_fk(
     k_max = k_max or k[-1]
     fm, km = f <= f_max, k <= k_max
     ax.pcolormesh(k[km], f[fm], mag[np.ix_(km, fm)].T, shading="auto", cmap="viridis")
+    if ranges is not None:
+        (f_lo, f_hi), (k_lo, k_hi) = ranges
+        for f_line in (f_lo, f_hi):
+            ax.axhline(f_line, color="w", ls=":", lw=1)
+        for k_line in (k_lo, k_hi):
+            ax.axvline(k_line, color="w", ls=":", lw=1)
     if peaks is not None:
         ax.plot(_np(peaks.k), _np(peaks.f_of_k).reshape(-1, len(peaks.k))[0], "w-", lw=1.5, label="f(k)")
         ax.plot(
@@ -186,6 +204,37 @@ def plot_moduli(
     return ax
 
 
+def plot_candidate_moduli(
+    candidates: Sequence[Mapping[str, Any]],
+    f_range: Sequence[float] = (50.0, 600.0),
+    selected: str | None = None,
+    ax=None,
+):
+    """Storage (solid) and loss (dashed) moduli, kPa, of each candidate model of a model selection.
+
+    ``candidates`` are the rows of ``FitResult.candidates`` (model, params, criterion).
+    """
+    ax = _axes(ax)
+    f = np.linspace(float(f_range[0]), float(f_range[1]), 200)
+    w = torch.as_tensor(2 * np.pi * f)
+    for i, c in enumerate(candidates):
+        g = _np(
+            get_model(c["model"]).complex_modulus(
+                w, {k: torch.tensor(v, dtype=torch.float64) for k, v in c["params"].items()}
+            )
+        )
+        tag = f"{c['model']} (BIC {c['criterion']:.1f}{', selected' if c['model'] == selected else ''})"
+        color = f"C{i}"
+        width = 2.2 if c["model"] == selected else 1.2
+        ax.plot(f, g.real * 1e-3, "-", color=color, lw=width, label=f"G' {tag}")
+        ax.plot(f, g.imag * 1e-3, "--", color=color, lw=width, label=f"G'' {tag}")
+    ax.set_xlabel("f (Hz)")
+    ax.set_ylabel("modulus (kPa)")
+    ax.set_title("candidate models: storage (solid) and loss (dashed)")
+    ax.legend(fontsize=7)
+    return ax
+
+
 def fit_report(
     result,
     data,
@@ -213,6 +262,10 @@ def fit_report(
     plot_moduli(result.model, result.params, (max(1.0, result.f_range[0]), result.f_range[1]), ax=axes[4])
     if land is not None:
         plot_landscape(land, result.model, best=result.params, truth=truth, ax=axes[5])
+    elif getattr(result, "candidates", None):
+        plot_candidate_moduli(
+            result.candidates, (max(1.0, result.f_range[0]), result.f_range[1]), result.model, axes[5]
+        )
     else:
         axes[5].axis("off")
     txt = ", ".join(f"{k}={v:.4g}" for k, v in result.params.items())

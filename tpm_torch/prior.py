@@ -1,12 +1,17 @@
-"""Learned prior: a small network that maps twin peaks to an initial parameter estimate.
+"""Learned prior: a small network that maps twin-peak features to a parameter estimate and its spread.
 
-The network (:class:`PriorNet`, a plain ``nn.Module``) takes the peaks resampled on fixed physical
-grids with validity masks (:mod:`tpm_torch.features`) and the acquisition descriptors, and returns
-the parameters in the unconstrained space of the prior box (a logit of the position inside the
-box, on a log scale for log-uniform parameters) with a log-variance per parameter (trained by
-Gaussian negative log-likelihood). Input standardisation is stored as buffers, so a checkpoint is
-self-contained: ``checkpoints/<model>.safetensors`` (weights) and ``<model>.json`` (architecture,
-model name, prior and protocol domain, dataset size, metrics, version).
+The network (:class:`PriorNet`, a plain ``nn.Module``) reads the features of
+:func:`tpm_torch.protocol.prior_features` (the peaks over the whole band an acquisition shows, at
+fixed physical frequencies and wavenumbers, with their levels) and the acquisition
+:func:`tpm_torch.protocol.descriptors`, and returns, per parameter, a mean and a log-variance in the
+unconstrained space of the prior box (the logit of the position inside the box, on a log scale
+for log-uniform parameters); it is trained by Gaussian negative log-likelihood. After training,
+one scale per parameter multiplies the predicted sigma so that one sigma covers 68.3 % of a
+held-out split (``calibration`` in the checkpoint JSON).
+
+Checkpoints: ``<model>.safetensors`` (weights and input normalisation) and ``<model>.json``
+(architecture, parameter box, training protocol = the validity domain, feature grid, calibration,
+dataset, metrics, format version, SHA-256 of the weights).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import math
 import os
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,22 +30,31 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .features import FeatureGrid, acquisition_descriptors, peak_features
+from .acquisition import Acquisition
+from .protocol import (
+    N_DESCRIPTOR_INPUTS,
+    FeatureGrid,
+    Protocol,
+    descriptor_inputs,
+    descriptors,
+    prior_features,
+)
 
 __all__ = [
     "PriorNet",
     "LearnedPrior",
+    "PriorEstimate",
     "checkpoint_dirs",
-    "descriptor_features",
     "to_box",
     "from_box",
     "save_checkpoint",
     "CHECKPOINT_FORMAT",
 ]
 
-_N_DESCRIPTORS = 8
 #: Version of the checkpoint layout (JSON fields and weight names) this release reads and writes.
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3
+#: an estimate whose box logit is beyond this (within 1 % of an end of the box) is at its edge
+_EDGE_LOGIT = math.log(99.0)
 
 
 def checkpoint_dirs() -> list[Path]:
@@ -55,15 +70,6 @@ def checkpoint_dirs() -> list[Path]:
         if d not in dirs:
             dirs.append(d)
     return dirs
-
-
-def descriptor_features(desc: Tensor) -> Tensor:
-    """Log-scaled acquisition descriptors [B, 8] (dx, x0, x_length, dt, t0, t_length, sigma, T)."""
-    d = desc.to(torch.float32)
-    logs = torch.log(d.clamp_min(1e-9))
-    # t0 can be 0: use it relative to the window length instead of its log
-    t0_rel = d[:, 4:5] / d[:, 5:6].clamp_min(1e-9)
-    return torch.cat([logs[:, :4], t0_rel, logs[:, 5:]], dim=-1)
 
 
 def to_box(params: Mapping[str, Tensor], prior: Mapping[str, Sequence], names: Sequence[str]) -> Tensor:
@@ -90,56 +96,85 @@ def from_box(u: Tensor, prior: Mapping[str, Sequence], names: Sequence[str]) -> 
 
 
 class PriorNet(nn.Module):
-    """MLP: [peak features, descriptor features] -> (mean [B, P], log-variance [B, P]).
+    """MLP: [features, descriptor inputs] -> (mean [B, P], log-variance [B, P]) in the box space.
 
     Parameters
     ----------
     n_features : int
-        Length of the peak feature vector (``FeatureGrid.n_features``).
+        Length of the feature vector (``FeatureGrid.n_features``).
     n_params : int
         Number of model parameters.
     hidden : sequence of int
         Hidden layer widths.
     """
 
-    def __init__(self, n_features: int, n_params: int, hidden: Sequence[int] = (256, 256, 128)) -> None:
+    def __init__(self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192)) -> None:
         super().__init__()
         self.n_features, self.n_params, self.hidden = int(n_features), int(n_params), tuple(int(h) for h in hidden)
-        n_in = self.n_features + _N_DESCRIPTORS
+        n_in = self.n_features + N_DESCRIPTOR_INPUTS
         layers: list[nn.Module] = []
         for h in self.hidden:
             layers += [nn.Linear(n_in, h), nn.SiLU()]
             n_in = h
         self.body = nn.Sequential(*layers)
         self.head = nn.Linear(n_in, 2 * self.n_params)
-        self.register_buffer("in_mean", torch.zeros(self.n_features + _N_DESCRIPTORS))
-        self.register_buffer("in_std", torch.ones(self.n_features + _N_DESCRIPTORS))
+        self.register_buffer("in_mean", torch.zeros(self.n_features + N_DESCRIPTOR_INPUTS))
+        self.register_buffer("in_std", torch.ones(self.n_features + N_DESCRIPTOR_INPUTS))
 
     def set_normalisation(self, x: Tensor) -> None:
-        """Store input mean/std from a sample of inputs [N, n_in] (masks keep mean 0, std 1 floors)."""
+        """Store input mean/std from a sample of inputs [N, n_in] (std floored at 1e-3)."""
         self.in_mean.copy_(x.mean(0))
         self.in_std.copy_(x.std(0).clamp_min(1e-3))
 
-    def inputs(self, features: Tensor, descriptors: Tensor) -> Tensor:
-        return torch.cat([features.to(torch.float32), descriptor_features(descriptors)], dim=-1)
+    def inputs(self, features: Tensor, desc: Tensor) -> Tensor:
+        return torch.cat([features.to(torch.float32), descriptor_inputs(desc)], dim=-1)
 
-    def forward(self, features: Tensor, descriptors: Tensor) -> tuple[Tensor, Tensor]:
-        x = (self.inputs(features, descriptors) - self.in_mean) / self.in_std
+    def forward(self, features: Tensor, desc: Tensor) -> tuple[Tensor, Tensor]:
+        x = (self.inputs(features, desc) - self.in_mean) / self.in_std
         out = self.head(self.body(x))
         mean, logvar = out[..., : self.n_params], out[..., self.n_params :]
-        return mean, logvar.clamp(-12.0, 6.0)
+        return mean, logvar.clamp(-9.0, 5.0)
 
     def config(self) -> dict[str, Any]:
         return {"n_features": self.n_features, "n_params": self.n_params, "hidden": list(self.hidden)}
 
 
+@dataclass
+class PriorEstimate:
+    """The prior's answer for a batch of acquisitions (SI units).
+
+    Attributes
+    ----------
+    params, std : dict of Tensor [B]
+        Estimate (the box-space mean mapped back) and one-sigma spread (delta method).
+    interval : dict of (Tensor [B], Tensor [B])
+        The calibrated one-sigma interval (mean -/+ sigma in the box space, mapped back).
+    valid : Tensor [B] bool
+        Inside the training domain and away from the edges of the box.
+    reasons : list of list of str
+        Why each invalid estimate is invalid (empty for valid ones).
+    u_mean, u_sigma : Tensor [B, P]
+        Mean and calibrated sigma in the box space (a Gaussian there).
+    """
+
+    params: dict[str, Tensor]
+    std: dict[str, Tensor]
+    interval: dict[str, tuple[Tensor, Tensor]]
+    valid: Tensor
+    reasons: list[list[str]] = field(default_factory=list)
+    u_mean: Tensor | None = None
+    u_sigma: Tensor | None = None
+
+
 class LearnedPrior:
-    """A trained :class:`PriorNet` with its domain.
+    """A trained :class:`PriorNet` with its domain and calibration.
 
     ``LearnedPrior.load("kv")`` reads ``kv.safetensors`` and ``kv.json`` from the checkpoint
-    directories; ``predict`` maps data (or peaks) to parameter estimates and flags inputs outside the
-    training domain.
+    directories (loaded checkpoints are cached); :meth:`predict` maps x-t data to estimates, and
+    flags the ones outside the training domain with the reason.
     """
+
+    _cache: dict[tuple, LearnedPrior] = {}
 
     def __init__(self, net: PriorNet, config: dict[str, Any]) -> None:
         self.net = net.eval()
@@ -148,9 +183,11 @@ class LearnedPrior:
         self.names = list(config["parameter_names"])
         self.prior = {k: tuple(v) for k, v in config["prior"].items()}
         self.grid = FeatureGrid(**config["feature_grid"])
-        from .datasets import Protocol
-
-        self.protocol = Protocol(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in config["protocol"].items()})
+        self.protocol = Protocol.from_dict(config["protocol"])
+        cal = config.get("calibration", {})
+        scale = cal.get("sigma_scale", [1.0] * len(self.names))
+        self.sigma_scale = torch.tensor(scale, dtype=torch.float64)
+        self.sigma_scale_unknown = torch.tensor(cal.get("sigma_scale_unknown_push", scale), dtype=torch.float64)
 
     # -------------------------------------------------------------- files
     @staticmethod
@@ -170,7 +207,8 @@ class LearnedPrior:
 
         The JSON is read first; the weights must match its SHA-256, its format version, its model
         (when loaded by name) and its architecture, else ``ValueError`` says which. Weights are read
-        with safetensors only: loading never unpickles or runs code.
+        with safetensors only: loading never unpickles or runs code. A checkpoint loaded once is
+        reused while its files are unchanged.
         """
         stem = Path(model_or_path)
         by_name = None
@@ -181,108 +219,106 @@ class LearnedPrior:
                     f"no learned prior checkpoint {model_or_path!r} (looked in {[str(d) for d in checkpoint_dirs()]})"
                 )
             stem, by_name = found, str(model_or_path)
+        files = (stem.with_suffix(".json"), stem.with_suffix(".safetensors"))
+        key = (str(stem.resolve()), by_name, *(f.stat().st_mtime_ns for f in files), *(f.stat().st_size for f in files))
+        hit = cls._cache.get(key)
+        if hit is not None:
+            return hit
         config = read_checkpoint_config(stem)
         if by_name is not None and config.get("model") != by_name:
             raise ValueError(f"{stem}.json is a prior for model {config.get('model')!r}, not {by_name!r}")
-        return cls(load_checkpoint_net(stem, config), config)
+        prior = cls(load_checkpoint_net(stem, config), config)
+        cls._cache[key] = prior
+        return prior
 
     def save(self, stem: str | os.PathLike) -> None:
         save_checkpoint(self.net, self.config, stem)
 
     # -------------------------------------------------------------- inference
     @torch.no_grad()
-    def predict_features(self, features: Tensor, descriptors: Tensor) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-        """Estimates and one-sigma spreads (SI) from features [B, F] and descriptors [B, 8]."""
-        mean, logvar = self.net(features, descriptors)
+    def predict_features(self, features: Tensor, desc: Tensor) -> PriorEstimate:
+        """The estimate from features [B, F] and descriptors [B, 10] (no domain check of the grid)."""
+        desc = torch.as_tensor(desc)
+        mean, logvar = self.net(features, desc)
+        mean = mean.to(torch.float64)
+        # the calibration of rows whose axial push length is unknown (descriptor 9 is 0) is their own
+        told = desc[:, 9:10].to(torch.float64) > 0.5
+        scale = torch.where(told, self.sigma_scale, self.sigma_scale_unknown)
+        sigma = torch.exp(0.5 * logvar.to(torch.float64)) * scale
         est = from_box(mean, self.prior, self.names)
-        sd = torch.exp(0.5 * logvar.to(torch.float64))
-        spread = {}
+        lo, hi = from_box(mean - sigma, self.prior, self.names), from_box(mean + sigma, self.prior, self.names)
+        std = {}
         for i, n in enumerate(self.names):
-            lo, hi, log = self.prior[n]
-            s = torch.sigmoid(mean[:, i].to(torch.float64))
+            plo, phi, log = self.prior[n]
+            s = torch.sigmoid(mean[:, i])
             # delta method through the logit and the box
-            scale = s * (1 - s) * ((math.log(hi) - math.log(lo)) * est[n] if log else (hi - lo))
-            spread[n] = sd[:, i] * scale
-        return est, spread
+            std[n] = sigma[:, i] * s * (1 - s) * ((math.log(phi) - math.log(plo)) * est[n] if log else (phi - plo))
+        edge = mean.abs() > _EDGE_LOGIT
+        reasons = [
+            [f"{n} estimate at the edge of the training box" for j, n in enumerate(self.names) if bool(edge[i, j])]
+            for i in range(mean.shape[0])
+        ]
+        valid = ~edge.any(-1)
+        interval = {n: (lo[n], hi[n]) for n in self.names}
+        return PriorEstimate(est, std, interval, valid, reasons, mean, sigma)
 
     def predict(
         self,
         v: Tensor | np.ndarray,
-        acquisition,
-        f_range: Sequence[float],
-        k_range: Sequence[float],
-        return_spread: bool = False,
-    ):
-        """Estimates from x-t data v [..., nx, nt] on ``acquisition``; returns (params, valid [B]).
+        acquisition: Acquisition,
+        push_sigma_z_known: bool = True,
+        warn: bool = True,
+    ) -> PriorEstimate:
+        """Estimates for x-t data v [..., nx, nt] on ``acquisition`` (a batch on one grid).
 
-        With ``return_spread``, also the one-sigma spread per parameter (SI) from the network's
-        log-variance.
-
-        The peaks are taken with the prior's own processing (the acquisition's push, padding 2x,
-        no taper), whatever the fit uses. Inputs outside the training domain give a warning and
-        ``valid = False``.
+        The push is the acquisition's: ``push_sigma_z`` in m, or ``None`` for an infinitely long
+        push; with ``push_sigma_z_known=False`` the axial length is treated as unknown and the
+        estimate is marginal over the lengths of the training protocol. The features use the
+        prior's own fixed processing whatever the fit uses. An acquisition outside the training
+        domain gives ``valid = False`` with the reasons (and a warning unless ``warn=False``).
         """
-        from .datasets import PRIOR_PAD_FACTOR
-        from .peaks import twin_peaks
-
-        acq = acquisition.replace(
-            pad_factor=PRIOR_PAD_FACTOR, nfft_x=None, nfft_t=None, df=None, dk=None, taper=None, peak_smoothing=0.0
-        )
-        v = torch.as_tensor(np.asarray(v) if not isinstance(v, Tensor) else v, dtype=torch.float64)
+        acq = acquisition
+        v = torch.as_tensor(np.asarray(v) if not isinstance(v, Tensor) else v, dtype=torch.float32)
         v = v.reshape(-1, acq.nx, acq.nt)
-        pk = twin_peaks(v, acq, f_range, k_range)
-        b = v.shape[0]
-        fr = torch.tensor([list(map(float, f_range))] * b, dtype=torch.float64)
-        kr = torch.tensor([list(map(float, k_range))] * b, dtype=torch.float64)
-        feats = peak_features(pk.k, pk.f_of_k, pk.f, pk.k_of_f, fr, kr, self.grid)
-        desc = torch.as_tensor(acquisition_descriptors(acq), dtype=torch.float64)[None].expand(b, -1)
-        est, spread = self.predict_features(feats, desc)
-        problems = self.protocol.contains(acq)
-        valid = torch.full((b,), not problems, dtype=torch.bool)
-        if problems:
+        feats = prior_features(v, acq, self.grid)
+        desc = torch.as_tensor(descriptors(acq, push_sigma_z_known), dtype=torch.float64)[None].expand(v.shape[0], -1)
+        out = self.predict_features(feats, desc)
+        domain = self.protocol.check(acq, push_sigma_z_known)
+        if domain:
+            out.valid = torch.zeros_like(out.valid)
+            out.reasons = [domain + r for r in out.reasons]
+        if warn and not bool(out.valid.all()):
+            first = next(r for r in out.reasons if r)
+            warnings.warn(f"learned prior {self.model!r}: estimate not valid ({'; '.join(first)})", stacklevel=2)
+        return out
+
+    def predict_data(self, datasets, push: Mapping[str, Any], push_sigma_z_known: bool = True) -> PriorEstimate:
+        """Estimates for a list of SWEData with the push ``push`` (push_duration, push_sigma,
+        push_sigma_z, density, SI): one :class:`PriorEstimate` for all of them, in order."""
+        parts = [
+            self.predict(d.v, d.acquisition(**push), push_sigma_z_known=push_sigma_z_known, warn=False)
+            for d in datasets
+        ]
+        out = PriorEstimate(
+            params={n: torch.cat([p.params[n] for p in parts]) for n in self.names},
+            std={n: torch.cat([p.std[n] for p in parts]) for n in self.names},
+            interval={
+                n: (torch.cat([p.interval[n][0] for p in parts]), torch.cat([p.interval[n][1] for p in parts]))
+                for n in self.names
+            },  # fmt: skip
+            valid=torch.cat([p.valid for p in parts]),
+            reasons=[r for p in parts for r in p.reasons],
+            u_mean=torch.cat([p.u_mean for p in parts]),
+            u_sigma=torch.cat([p.u_sigma for p in parts]),
+        )
+        bad = [r for r in out.reasons if r]
+        if bad:
             warnings.warn(
-                f"learned prior {self.model!r}: acquisition outside its training domain ({', '.join(problems)}); "
-                "its estimate is not used",
+                f"learned prior {self.model!r}: {len(bad)} of {len(out.reasons)} estimates not valid "
+                f"({'; '.join(bad[0])}); those fits start from the grid",
                 stacklevel=2,
             )
-        # estimates pinned to the edge of the prior box mean the data lie outside it
-        for n in self.names:
-            lo, hi, _ = self.prior[n]
-            edge = (
-                (est[n] < lo * 1.02) | (est[n] > hi * 0.98)
-                if self.prior[n][2]
-                else (est[n] < lo + 0.01 * (hi - lo)) | (est[n] > hi - 0.01 * (hi - lo))
-            )
-            if edge.any():
-                warnings.warn(
-                    f"learned prior {self.model!r}: {n} estimate at the edge of its training range", stacklevel=2
-                )
-            valid &= ~edge
-        return (est, valid, spread) if return_spread else (est, valid)
-
-    def predict_data(
-        self,
-        datasets,
-        f_range,
-        k_range,
-        push_duration: float,
-        push_sigma: float,
-        density: float = 1000.0,
-        push_sigma_z: float | None = None,
-    ):
-        """Estimates for a list of SWEData: (params [B], valid [B], spread [B]) in SI."""
-        ests, valids, spreads = [], [], []
-        for d in datasets:
-            acq = d.acquisition(
-                push_duration=push_duration, push_sigma=push_sigma, push_sigma_z=push_sigma_z, density=density
-            )
-            e, ok, sp = self.predict(d.v, acq, f_range, k_range, return_spread=True)
-            ests.append(e)
-            valids.append(ok)
-            spreads.append(sp)
-        params = {n: torch.cat([e[n] for e in ests]) for n in self.names}
-        spread = {n: torch.cat([e[n] for e in spreads]) for n in self.names}
-        return params, torch.cat(valids), spread
+        return out
 
 
 def _sha256(path: Path) -> str:
@@ -349,6 +385,7 @@ def save_checkpoint(net: PriorNet, config: dict[str, Any], stem: str | os.PathLi
     weights = stem.with_suffix(".safetensors")
     state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     save_file(state, str(weights))
+    weights.chmod(0o644)  # safetensors writes owner-only; a shipped checkpoint is world-readable
     cfg = dict(config)
     cfg.update(format=CHECKPOINT_FORMAT, architecture=net.config(), weights_sha256=_sha256(weights))
     stem.with_suffix(".json").write_text(json.dumps(cfg, indent=2))

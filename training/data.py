@@ -14,6 +14,9 @@ from tpm_torch.prior import to_box
 class TwinPeakDataModule(L.LightningDataModule):
     """Loads a dataset into memory and splits it reproducibly into train / val / test.
 
+    The split is by acquisition group, so held-out samples never share an acquisition with
+    training samples.
+
     Parameters
     ----------
     root : str
@@ -48,18 +51,24 @@ class TwinPeakDataModule(L.LightningDataModule):
         arr = ds.arrays()
         names = self.manifest["parameter_names"]
         prior = {k: tuple(v) for k, v in self.manifest["prior"].items()}
-        if self.manifest["model"] == "zener":
-            raise ValueError("the zener prior stores Ginf as a fraction; train kv, springpot, fkv or maxwell")
         params = {n: torch.as_tensor(arr["params"][:, i]) for i, n in enumerate(names)}
         target = to_box(params, prior, names).float()
         feats = torch.as_tensor(arr["features"]).float()
         desc = torch.as_tensor(arr["descriptors"]).float()
         phys = torch.as_tensor(arr["params"])
-        n = feats.shape[0]
-        perm = np.random.default_rng(self.hparams.split_seed).permutation(n)
-        n_val = max(1, int(round(self.hparams.val_fraction * n)))
-        n_test = max(1, int(round(self.hparams.test_fraction * n)))
-        parts = {"val": perm[:n_val], "test": perm[n_val : n_val + n_test], "train": perm[n_val + n_test :]}
+        groups = np.asarray(arr["group"])
+        uniq = np.unique(groups)
+        order = np.random.default_rng(self.hparams.split_seed).permutation(uniq.size)
+        n_val = max(1, int(round(self.hparams.val_fraction * uniq.size)))
+        n_test = max(1, int(round(self.hparams.test_fraction * uniq.size)))
+        which = np.empty(uniq.size, dtype=np.int64)
+        which[order[:n_val]], which[order[n_val : n_val + n_test]], which[order[n_val + n_test :]] = 1, 2, 0
+        split_of = which[np.searchsorted(uniq, groups)]
+        parts = {
+            "val": np.nonzero(split_of == 1)[0],
+            "test": np.nonzero(split_of == 2)[0],
+            "train": np.nonzero(split_of == 0)[0],
+        }
         self.splits = {k: TensorDataset(feats[i], desc[i], target[i], phys[i]) for k, i in parts.items()}
         self.names, self.prior = names, prior
         self._ready = True

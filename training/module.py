@@ -6,13 +6,16 @@ import lightning as L
 import torch
 
 from tpm_torch.prior import PriorNet, from_box
+from tpm_torch.protocol import hide_push_sigma_z
 
 
 class PriorModule(L.LightningModule):
     """Trains :class:`tpm_torch.prior.PriorNet`; hyper-parameters are primitives only.
 
-    Validation logs ``val_nll`` and the per-parameter median relative error (physical units) as
-    ``val_med_rel_<name>``.
+    A share ``p_unknown_push`` of the training samples hide their axial push length, so the network
+    also learns the estimate marginal over the protocol's lengths. Validation logs ``val_nll`` (told
+    and hidden weighted as in training), ``val_nll_told``, ``val_nll_unknown`` and the per-parameter
+    median relative error (physical units) as ``val_med_rel_<name>``.
     """
 
     def __init__(
@@ -21,10 +24,11 @@ class PriorModule(L.LightningModule):
         n_params: int,
         names: list[str],
         prior: dict,
-        hidden: list[int] = (256, 256, 128),
+        hidden: list[int] = (384, 384, 192),
         lr: float = 2e-3,
         weight_decay: float = 1e-4,
         max_epochs: int = 30,
+        p_unknown_push: float = 0.3,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -41,7 +45,10 @@ class PriorModule(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         feats, desc, target, _ = batch
-        mean, logvar = self(feats, desc)
+        # a share of the samples do not tell their axial push length, so the network also learns
+        # the estimate marginal over the push lengths of the protocol ("unknown")
+        hide = torch.rand(desc.shape[0], device=desc.device) < self.hparams.p_unknown_push
+        mean, logvar = self(feats, hide_push_sigma_z(desc, hide))
         loss = self.nll(mean, logvar, target)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True)
         return loss
@@ -49,8 +56,14 @@ class PriorModule(L.LightningModule):
     def validation_step(self, batch, batch_idx):
         feats, desc, target, phys = batch
         mean, logvar = self(feats, desc)
-        # sync_dist: under DDP the logged value is the mean over ranks, as one process would see
-        self.log("val_nll", self.nll(mean, logvar, target), prog_bar=True, on_epoch=True, sync_dist=True)
+        told = self.nll(mean, logvar, target)
+        unknown = self.nll(*self(feats, hide_push_sigma_z(desc)), target)
+        p = self.hparams.p_unknown_push
+        # sync_dist: under DDP the logged value is the mean over ranks, as one process would see.
+        # val_nll weighs the told and unknown push lengths as training does
+        self.log("val_nll", (1 - p) * told + p * unknown, prog_bar=True, on_epoch=True, sync_dist=True)
+        self.log("val_nll_told", told, on_epoch=True, sync_dist=True)
+        self.log("val_nll_unknown", unknown, on_epoch=True, sync_dist=True)
         self._val.append((mean.detach().cpu(), phys.detach().cpu()))
 
     def on_validation_epoch_end(self):

@@ -20,6 +20,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 import tpm_torch
 from tpm_torch.datasets import TwinPeakDataset, generate_dataset
 from tpm_torch.prior import save_checkpoint
+from tpm_torch.protocol import hide_push_sigma_z
 
 from .data import TwinPeakDataModule
 from .module import PriorModule, median_relative_errors
@@ -31,12 +32,12 @@ DEFAULTS = {
         "n": 200000,
         "seed": 0,
         "shard_size": 8192,
-        "group_size": 64,
+        "group_size": 128,
         "workers": None,
         "device": "cpu",
     },
     "data": {"batch_size": 512, "val_fraction": 0.05, "test_fraction": 0.05, "split_seed": 0},
-    "network": {"hidden": [256, 256, 128]},
+    "network": {"hidden": [384, 384, 192]},
     "optim": {"lr": 2e-3, "weight_decay": 1e-4},
     "trainer": {
         "max_epochs": 40,
@@ -97,7 +98,10 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
         max_epochs=cfg["trainer"]["max_epochs"],
         **cfg["optim"],
     )
-    module.net.set_normalisation(module.net.inputs(feats, desc))
+    # the normalisation sees the inputs as training does: a share with the push length hidden
+    # (a constant "known" column would otherwise be scaled by its floor and blow up when hidden)
+    hide = torch.rand(desc.shape[0], generator=torch.Generator().manual_seed(1)) < module.hparams.p_unknown_push
+    module.net.set_normalisation(module.net.inputs(feats, hide_push_sigma_z(desc, hide)))
     tcfg = cfg["trainer"]
     run_dir = Path(tcfg["default_root_dir"]) / model
     ckpt = ModelCheckpoint(dirpath=run_dir / "ckpt", monitor="val_nll", save_last=True, save_top_k=1)
@@ -105,6 +109,7 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
         max_epochs=tcfg["max_epochs"],
         accelerator=tcfg["accelerator"],
         devices=tcfg["devices"],
+        num_nodes=tcfg.get("num_nodes", 1),
         strategy=tcfg["strategy"],
         callbacks=[ckpt, EarlyStopping(monitor="val_nll", patience=tcfg["patience"])],
         default_root_dir=str(run_dir),
@@ -117,13 +122,26 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
     if not fast_dev_run and ckpt.best_model_path:
         best = PriorModule.load_from_checkpoint(ckpt.best_model_path, weights_only=False)
         module.net.load_state_dict(best.net.state_dict())
-    # held-out synthetic test split
     net = module.net.eval().cpu()
-    f, d, _, phys = dm.splits["test"].tensors
+    # calibration on the validation split: one scale per parameter on the predicted sigma, so that
+    # one sigma covers 68.3 % of the box-space errors (the push length told, as at inference)
+    fv, dv, tv, _ = dm.splits["val"].tensors
     with torch.no_grad():
-        mean, _ = net(f, d)
-    med = median_relative_errors(mean, phys, dm.names, dm.prior, 0.5)
-    p90 = median_relative_errors(mean, phys, dm.names, dm.prior, 0.9)
+        sigma_scale = calibration_scales(*net(fv, dv), tv)
+        sigma_scale_unknown = calibration_scales(*net(fv, hide_push_sigma_z(dv)), tv)
+    # held-out synthetic test split, the push length told and hidden
+    f, d, t_test, phys = dm.splits["test"].tensors
+    metrics_by = {}
+    for label, dd, scale in (("", d, sigma_scale), ("_unknown_push", hide_push_sigma_z(d), sigma_scale_unknown)):
+        with torch.no_grad():
+            mean, logvar = net(f, dd)
+        z = ((t_test - mean) / (torch.exp(0.5 * logvar) * torch.tensor(scale))).abs()
+        metrics_by[f"test_median_rel_error{label}"] = median_relative_errors(mean, phys, dm.names, dm.prior, 0.5)
+        metrics_by[f"test_p90_rel_error{label}"] = median_relative_errors(mean, phys, dm.names, dm.prior, 0.9)
+        metrics_by[f"test_coverage_1_2_3_sigma{label}"] = {
+            n: [float((z[:, i] <= k).double().mean()) for k in (1, 2, 3)] for i, n in enumerate(dm.names)
+        }
+    med, p90 = metrics_by["test_median_rel_error"], metrics_by["test_p90_rel_error"]
     train_time = time.perf_counter() - t_start - (gen_time or 0.0)
     val_nll = trainer.callback_metrics.get("val_nll")
     config = {
@@ -133,6 +151,14 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
         "protocol": dm.manifest["protocol"],
         "feature_grid": dm.manifest["feature_grid"],
         "descriptors": dm.manifest["descriptors"],
+        "calibration": {
+            "method": (
+                "Gaussian NLL in the box space; sigma scaled per parameter so that on the validation split "
+                "one sigma covers >= 68.3 % and three sigmas >= 98.5 %"
+            ),
+            "sigma_scale": sigma_scale,
+            "sigma_scale_unknown_push": sigma_scale_unknown,
+        },
         "dataset": {
             "root": str(root),
             "n": dm.manifest["n"],
@@ -140,8 +166,7 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
             "generation_time_s": dm.manifest.get("generation_time_s"),
         },
         "metrics": {
-            "test_median_rel_error": med,
-            "test_p90_rel_error": p90,
+            **metrics_by,
             "n_test": int(f.shape[0]),
             "val_nll": None if val_nll is None else float(val_nll),
             "world_size": int(trainer.world_size),
@@ -156,6 +181,17 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
         save_checkpoint(net, config, out)
         print(f"exported {out}.safetensors and {out}.json; test median relative error {med}, p90 {p90}")
     return config
+
+
+def calibration_scales(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor) -> list[float]:
+    """Per parameter, the factor on the predicted sigma that makes one sigma cover at least 68.3 %
+    and three sigmas at least 98.5 % of the given split (the errors have heavier tails than a
+    Gaussian, so the second condition can set the scale)."""
+    z = ((target - mean) / torch.exp(0.5 * logvar)).abs().double()
+    return [
+        max(float(torch.quantile(z[:, i], 0.6827)), float(torch.quantile(z[:, i], 0.985)) / 3.0)
+        for i in range(z.shape[1])
+    ]
 
 
 def main(argv=None) -> None:

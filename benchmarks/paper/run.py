@@ -23,6 +23,7 @@ import torch  # noqa: E402
 
 from tpm_torch import Acquisition, Simulator, SWEData, add_noise, fit, fit_batch, landscape, objective, simulate  # noqa: E402
 from tpm_torch.baselines import amuse, fw2dft, post_fit, tpm_moduli  # noqa: E402
+from tpm_torch.fitting import RAW_PROCESSING as RAW  # noqa: E402
 from tpm_torch.peaks import twin_peaks  # noqa: E402
 from tpm_torch.plots import plot_fk, plot_landscape, plot_twin_peaks  # noqa: E402
 
@@ -123,8 +124,8 @@ def table1(out):
     for tau in TAUS:
         fr, kr = ranges_for(tau)
         d = data_of(sim(acq, G0=2000.0, tau=tau * 1e-3)[0], acq)
-        r2 = fit(d, "kv", fr, kr, dims=2, init="grid", uncertainty=False)
-        r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", uncertainty=False)
+        r2 = fit(d, "kv", fr, kr, dims=2, init="grid", uncertainty=False, **RAW)
+        r3 = fit(d, "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", uncertainty=False, **RAW)
         pg, pt = PAPER_T1[tau]
         for errs, r in ((err2, r2), (err3, r3)):
             errs += [abs(r.params["G0"] / 2000 - 1), abs(r.params["tau"] / (tau * 1e-3) - 1)]
@@ -153,8 +154,8 @@ def bowls(out, noisy_kv, noisy_sp):
         (noisy_kv, "noisy 3D data (Fig. 6a)", "the paper shows this bowl without numbers"),
     )
     for i, (d, title, paper) in enumerate(cases):
-        land = landscape(d, "kv", grid, (100, 500), (500, 1500))
-        r = fit(d, "kv", (100, 500), (500, 1500), init="grid", uncertainty=False)
+        land = landscape(d, "kv", grid, (100, 500), (500, 1500), **RAW)
+        r = fit(d, "kv", (100, 500), (500, 1500), init="grid", uncertainty=False, **RAW)
         plot_landscape(land, "kv", best=r.params, truth={"G0": 2000.0, "tau": 5e-4}, ax=ax[i])
         ax[i].set_title(title)
         out.append(f"- {title}: fit G0 {r.params['G0']:.0f} Pa, tau {r.params['tau'] * 1e3:.3f} ms ({paper})")
@@ -164,8 +165,9 @@ def bowls(out, noisy_kv, noisy_sp):
         {"G0": np.linspace(1500, 2600, 31), "alpha": np.linspace(0.25, 0.55, 31)},
         (100, 500),
         (500, 1500),
+        **RAW,
     )
-    r = fit(noisy_sp, "springpot", (100, 500), (500, 1500), init="grid", uncertainty=False)
+    r = fit(noisy_sp, "springpot", (100, 500), (500, 1500), init="grid", uncertainty=False, **RAW)
     plot_landscape(land, "springpot", best=r.params, truth={"G0": 2000.0, "alpha": 0.4}, ax=ax[2])
     ax[2].set_title("spring-pot, noisy 3D data (Fig. 8b)")
     out.append(f"\n![bowls]({save(fig, 'fig4_6_8_bowls.png')})\n")
@@ -180,7 +182,7 @@ def fig6(out, draws):
     for tau in TAUS:
         fr, kr = ranges_for(tau)
         v = sim(acq, n=draws, noise=(0.30, 0.007), seed=int(tau * 100), G0=2000.0, tau=tau * 1e-3)
-        rs = fit_batch(data_of(v, acq), "kv", fr, kr, init="grid", uncertainty=False)
+        rs = fit_batch(data_of(v, acq), "kv", fr, kr, init="grid", uncertainty=False, **RAW)
         eg = np.array([100 * (r.params["G0"] / 2000 - 1) for r in rs])
         et = np.array([100 * (r.params["tau"] / (tau * 1e-3) - 1) for r in rs])
         stats.append((eg, et))
@@ -215,7 +217,7 @@ def fig5_7(out, draws):
     rows, band_err = [], {}
     for col, noise in enumerate((None, (0.30, 0.007))):
         d = data_of(sim(acq, noise=noise, seed=42, G0=2000.0, tau=5e-4)[0], acq)
-        r = fit(d, "kv", (100, 500), (500, 1500), init="grid", uncertainty=False)
+        r = fit(d, "kv", (100, 500), (500, 1500), init="grid", uncertainty=False, **RAW)
         mods = [tpm_moduli(r, f_true), amuse(d.v, acq, (100, 500)), fw2dft(d.v, acq, (100, 500))]
         if noise is None:
             # relative error of |G*| in the lower and upper halves of the band, per method (Fig. 5)
@@ -256,8 +258,10 @@ def fig5_7(out, draws):
     for tau in TAUS:
         fr, kr = ranges_for(tau)
         v = sim(acq, n=draws, noise=(0.30, 0.007), seed=int(tau * 1000) + 7, G0=2000.0, tau=tau * 1e-3)
-        rs = fit_batch(data_of(v, acq), "kv", fr, kr, init="grid", uncertainty=False)
-        rs3 = fit_batch(data_of(v, acq), "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", uncertainty=False)
+        rs = fit_batch(data_of(v, acq), "kv", fr, kr, init="grid", uncertainty=False, **RAW)
+        rs3 = fit_batch(
+            data_of(v, acq), "kv", fr, kr, dims=3, push_sigma_z=SIGMA_Z, init="grid", uncertainty=False, **RAW
+        )
         errs = {m: ([], []) for m in ("tpm", "tpm3", "amuse", "fw2dft")}
         for i, r in enumerate(rs):
             for name, p in (
@@ -304,7 +308,7 @@ def fig8(out):
     acq = Acquisition.paper(push_sigma_z=SIGMA_Z)
     v = sim(acq, "springpot", noise=(0.30, 0.007), seed=8, G0=2000.0, alpha=0.4)[0]
     d = data_of(v, acq)
-    r = fit(d, "springpot", (100, 500), (500, 1500), init="grid", uncertainty=False)
+    r = fit(d, "springpot", (100, 500), (500, 1500), init="grid", uncertainty=False, **RAW)
     fig, ax = plt.subplots(figsize=(5, 4))
     plot_twin_peaks(r.measured, r.fitted, ax=ax)
     out.append("## Fig. 8: spring-pot (G0 2000 Pa, alpha 0.4), noisy 3D data, 2D inversion\n")

@@ -14,18 +14,31 @@ verification), :mod:`.uncertainty` (curvature std), :mod:`.quality`, :mod:`.land
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
 from ..io import SWEData
 from ..rheology import RheologyModel
 from .landscape import _ranges, landscape
-from .options import SPECTRUM_FIELDS, FitOptions
+from .options import DEFAULT_PROCESSING, PAPER_RANGES, RAW_PROCESSING, SPECTRUM_FIELDS, FitOptions
 from .problem import as_datasets, split_batch
 from .refine import run
 from .result import SUCCESS_DEFINITION, FitResult
+from .select import independent_residuals, select
 
-__all__ = ["FitOptions", "FitResult", "SUCCESS_DEFINITION", "SPECTRUM_FIELDS", "fit", "fit_batch", "landscape"]
+__all__ = [
+    "FitOptions",
+    "FitResult",
+    "SUCCESS_DEFINITION",
+    "SPECTRUM_FIELDS",
+    "DEFAULT_PROCESSING",
+    "RAW_PROCESSING",
+    "PAPER_RANGES",
+    "fit",
+    "fit_batch",
+    "landscape",
+]
 
 
 def fit(
@@ -44,15 +57,19 @@ def fit(
     data : SWEData or list of SWEData
         Measured x-t data. A list is one joint fit: the objective is the mean of the per-dataset
         squared objectives.
-    model : str or RheologyModel
+    model : str, RheologyModel, or a list of them
         ``"kv"`` (G0 Pa, tau s), ``"springpot"`` (G0 Pa, alpha), ``"fkv"``, ``"zener"``, ``"maxwell"``.
-    f_range : (float, float)
-        Frequencies (Hz) at which k(f) peaks are matched (default 100-500 Hz).
-    k_range : (float, float)
-        Wavenumbers (rad/m) at which f(k) peaks are matched (default 500-1500 rad/m).
+        Several (a list, or ``"kv,springpot,zener"``) are each fitted and the one of lowest BIC on
+        the peak residuals is returned, with every candidate in ``candidates``
+        (:mod:`tpm_torch.fitting.select`).
+    f_range : (float, float) or "auto"
+        Frequencies (Hz) at which k(f) peaks are matched; default ``"auto"``: the band where the
+        data's peaks are reliable (:mod:`tpm_torch.fitting.ranges`).
+    k_range : (float, float) or "auto"
+        Wavenumbers (rad/m) at which f(k) peaks are matched; default ``"auto"``.
     options : FitOptions, optional
         All other settings; keyword arguments override single fields (``dims=3``,
-        ``push_sigma_z=5e-3``, ``init="grid"``, ``peak_smoothing=0.5``, ...).
+        ``push_sigma_z=5e-3``, ``init="grid"``, ``peak_smoothing=0``, ``taper=None``, ...).
 
     Returns
     -------
@@ -63,7 +80,7 @@ def fit(
     items = as_datasets(data)
     if any(d.v.ndim > 2 for d in items):
         raise ValueError("data carries a batch of acquisitions; use fit_batch for independent fits")
-    return run([items], model, opts)[0]
+    return _fit_models([items], model, opts)[0]
 
 
 def fit_batch(
@@ -91,4 +108,45 @@ def fit_batch(
     items = []
     for d in as_datasets(data):
         items.extend(split_batch(d) if d.v.ndim > 2 else [d])
-    return run([[d] for d in items], model, opts)
+    return _fit_models([[d] for d in items], model, opts)
+
+
+def _model_list(model) -> list:
+    if isinstance(model, str) and "," in model:
+        return [m.strip() for m in model.split(",") if m.strip()]
+    if isinstance(model, (list, tuple)):
+        if not model:
+            raise ValueError("model: an empty list of candidate models")
+        return list(model)
+    return [model]
+
+
+def _fit_models(problems: list[list[SWEData]], model, opts: FitOptions) -> list[FitResult]:
+    """One model: its fits. Several: each one's fits, and per problem the one of lowest BIC."""
+    models = _model_list(model)
+    if len(models) == 1:
+        return run(problems, models[0], opts)
+    per_model, heard = [], []
+    for m in models:
+        # a candidate that does not fit is expected; only the selected fits' warnings reach the user
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            per_model.append(run(problems, m, opts))
+        heard.append(caught)
+    out = []
+    for i, datasets in enumerate(problems):
+        cands = [fits[i] for fits in per_model]
+        acqs = [opts.acquisition(d, 6.0) for d in datasets]
+        n_ind = independent_residuals(cands[0].measured, [(*a.fft_shape, a.nx, a.nt) for a in acqs])
+        best, rows = select(cands, n_ind)
+        chosen = cands[best]
+        chosen.candidates = rows
+        names = ", ".join(r["model"] for r in rows)
+        chosen.message += f"; selected by BIC on {n_ind:.0f} independent peak residuals among {names}"
+        out.append(chosen)
+    chosen_models = {r.model for r in out}
+    for fits, caught in zip(per_model, heard):
+        if fits and fits[0].model in chosen_models:
+            for w in caught:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return out

@@ -14,7 +14,7 @@ from ..objective import objective
 from ..peaks import twin_peaks
 from ..rheology import RheologyModel, get_model
 from .options import FitOptions
-from .problem import DTYPE, as_datasets, wave_speed_needed
+from .problem import DTYPE, as_datasets, problem_ranges, wave_speed_needed
 
 __all__ = ["landscape"]
 
@@ -72,17 +72,24 @@ def landscape(
     points = mdl.check_params(points, dtype=DTYPE)
     c_max = wave_speed_needed(mdl, points, opts)
     items = as_datasets(data)
+    acqs = [opts.acquisition(d, c_max) for d in items]
+    choice = problem_ranges(items, acqs, opts)
     total = torch.zeros(ga.numel(), dtype=DTYPE)
-    for d in items:
-        acq = opts.acquisition(d, c_max)
-        meas = twin_peaks(torch.as_tensor(d.v, dtype=DTYPE), acq, opts.f_range, opts.k_range)
+    for d, acq in zip(items, acqs):
+        meas = twin_peaks(torch.as_tensor(d.v, dtype=DTYPE), acq, choice.f_range, choice.k_range)
         sim = get_simulator(acq, mdl, opts.dims, "auto", DTYPE)
         for i in range(0, ga.numel(), 64):
             p = {k: v[i : i + 64] for k, v in points.items()}
-            peaks = sim.twin_peaks(p, opts.f_range, opts.k_range)
+            peaks = sim.twin_peaks(p, choice.f_range, choice.k_range)
             total[i : i + 64] += objective(meas, peaks, squared=True)
     obj = torch.sqrt(total / len(items)).reshape(ga.shape)
-    return {"names": (na, nb), "a": va.numpy(), "b": vb.numpy(), "objective": obj.numpy()}
+    return {
+        "names": (na, nb),
+        "a": va.numpy(),
+        "b": vb.numpy(),
+        "objective": obj.numpy(),
+        "ranges": choice.as_dict(),
+    }
 
 
 def _ranges(f_range, k_range) -> dict[str, Any]:

@@ -14,7 +14,16 @@ __all__ = ["FitOptions", "SPECTRUM_FIELDS", "UNCERTAINTY_METHODS"]
 
 #: Acquisition fields that set the f-k processing; measured and simulated peaks share them.
 SPECTRUM_FIELDS = ("pad_factor", "nfft_x", "nfft_t", "df", "dk", "taper", "peak_smoothing")
-UNCERTAINTY_METHODS = ("curvature", "none")
+
+#: The fit's default processing of measured and simulated data alike: a Tukey (0.25) window along x
+#: and t before the FFT, and |V| smoothed by one resolution cell along each search line. On noisy
+#: finite-push data it lowers the scatter of the fit several-fold (README, "Noise robustness").
+DEFAULT_PROCESSING = {"taper": "tukey", "peak_smoothing": 1.0}
+#: The method paper's raw processing: no window, raw argmax of |V|.
+RAW_PROCESSING = {"taper": None, "peak_smoothing": 0.0}
+#: The paper's default matching ranges (Hz, rad/m), for ``f_range``/``k_range`` given by hand.
+PAPER_RANGES = ((100.0, 500.0), (500.0, 1500.0))
+UNCERTAINTY_METHODS = ("curvature", "bootstrap", "none")
 _INITS = ("auto", "grid", "learned")
 
 
@@ -38,10 +47,12 @@ class FitOptions:
 
     Attributes
     ----------
-    f_range : (float, float)
-        Frequencies (Hz) at which k(f) peaks are matched.
-    k_range : (float, float)
-        Wavenumbers (rad/m) at which f(k) peaks are matched.
+    f_range : (float, float), "auto", or a list of pairs
+        Frequencies (Hz) at which k(f) peaks are matched; ``"auto"`` (default) chooses the band where
+        the peaks of the data are reliable (:mod:`tpm_torch.fitting.ranges`); a list gives one pair
+        per problem of :func:`tpm_torch.fit_batch`. The paper's choice is :data:`PAPER_RANGES`.
+    k_range : (float, float), "auto", or a list of pairs
+        Wavenumbers (rad/m) at which f(k) peaks are matched, likewise.
     push_duration : float
         Push duration T, s.
     push_sigma : float
@@ -52,28 +63,36 @@ class FitOptions:
         Forward model: 2D line push or 3D finite push.
     density : float
         Mass density, kg/m^3.
-    init : "auto", "grid", "learned" or dict
-        Start: a coarse grid over the bounds, the learned prior, explicit parameters (SI), or
-        ``"auto"`` (the learned prior when its checkpoint exists and the data lie in its domain).
+    init : "auto", "grid", "learned", dict, or a list of dicts
+        Start: a coarse grid over the bounds, the learned prior, explicit parameters (SI; a list:
+        one dict per problem of :func:`tpm_torch.fit_batch`), or ``"auto"`` (the learned prior when
+        its checkpoint exists and the data lie in its domain, else the grid).
     bounds : dict or None
         ``{name: (lower, upper)}`` overriding the model's bounds (SI).
     max_iter : int
         L-BFGS iterations per run.
     n_starts : int or None
         Starts refined per problem (in parallel); ``None`` = 2 from the grid, 1 from the prior.
-    uncertainty : {"curvature", "none"}
-        How ``FitResult.std`` is computed (``True``/``False`` are accepted for curvature/none).
+    uncertainty : {"curvature", "bootstrap", "none"}
+        How ``FitResult.std`` and ``interval95`` are computed (:mod:`tpm_torch.fitting.bootstrap`
+        for the resampling; ``True``/``False`` are accepted for curvature/none).
+    n_boot : int
+        Bootstrap replicas per fit.
+    seed : int
+        Seed of the bootstrap's noise draws.
     polish : bool
         Compass-search polish after L-BFGS (escapes the shallow minima of noisy peaks).
     pad_factor, nfft_x, nfft_t, df, dk, taper, peak_smoothing
         f-k processing (see :class:`tpm_torch.Acquisition`), the same for measured and simulated peaks.
+        Defaults :data:`DEFAULT_PROCESSING` (Tukey window, one cell of smoothing);
+        ``**RAW_PROCESSING`` gives the paper's raw peaks.
     max_wave_speed : float or None
         Largest wave speed the simulator represents, m/s; ``None`` = the speed of the upper bound
         on the elastic modulus (so no fitted medium carries wrap-around).
     """
 
-    f_range: tuple[float, float] = (100.0, 500.0)
-    k_range: tuple[float, float] = (500.0, 1500.0)
+    f_range: Any = "auto"
+    k_range: Any = "auto"
     push_duration: float = 400e-6
     push_sigma: float = 0.3e-3
     push_sigma_z: float | None = None
@@ -84,20 +103,28 @@ class FitOptions:
     max_iter: int = 60
     n_starts: int | None = None
     uncertainty: Any = "curvature"
+    n_boot: int = 50
+    seed: int = 0
     polish: bool = True
     pad_factor: float = 4.0
     nfft_x: int | None = None
     nfft_t: int | None = None
     df: float | None = None
     dk: float | None = None
-    taper: str | None = None
-    peak_smoothing: float = 0.0
+    taper: str | None = DEFAULT_PROCESSING["taper"]
+    peak_smoothing: float = DEFAULT_PROCESSING["peak_smoothing"]
     max_wave_speed: float | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "f_range", _pair(self.f_range, "f_range", "Hz"))
-        set_(self, "k_range", _pair(self.k_range, "k_range", "rad/m"))
+        for name, unit in (("f_range", "Hz"), ("k_range", "rad/m")):
+            value = getattr(self, name)
+            if isinstance(value, str) and value == "auto":
+                continue
+            if isinstance(value, list) and value and isinstance(value[0], (list, tuple)):
+                set_(self, name, [_pair(v, f"{name}[{i}]", unit) for i, v in enumerate(value)])
+            else:
+                set_(self, name, _pair(value, name, unit))
         positive(self.push_duration, "push_duration", "s", upper=0.1)
         positive(self.push_sigma, "push_sigma", "m", upper=0.05)
         if self.push_sigma_z is not None:
@@ -107,11 +134,13 @@ class FitOptions:
             raise ValueError(f"dims must be 2 (line push) or 3 (finite push); got {self.dims!r}")
         if self.dims == 3 and self.push_sigma_z is None:
             raise ValueError("dims=3 needs push_sigma_z (axial Gaussian std of the push, m)")
-        if isinstance(self.init, Mapping):
+        if isinstance(self.init, Mapping) or (isinstance(self.init, list) and self.init):
+            starts = self.init if isinstance(self.init, list) else [self.init]
             try:
-                set_(self, "init", {str(k): float(v) for k, v in self.init.items()})
-            except (TypeError, ValueError) as exc:
+                parsed = [{str(k): float(v) for k, v in d.items()} for d in starts]
+            except (AttributeError, TypeError, ValueError) as exc:
                 raise ValueError(f"init parameters must be numbers (SI); got {self.init!r}") from exc
+            set_(self, "init", parsed if isinstance(self.init, list) else parsed[0])
         elif self.init not in _INITS:
             raise ValueError(f"init must be 'auto', 'grid', 'learned' or a dict of parameters; got {self.init!r}")
         if self.bounds is not None:
@@ -126,6 +155,8 @@ class FitOptions:
         if unc not in UNCERTAINTY_METHODS:
             raise ValueError(f"uncertainty must be one of {UNCERTAINTY_METHODS}; got {self.uncertainty!r}")
         set_(self, "uncertainty", unc)
+        if not (isinstance(self.n_boot, int) and self.n_boot >= 2):
+            raise ValueError(f"n_boot must be an integer >= 2; got {self.n_boot!r}")
         if self.max_wave_speed is not None:
             positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
         # the spectrum settings are validated by Acquisition itself (same messages everywhere)

@@ -21,6 +21,7 @@ from ..objective import objective
 from ..peaks import TwinPeaks, outward_fraction, twin_peaks
 from ..rheology import RheologyModel
 from .options import FitOptions
+from .ranges import RangeChoice, auto_ranges
 
 __all__ = [
     "Term",
@@ -41,7 +42,11 @@ OUTWARD_MIN = 0.4
 
 @dataclass
 class Term:
-    """Datasets on one grid: one simulator, their measured peaks [n] and the problem of each."""
+    """Datasets on one grid: one simulator, their measured peaks [n] and the problem of each.
+
+    The peaks are taken on the bins of the union of the entries' ranges; ``f_weight`` [n, Nf] and
+    ``k_weight`` [n, Nk] select each entry's own bins (ones where the ranges are shared).
+    """
 
     sim: Simulator
     f_range: tuple[float, float]
@@ -50,6 +55,8 @@ class Term:
     problem: Tensor  # [n] problem index of each measured entry
     weight: float
     outward: Tensor  # [n] outward energy fraction of each dataset
+    f_weight: Tensor  # [n, Nf]
+    k_weight: Tensor  # [n, Nk]
 
 
 class Objective:
@@ -77,7 +84,7 @@ class Objective:
                 continue
             tgt = where[sel]
             sim = self.simulated_peaks(term, u[tgt])
-            f2 = objective(term.measured[sel], sim, squared=True)
+            f2 = objective(term.measured[sel], sim, True, term.f_weight[sel], term.k_weight[sel])
             total = total.index_add(0, tgt, term.weight * f2)
         return total
 
@@ -108,8 +115,9 @@ class Objective:
             if bool(sel.any()):
                 prob = term.problem[sel]
                 sim = self.simulated_peaks(term, u[prob])
-                rk = (sim.k_of_f - m.k_of_f[sel]) / m.k_of_f[sel].norm(dim=-1, keepdim=True)
-                rf = (sim.f_of_k - m.f_of_k[sel]) / m.f_of_k[sel].norm(dim=-1, keepdim=True)
+                wf, wk = term.f_weight[sel], term.k_weight[sel]
+                rk = wf * (sim.k_of_f - m.k_of_f[sel]) / (wf * m.k_of_f[sel]).norm(dim=-1, keepdim=True)
+                rf = wk * (sim.f_of_k - m.f_of_k[sel]) / (wk * m.f_of_k[sel]).norm(dim=-1, keepdim=True)
                 full[prob] = torch.cat([rk, rf], -1) * math.sqrt(term.weight)
             parts.append(full)
         out = torch.cat(parts, -1)
@@ -125,7 +133,11 @@ class Objective:
             idx = torch.arange(t.problem.numel()).repeat_interleave(copies)
             m = t.measured
             meas = TwinPeaks(m.k, m.f_of_k[idx], m.f, m.k_of_f[idx])
-            terms.append(Term(t.sim, t.f_range, t.k_range, meas, prob, t.weight, t.outward[idx]))
+            terms.append(
+                Term(
+                    t.sim, t.f_range, t.k_range, meas, prob, t.weight, t.outward[idx], t.f_weight[idx], t.k_weight[idx]
+                )
+            )
         self._copies[copies] = Objective(self.model, self.bounds, terms, self.n * copies)
         return self._copies[copies]
 
@@ -163,28 +175,75 @@ def wave_speed_needed(model: RheologyModel, params: dict[str, Tensor], options: 
     return max(DEFAULT_WAVE_SPEED, 1.02 * c)
 
 
-def build_objective(problems: list[list[SWEData]], model: RheologyModel, options: FitOptions) -> Objective:
-    """Measure the peaks of every dataset once and group datasets by acquisition."""
+def build_objective(
+    problems: list[list[SWEData]], model: RheologyModel, options: FitOptions
+) -> tuple[Objective, list[RangeChoice]]:
+    """Measure the peaks of every dataset once, group datasets by acquisition, and return the
+    objective with the ranges of every problem (chosen automatically where the options say so)."""
     bnd = model.bounds(options.bounds)
     c_max = wave_speed_needed(model, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
+    acqs = [[options.acquisition(d, c_max) for d in datasets] for datasets in problems]
+    choices = [problem_ranges(datasets, a, options, i) for i, (datasets, a) in enumerate(zip(problems, acqs))]
     groups: dict[tuple, dict] = {}
     for pi, datasets in enumerate(problems):
         for slot, d in enumerate(datasets):
-            acq = options.acquisition(d, c_max)
+            acq = acqs[pi][slot]
             grp = groups.setdefault((acq.key(), slot), {"acq": acq, "v": [], "prob": [], "n_sets": len(datasets)})
             grp["v"].append(torch.as_tensor(d.v, dtype=DTYPE))
             grp["prob"].append(pi)
     terms = []
     for grp in groups.values():
         acq = grp["acq"]
+        own = [choices[pi] for pi in grp["prob"]]
+        f_union = (min(c.f_range[0] for c in own), max(c.f_range[1] for c in own))
+        k_union = (min(c.k_range[0] for c in own), max(c.k_range[1] for c in own))
         sim = get_simulator(acq, model, options.dims, "auto", DTYPE)
         v = torch.stack(grp["v"])
-        meas = twin_peaks(v, acq, options.f_range, options.k_range)
-        outward = outward_fraction(v, acq, options.f_range)
-        _check_direction(outward, options.f_range)
+        meas = twin_peaks(v, acq, f_union, k_union)
+        outward = outward_fraction(v, acq, f_union)
+        _check_direction(outward, f_union)
+        f_w = torch.stack([_inside(meas.f, c.f_range) for c in own])
+        k_w = torch.stack([_inside(meas.k, c.k_range) for c in own])
         weight = 1.0 / grp["n_sets"]
-        terms.append(Term(sim, options.f_range, options.k_range, meas, torch.tensor(grp["prob"]), weight, outward))
-    return Objective(model, bnd, terms, len(problems))
+        prob = torch.tensor(grp["prob"])
+        terms.append(Term(sim, f_union, k_union, meas, prob, weight, outward, f_w, k_w))
+    return Objective(model, bnd, terms, len(problems)), choices
+
+
+def _inside(axis: Tensor, rng: tuple[float, float]) -> Tensor:
+    tol = 1e-9 * max(abs(rng[1]), 1.0)
+    return ((axis >= rng[0] - tol) & (axis <= rng[1] + tol)).to(DTYPE)
+
+
+def problem_ranges(datasets: list[SWEData], acqs: list, options: FitOptions, index: int = 0) -> RangeChoice:
+    """The problem's (f_range, k_range): the options' own (its ``index``-th pair of a list), or
+    chosen from the data where "auto".
+
+    Datasets on one grid are replicates (their peaks must repeat); with several grids, each grid's
+    choice is made on its own and the ranges are intersected (their union when they do not meet).
+    """
+    f_given = options.f_range[index] if isinstance(options.f_range, list) else options.f_range
+    k_given = options.k_range[index] if isinstance(options.k_range, list) else options.k_range
+    need_f, need_k = f_given == "auto", k_given == "auto"
+    if not (need_f or need_k):
+        return RangeChoice(f_given, k_given, "given")
+    by_grid: dict[tuple, list[int]] = {}
+    for i, a in enumerate(acqs):
+        by_grid.setdefault(a.key(), []).append(i)
+    picks = [auto_ranges([datasets[i].v for i in idx], acqs[idx[0]], need_f, need_k) for idx in by_grid.values()]
+
+    def merge(rngs):
+        lo, hi = max(r[0] for r in rngs), min(r[1] for r in rngs)
+        return (lo, hi) if hi > lo else (min(r[0] for r in rngs), max(r[1] for r in rngs))
+
+    f_range = merge([p.f_range for p in picks]) if need_f else f_given
+    k_range = merge([p.k_range for p in picks]) if need_k else k_given
+    how = " | ".join(p.how for p in picks)
+    if not need_f:
+        how += " (f_range given)"
+    if not need_k:
+        how += " (k_range given)"
+    return RangeChoice(tuple(map(float, f_range)), tuple(map(float, k_range)), how)
 
 
 def _check_direction(outward: Tensor, f_range: tuple[float, float]) -> None:

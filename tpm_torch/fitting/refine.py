@@ -64,6 +64,14 @@ def _offsets(p: int) -> Tensor:
 
 
 @torch.no_grad()
+def _own_bins(peaks, term, j: int):
+    """The peaks of entry ``j`` of a term on that entry's own bins (its ranges are contiguous)."""
+    f_sel = term.f_weight[j] > 0
+    k_sel = term.k_weight[j] > 0
+    return type(peaks)(peaks.k[k_sel], peaks.f_of_k[..., k_sel], peaks.f[f_sel], peaks.k_of_f[..., f_sel])
+
+
+@torch.no_grad()
 def _neighbour_losses(obj: Objective, u: Tensor, rows: Tensor, h: float) -> tuple[Tensor, Tensor]:
     """Losses [n, M] and points [n, M, P] of the 3^P - 1 compass neighbours (search-coordinate step h)
     of the problem rows ``rows`` [n] at u [n, P]."""
@@ -258,7 +266,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     """Fit every problem (a list of datasets sharing parameters) independently, in one batch."""
     t_start = time.perf_counter()
     mdl = get_model(model)
-    obj = build_objective(problems, mdl, options)
+    obj, choices = build_objective(problems, mdl, options)
     bnd = obj.bounds
     n_prob, p = obj.n, len(mdl.parameters)
     u0, methods = starts(obj, problems, options)
@@ -298,7 +306,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     u, f = ver.u, ver.f
     nit += ver.moves
     nfev += ver.nfev
-    std = curvature_std(obj, u) if options.uncertainty == "curvature" else None
+    std = curvature_std(obj, u) if options.uncertainty in ("curvature", "bootstrap") else None
     with torch.no_grad():
         fitted = [obj.simulated_peaks(t, u[t.problem]) for t in obj.terms]
     params = mdl.from_unconstrained(u, bnd)
@@ -322,8 +330,9 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
         )
         msg += f"; L-BFGS: {STATUS[int(status[i])]}"
         entries = obj.entries(i)
-        meas_i = [t.measured[j] for t, j in entries]
-        fit_i = [fitted[next(k for k, tt in enumerate(obj.terms) if tt is t)][j] for t, j in entries]
+        # each problem's own bins of the term's union of ranges
+        meas_i = [_own_bins(t.measured[j], t, j) for t, j in entries]
+        fit_i = [_own_bins(fitted[next(k for k, tt in enumerate(obj.terms) if tt is t)][j], t, j) for t, j in entries]
         quality = assess_quality(meas_i, fit_i, fun_i, [float(t.outward[j]) for t, j in entries])
         if quality["poor"]:
             msg += "; poor match: " + "; ".join(quality["notes"])
@@ -350,8 +359,10 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
                 uncertainty=CURVATURE_NOTE if std else "not computed",
                 x=u[i].tolist(),
                 dims=options.dims,
-                f_range=options.f_range,
-                k_range=options.k_range,
+                f_range=choices[i].f_range,
+                k_range=choices[i].k_range,
+                ranges=choices[i].as_dict(),
+                processing=options.spectrum(),
                 on_bound=on_bound,
                 quality=quality,
                 verification={
@@ -365,6 +376,30 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
             )
         )
     for r in out:
+        r.interval95 = _normal_interval(mdl, r.params, r.std)
+    if options.uncertainty == "bootstrap":
+        from .bootstrap import BOOTSTRAP_NOTE, bootstrap
+
+        for r, (std_b, iv, report) in zip(
+            out, bootstrap(out, problems, mdl, options, options.n_boot, options.seed, run)
+        ):
+            r.std_curvature, r.std, r.interval95, r.bootstrap = r.std, std_b, iv, report
+            r.uncertainty = BOOTSTRAP_NOTE.format(n=options.n_boot)
+            r.time_s = (time.perf_counter() - t_start) / n_prob
+    for r in out:
         if r.quality["poor"]:
             warnings.warn(f"poor fit (objective {r.fun:.3g}): " + "; ".join(r.quality["notes"]), stacklevel=3)
+    return out
+
+
+def _normal_interval(mdl: RheologyModel, params: dict, std: dict) -> dict:
+    """estimate * exp(+-1.96 sigma / estimate) for log-scaled parameters, estimate +- 1.96 sigma otherwise."""
+    out = {}
+    for q in mdl.parameters:
+        if q.name not in std:
+            continue
+        v, s = params[q.name], std[q.name]
+        out[q.name] = (
+            [v * math.exp(-1.96 * s / v), v * math.exp(1.96 * s / v)] if q.log else [v - 1.96 * s, v + 1.96 * s]
+        )
     return out

@@ -60,6 +60,21 @@ class FitResult:
     verification : dict
         The compass check of the end point: ``step`` (h), ``neighbours``, ``lowest_neighbour``
         (objective, eq. 23), ``passed``.
+    ranges : dict
+        ``{"f": [lo, hi], "k": [lo, hi], "how": ...}``: the matching ranges (Hz, rad/m) and how
+        they were chosen ("given", or the tests of the automatic choice).
+    processing : dict
+        The f-k processing of measured and simulated data (padding, taper, peak smoothing).
+    interval95 : dict
+        A 95 % interval per parameter (SI): from the bootstrap, or estimate * exp(+-1.96 sigma) of
+        the curvature for log-scaled parameters (+-1.96 sigma otherwise).
+    std_curvature : dict
+        The curvature std beside a bootstrap std (empty otherwise).
+    bootstrap : dict
+        The fitted noise levels and how many refits converged (bootstrap only).
+    candidates : list of dict
+        With several models: each one's ``model``, ``params``, ``objective`` and ``criterion``
+        (BIC, :mod:`tpm_torch.fitting.select`); this result is the selected one.
     """
 
     model: str
@@ -83,6 +98,12 @@ class FitResult:
     on_bound: list[str] = field(default_factory=list)
     quality: dict[str, Any] = field(default_factory=dict)
     verification: dict[str, Any] = field(default_factory=dict)
+    ranges: dict[str, Any] = field(default_factory=dict)
+    processing: dict[str, Any] = field(default_factory=dict)
+    interval95: dict[str, list[float]] = field(default_factory=dict)
+    std_curvature: dict[str, float] = field(default_factory=dict)
+    bootstrap: dict[str, Any] = field(default_factory=dict)
+    candidates: list[dict[str, Any]] = field(default_factory=list)
 
     def __getitem__(self, key: str) -> Any:
         return getattr(self, key)
@@ -111,7 +132,16 @@ class FitResult:
             "on_bound": list(self.on_bound),
             "quality": self.quality,
             "verification": self.verification,
+            "ranges": self.ranges,
+            "processing": self.processing,
+            "interval95": self.interval95,
         }
+        if self.std_curvature:
+            out["std_curvature"] = dict(self.std_curvature)
+        if self.bootstrap:
+            out["bootstrap"] = self.bootstrap
+        if self.candidates:
+            out["candidates"] = self.candidates
         if peaks:
 
             def conv(p):

@@ -53,7 +53,9 @@ def grid_losses(obj: Objective, grid: Tensor) -> Tensor:
             f2 = objective(
                 TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None]),
                 sim,
-                squared=True,
+                True,
+                term.f_weight[:, None],
+                term.k_weight[:, None],
             )  # [n, g]
             out[:, i : i + chunk].index_add_(0, term.problem, term.weight * f2)
     return out
@@ -80,7 +82,7 @@ def distinct_starts(losses: Tensor, n_axis: int, p: int, n_starts: int) -> Tenso
 
 def resolve_init(init, model: RheologyModel) -> str | dict:
     """``"grid"``, ``"learned"`` or a parameter dict; ``"auto"`` warns once when no checkpoint exists."""
-    if isinstance(init, dict) or init in ("grid", "learned"):
+    if isinstance(init, (dict, list)) or init in ("grid", "learned"):
         if init == "learned":
             from ..prior import LearnedPrior
 
@@ -118,10 +120,13 @@ def starts(obj: Objective, problems: list[list[SWEData]], options: FitOptions) -
     """Starting points u0 [B, S, P] and the method that produced each problem's starts."""
     mdl, bnd = obj.model, obj.bounds
     how = resolve_init(options.init, mdl)
-    b, p = obj.n, len(mdl.parameters)
-    if isinstance(how, dict):
-        start = mdl.to_unconstrained(mdl.check_params(how, dtype=DTYPE), bnd)
-        return start.expand(b, p)[:, None, :].clone(), ["explicit"] * b
+    b = obj.n
+    if isinstance(how, (dict, list)):
+        given = how if isinstance(how, list) else [how] * b
+        if len(given) != b:
+            raise ValueError(f"init gives {len(given)} starts for {b} problems")
+        start = torch.cat([mdl.to_unconstrained(mdl.check_params(g, dtype=DTYPE), bnd) for g in given])
+        return start[:, None, :].clone(), ["explicit"] * b
     if how == "grid":
         return _grid_starts(obj, options.n_starts or 2), ["grid"] * b
     return _learned_starts(obj, problems, options)
@@ -136,15 +141,16 @@ def _learned_starts(obj: Objective, problems: list[list[SWEData]], options: FitO
     prior = LearnedPrior.load(mdl.name)
     flat = [d for ds in problems for d in ds]
     owner = torch.tensor([i for i, ds in enumerate(problems) for _ in ds])
-    est, valid, spread = prior.predict_data(
-        flat,
-        options.f_range,
-        options.k_range,
-        options.push_duration,
-        options.push_sigma,
-        options.density,
-        push_sigma_z=options.push_sigma_z,
-    )
+    push = {
+        "push_duration": options.push_duration,
+        "push_sigma": options.push_sigma,
+        "push_sigma_z": options.push_sigma_z,
+        "density": options.density,
+    }
+    # the fit's own push model is told to the prior (a 2D fit: a line push), so the start aims at the
+    # minimum of the objective being solved, also where a 2D model is fitted to finite-push data
+    out = prior.predict_data(flat, push, push_sigma_z_known=True)
+    est, spread, valid = out.params, out.std, out.valid
     # per dataset: search coordinates theta and their sigmas (delta method for log parameters)
     theta = torch.stack([torch.log(est[q.name]) if q.log else est[q.name] for q in mdl.parameters], -1)
     sd = torch.stack([spread[q.name] / est[q.name] if q.log else spread[q.name] for q in mdl.parameters], -1).clamp_min(

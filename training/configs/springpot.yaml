@@ -1,8 +1,8 @@
 # Learned prior for the spring-pot: python -m training.train --config training/configs/springpot.yaml
 model: springpot
-dataset: {root: data/springpot, n: 100000, seed: 12, shard_size: 8192, group_size: 64}
-data: {batch_size: 512, val_fraction: 0.05, test_fraction: 0.05, split_seed: 0}
-network: {hidden: [256, 256, 128]}
+dataset: {root: data/springpot, n: 300000, seed: 22, shard_size: 16384, group_size: 128}
+data: {batch_size: 1024, val_fraction: 0.03, test_fraction: 0.03, split_seed: 0}
+network: {hidden: [384, 384, 192]}
 optim: {lr: 0.002, weight_decay: 0.0001}
-trainer: {max_epochs: 40, accelerator: auto, devices: 1, strategy: auto, patience: 6, seed: 0, default_root_dir: runs}
+trainer: {max_epochs: 30, accelerator: auto, devices: 1, strategy: auto, patience: 5, seed: 0, default_root_dir: runs}
 export: {path: checkpoints}

@@ -1,0 +1,195 @@
+"""Automatic matching ranges: the band where the twin peaks of the data are reliable.
+
+The method paper leaves this to future work ("using the repeatability of peaks"). Each search line
+(a frequency for k(f), a wavenumber for f(k)) is judged on |V| smoothed along the line by one
+resolution cell (:data:`ASSESS_SMOOTHING`, for the judgement only; the fit uses its own
+processing). A bin is *reliable* when
+
+* it lies inside the limits the acquisition sets: at least one period of the window above 0
+  (:data:`F_LO_PERIODS` / T for frequencies, :data:`K_LO_PERIODS` 2 pi / L for wavenumbers; two
+  periods cost short windows most of their band: on the paper's ex vivo window, 208 Hz and
+  2000 rad/m, above the whole band the paper matched), below 0.45 of the Nyquist frequency (and
+  below 0.8 / push duration, the first null of the push spectrum is at 1 / duration), below 0.6 of
+  the Nyquist wavenumber;
+* the wave is strong there: |V| at the peak is at least :data:`MIN_RELATIVE_LEVEL` of the largest
+  peak |V| of the admissible band (the -6 dB band of the peak curve: beyond it the ridge is broad
+  and low, and noise moves its maximum), and at least :data:`MIN_PEAK_TO_BACKGROUND` times the
+  median |V| of its own line;
+* the peak curve is continuous there: the peak is within :data:`MAX_KINK` (relative) of the
+  straight line through its neighbours (the nearer of the pairs (i-1, i+1) and (i-2, i+2); at the
+  ends, the line through the next two);
+* with several acquisitions on one grid (replicates), the peaks repeat: their relative spread across
+  the replicates is at most :data:`MAX_SPREAD`.
+
+Runs of reliable bins (single unreliable bins inside a run bridged) of at least :data:`MIN_BINS`
+bins are candidates; the range is the one carrying the most peak energy (sum of |V| at its peaks),
+so a short chance run out in the noise does not win over the band where the wave is. Without such a
+run the range is the contiguous band around the strongest peak down to :data:`MIN_RELATIVE_LEVEL`
+of its |V| (at least :data:`MIN_BINS` bins), and the reason says so.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..acquisition import Acquisition
+from ..peaks import _smooth, fk_spectrum, refined_argmax
+
+__all__ = [
+    "RangeChoice",
+    "auto_ranges",
+    "MIN_PEAK_TO_BACKGROUND",
+    "MIN_RELATIVE_LEVEL",
+    "MAX_KINK",
+    "MAX_SPREAD",
+    "MIN_BINS",
+    "F_LO_PERIODS",
+    "K_LO_PERIODS",
+]
+
+MIN_PEAK_TO_BACKGROUND = 3.0
+MIN_RELATIVE_LEVEL = 0.5
+ASSESS_SMOOTHING = 1.0
+MAX_KINK = 0.08
+MAX_SPREAD = 0.06
+MIN_BINS = 5
+F_LO_PERIODS = 1.0
+K_LO_PERIODS = 1.0
+
+
+@dataclass
+class RangeChoice:
+    """Chosen ranges (Hz, rad/m) and how they were chosen."""
+
+    f_range: tuple[float, float]
+    k_range: tuple[float, float]
+    how: str
+
+    def as_dict(self) -> dict:
+        return {"f": list(self.f_range), "k": list(self.k_range), "how": self.how}
+
+
+def _line_quality(mag: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refined peak position (axis units), |V| at the peak and peak-to-background ratio of each
+    line [L, n]."""
+    pos = refined_argmax(torch.as_tensor(mag), lo=1).numpy()
+    peak = mag[:, 1:].max(axis=1)
+    background = np.median(mag[:, 1:], axis=1)
+    return np.interp(pos, np.arange(axis.size), axis), peak, peak / np.maximum(background, 1e-300)
+
+
+def _kinks(peaks: np.ndarray) -> np.ndarray:
+    """Relative distance of each peak from its neighbours' straight line: the smaller of the
+    distances to the midpoints of (i-1, i+1) and (i-2, i+2), so one bad neighbour does not condemn
+    a good bin; at the ends, from the line through the two next bins."""
+    n = peaks.size
+    out = np.zeros_like(peaks)
+    if n < 3:
+        return out
+    p = peaks
+    near = np.full(n, np.inf)
+    near[1:-1] = np.abs(p[1:-1] - 0.5 * (p[:-2] + p[2:]))
+    far = np.full(n, np.inf)
+    if n >= 5:
+        far[2:-2] = np.abs(p[2:-2] - 0.5 * (p[:-4] + p[4:]))
+    dist = np.minimum(near, far)
+    dist[0] = abs(p[0] - (2 * p[1] - p[2]))
+    dist[-1] = abs(p[-1] - (2 * p[-2] - p[-3]))
+    return dist / np.maximum(np.abs(p), 1e-300)
+
+
+def _runs(good: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of True of at least MIN_BINS (single False entries inside a run bridged), each trimmed
+    to start and end on a True entry: [(first, last), ...]."""
+    g = good.copy()
+    inner = np.nonzero(~g[1:-1] & g[:-2] & g[2:])[0] + 1
+    g[inner] = True
+    runs, start = [], None
+    for i, ok in enumerate(np.append(g, False)):
+        if ok and start is None:
+            start = i
+        elif not ok and start is not None:
+            if i - start >= MIN_BINS:
+                runs.append((start, i - 1))
+            start = None
+    return runs
+
+
+def _choose(lines: list[np.ndarray], axis: np.ndarray, peak_axis: np.ndarray, lo: float, hi: float, name: str):
+    """Range along ``axis`` for lines [L, n] (one array per acquisition), searched within [lo, hi]."""
+    sel = (axis >= lo) & (axis <= hi)
+    if sel.sum() < MIN_BINS:
+        return (float(lo), float(hi)), f"{name}: fewer than {MIN_BINS} bins in the admissible band; the whole band"
+    quality = [_line_quality(m[sel], peak_axis) for m in lines]
+    peaks = np.stack([q[0] for q in quality])  # [n_sets, L]
+    level = np.median(np.stack([q[1] for q in quality]), axis=0)
+    pbr = np.median(np.stack([q[2] for q in quality]), axis=0)
+    kinks = np.max(np.stack([_kinks(p) for p in peaks]), axis=0)
+    good = (level >= MIN_RELATIVE_LEVEL * level.max()) & (pbr >= MIN_PEAK_TO_BACKGROUND) & (kinks <= MAX_KINK)
+    tests = (
+        f"peak >= {MIN_RELATIVE_LEVEL:g} x the band's strongest and >= {MIN_PEAK_TO_BACKGROUND:g} x its line's "
+        f"median, continuous peaks (kink <= {MAX_KINK:g})"
+    )
+    if len(lines) > 1:
+        spread = peaks.std(axis=0) / np.maximum(np.abs(peaks.mean(axis=0)), 1e-300)
+        good &= spread <= MAX_SPREAD
+        tests += f", repeatable over {len(lines)} acquisitions (spread <= {MAX_SPREAD:g})"
+    runs = _runs(good)
+    ax = axis[sel]
+    if not runs:
+        # fall back on the strong part alone: the bins around the strongest peak down to half its |V|
+        top = int(np.argmax(level))
+        strong = level >= MIN_RELATIVE_LEVEL * level[top]
+        a = b = top
+        while a > 0 and strong[a - 1]:
+            a -= 1
+        while b < ax.size - 1 and strong[b + 1]:
+            b += 1
+        while b - a + 1 < min(MIN_BINS, ax.size):
+            a, b = (a - 1, b) if a > 0 and (b == ax.size - 1 or level[a - 1] >= level[b + 1]) else (a, b + 1)
+        return (float(ax[a]), float(ax[b])), (
+            f"{name}: no run of {MIN_BINS} reliable bins ({tests}); the {b - a + 1} bins around the strongest "
+            f"peak down to {MIN_RELATIVE_LEVEL:g} of its |V|"
+        )
+    a, b = max(runs, key=lambda r: level[r[0] : r[1] + 1][good[r[0] : r[1] + 1]].sum())
+    return (float(ax[a]), float(ax[b])), f"{name}: {b - a + 1} of {ax.size} bins reliable in a row ({tests})"
+
+
+def auto_ranges(
+    vs: list[np.ndarray], acquisition: Acquisition, need_f: bool = True, need_k: bool = True
+) -> RangeChoice:
+    """Ranges for the x-t data ``vs`` (one array [nx, nt] per acquisition, all on ``acquisition``).
+
+    Only the ranges asked for are chosen (``need_f``, ``need_k``); the others come back as the
+    admissible band and are not used by the caller.
+    """
+    acq = acquisition
+    mags = []
+    f = k = None
+    nfx, nft = acq.fft_shape
+    for v in vs:
+        f_t, k_t, mag = fk_spectrum(torch.as_tensor(np.asarray(v), dtype=torch.float64), acq)
+        mags.append(mag)  # [nk, nf] outward quadrant
+        f, k = f_t.numpy(), k_t.numpy()
+    f_lo = F_LO_PERIODS / (acq.nt * acq.dt)
+    f_hi = min(0.45 * acq.f_nyquist, 0.8 / acq.push_duration)
+    k_lo = K_LO_PERIODS * 2 * math.pi / (acq.nx * acq.dx)
+    k_hi = 0.6 * acq.k_nyquist
+    parts = []
+    f_range, k_range = (f_lo, f_hi), (k_lo, k_hi)
+    if need_f:
+        # k(f): for each frequency a line over every wavenumber
+        lines = [_smooth(m.T.contiguous(), ASSESS_SMOOTHING * nfx / acq.nx).numpy() for m in mags]
+        f_range, how = _choose(lines, f, k, f_lo, f_hi, "f")
+        parts.append(how)
+    if need_k:
+        # f(k): for each wavenumber a line over every frequency
+        lines = [_smooth(m, ASSESS_SMOOTHING * nft / acq.nt).numpy() for m in mags]
+        k_range, how = _choose(lines, k, f, k_lo, k_hi, "k")
+        parts.append(how)
+    how = ("replicates" if len(vs) > 1 else "one acquisition") + "; " + "; ".join(parts)
+    return RangeChoice(f_range, k_range, how)
