@@ -28,8 +28,9 @@ def test_3d_data_3d_model_exact(tau):
 def test_near_field_bias_and_3d_fix():
     acq = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40, push_sigma_z=5e-3)
     d = _data(acq, dims=3, G0=2000.0, tau=5e-4)
-    r2 = fit(d, "kv", (0, 200), (0, 1200), dims=2, init="grid")
-    r3 = fit(d, "kv", (0, 200), (0, 1200), dims=3, push_sigma_z=5e-3, init="grid")
+    raw = {"taper": None, "peak_smoothing": 0.0}  # the paper's processing, as in its near-field study
+    r2 = fit(d, "kv", (0, 200), (0, 1200), dims=2, init="grid", **raw)
+    r3 = fit(d, "kv", (0, 200), (0, 1200), dims=3, push_sigma_z=5e-3, init="grid", **raw)
     assert 0.08 < r2.params["G0"] / 2000 - 1 < 0.25  # the 2D model is biased by about 15 %
     assert abs(r3.params["G0"] / 2000 - 1) < 0.01 and abs(r3.params["tau"] / 5e-4 - 1) < 0.03
     assert r3.time_s < 10

@@ -56,14 +56,15 @@ def test_lightning_ddp_on_two_cpu_processes_matches_one(tmp_path):
         "model": "kv",
         "dataset": {
             "root": str(tmp_path / "data"),
-            "n": 4096,
+            "n": 16384,
             "seed": 5,
             "shard_size": 1024,
-            "group_size": 64,
+            "group_size": 32,
             "workers": 2,
         },  # fmt: skip
         "data": {"batch_size": 256, "val_fraction": 0.1, "test_fraction": 0.05, "split_seed": 0},
-        "network": {"hidden": [64, 64]},
+        # no hidden push lengths: their mask is drawn per process, so the two runs would see other inputs
+        "network": {"hidden": [64, 64], "p_unknown_push": 0.0},
         "optim": {"lr": 0.003, "weight_decay": 0.0001},
         "trainer": {
             "max_epochs": 4,

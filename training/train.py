@@ -95,6 +95,7 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
         names=list(dm.names),
         prior={k: list(v) for k, v in dm.prior.items()},
         hidden=list(cfg["network"]["hidden"]),
+        p_unknown_push=float(cfg["network"].get("p_unknown_push", 0.3)),
         max_epochs=cfg["trainer"]["max_epochs"],
         **cfg["optim"],
     )
