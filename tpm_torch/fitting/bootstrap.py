@@ -19,6 +19,7 @@ model does not fit the data.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -109,7 +110,9 @@ def bootstrap(
         k_range=[tuple(r.k_range) for r in results for _ in range(n_boot)],
         uncertainty="none",
     )
-    with _quiet():
+    with warnings.catch_warnings():
+        # refits of noisy replicas can be poor matches; their warnings are not the user's
+        warnings.simplefilter("ignore", UserWarning)
         refits = run(replicas, model, opts)
     return [
         _summary(model, r, refits[i * n_boot : (i + 1) * n_boot], noise)
@@ -137,17 +140,3 @@ def _summary(model: RheologyModel, result: FitResult, refits: list[FitResult], n
 
 def _theta(model: RheologyModel, params: dict) -> list[float]:
     return [math.log(params[p.name]) if p.log else params[p.name] for p in model.parameters]
-
-
-class _quiet:
-    """Refits of noisy replicas can be poor matches; their warnings are not the user's."""
-
-    def __enter__(self):
-        import warnings
-
-        self._ctx = warnings.catch_warnings()
-        self._ctx.__enter__()
-        warnings.simplefilter("ignore", UserWarning)
-
-    def __exit__(self, *exc):
-        return self._ctx.__exit__(*exc)
