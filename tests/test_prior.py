@@ -6,7 +6,7 @@ import torch
 from conftest import kv
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, simulate
-from tpm_torch.prior import LearnedPrior, PriorNet, from_box, save_checkpoint, to_box
+from tpm_torch.prior import LearnedPrior, PriorEnsemble, PriorNet, from_box, save_checkpoint, to_box
 from tpm_torch.protocol import DEFAULT_GRID, descriptors
 
 F = DEFAULT_GRID.n_features
@@ -50,6 +50,34 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
         LearnedPrior.load(tmp_path / "bad")
     with pytest.raises(ValueError, match="no learned prior checkpoint"):
         LearnedPrior.load("no_such_model")
+
+
+def test_ensemble_is_the_mixture_of_its_members(tmp_path):
+    torch.manual_seed(0)
+    nets = [PriorNet(F, 2, (16,)) for _ in range(3)]
+    for n in nets:
+        torch.nn.init.normal_(n.head.weight)
+    ens = PriorEnsemble.of(nets)
+    f, d = torch.randn(4, F), _desc(4)
+    outs = [n(f, d) for n in nets]
+    mean, logvar = ens(f, d)
+    # mixture of three equally weighted Gaussians: mean of means; E[var] + Var[mean]
+    m = [o[0] for o in outs]
+    v = [torch.exp(o[1]) for o in outs]
+    mu = (m[0] + m[1] + m[2]) / 3
+    var = (v[0] + v[1] + v[2]) / 3 + ((m[0] - mu) ** 2 + (m[1] - mu) ** 2 + (m[2] - mu) ** 2) / 3
+    torch.testing.assert_close(mean, mu)
+    torch.testing.assert_close(torch.exp(logvar), var)
+    assert bool((torch.exp(logvar) >= torch.stack(v).amin(0)).all())
+    # one checkpoint, loaded back as the same ensemble
+    cfg = json.loads((LearnedPrior.find("kv").with_suffix(".json")).read_text())
+    save_checkpoint(ens, cfg, tmp_path / "ens")
+    back = LearnedPrior.load(tmp_path / "ens")
+    assert isinstance(back.net, PriorEnsemble) and len(back.net.members) == 3
+    assert json.loads((tmp_path / "ens.json").read_text())["architecture"]["members"] == 3
+    torch.testing.assert_close(back.net(f, d)[1], logvar)
+    with pytest.raises(ValueError, match="members >= 2"):
+        PriorEnsemble(F, 2, (16,), members=1)
 
 
 @pytest.mark.parametrize("model", ["kv", "springpot"])
@@ -181,6 +209,30 @@ def test_training_smoke(tmp_path):
     assert set(out["metrics"]["test_median_rel_error_unknown_push"]) == {"G0", "tau"}
     assert len(out["calibration"]["sigma_scale_unknown_push"]) == 2
     assert np.isfinite(list(out["metrics"]["test_median_rel_error"].values())).all()
+
+
+def test_training_ensemble_members_saved_and_reused(tmp_path):
+    """Two seeds give two members in one checkpoint; a second run reuses the saved members."""
+    pytest.importorskip("lightning")
+    from training.train import load_config, run
+
+    cfg = load_config(None)
+    cfg["dataset"].update(root=str(tmp_path / "ds"), n=96, shard_size=48, group_size=16, workers=1)
+    cfg["data"].update(batch_size=16, val_fraction=0.2, test_fraction=0.2)
+    cfg["network"].update(hidden=[16])
+    cfg["trainer"].update(default_root_dir=str(tmp_path / "runs"), accelerator="cpu", max_epochs=1)
+    cfg["export"].update(path=str(tmp_path / "ck"))
+    cfg["ensemble"] = {"seeds": [3, 4]}
+    out = run(cfg)
+    assert out["metrics"]["members"] == 2 and out["metrics"]["member_seeds"] == [3, 4]
+    assert (tmp_path / "runs/kv/member3/net.safetensors").is_file()
+    prior = LearnedPrior.load(tmp_path / "ck/kv")
+    assert isinstance(prior.net, PriorEnsemble)
+    a, b = (m.head.weight for m in prior.net.members)
+    assert not torch.equal(a, b)  # different seeds, different members
+    again = run(cfg, reuse_members=True)
+    assert again["metrics"]["val_nll"] == pytest.approx(out["metrics"]["val_nll"], rel=1e-6)
+    assert again["calibration"]["sigma_scale"] == pytest.approx(out["calibration"]["sigma_scale"], rel=1e-6)
 
 
 def test_learned_start_of_a_joint_fit_uses_every_dataset(paper_acq):

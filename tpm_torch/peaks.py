@@ -421,7 +421,9 @@ _SAFE_SCALE = {torch.float32: (1e-12, 1e12), torch.float64: (1e-100, 1e100), tor
 
 def _scale(v: Tensor) -> Tensor:
     """max |v| per acquisition [..., 1, 1] (1 where v is zero), detached."""
-    m = v.detach().abs().amax(dim=(-2, -1), keepdim=True)
+    # min and max instead of abs().amax(): no temporary as large as v
+    d = v.detach()
+    m = torch.maximum(d.amax(dim=(-2, -1), keepdim=True), -d.amin(dim=(-2, -1), keepdim=True))
     return torch.where(m > 0, m, torch.ones_like(m))
 
 

@@ -7,7 +7,9 @@ fixed physical frequencies and wavenumbers, with their levels) and the acquisiti
 unconstrained space of the prior box (the logit of the position inside the box, on a log scale
 for log-uniform parameters); it is trained by Gaussian negative log-likelihood. After training,
 one scale per parameter multiplies the predicted sigma so that one sigma covers 68.3 % of a
-held-out split (``calibration`` in the checkpoint JSON).
+held-out split (``calibration`` in the checkpoint JSON). A checkpoint may hold an ensemble
+(:class:`PriorEnsemble`): networks trained alike from different seeds whose Gaussians are merged
+into one (mixture mean and variance) before that calibration.
 
 Checkpoints: ``<model>.safetensors`` (weights and input normalisation) and ``<model>.json``
 (architecture, parameter box, training protocol = the validity domain, feature grid, calibration,
@@ -42,6 +44,8 @@ from .protocol import (
 
 __all__ = [
     "PriorNet",
+    "PriorEnsemble",
+    "build_net",
     "LearnedPrior",
     "PriorEstimate",
     "checkpoint_dirs",
@@ -52,7 +56,7 @@ __all__ = [
 ]
 
 #: Version of the checkpoint layout (JSON fields and weight names) this release reads and writes.
-CHECKPOINT_FORMAT = 3
+CHECKPOINT_FORMAT = 4
 #: an estimate whose box logit is beyond this (within 1 % of an end of the box) is at its edge
 _EDGE_LOGIT = math.log(99.0)
 
@@ -139,6 +143,63 @@ class PriorNet(nn.Module):
         return {"n_features": self.n_features, "n_params": self.n_params, "hidden": list(self.hidden)}
 
 
+class PriorEnsemble(nn.Module):
+    """Several :class:`PriorNet` trained alike from different seeds, read as one Gaussian.
+
+    The mean is the members' average and the variance the mixture's: the members' mean variance
+    plus the spread of their means, so disagreement between members widens the interval where the
+    training data leave the mapping uncertain.
+
+    Parameters
+    ----------
+    n_features, n_params, hidden
+        As :class:`PriorNet`, shared by every member.
+    members : int
+        Number of networks (>= 2).
+    """
+
+    def __init__(
+        self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192), members: int = 2
+    ) -> None:
+        super().__init__()
+        if int(members) < 2:
+            raise ValueError(f"an ensemble needs members >= 2; got {members}")
+        self.members = nn.ModuleList(PriorNet(n_features, n_params, hidden) for _ in range(int(members)))
+        self.n_features, self.n_params = int(n_features), int(n_params)
+        self.hidden = tuple(int(h) for h in hidden)
+
+    @classmethod
+    def of(cls, nets: Sequence[PriorNet]) -> PriorEnsemble:
+        """The ensemble holding copies of the weights of ``nets`` (same architecture)."""
+        first = nets[0]
+        ens = cls(first.n_features, first.n_params, first.hidden, len(nets))
+        for dst, src in zip(ens.members, nets):
+            dst.load_state_dict(src.state_dict())
+        return ens
+
+    def forward(self, features: Tensor, desc: Tensor) -> tuple[Tensor, Tensor]:
+        outs = [m(features, desc) for m in self.members]
+        means = torch.stack([o[0] for o in outs])
+        var = torch.stack([torch.exp(o[1]) for o in outs]).mean(0) + means.var(0, unbiased=False)
+        return means.mean(0), torch.log(var)
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "n_features": self.n_features,
+            "n_params": self.n_params,
+            "hidden": list(self.hidden),
+            "members": len(self.members),
+        }
+
+
+def build_net(arch: Mapping[str, Any]) -> PriorNet | PriorEnsemble:
+    """The (untrained) network an ``architecture`` record describes: an ensemble when it names
+    ``members`` > 1."""
+    arch = dict(arch)
+    members = int(arch.pop("members", 1))
+    return PriorEnsemble(**arch, members=members) if members > 1 else PriorNet(**arch)
+
+
 @dataclass
 class PriorEstimate:
     """The prior's answer for a batch of acquisitions (SI units).
@@ -176,7 +237,7 @@ class LearnedPrior:
 
     _cache: dict[tuple, LearnedPrior] = {}
 
-    def __init__(self, net: PriorNet, config: dict[str, Any]) -> None:
+    def __init__(self, net: PriorNet | PriorEnsemble, config: dict[str, Any]) -> None:
         self.net = net.eval()
         self.config = config
         self.model = config["model"]
@@ -254,9 +315,10 @@ class LearnedPrior:
             # delta method through the logit and the box
             std[n] = sigma[:, i] * s * (1 - s) * ((math.log(phi) - math.log(plo)) * est[n] if log else (phi - plo))
         edge = mean.abs() > _EDGE_LOGIT
+        edge_rows = edge.cpu().numpy()
         reasons = [
-            [f"{n} estimate at the edge of the training box" for j, n in enumerate(self.names) if bool(edge[i, j])]
-            for i in range(mean.shape[0])
+            [f"{n} estimate at the edge of the training box" for j, n in enumerate(self.names) if row[j]]
+            for row in edge_rows.tolist()
         ]
         valid = ~edge.any(-1)
         interval = {n: (lo[n], hi[n]) for n in self.names}
@@ -346,7 +408,7 @@ def read_checkpoint_config(stem: str | os.PathLike) -> dict[str, Any]:
     return config
 
 
-def load_checkpoint_net(stem: str | os.PathLike, config: dict[str, Any]) -> PriorNet:
+def load_checkpoint_net(stem: str | os.PathLike, config: dict[str, Any]) -> PriorNet | PriorEnsemble:
     """The network of a checkpoint: SHA-256 checked, safetensors weights, strict state dict."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -364,7 +426,7 @@ def load_checkpoint_net(stem: str | os.PathLike, config: dict[str, Any]) -> Prio
         )
     arch = config["architecture"]
     try:
-        net = PriorNet(**arch)
+        net = build_net(arch)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{stem}.json: bad architecture {arch!r} ({exc})") from exc
     try:
@@ -376,7 +438,9 @@ def load_checkpoint_net(stem: str | os.PathLike, config: dict[str, Any]) -> Prio
     return net
 
 
-def save_checkpoint(net: PriorNet, config: dict[str, Any], stem: str | os.PathLike) -> tuple[Path, Path]:
+def save_checkpoint(
+    net: PriorNet | PriorEnsemble, config: dict[str, Any], stem: str | os.PathLike
+) -> tuple[Path, Path]:
     """Write ``stem.safetensors`` (weights and normalisation buffers) and ``stem.json`` (with their SHA-256)."""
     from safetensors.torch import save_file
 

@@ -3,6 +3,9 @@
 The config (YAML) names the model, the dataset directory and how to generate it (generation runs
 first, resumably, when the directory is not complete), the network, the optimiser and the trainer
 (accelerator, devices, strategy: Lightning's own, e.g. ``ddp`` for several GPUs or nodes).
+With ``ensemble: {seeds: [0, 1, 2]}`` one network is trained per seed (each saved under
+``runs/<model>/member<seed>/``; ``--reuse-members`` loads those instead of training them again)
+and the checkpoint holds the ensemble, calibrated as one.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 
 import tpm_torch
 from tpm_torch.datasets import TwinPeakDataset, generate_dataset
-from tpm_torch.prior import save_checkpoint
+from tpm_torch.prior import PriorEnsemble, PriorNet, save_checkpoint
 from tpm_torch.protocol import hide_push_sigma_z
 
 from .data import TwinPeakDataModule
@@ -75,7 +78,7 @@ def _dataset_complete(root: Path, n: int) -> bool:
         return False
 
 
-def run(cfg: dict, fast_dev_run: bool = False) -> dict:
+def run(cfg: dict, fast_dev_run: bool = False, reuse_members: bool = False) -> dict:
     t_start = time.perf_counter()
     model = cfg["model"]
     ds_cfg = dict(cfg["dataset"])
@@ -85,45 +88,31 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
         t0 = time.perf_counter()
         generate_dataset(root, model=model, **ds_cfg, progress=not fast_dev_run)
         gen_time = time.perf_counter() - t0
-    L.seed_everything(cfg["trainer"]["seed"], workers=True)
     dm = TwinPeakDataModule(str(root), **cfg["data"])
     dm.setup()
-    feats, desc = dm.train_inputs()
-    module = PriorModule(
-        n_features=feats.shape[1],
-        n_params=len(dm.names),
-        names=list(dm.names),
-        prior={k: list(v) for k, v in dm.prior.items()},
-        hidden=list(cfg["network"]["hidden"]),
-        p_unknown_push=float(cfg["network"].get("p_unknown_push", 0.3)),
-        max_epochs=cfg["trainer"]["max_epochs"],
-        **cfg["optim"],
-    )
-    # the normalisation sees the inputs as training does: a share with the push length hidden
-    # (a constant "known" column would otherwise be scaled by its floor and blow up when hidden)
-    hide = torch.rand(desc.shape[0], generator=torch.Generator().manual_seed(1)) < module.hparams.p_unknown_push
-    module.net.set_normalisation(module.net.inputs(feats, hide_push_sigma_z(desc, hide)))
     tcfg = cfg["trainer"]
     run_dir = Path(tcfg["default_root_dir"]) / model
-    ckpt = ModelCheckpoint(dirpath=run_dir / "ckpt", monitor="val_nll", save_last=True, save_top_k=1)
-    trainer = L.Trainer(
-        max_epochs=tcfg["max_epochs"],
-        accelerator=tcfg["accelerator"],
-        devices=tcfg["devices"],
-        num_nodes=tcfg.get("num_nodes", 1),
-        strategy=tcfg["strategy"],
-        callbacks=[ckpt, EarlyStopping(monitor="val_nll", patience=tcfg["patience"])],
-        default_root_dir=str(run_dir),
-        fast_dev_run=fast_dev_run,
-        enable_progress_bar=not fast_dev_run,
-        logger=not fast_dev_run,
-        deterministic=True,
-    )
-    trainer.fit(module, datamodule=dm)
-    if not fast_dev_run and ckpt.best_model_path:
-        best = PriorModule.load_from_checkpoint(ckpt.best_model_path, weights_only=False)
-        module.net.load_state_dict(best.net.state_dict())
-    net = module.net.eval().cpu()
+    seeds = [int(x) for x in (cfg.get("ensemble") or {}).get("seeds") or [tcfg["seed"]]]
+    nets, member_times, member_epochs, reused_flags, trainer = [], [], [], [], None
+    for seed in seeds:
+        t_member = time.perf_counter()
+        member_dir = run_dir if len(seeds) == 1 else run_dir / f"member{seed}"
+        reused = _load_member(member_dir, cfg, seed) if reuse_members and not fast_dev_run else None
+        if reused is not None:
+            net, seconds, epochs = reused
+            nets.append(net)
+            member_times.append(seconds)
+            member_epochs.append(epochs)
+            reused_flags.append(True)
+            continue
+        net, trainer = train_member(cfg, dm, seed, member_dir, fast_dev_run)
+        nets.append(net)
+        member_times.append(round(time.perf_counter() - t_member, 1))
+        member_epochs.append(int(trainer.current_epoch))
+        reused_flags.append(False)
+        if not fast_dev_run and trainer.is_global_zero:
+            _save_member(member_dir, cfg, seed, net, member_times[-1], member_epochs[-1])
+    net = nets[0] if len(nets) == 1 else PriorEnsemble.of(nets).eval()
     # calibration on the validation split: one scale per parameter on the predicted sigma, so that
     # one sigma covers 68.3 % of the box-space errors (the push length told, as at inference)
     fv, dv, tv, _ = dm.splits["val"].tensors
@@ -143,8 +132,19 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
             n: [float((z[:, i] <= k).double().mean()) for k in (1, 2, 3)] for i, n in enumerate(dm.names)
         }
     med, p90 = metrics_by["test_median_rel_error"], metrics_by["test_p90_rel_error"]
-    train_time = time.perf_counter() - t_start - (gen_time or 0.0)
-    val_nll = trainer.callback_metrics.get("val_nll")
+    # members reused from an earlier run count with the time they took then
+    train_time = (
+        time.perf_counter() - t_start - (gen_time or 0.0) + sum(t for t, r in zip(member_times, reused_flags) if r)
+    )
+    # validation NLL of the exported network (before the calibration scales), told and hidden
+    # push lengths weighted as in training
+    p_hide = float(cfg["network"].get("p_unknown_push", 0.3))
+    with torch.no_grad():
+        val_told = PriorModule.nll(*net(fv, dv), tv)
+        val_hidden = PriorModule.nll(*net(fv, hide_push_sigma_z(dv)), tv)
+    val_nll = (1 - p_hide) * val_told + p_hide * val_hidden
+    world_size = int(trainer.world_size) if trainer is not None else 1
+    is_zero = trainer is None or trainer.is_global_zero
     config = {
         "model": model,
         "parameter_names": list(dm.names),
@@ -169,19 +169,102 @@ def run(cfg: dict, fast_dev_run: bool = False) -> dict:
         "metrics": {
             **metrics_by,
             "n_test": int(f.shape[0]),
-            "val_nll": None if val_nll is None else float(val_nll),
-            "world_size": int(trainer.world_size),
-            "epochs": int(trainer.current_epoch),
+            "val_nll": float(val_nll),
+            "world_size": world_size,
+            "members": len(nets),
+            "member_seeds": seeds,
+            "epochs": member_epochs if len(nets) > 1 else member_epochs[0],
             "train_time_s": round(train_time, 1),
         },
         "version": tpm_torch.__version__,
         "torch": torch.__version__,
     }
-    if not fast_dev_run and trainer.is_global_zero:
+    if not fast_dev_run and is_zero:
         out = Path(cfg["export"]["path"]) / model
         save_checkpoint(net, config, out)
         print(f"exported {out}.safetensors and {out}.json; test median relative error {med}, p90 {p90}")
     return config
+
+
+def train_member(cfg: dict, dm: TwinPeakDataModule, seed: int, run_dir: Path, fast_dev_run: bool = False):
+    """One network trained from ``seed`` (best validation checkpoint): (net in eval mode on the CPU, trainer)."""
+    L.seed_everything(seed, workers=True)
+    feats, desc = dm.train_inputs()
+    module = PriorModule(
+        n_features=feats.shape[1],
+        n_params=len(dm.names),
+        names=list(dm.names),
+        prior={k: list(v) for k, v in dm.prior.items()},
+        hidden=list(cfg["network"]["hidden"]),
+        p_unknown_push=float(cfg["network"].get("p_unknown_push", 0.3)),
+        max_epochs=cfg["trainer"]["max_epochs"],
+        **cfg["optim"],
+    )
+    # the normalisation sees the inputs as training does: a share with the push length hidden
+    # (a constant "known" column would otherwise be scaled by its floor and blow up when hidden)
+    hide = torch.rand(desc.shape[0], generator=torch.Generator().manual_seed(1)) < module.hparams.p_unknown_push
+    module.net.set_normalisation(module.net.inputs(feats, hide_push_sigma_z(desc, hide)))
+    tcfg = cfg["trainer"]
+    ckpt = ModelCheckpoint(dirpath=run_dir / "ckpt", monitor="val_nll", save_last=True, save_top_k=1)
+    trainer = L.Trainer(
+        max_epochs=tcfg["max_epochs"],
+        accelerator=tcfg["accelerator"],
+        devices=tcfg["devices"],
+        num_nodes=tcfg.get("num_nodes", 1),
+        strategy=tcfg["strategy"],
+        callbacks=[ckpt, EarlyStopping(monitor="val_nll", patience=tcfg["patience"])],
+        default_root_dir=str(run_dir),
+        fast_dev_run=fast_dev_run,
+        enable_progress_bar=not fast_dev_run,
+        logger=not fast_dev_run,
+        deterministic=True,
+    )
+    trainer.fit(module, datamodule=dm)
+    if not fast_dev_run and ckpt.best_model_path:
+        best = PriorModule.load_from_checkpoint(ckpt.best_model_path, weights_only=False)
+        module.net.load_state_dict(best.net.state_dict())
+    return module.net.eval().cpu(), trainer
+
+
+def _member_key(cfg: dict, seed: int) -> dict:
+    """What makes a trained member reusable: the same data, network, optimiser, epochs and seed."""
+    keep = ("max_epochs", "patience", "accelerator", "devices", "strategy", "num_nodes")
+    return {
+        "model": cfg["model"],
+        "dataset": {k: cfg["dataset"][k] for k in ("n", "seed") if k in cfg["dataset"]},
+        "data": cfg["data"],
+        "network": cfg["network"],
+        "optim": cfg["optim"],
+        "trainer": {k: cfg["trainer"][k] for k in keep if k in cfg["trainer"]},
+        "seed": int(seed),
+    }
+
+
+def _save_member(member_dir: Path, cfg: dict, seed: int, net, train_time_s: float, epochs: int) -> None:
+    from safetensors.torch import save_file
+
+    member_dir.mkdir(parents=True, exist_ok=True)
+    save_file(
+        {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(member_dir / "net.safetensors")
+    )
+    meta = {"key": _member_key(cfg, seed), "architecture": net.config(), "train_time_s": train_time_s, "epochs": epochs}
+    (member_dir / "net.json").write_text(json.dumps(meta, indent=2))
+
+
+def _load_member(member_dir: Path, cfg: dict, seed: int):
+    """A member saved by an earlier run with the same key: (net, its training time, its epochs), else None."""
+    from safetensors.torch import load_file
+
+    try:
+        meta = json.loads((member_dir / "net.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if meta.get("key") != json.loads(json.dumps(_member_key(cfg, seed))):
+        return None
+    net = PriorNet(**meta["architecture"])
+    net.load_state_dict(load_file(str(member_dir / "net.safetensors")), strict=True)
+    print(f"reusing member seed {seed} from {member_dir}")
+    return net.eval(), float(meta.get("train_time_s", 0.0)), int(meta.get("epochs", 0))
 
 
 def calibration_scales(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor) -> list[float]:
@@ -199,8 +282,14 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--config", help="YAML config (see training/configs/)")
     ap.add_argument("--fast-dev-run", action="store_true", help="one batch of train and val, no export")
+    ap.add_argument(
+        "--reuse-members",
+        action="store_true",
+        help="ensemble members already trained under runs/ with the same data, network, optimiser and seed are "
+        "loaded instead of trained again",
+    )
     args = ap.parse_args(argv)
-    run(load_config(args.config), fast_dev_run=args.fast_dev_run)
+    run(load_config(args.config), fast_dev_run=args.fast_dev_run, reuse_members=args.reuse_members)
 
 
 if __name__ == "__main__":
