@@ -497,6 +497,20 @@ class Simulator(nn.Module):
 
     def _frequency_modal(self, params: Mapping[str, Tensor]) -> Tensor:
         """m(kappa, t_n) [B, nt, nk] of any model by the frequency route (see the module docstring)."""
+        if not self.frequency_reference:
+            return self._frequency_modal_plain(params)
+        setup = self._frequency_setup(params)
+        return self._frequency_chunk(setup, 0, setup[0].shape[1])
+
+    def _frequency_setup(self, params: Mapping[str, Tensor]) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """Per-sample parts of the frequency route with its Kelvin-Voigt reference: the spectrum
+        coefficients [8, B, nf] (real and imaginary parts of A, Bq, C, L below) and the reference's
+        modal factors (:func:`kv_modal_factors`).
+
+        The correction's spectrum is x (r - g) / ((g x - w^2)(r x - w^2)) = L / P(x) with x = kappa^2,
+        L = num (r - g) and P(x) = A x - Bq + C / x, A = g r, Bq = w^2 (g + r), C = w^4 (the
+        product divided by x, so |P|^2 stays finite in float32 at every kappa and frequency).
+        """
         acq = self.acquisition
         w = self.omega_c  # [nf], complex, omega - i eta
         w2 = w * w
@@ -504,33 +518,55 @@ class Simulator(nn.Module):
         g = self.model.complex_modulus(w, p) / acq.density  # [B, nf]: G*(omega) / rho
         c2_ref, tau_ref = self._kv_reference(params)
         num = (1 - torch.exp(-1j * w * acq.push_duration)) * self.shift  # [nf]
-        x = (self.kappa * self.kappa).to(w.real.dtype)  # [nk]: kappa^2 (the model enters as x g)
-        if self.frequency_reference:
-            r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])  # [B, nf]: the reference's G* / rho
-            # 1/(x g - w^2) - 1/(x r - w^2) = x (r - g) / P with P = x^2 g r - x w^2 (g + r) + w^4:
-            # a polynomial in x whose coefficients are per frequency, and a single division
-            coef2, coef1, coef0 = g * r, w2 * (g + r), (w2 * w2).expand_as(g)
-            lead = num * (r - g)
-        else:
-            coef2, coef1, coef0 = torch.zeros_like(g), -g, -w2.expand_as(g)  # 1 / (x g - w^2)
-            lead = num.expand_as(g)
+        r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])  # [B, nf]: the reference's G* / rho
+        a, bq, c, lead = g * r, w2 * (g + r), (w2 * w2).expand_as(g), num * (r - g)
+        coefs = torch.stack([t for z in (a, bq, c, lead) for t in (z.real, z.imag)])
+        return coefs, kv_modal_factors(self.kappa, c2_ref, tau_ref, self.blocks)
 
-        def modal(c2_: Tensor, c1_: Tensor, c0_: Tensor, lead_: Tensor) -> Tensor:
-            xx = x[None, :, None]
-            poly = (c2_[:, None, :] * xx - c1_[:, None, :]) * xx + c0_[:, None, :]  # [b, nk, nf]
-            top = lead_[:, None, :] * (xx if self.frequency_reference else torch.ones_like(xx))
-            spec = top * torch.reciprocal(poly)  # a reciprocal and a product: faster than a division
+    def _frequency_chunk(self, setup: tuple[Tensor, tuple[Tensor, ...]], lo: int, size: int) -> Tensor:
+        """m [size, nt, nk] of batch rows lo .. lo + size - 1 from :meth:`_frequency_setup`."""
+        acq = self.acquisition
+        coefs, factors = setup
+        x = (self.kappa * self.kappa)[None, :, None]  # [1, nk, 1]
+        ix = torch.reciprocal(x)
+        nf, nk = coefs.shape[-1], self.kappa.numel()
+
+        def modal(cf: Tensor) -> Tensor:
+            ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf.unbind(1))  # [b, 1, nf] each
+            # real arithmetic on separate real and imaginary parts: contiguous, vectorised passes
+            # (a complex reciprocal is several times slower)
+            pr = torch.addcmul(torch.addcmul(-br, ar, x), cr, ix)  # [b, nk, nf]
+            pi = torch.addcmul(torch.addcmul(-bi, ai, x), ci, ix)
+            inv = torch.reciprocal(torch.addcmul(pr * pr, pi, pi))
+            sr = torch.addcmul(pr * lr, pi, li) * inv  # L conj(P) / |P|^2
+            si = torch.addcmul(pr * li, pi, lr, value=-1.0) * inv
             # only the difference to the closed-form reference goes through the FFT; it is smooth
             # in time, so the truncated Fourier series converges fast
-            sig = torch.fft.irfft(spec, n=self.freq_n, dim=-1)[..., : acq.nt * self.freq_sub : self.freq_sub]
+            sig = torch.fft.irfft(torch.complex(sr, si), n=self.freq_n, dim=-1)
+            sig = sig[..., : acq.nt * self.freq_sub : self.freq_sub]
             return sig.transpose(1, 2) * self.undo_weight[None, :, None]  # [b, nt, nk]
 
-        # the frequency grid times kappa is large: a few samples at a time
+        per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
+        corr = in_chunks(modal, size, per, coefs.narrow(1, lo, size).transpose(0, 1))
+        ref = _to_sample_times(kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors)), self.blocks)
+        return corr + ref
+
+    def _frequency_modal_plain(self, params: Mapping[str, Tensor]) -> Tensor:
+        """The plain Fourier route (no reference): 1 / (x g - w^2) through the inverse FFT."""
+        acq = self.acquisition
+        w = self.omega_c
+        p = {k: v[:, None] for k, v in params.items()}
+        g = self.model.complex_modulus(w, p) / acq.density
+        num = (1 - torch.exp(-1j * w * acq.push_duration)) * self.shift
+        x = (self.kappa * self.kappa).to(w.real.dtype)
+
+        def modal(g_: Tensor) -> Tensor:
+            spec = num / (x[None, :, None] * g_[:, None, :] - (w * w)[None, None, :])
+            sig = torch.fft.irfft(spec, n=self.freq_n, dim=-1)[..., : acq.nt * self.freq_sub : self.freq_sub]
+            return sig.transpose(1, 2) * self.undo_weight[None, :, None]
+
         per = int(_FREQ_CHUNK_ELEMENTS // (w.numel() * x.numel())) or 1
-        corr = in_chunks(modal, g.shape[0], per, coef2, coef1, coef0, lead)
-        if not self.frequency_reference:
-            return corr
-        return corr + kv_modal_velocity(self.kappa, c2_ref, tau_ref, self.blocks)
+        return in_chunks(modal, g.shape[0], per, g)
 
     def _kv_reference(self, params: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Kelvin-Voigt oscillator matching G* at the fine grid's Nyquist frequency (per sample)."""
@@ -589,7 +625,16 @@ class Simulator(nn.Module):
         depend on the size or the other members of its batch (bit for bit).
         """
         if self.method == "frequency":
-            return fn(self._frequency_modal(p))
+            if not self.frequency_reference:
+                return fn(self._frequency_modal_plain(p))
+            setup = self._frequency_setup(p)
+            n = setup[0].shape[1]
+            return in_chunks(
+                lambda index: fn(self._frequency_chunk(setup, int(index[0]), index.numel())),
+                n,
+                self._chunk_rows(),
+                torch.arange(n),
+            )
         # the factors are small: computed for the whole batch, m chunk by chunk
         factors = kv_modal_factors(self.kappa, p["G0"] / self.acquisition.density, p["tau"], self.blocks)
         n = factors[0].shape[1]
