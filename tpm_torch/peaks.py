@@ -191,13 +191,18 @@ def _smooth(mag: Tensor, width_bins: float) -> Tensor:
     w = torch.exp(-0.5 * (xs / width_bins) ** 2)
     w = (w / w.sum()).view(1, 1, -1)
     shape = mag.shape
-    flat = mag.reshape(-1, 1, shape[-1])
-    pad = min(half, shape[-1] - 1)
-    flat = torch.nn.functional.pad(flat, (pad, pad), mode="reflect")
+    n = shape[-1]
+    pad = min(half, n - 1)
+    flat = torch.nn.functional.pad(mag.reshape(-1, 1, n), (pad, pad), mode="reflect").reshape(-1, n + 2 * pad)
     if pad < half:
         w = w[..., half - pad : half + pad + 1]
         w = w / w.sum()
-    return torch.nn.functional.conv1d(flat, w).reshape(shape)
+    # a weighted sum of shifted views: several times faster than a one-channel conv1d on CPU
+    weights = w.reshape(-1).tolist()
+    out = flat[:, :n] * weights[0]
+    for j in range(1, len(weights)):
+        out = out.add_(flat[:, j : j + n], alpha=weights[j])
+    return out.reshape(shape)
 
 
 def refined_argmax(mag: Tensor, lo: int) -> Tensor:
