@@ -357,9 +357,17 @@ def _line_argmax(spec: Tensor, smoothing_bins: float) -> tuple[Tensor, Tensor]:
     parabola needs are square-rooted.
     """
     if smoothing_bins > 0:
-        return _refined(_smooth(spec.abs(), smoothing_bins), lo=1, sqrt=False)
+        return _refined(_smooth(_magnitude(spec), smoothing_bins), lo=1, sqrt=False)
     re, im = spec.real, spec.imag
     return _refined(torch.addcmul(re * re, im, im), lo=1, sqrt=True)
+
+
+def _magnitude(spec: Tensor) -> Tensor:
+    """|spec| as sqrt(re^2 + im^2): several times faster than a complex abs on CPU. The lines are
+    brought to a safe scale first (:func:`measured_lines`); the floor keeps the gradient finite
+    at an exact zero."""
+    re, im = spec.real, spec.imag
+    return torch.addcmul(re * re, im, im).clamp_min(torch.finfo(re.dtype).tiny).sqrt()
 
 
 def _refined(values: Tensor, lo: int, sqrt: bool) -> tuple[Tensor, Tensor]:
