@@ -119,8 +119,12 @@ def main() -> None:
     names = prior.names
     cfg = prior.config
     print(machine_line() + "\n")
+    members = cfg["architecture"].get("members", 1)
+    seeds = cfg["metrics"].get("member_seeds")
+    net = f"an ensemble of {members} networks (seeds {seeds})" if members > 1 else "one network"
+    ds = cfg["dataset"]
     print(
-        f"Learned prior {args.model!r}: trained on {cfg['dataset']['n']} samples (seed {cfg['dataset']['seed']}), "
+        f"Learned prior {args.model!r}: {net} trained on {ds['n']} samples (seed {ds['seed']}), "
         f"calibration: {cfg['calibration']['method']} (scales {np.round(cfg['calibration']['sigma_scale'], 3)}).\n"
     )
     head = (
