@@ -482,3 +482,25 @@ def test_fused_peak_gradients_match_finite_differences(paper_acq):
     fd_t = (val(2000.0, 5e-4 * (1 + h)) - val(2000.0, 5e-4 * (1 - h))) / (2 * 5e-4 * h)
     assert float(G0.grad) == pytest.approx(fd_g, rel=2e-2)
     assert float(tau.grad) == pytest.approx(fd_t, rel=2e-2)
+
+
+@pytest.mark.parametrize(
+    "grid, sz",
+    [
+        ((0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150), 1.5e-3),
+        ((0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150), 5e-3),
+        ((0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150), 20e-3),
+        ((5e-3, 0.2e-3, 51, 0.0, 0.1e-3, 201), 2e-3),
+        ((1e-3, 0.3e-3, 115, 0.0, 0.1e-3, 100), 1.5e-3),  # 35 mm from the push
+    ],
+)
+def test_3d_kernel_node_rule_matches_a_dense_rule(grid, sz):
+    """The 3D kernel's Gauss-Legendre rule (nodes by the J0 phase) against 256 nodes."""
+    from tpm_torch.forward import gl_nodes
+
+    acq = Acquisition.from_grid(*grid, push_sigma_z=sz)
+    quad = wavenumber_grid(acq, 3)
+    ref = radial_kernel(acq, quad, n_nodes=256)
+    got = radial_kernel(acq, quad)
+    assert 16 <= gl_nodes(acq) <= 160
+    assert np.abs(got - ref).max() <= 1e-13 * np.abs(ref).max()

@@ -73,7 +73,6 @@ __all__ = [
 
 _SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
-_GL_NODES = 48  # 48 nodes agree with 128 to 1e-15 in v (1.5-20 mm axial stds, paper grid)
 _CHUNK_ELEMENTS = 2**19
 _FREQ_CHUNK_ELEMENTS = 2**18
 
@@ -109,8 +108,22 @@ def wavenumber_grid(acq: Acquisition, dims: int = 2, refine: float = 1.0) -> Qua
     return Quadrature(kappa=kappa, dkappa=dk, dims=dims)
 
 
-def radial_kernel(acq: Acquisition, quad: Quadrature) -> np.ndarray:
-    """K[nx, n_kappa] (float64): maps modal velocity m(kappa, t) to v(x, t) on the line."""
+def gl_nodes(acq: Acquisition) -> int:
+    """Gauss-Legendre nodes of the 3D kernel's kz integral for ``acq``.
+
+    The integrand's fastest oscillation is J0(k_r x): over kz in [0, kz_max] its phase turns by
+    at most x_max kz_max, and the rule's nodes grow with that phase (16 to 160; agreement with 256
+    nodes to ~1e-14 from 1.5 to 20 mm axial stds, tested).
+    """
+    phase = abs(acq.x_max) * _SPECTRUM_CUTOFF / acq.push_sigma_z
+    return int(min(160, max(16, math.ceil(0.5 * phase) + 12)))
+
+
+def radial_kernel(acq: Acquisition, quad: Quadrature, n_nodes: int | None = None) -> np.ndarray:
+    """K[nx, n_kappa] (float64): maps modal velocity m(kappa, t) to v(x, t) on the line.
+
+    ``n_nodes`` overrides the 3D kernel's Gauss-Legendre rule (:func:`gl_nodes`; for convergence checks).
+    """
     x = acq.x_array()[:, None]
     k = quad.kappa[None, :]
     s2 = acq.push_sigma**2
@@ -119,7 +132,7 @@ def radial_kernel(acq: Acquisition, quad: Quadrature) -> np.ndarray:
         return kern * quad.dkappa / acq.density
     sz = acq.push_sigma_z
     kz_max = _SPECTRUM_CUTOFF / sz
-    nodes, weights = np.polynomial.legendre.leggauss(_GL_NODES)
+    nodes, weights = np.polynomial.legendre.leggauss(int(n_nodes) if n_nodes else gl_nodes(acq))
     upper = np.minimum(quad.kappa, kz_max)  # [nk]
     kz = 0.5 * (nodes[:, None] + 1.0) * upper[None, :]  # [ng, nk]
     wz = 0.5 * weights[:, None] * upper[None, :]
@@ -127,7 +140,11 @@ def radial_kernel(acq: Acquisition, quad: Quadrature) -> np.ndarray:
     fz = math.sqrt(2 * math.pi) * sz * np.exp(-0.5 * (kz * sz) ** 2)
     f2 = 2 * math.pi * s2 * np.exp(-0.5 * (kr**2) * s2)
     inner = wz * fz * f2  # [ng, nk]
-    kern = np.einsum("gk,jgk->jk", inner, special.j0(x[:, None, :] * kr[None, :, :]))
+    # rows of x a block at a time: the Bessel table [rows, nodes, nk] stays small
+    kern = np.empty((x.shape[0], quad.kappa.size))
+    step = max(1, int(4_000_000 // kr.size))
+    for lo in range(0, x.shape[0], step):
+        kern[lo : lo + step] = np.einsum("gk,jgk->jk", inner, special.j0(x[lo : lo + step, None, :] * kr[None, :, :]))
     kern *= quad.kappa[None, :] / (2 * math.pi**2)
     return kern * quad.dkappa / acq.density
 
