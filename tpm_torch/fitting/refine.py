@@ -233,15 +233,18 @@ def assess(
         return False, "non_finite", "failed: the objective is not finite at the end point"
     if lbfgs_status == 4:
         return False, "non_finite", "failed: objective or gradient not finite along the search direction"
-    if lbfgs_status == 2:
-        extra = " (the end point passed the compass check)" if ver_passed else ""
-        return False, "max_iter", f"not converged: L-BFGS reached max_iter={max_iter}{extra}"
     if on_bound:
+        # before max_iter: near a bound the unconstrained coordinate runs off to infinity, so the
+        # iteration limit there is a symptom and the bound is the diagnosis
+        extra = f"; L-BFGS reached max_iter={max_iter} approaching it" if lbfgs_status == 2 else ""
         return (
             False,
             "on_bound",
-            (f"not converged: ended on the bound of {', '.join(on_bound)} (widen bounds or check the ranges)"),
+            (f"not converged: ended on the bound of {', '.join(on_bound)} (widen bounds or check the ranges){extra}"),
         )
+    if lbfgs_status == 2:
+        extra = " (the end point passed the compass check)" if ver_passed else ""
+        return False, "max_iter", f"not converged: L-BFGS reached max_iter={max_iter}{extra}"
     if not ver_finite:
         return False, "non_finite", f"not converged: the objective is not finite at a compass neighbour ({step})"
     if ver_flat:
