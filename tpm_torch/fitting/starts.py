@@ -7,6 +7,7 @@ import warnings
 import torch
 from torch import Tensor
 
+from ..forward import get_simulator
 from ..io import SWEData
 from ..objective import objective
 from ..peaks import TwinPeaks
@@ -43,13 +44,20 @@ def grid_u(model: RheologyModel, n_per: int | None = None) -> tuple[Tensor, int]
 
 @torch.no_grad()
 def grid_losses(obj: Objective, grid: Tensor) -> Tensor:
-    """Loss of every problem at every grid point [B, G]; each term is simulated once per point."""
+    """Loss of every problem at every grid point [B, G]; each term is simulated once per point.
+
+    The grid only ranks starting points, so it is simulated in float32 (half the cost; its peaks
+    move by < 1e-3 bin); the refinement from the chosen starts runs in float64.
+    """
     out = grid.new_zeros(obj.n, grid.shape[0])
     chunk = 64
     for term in obj.terms:
+        s = term.sim
+        coarse = get_simulator(s.acquisition, s.model, s.dims, s.method, torch.float32, s.kappa.device)
         for i in range(0, grid.shape[0], chunk):
-            sim = obj.simulated_peaks(term, grid[i : i + chunk])  # batch [g]
+            pk = coarse.twin_peaks(obj.params(grid[i : i + chunk]), term.f_range, term.k_range)  # batch [g]
             meas = term.measured
+            sim = TwinPeaks(meas.k, pk.f_of_k.to(DTYPE), meas.f, pk.k_of_f.to(DTYPE))
             f2 = objective(
                 TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None]),
                 sim,
