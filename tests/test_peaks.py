@@ -198,3 +198,22 @@ def test_peaks_do_not_depend_on_the_scale_of_v(paper_acq):
         p = twin_peaks(v * s, paper_acq, (100, 500), (500, 1500))
         torch.testing.assert_close(p.f_of_k, ref.f_of_k, rtol=1e-10, atol=0)
         torch.testing.assert_close(p.k_of_f, ref.k_of_f, rtol=1e-10, atol=0)
+
+
+@pytest.mark.parametrize("n, width", [(301, 4.0), (40, 2.0), (5, 0.7)])
+def test_peak_smoothing_matches_a_convolution_and_its_gradient_is_exact(n, width):
+    """The shifted-sum smoothing equals a reflect-padded Gaussian conv1d; its written-out adjoint passes gradcheck."""
+    import math
+
+    from tpm_torch.peaks import _smooth
+
+    x = torch.rand(3, 2, n, dtype=torch.float64, generator=torch.Generator().manual_seed(n), requires_grad=True)
+    half = int(math.ceil(3 * width))
+    pad = min(half, n - 1)
+    w = torch.exp(-0.5 * (torch.arange(-half, half + 1, dtype=torch.float64) / width) ** 2)
+    w = w[half - pad : half + pad + 1]
+    w = (w / w.sum()).view(1, 1, -1)
+    flat = torch.nn.functional.pad(x.detach().reshape(-1, 1, n), (pad, pad), mode="reflect")
+    ref = torch.nn.functional.conv1d(flat, w).reshape(x.shape)
+    torch.testing.assert_close(_smooth(x.detach(), width), ref, rtol=0, atol=1e-14)
+    assert torch.autograd.gradcheck(lambda t: _smooth(t, width), (x,))

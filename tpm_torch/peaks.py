@@ -187,22 +187,51 @@ def _smooth(mag: Tensor, width_bins: float) -> Tensor:
     if width_bins <= 0:
         return mag
     half = int(math.ceil(3 * width_bins))
-    xs = torch.arange(-half, half + 1, dtype=mag.dtype, device=mag.device)
-    w = torch.exp(-0.5 * (xs / width_bins) ** 2)
-    w = (w / w.sum()).view(1, 1, -1)
-    shape = mag.shape
-    n = shape[-1]
+    n = mag.shape[-1]
     pad = min(half, n - 1)
-    flat = torch.nn.functional.pad(mag.reshape(-1, 1, n), (pad, pad), mode="reflect").reshape(-1, n + 2 * pad)
+    xs = np.arange(-half, half + 1, dtype=float)
+    w = np.exp(-0.5 * (xs / width_bins) ** 2)
     if pad < half:
-        w = w[..., half - pad : half + pad + 1]
-        w = w / w.sum()
-    # a weighted sum of shifted views: several times faster than a one-channel conv1d on CPU
-    weights = w.reshape(-1).tolist()
-    out = flat[:, :n] * weights[0]
+        w = w[half - pad : half + pad + 1]
+    weights = tuple((w / w.sum()).tolist())
+    return _Smooth.apply(mag, weights, pad)
+
+
+def _shifted_sum(flat: Tensor, weights: Sequence[float], n: int) -> Tensor:
+    """sum_j weights[j] * flat[..., j : j + n]: a weighted sum of shifted views (several times
+    faster than a one-channel conv1d on CPU, and the same arithmetic for every row)."""
+    out = flat[..., :n] * weights[0]
     for j in range(1, len(weights)):
-        out = out.add_(flat[:, j : j + n], alpha=weights[j])
-    return out.reshape(shape)
+        out.add_(flat[..., j : j + n], alpha=weights[j])
+    return out
+
+
+class _Smooth(torch.autograd.Function):
+    """Reflect-padded smoothing with its adjoint written out (one autograd node, not one per tap)."""
+
+    @staticmethod
+    def forward(ctx, mag: Tensor, weights: tuple[float, ...], pad: int) -> Tensor:
+        ctx.weights, ctx.pad = weights, pad
+        n = mag.shape[-1]
+        shape = mag.shape
+        flat = torch.nn.functional.pad(mag.reshape(-1, 1, n), (pad, pad), mode="reflect").reshape(-1, n + 2 * pad)
+        return _shifted_sum(flat, weights, n).reshape(shape)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        weights, pad = ctx.weights, ctx.pad
+        shape = grad.shape
+        n = shape[-1]
+        g = grad.reshape(-1, n)
+        # adjoint of the shifted sum: d flat[i + j] += w_j g[i], a correlation over the padded axis
+        gpad = torch.nn.functional.pad(g, (len(weights) - 1, len(weights) - 1))
+        gflat = _shifted_sum(gpad, weights[::-1], n + 2 * pad)
+        # adjoint of the reflection: padded entries fold back onto the samples they copied
+        gx = gflat[:, pad : pad + n].clone()
+        if pad:
+            gx[:, 1 : pad + 1] += gflat[:, :pad].flip(-1)
+            gx[:, n - 1 - pad : n - 1] += gflat[:, n + pad :].flip(-1)
+        return gx.reshape(shape), None, None
 
 
 def refined_argmax(mag: Tensor, lo: int) -> Tensor:
