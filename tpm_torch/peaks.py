@@ -392,9 +392,9 @@ def _line_argmax(spec: Tensor, smoothing_bins: float) -> tuple[Tensor, Tensor]:
 
 
 def _magnitude(spec: Tensor) -> Tensor:
-    """|spec| as sqrt(re^2 + im^2): several times faster than a complex abs on CPU. The lines are
-    brought to a safe scale first (:func:`measured_lines`); the floor keeps the gradient finite
-    at an exact zero."""
+    """|spec| as sqrt(re^2 + im^2): several times faster than a complex abs on CPU. The squares
+    are those the unsmoothed search uses (measured lines are brought to a safe scale first, see
+    :func:`measured_lines`); the floor keeps the gradient finite at an exact zero."""
     re, im = spec.real, spec.imag
     return torch.addcmul(re * re, im, im).clamp_min(torch.finfo(re.dtype).tiny).sqrt()
 
