@@ -217,3 +217,16 @@ def test_peak_smoothing_matches_a_convolution_and_its_gradient_is_exact(n, width
     ref = torch.nn.functional.conv1d(flat, w).reshape(x.shape)
     torch.testing.assert_close(_smooth(x.detach(), width), ref, rtol=0, atol=1e-14)
     assert torch.autograd.gradcheck(lambda t: _smooth(t, width), (x,))
+
+
+def test_peak_smoothing_is_the_same_for_few_and_many_rows():
+    """The smoothing picks conv1d for a few rows and shifted sums for many: same values, exact gradients."""
+    from tpm_torch.peaks import _smooth
+
+    x = torch.rand(400, 301, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    many = _smooth(x, 4.0)
+    few = torch.cat([_smooth(x[i : i + 4], 4.0) for i in range(0, 400, 4)])
+    torch.testing.assert_close(many, few, rtol=0, atol=1e-15)
+    for rows in (3, 140):  # both sides of the switch
+        xs = x[:rows, :9].clone().requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda t: _smooth(t, 1.0), (xs,))

@@ -198,12 +198,22 @@ def _smooth(mag: Tensor, width_bins: float) -> Tensor:
 
 
 def _shifted_sum(flat: Tensor, weights: Sequence[float], n: int) -> Tensor:
-    """sum_j weights[j] * flat[..., j : j + n]: a weighted sum of shifted views (several times
-    faster than a one-channel conv1d on CPU, and the same arithmetic for every row)."""
+    """sum_j weights[j] * flat[:, j : j + n] for flat [M, n + len(weights) - 1].
+
+    A one-channel conv1d for a few rows (one call); for many rows a weighted sum of shifted
+    views, which on CPU is several times faster than the conv1d there (the cross-over is near
+    200 rows of 300 bins).
+    """
+    if flat.shape[0] <= _CONV_ROWS:
+        w = torch.tensor(weights, dtype=flat.dtype, device=flat.device).view(1, 1, -1)
+        return torch.nn.functional.conv1d(flat[:, None, :], w)[:, 0]
     out = flat[..., :n] * weights[0]
     for j in range(1, len(weights)):
         out.add_(flat[..., j : j + n], alpha=weights[j])
     return out
+
+
+_CONV_ROWS = 128
 
 
 class _Smooth(torch.autograd.Function):
