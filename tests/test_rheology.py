@@ -116,3 +116,12 @@ def test_user_model_by_subclassing(paper_acq):
         acq,
     )
     assert ((v1 - v2).norm() / v2.norm()).item() < 1e-3
+
+
+def test_empty_parameter_batch_is_refused_clearly(paper_acq):
+    from tpm_torch import simulate
+
+    with pytest.raises(ValueError, match=r"empty.*B >= 1"):
+        get_model("springpot").check_params({"G0": torch.tensor([]), "alpha": torch.tensor([])})
+    with pytest.raises(ValueError, match="empty"):
+        simulate("kv", {"G0": [], "tau": []}, paper_acq)

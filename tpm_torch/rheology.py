@@ -132,6 +132,9 @@ class RheologyModel:
                 raise ValueError(f"parameter {n} must be a scalar or shape [B]; got shape {tuple(v.shape)}")
             out[n] = v.reshape(-1)
         sizes = {v.shape[0] for v in out.values()}
+        if 0 in sizes:
+            empty = [k for k, v in out.items() if v.shape[0] == 0]
+            raise ValueError(f"parameters {empty} are empty: give at least one value per parameter (shape [B], B >= 1)")
         b = max(sizes)
         if not sizes <= {1, b}:
             raise ValueError(f"parameter batch sizes differ: { {k: v.shape[0] for k, v in out.items()} }")
