@@ -7,7 +7,8 @@ window, the in vivo window) with finite pushes (axial std 2-10 mm, log-uniform),
 0.30 / 0.007, G0 1-10 kPa and tau 0.1-1.2 ms (log-uniform) for Kelvin-Voigt (spring-pot: G0 1-10
 kPa, alpha 0.1-0.8); plus fresh draws from the training protocol itself. For each: the prior alone
 with the axial push length told and unknown (median / p90 relative error, 1-, 2- and 3-sigma
-coverage in the prior's box space, how many estimates are flagged valid, and how many valid ones lie
+coverage in the prior's box space, the mean signed error (truth - estimate) in sigmas, which tells a
+bias from a too-narrow spread, how many estimates are flagged valid, and how many valid ones lie
 within 3 sigmas), beside the scatter of the full 3D TPM fit on the same cases. Then refinement from
 the prior against the grid start, out-of-domain inputs, and inference throughput.
 """
@@ -70,7 +71,7 @@ def prior_metrics(prior, truth, vs, acqs, known: bool):
         valid.append(bool(e.valid[0]))
     usig, umean, valid = torch.stack(usig), torch.stack(umean), np.array(valid)
     ut = to_box({n: torch.as_tensor(truth[n]) for n in prior.names}, prior.prior, prior.names)
-    z = ((ut - umean) / usig).abs().numpy()
+    z = ((ut - umean) / usig).numpy()  # signed: (truth - estimate) / sigma in the box space
     err = {n: np.abs(np.array(est[n]) / truth[n] - 1) for n in prior.names}
     return err, z, valid
 
@@ -94,9 +95,11 @@ def table_rows(label, names, err, z, valid, fit_err=None):
     cells = [label]
     cells.append(" / ".join(f"{pct(err[n], 0.5)}" for n in names) + " %")
     cells.append(" / ".join(f"{pct(err[n], 0.9)}" for n in names) + " %")
+    az = np.abs(z)
     for j in range(len(names)):
-        cells.append(" / ".join(f"{100 * np.mean(z[:, j] <= k):.0f}" for k in (1, 2, 3)) + " %")
-    within = np.all(z[valid] <= 3, axis=1).mean() if valid.any() else float("nan")
+        cells.append(" / ".join(f"{100 * np.mean(az[:, j] <= k):.0f}" for k in (1, 2, 3)) + " %")
+    cells.append(" / ".join(f"{np.mean(z[:, j]):+.2f}" for j in range(len(names))))
+    within = np.all(az[valid] <= 3, axis=1).mean() if valid.any() else float("nan")
     cells.append(f"{valid.sum()}/{valid.size}")
     cells.append(f"{100 * within:.1f} %")
     if fit_err is not None:
@@ -130,16 +133,19 @@ def main() -> None:
     head = (
         "| cases | median abs error " + "/".join(names) + " | p90 " + "/".join(names)
         + "".join(f" | coverage 1/2/3 sigma {n}" for n in names)
+        + " | mean signed error in sigmas " + "/".join(names)
         + " | flagged valid | valid within 3 sigma | 3D TPM fit median " + "/".join(names)
         + " | 3D TPM fit p90 " + "/".join(names) + " |"
     )  # fmt: skip
     print("## Prior alone on held-out cases (noise 0.30 / 0.007, finite push 2-10 mm)\n")
     print(
         "Beside it, the 3D TPM fit of the same cases with the true axial push length and the fit's "
-        "defaults (automatic ranges, Tukey window, one cell of peak smoothing; grid start).\n"
+        "defaults (automatic ranges, Tukey window, one cell of peak smoothing; grid start). The mean signed "
+        "error is (truth - estimate) / sigma in the box space: near 0 for an unbiased estimate, and a "
+        "coverage below 68 % with a mean far from 0 is a bias rather than a too-narrow spread.\n"
     )
     print(head)
-    print("|" + "---|" * (7 + len(names)))
+    print("|" + "---|" * (8 + len(names)))
     all_z, all_valid = [], []
     for i, (label, (grid, _fr, _kr)) in enumerate(PROTOCOLS.items()):
         truth, _, vs, acqs = simulate_cases(args.model, grid, args.cases, 100 + i)
@@ -162,7 +168,7 @@ def main() -> None:
         for n in names:
             errs[n].append(np.abs(e.params[n].numpy() / truth[n] - 1))
         ut = to_box({n: torch.as_tensor(truth[n]) for n in names}, prior.prior, names)
-        zs.append(((ut - e.u_mean) / e.u_sigma).abs().numpy())
+        zs.append(((ut - e.u_mean) / e.u_sigma).numpy())
         vals.append(e.valid.numpy())
     err = {n: np.concatenate(v) for n, v in errs.items()}
     print(table_rows("training protocol, fresh seed (noise 0-0.4 / 0-0.012)", names, err, np.concatenate(zs),
@@ -170,7 +176,7 @@ def main() -> None:
     z_all, v_all = np.concatenate(all_z), np.concatenate(all_valid)
     print(
         f"\nOver the three protocols: {v_all.sum()}/{v_all.size} estimates flagged valid, "
-        f"{100 * np.all(z_all[v_all] <= 3, axis=1).mean():.1f} % of them within 3 sigmas of the truth "
+        f"{100 * np.all(np.abs(z_all[v_all]) <= 3, axis=1).mean():.1f} % of them within 3 sigmas of the truth "
         "(both parameters).\n"
     )
 
