@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 
 import tpm_torch
 from tpm_torch.datasets import TwinPeakDataset, generate_dataset
-from tpm_torch.prior import PriorEnsemble, PriorNet, save_checkpoint
+from tpm_torch.prior import PriorEnsemble, load_checkpoint_net, read_checkpoint_config, save_checkpoint
 from tpm_torch.protocol import hide_push_sigma_z
 
 from .data import TwinPeakDataModule
@@ -93,7 +93,8 @@ def run(cfg: dict, fast_dev_run: bool = False, reuse_members: bool = False) -> d
     tcfg = cfg["trainer"]
     run_dir = Path(tcfg["default_root_dir"]) / model
     seeds = [int(x) for x in (cfg.get("ensemble") or {}).get("seeds") or [tcfg["seed"]]]
-    nets, member_times, member_epochs, reused_flags, trainer = [], [], [], [], None
+    nets, member_epochs, trainer = [], [], None
+    reused_seconds = 0.0  # members reused from an earlier run count with the time they took then
     for seed in seeds:
         t_member = time.perf_counter()
         member_dir = run_dir if len(seeds) == 1 else run_dir / f"member{seed}"
@@ -101,17 +102,15 @@ def run(cfg: dict, fast_dev_run: bool = False, reuse_members: bool = False) -> d
         if reused is not None:
             net, seconds, epochs = reused
             nets.append(net)
-            member_times.append(seconds)
             member_epochs.append(epochs)
-            reused_flags.append(True)
+            reused_seconds += seconds
             continue
         net, trainer = train_member(cfg, dm, seed, member_dir, fast_dev_run)
         nets.append(net)
-        member_times.append(round(time.perf_counter() - t_member, 1))
+        seconds = round(time.perf_counter() - t_member, 1)
         member_epochs.append(int(trainer.current_epoch))
-        reused_flags.append(False)
         if not fast_dev_run and trainer.is_global_zero:
-            _save_member(member_dir, cfg, seed, net, member_times[-1], member_epochs[-1])
+            _save_member(member_dir, cfg, seed, net, seconds, member_epochs[-1], dm)
     net = nets[0] if len(nets) == 1 else PriorEnsemble.of(nets).eval()
     # calibration on the validation split: one scale per parameter on the predicted sigma, so that
     # one sigma covers 68.3 % of the box-space errors (the push length told, as at inference)
@@ -132,10 +131,7 @@ def run(cfg: dict, fast_dev_run: bool = False, reuse_members: bool = False) -> d
             n: [float((z[:, i] <= k).double().mean()) for k in (1, 2, 3)] for i, n in enumerate(dm.names)
         }
     med, p90 = metrics_by["test_median_rel_error"], metrics_by["test_p90_rel_error"]
-    # members reused from an earlier run count with the time they took then
-    train_time = (
-        time.perf_counter() - t_start - (gen_time or 0.0) + sum(t for t, r in zip(member_times, reused_flags) if r)
-    )
+    train_time = time.perf_counter() - t_start - (gen_time or 0.0) + reused_seconds
     # validation NLL of the exported network (before the calibration scales), told and hidden
     # push lengths weighted as in training
     p_hide = float(cfg["network"].get("p_unknown_push", 0.3))
@@ -240,29 +236,29 @@ def _member_key(cfg: dict, seed: int) -> dict:
     }
 
 
-def _save_member(member_dir: Path, cfg: dict, seed: int, net, train_time_s: float, epochs: int) -> None:
-    from safetensors.torch import save_file
-
-    member_dir.mkdir(parents=True, exist_ok=True)
-    save_file(
-        {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(member_dir / "net.safetensors")
-    )
-    meta = {"key": _member_key(cfg, seed), "architecture": net.config(), "train_time_s": train_time_s, "epochs": epochs}
-    (member_dir / "net.json").write_text(json.dumps(meta, indent=2))
+def _save_member(member_dir: Path, cfg: dict, seed: int, net, train_time_s: float, epochs: int, dm) -> None:
+    """The member as a checkpoint (safetensors + JSON with its SHA-256) with the key that makes it reusable."""
+    meta = {
+        "model": cfg["model"],
+        "parameter_names": list(dm.names),
+        "prior": {k: list(v) for k, v in dm.prior.items()},
+        "key": _member_key(cfg, seed),
+        "train_time_s": train_time_s,
+        "epochs": epochs,
+    }
+    save_checkpoint(net, meta, member_dir / "net")
 
 
 def _load_member(member_dir: Path, cfg: dict, seed: int):
     """A member saved by an earlier run with the same key: (net, its training time, its epochs), else None."""
-    from safetensors.torch import load_file
-
+    stem = member_dir / "net"
     try:
-        meta = json.loads((member_dir / "net.json").read_text())
-    except (OSError, ValueError):
+        meta = read_checkpoint_config(stem)
+    except ValueError:
         return None
     if meta.get("key") != json.loads(json.dumps(_member_key(cfg, seed))):
         return None
-    net = PriorNet(**meta["architecture"])
-    net.load_state_dict(load_file(str(member_dir / "net.safetensors")), strict=True)
+    net = load_checkpoint_net(stem, meta)  # SHA-256 and architecture checked
     print(f"reusing member seed {seed} from {member_dir}")
     return net.eval(), float(meta.get("train_time_s", 0.0)), int(meta.get("epochs", 0))
 
