@@ -7,7 +7,7 @@ import torch
 
 from tpm_torch import Acquisition, simulate
 from tpm_torch.datasets import TwinPeakDataset, draw_group, generate_dataset
-from tpm_torch.protocol import DEFAULT_GRID, PRIORS, Protocol, descriptors, draw_parameters, prior_features
+from tpm_torch.protocol import DEFAULT_GRID, PRIORS, FeatureGrid, Protocol, descriptors, draw_parameters, prior_acquisition, prior_features
 
 SMALL = dict(n=96, shard_size=32, group_size=16, progress=False)
 
@@ -81,12 +81,12 @@ def test_group_features_match_direct_extraction():
     np.testing.assert_allclose(g.descriptors[0], descriptors(g.acquisition))
 
 
-def test_prior_features_read_the_wave_speed():
+@pytest.mark.parametrize("g", [FeatureGrid.from_dict({}), DEFAULT_GRID], ids=["before-min-fft", "default"])
+def test_prior_features_read_the_wave_speed(g):
     """An elastic wave: both peak curves give the shear wave speed at the grid points in the band."""
     acq = Acquisition.paper()
     v = simulate("kv", {"G0": torch.tensor([4000.0]), "tau": torch.tensor([0.0])}, acq)
-    feats = prior_features(v, acq)[0]
-    g = DEFAULT_GRID
+    feats = prior_features(v, acq, g)[0]
     speed_f, mask_f = feats[: g.n_f], feats[2 * g.n_f : 3 * g.n_f]
     o = 3 * g.n_f
     speed_k, mask_k = feats[o : o + g.n_k], feats[o + 2 * g.n_k : o + 3 * g.n_k]
@@ -100,6 +100,39 @@ def test_prior_features_read_the_wave_speed():
     # levels are at most 0 (relative to the largest peak) and masks are 0 or 1
     assert float(feats[g.n_f : 2 * g.n_f].max()) <= 1e-9
     assert set(torch.unique(mask_f).tolist()) <= {0.0, 1.0}
+
+
+def test_feature_band_follows_the_window():
+    """Grid points enter the band from band_periods periods of the window up (in t for f, in x for k)."""
+    acq = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40)  # 9.6 ms, 6.3 mm
+    for periods in (1.0, 2.0):
+        g = FeatureGrid(band_periods=periods)
+        v = simulate("kv", {"G0": torch.tensor([3000.0]), "tau": torch.tensor([2e-4])}, acq)
+        feats = prior_features(v, acq, g)[0]
+        mask_f, mask_k = feats[2 * g.n_f : 3 * g.n_f].bool(), feats[3 * g.n_f + 2 * g.n_k :].bool()
+        f_lo, k_lo = periods / (acq.nt * acq.dt), periods * 2 * np.pi / (acq.nx * acq.dx)
+        assert g.f[mask_f.numpy()].min() >= f_lo and g.f[~mask_f.numpy() & (g.f > f_lo)].min() > 0.45 / acq.dt
+        assert g.k[mask_k.numpy()].min() >= k_lo
+        assert (g.k[mask_k.numpy()] < 2 * k_lo).any() or periods == 2.0
+
+
+def test_feature_grid_from_older_records():
+    """Records without the processing fields were written with 2x padding and a two-period band."""
+    old = {"f_min": 20.0, "f_max": 3000.0, "n_f": 40, "k_min": 60.0, "k_max": 30000.0, "n_k": 40}
+    g = FeatureGrid.from_dict(old)
+    assert (g.pad_factor, g.min_fft, g.band_periods) == (2.0, 1, 2.0)
+    acq = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40)
+    assert prior_acquisition(acq, g).fft_shape == (48, 80)  # 2x padding, as these records were made
+    assert prior_acquisition(acq).fft_shape == (256, 256)  # the default: at least 256 bins per axis
+    assert prior_acquisition(Acquisition.paper()).fft_shape == (256, 300)
+    assert FeatureGrid.from_dict(DEFAULT_GRID.as_dict()) == DEFAULT_GRID
+
+
+def test_feature_grid_refuses_bad_values():
+    with pytest.raises(ValueError, match="pad_factor"):
+        FeatureGrid(pad_factor=0.5)
+    with pytest.raises(ValueError, match="min < max"):
+        FeatureGrid(f_min=100.0, f_max=50.0)
 
 
 def test_protocol_domain_check_names_what_is_outside(paper_acq):

@@ -268,6 +268,9 @@ def generate_dataset(
             # n may change: complete shards depend only on the seed and the group indices
             for k in ("schema", "model", "seed", "shard_size", "group_size", "protocol", "feature_grid", "keep_xt")
         }
+        if same["feature_grid"] is not None:
+            same["feature_grid"] = FeatureGrid.from_dict(same["feature_grid"]).as_dict()
+        same = json.loads(json.dumps(same))
         new = json.loads(json.dumps({k: manifest[k] for k in same}))  # tuples compare as JSON lists
         if same != new:
             diff = [k for k in same if same[k] != new[k]]

@@ -243,7 +243,7 @@ class LearnedPrior:
         self.model = config["model"]
         self.names = list(config["parameter_names"])
         self.prior = {k: tuple(v) for k, v in config["prior"].items()}
-        self.grid = FeatureGrid(**config["feature_grid"])
+        self.grid = FeatureGrid.from_dict(config["feature_grid"])
         self.protocol = Protocol.from_dict(config["protocol"])
         cal = config.get("calibration", {})
         scale = cal.get("sigma_scale", [1.0] * len(self.names))

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .acquisition import Acquisition
+from .acquisition import Acquisition, next_fast_len
 from .peaks import check_data, cross_plan_bins, measured_lines
 
 __all__ = [
@@ -249,7 +249,12 @@ N_DESCRIPTOR_INPUTS = 10
 
 @dataclass(frozen=True)
 class FeatureGrid:
-    """Geometric grids (Hz and rad/m) at which the prior reads the peaks."""
+    """Geometric grids (Hz and rad/m) at which the prior reads the peaks, and the processing.
+
+    The prior's spectrum is zero padded to ``pad_factor`` times the window and at least
+    ``min_fft`` points per axis (short windows get the finer sampling their few bins need); grid
+    points below ``band_periods`` periods of the window (in t for f, in x for k) are left out.
+    """
 
     f_min: float = 20.0
     f_max: float = 3000.0
@@ -257,6 +262,18 @@ class FeatureGrid:
     k_min: float = 60.0
     k_max: float = 30000.0
     n_k: int = 40
+    pad_factor: float = PRIOR_PAD_FACTOR
+    min_fft: int = 256
+    band_periods: float = 1.0
+
+    def __post_init__(self):
+        if not (0 < self.f_min < self.f_max and 0 < self.k_min < self.k_max and self.n_f >= 2 and self.n_k >= 2):
+            raise ValueError(f"feature grid needs 0 < min < max and >= 2 points per axis; got {self}")
+        if self.pad_factor < 1 or self.min_fft < 1 or self.band_periods <= 0:
+            raise ValueError(
+                "feature grid needs pad_factor >= 1, min_fft >= 1 and band_periods > 0; got "
+                f"{self.pad_factor}, {self.min_fft}, {self.band_periods}"
+            )
 
     @property
     def f(self) -> np.ndarray:
@@ -274,14 +291,22 @@ class FeatureGrid:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FeatureGrid:
+        """The grid a manifest or checkpoint records; those written before ``pad_factor``,
+        ``min_fft`` and ``band_periods`` existed used 2x padding and a two-period band."""
+        return cls(**{"pad_factor": 2.0, "min_fft": 1, "band_periods": 2.0, **d})
+
 
 DEFAULT_GRID = FeatureGrid()
 
 
-def prior_acquisition(acq: Acquisition) -> Acquisition:
-    """The acquisition with the prior's fixed processing: 2x padding, no taper, raw peaks."""
+def prior_acquisition(acq: Acquisition, grid: FeatureGrid = DEFAULT_GRID) -> Acquisition:
+    """The acquisition with the prior's fixed processing: the padding of ``grid``, no taper, raw peaks."""
+    nfx = next_fast_len(max(math.ceil(grid.pad_factor * acq.nx), grid.min_fft))
+    nft = next_fast_len(max(math.ceil(grid.pad_factor * acq.nt), grid.min_fft))
     return acq.replace(
-        pad_factor=PRIOR_PAD_FACTOR, nfft_x=None, nfft_t=None, df=None, dk=None, taper=None, peak_smoothing=0.0
+        pad_factor=grid.pad_factor, nfft_x=nfx, nfft_t=nft, df=None, dk=None, taper=None, peak_smoothing=0.0
     )
 
 
@@ -291,9 +316,9 @@ def _prior_bins(acq: Acquisition, grid: FeatureGrid):
     grid point the position of its bin (-1 outside the band): (f_bins, k_bins, f_pos, k_pos)."""
     nfx, nft = acq.fft_shape
     df, dk = 1.0 / (nft * acq.dt), 2 * math.pi / (nfx * acq.dx)
-    # the band: two periods of the window at the low end, below the aliasing region at the top
-    f_lo, f_hi = 2.0 / (acq.nt * acq.dt), 0.45 / acq.dt
-    k_lo, k_hi = 2.0 * 2 * math.pi / (acq.nx * acq.dx), 0.6 * math.pi / acq.dx
+    # the band: band_periods periods of the window at the low end, below the aliasing region at the top
+    f_lo, f_hi = grid.band_periods / (acq.nt * acq.dt), 0.45 / acq.dt
+    k_lo, k_hi = grid.band_periods * 2 * math.pi / (acq.nx * acq.dx), 0.6 * math.pi / acq.dx
 
     def one(values, lo, hi, step, n_max):
         idx = np.clip(np.rint(values / step).astype(np.int64), 1, n_max)
@@ -316,7 +341,7 @@ def prior_features(v: Tensor, acquisition: Acquisition, grid: FeatureGrid = DEFA
     FFT bin, the level log10(|V| at that peak / the largest peak of the acquisition), and 1; for every
     grid wavenumber likewise with f(k); zeros outside the band. Processing: :func:`prior_acquisition`.
     """
-    acq = prior_acquisition(acquisition)
+    acq = prior_acquisition(acquisition, grid)
     v = check_data(torch.as_tensor(v), acq)
     v = v.reshape(-1, acq.nx, acq.nt)
     b = v.shape[0]

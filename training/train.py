@@ -23,7 +23,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 import tpm_torch
 from tpm_torch.datasets import TwinPeakDataset, generate_dataset
 from tpm_torch.prior import PriorEnsemble, load_checkpoint_net, read_checkpoint_config, save_checkpoint
-from tpm_torch.protocol import hide_push_sigma_z
+from tpm_torch.protocol import FeatureGrid, hide_push_sigma_z
 
 from .data import TwinPeakDataModule
 from .module import PriorModule, median_relative_errors
@@ -83,6 +83,8 @@ def run(cfg: dict, fast_dev_run: bool = False, reuse_members: bool = False) -> d
     model = cfg["model"]
     ds_cfg = dict(cfg["dataset"])
     root = Path(ds_cfg.pop("root"))
+    if "feature_grid" in ds_cfg:
+        ds_cfg["grid"] = FeatureGrid(**ds_cfg.pop("feature_grid"))
     gen_time = None
     if not _dataset_complete(root, ds_cfg["n"]):
         t0 = time.perf_counter()

@@ -1,6 +1,6 @@
 # Learned prior for the spring-pot: python -m training.train --config training/configs/springpot.yaml
 model: springpot
-dataset: {root: data/springpot, n: 300000, seed: 22, shard_size: 16384, group_size: 128}
+dataset: {root: data/springpot, n: 300000, seed: 22, shard_size: 16384, group_size: 32}
 data: {batch_size: 1024, val_fraction: 0.03, test_fraction: 0.03, split_seed: 0}
 network: {hidden: [384, 384, 192]}
 optim: {lr: 0.002, weight_decay: 0.0001}
