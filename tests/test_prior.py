@@ -112,8 +112,12 @@ def _held_out(model, n, seed, grid=(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150)):
 
 @pytest.mark.parametrize(
     "grid",
-    [(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150), (4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40)],
-    ids=["paper_grid", "ex_vivo_window"],
+    [
+        (0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150),
+        (4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40),
+        (5e-3, 0.2e-3, 51, 0.0, 0.1e-3, 201),
+    ],
+    ids=["paper_grid", "ex_vivo_window", "in_vivo_window"],
 )
 def test_shipped_kv_prior_accuracy_and_coverage(grid):
     """64 held-out noisy finite-push cases: accuracy and a calibrated one-sigma interval."""
@@ -211,7 +215,7 @@ def test_training_smoke(tmp_path):
     assert np.isfinite(list(out["metrics"]["test_median_rel_error"].values())).all()
 
 
-def test_training_ensemble_members_saved_and_reused(tmp_path):
+def test_training_ensemble_members_saved_and_reused(tmp_path, capsys):
     """Two seeds give two members in one checkpoint; a second run reuses the saved members."""
     pytest.importorskip("lightning")
     from training.train import load_config, run
@@ -233,6 +237,11 @@ def test_training_ensemble_members_saved_and_reused(tmp_path):
     again = run(cfg, reuse_members=True)
     assert again["metrics"]["val_nll"] == pytest.approx(out["metrics"]["val_nll"], rel=1e-6)
     assert again["calibration"]["sigma_scale"] == pytest.approx(out["calibration"]["sigma_scale"], rel=1e-6)
+    assert capsys.readouterr().out.count("reusing member") == 2
+    # other data under the same size and seed (another grouping): the members are trained again
+    cfg["dataset"].update(root=str(tmp_path / "ds2"), group_size=8)
+    run(cfg, reuse_members=True)
+    assert "reusing member" not in capsys.readouterr().out
 
 
 def test_learned_start_of_a_joint_fit_uses_every_dataset(paper_acq):

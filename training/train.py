@@ -100,7 +100,7 @@ def run(cfg: dict, fast_dev_run: bool = False, reuse_members: bool = False) -> d
     for seed in seeds:
         t_member = time.perf_counter()
         member_dir = run_dir if len(seeds) == 1 else run_dir / f"member{seed}"
-        reused = _load_member(member_dir, cfg, seed) if reuse_members and not fast_dev_run else None
+        reused = _load_member(member_dir, cfg, seed, dm.manifest) if reuse_members and not fast_dev_run else None
         if reused is not None:
             net, seconds, epochs = reused
             nets.append(net)
@@ -224,12 +224,16 @@ def train_member(cfg: dict, dm: TwinPeakDataModule, seed: int, run_dir: Path, fa
     return module.net.eval().cpu(), trainer
 
 
-def _member_key(cfg: dict, seed: int) -> dict:
-    """What makes a trained member reusable: the same data, network, optimiser, epochs and seed."""
+def _member_key(cfg: dict, seed: int, manifest: dict) -> dict:
+    """What makes a trained member reusable: the same data (as its manifest records them: size,
+    seed, grouping, protocol, feature grid), network, optimiser, epochs and seed."""
     keep = ("max_epochs", "patience", "accelerator", "devices", "strategy", "num_nodes")
     return {
         "model": cfg["model"],
-        "dataset": {k: cfg["dataset"][k] for k in ("n", "seed") if k in cfg["dataset"]},
+        "dataset": {
+            k: manifest.get(k)
+            for k in ("schema", "model", "n", "seed", "shard_size", "group_size", "protocol", "feature_grid")
+        },
         "data": cfg["data"],
         "network": cfg["network"],
         "optim": cfg["optim"],
@@ -244,21 +248,21 @@ def _save_member(member_dir: Path, cfg: dict, seed: int, net, train_time_s: floa
         "model": cfg["model"],
         "parameter_names": list(dm.names),
         "prior": {k: list(v) for k, v in dm.prior.items()},
-        "key": _member_key(cfg, seed),
+        "key": _member_key(cfg, seed, dm.manifest),
         "train_time_s": train_time_s,
         "epochs": epochs,
     }
     save_checkpoint(net, meta, member_dir / "net")
 
 
-def _load_member(member_dir: Path, cfg: dict, seed: int):
+def _load_member(member_dir: Path, cfg: dict, seed: int, manifest: dict):
     """A member saved by an earlier run with the same key: (net, its training time, its epochs), else None."""
     stem = member_dir / "net"
     try:
         meta = read_checkpoint_config(stem)
     except ValueError:
         return None
-    if meta.get("key") != json.loads(json.dumps(_member_key(cfg, seed))):
+    if meta.get("key") != json.loads(json.dumps(_member_key(cfg, seed, manifest))):
         return None
     net = load_checkpoint_net(stem, meta)  # SHA-256 and architecture checked
     print(f"reusing member seed {seed} from {member_dir}")
