@@ -229,3 +229,18 @@ def test_generation_survives_sigkill_and_resumes_byte_identical(tmp_path):
     m_ref, m_run = (json.loads((d / "manifest.json").read_text()) for d in (ref, run))
     assert m_ref["shards"] == m_run["shards"]
     assert len(TwinPeakDataset(run)) == 768
+
+
+def test_manifest_written_before_the_processing_fields(tmp_path):
+    """A manifest without pad_factor / min_fft / band_periods is the older processing: resuming it
+    with that grid is the same dataset, with the default grid a different one."""
+    legacy = FeatureGrid.from_dict({})
+    generate_dataset(tmp_path, n=8, seed=1, shard_size=8, group_size=8, workers=1, grid=legacy, progress=False)
+    mpath = tmp_path / "manifest.json"
+    m = json.loads(mpath.read_text())
+    for k in ("pad_factor", "min_fft", "band_periods"):
+        del m["feature_grid"][k]
+    mpath.write_text(json.dumps(m))
+    generate_dataset(tmp_path, n=8, seed=1, shard_size=8, group_size=8, workers=1, grid=legacy, progress=False)
+    with pytest.raises(ValueError, match="feature_grid"):
+        generate_dataset(tmp_path, n=8, seed=1, shard_size=8, group_size=8, workers=1, progress=False)

@@ -270,7 +270,6 @@ def generate_dataset(
         }
         if same["feature_grid"] is not None:
             same["feature_grid"] = FeatureGrid.from_dict(same["feature_grid"]).as_dict()
-        same = json.loads(json.dumps(same))
         new = json.loads(json.dumps({k: manifest[k] for k in same}))  # tuples compare as JSON lists
         if same != new:
             diff = [k for k in same if same[k] != new[k]]
