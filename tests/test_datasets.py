@@ -7,7 +7,16 @@ import torch
 
 from tpm_torch import Acquisition, simulate
 from tpm_torch.datasets import TwinPeakDataset, draw_group, generate_dataset
-from tpm_torch.protocol import DEFAULT_GRID, PRIORS, FeatureGrid, Protocol, descriptors, draw_parameters, prior_acquisition, prior_features
+from tpm_torch.protocol import (
+    DEFAULT_GRID,
+    PRIORS,
+    FeatureGrid,
+    Protocol,
+    descriptors,
+    draw_parameters,
+    prior_acquisition,
+    prior_features,
+)
 
 SMALL = dict(n=96, shard_size=32, group_size=16, progress=False)
 
