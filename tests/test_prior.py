@@ -6,7 +6,7 @@ import torch
 from conftest import kv
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, simulate
-from tpm_torch.prior import LearnedPrior, PriorEnsemble, PriorNet, from_box, save_checkpoint, to_box
+from tpm_torch.prior import LearnedPrior, PriorEnsemble, PriorNet, build_net, from_box, save_checkpoint, to_box
 from tpm_torch.protocol import DEFAULT_GRID, descriptors
 
 F = DEFAULT_GRID.n_features
@@ -23,6 +23,21 @@ def test_network_size_and_shapes():
     mean, logvar = net(torch.zeros(5, F), _desc(5))
     assert mean.shape == (5, 2) and logvar.shape == (5, 2)
     assert {"in_mean", "in_std"} <= set(dict(net.named_buffers()))
+
+
+@pytest.mark.parametrize("floor", [-9.0, -16.0])
+def test_log_variance_floor_is_part_of_the_architecture(floor):
+    """The floor of the log-variance holds, travels with the architecture record, and a record
+    without it (written before it existed) builds the -9 floor those networks were trained with."""
+    net = PriorNet(F, 2, (8,), logvar_min=floor)
+    with torch.no_grad():
+        net.head.bias.fill_(-40.0)
+    _, logvar = net(torch.zeros(3, F), _desc(3))
+    assert torch.all(logvar == floor)
+    assert build_net(net.config()).logvar_min == floor
+    assert PriorEnsemble.of([net, net]).config()["logvar_min"] == floor
+    old = {k: v for k, v in net.config().items() if k != "logvar_min"}
+    assert build_net(old).logvar_min == -9.0
 
 
 def test_box_transform_round_trip():

@@ -110,11 +110,17 @@ class PriorNet(nn.Module):
         Number of model parameters.
     hidden : sequence of int
         Hidden layer widths.
+    logvar_min : float
+        Floor of the log-variance (a box-space sigma of exp(logvar_min / 2)); below it the output
+        has no gradient, so it must lie under the smallest spread the data allow.
     """
 
-    def __init__(self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192)) -> None:
+    def __init__(
+        self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192), logvar_min: float = -9.0
+    ) -> None:
         super().__init__()
         self.n_features, self.n_params, self.hidden = int(n_features), int(n_params), tuple(int(h) for h in hidden)
+        self.logvar_min = float(logvar_min)
         n_in = self.n_features + N_DESCRIPTOR_INPUTS
         layers: list[nn.Module] = []
         for h in self.hidden:
@@ -137,10 +143,15 @@ class PriorNet(nn.Module):
         x = (self.inputs(features, desc) - self.in_mean) / self.in_std
         out = self.head(self.body(x))
         mean, logvar = out[..., : self.n_params], out[..., self.n_params :]
-        return mean, logvar.clamp(-9.0, 5.0)
+        return mean, logvar.clamp(self.logvar_min, 5.0)
 
     def config(self) -> dict[str, Any]:
-        return {"n_features": self.n_features, "n_params": self.n_params, "hidden": list(self.hidden)}
+        return {
+            "n_features": self.n_features,
+            "n_params": self.n_params,
+            "hidden": list(self.hidden),
+            "logvar_min": self.logvar_min,
+        }
 
 
 class PriorEnsemble(nn.Module):
@@ -152,27 +163,33 @@ class PriorEnsemble(nn.Module):
 
     Parameters
     ----------
-    n_features, n_params, hidden
+    n_features, n_params, hidden, logvar_min
         As :class:`PriorNet`, shared by every member.
     members : int
         Number of networks (>= 2).
     """
 
     def __init__(
-        self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192), members: int = 2
+        self,
+        n_features: int,
+        n_params: int,
+        hidden: Sequence[int] = (384, 384, 192),
+        members: int = 2,
+        logvar_min: float = -9.0,
     ) -> None:
         super().__init__()
         if int(members) < 2:
             raise ValueError(f"an ensemble needs members >= 2; got {members}")
-        self.members = nn.ModuleList(PriorNet(n_features, n_params, hidden) for _ in range(int(members)))
+        self.members = nn.ModuleList(PriorNet(n_features, n_params, hidden, logvar_min) for _ in range(int(members)))
         self.n_features, self.n_params = int(n_features), int(n_params)
         self.hidden = tuple(int(h) for h in hidden)
+        self.logvar_min = float(logvar_min)
 
     @classmethod
     def of(cls, nets: Sequence[PriorNet]) -> PriorEnsemble:
         """The ensemble holding copies of the weights of ``nets`` (same architecture)."""
         first = nets[0]
-        ens = cls(first.n_features, first.n_params, first.hidden, len(nets))
+        ens = cls(first.n_features, first.n_params, first.hidden, len(nets), first.logvar_min)
         for dst, src in zip(ens.members, nets):
             dst.load_state_dict(src.state_dict())
         return ens
@@ -189,6 +206,7 @@ class PriorEnsemble(nn.Module):
             "n_params": self.n_params,
             "hidden": list(self.hidden),
             "members": len(self.members),
+            "logvar_min": self.logvar_min,
         }
 
 

@@ -29,10 +29,11 @@ class PriorModule(L.LightningModule):
         weight_decay: float = 1e-4,
         max_epochs: int = 30,
         p_unknown_push: float = 0.3,
+        logvar_min: float = -9.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
-        self.net = PriorNet(n_features, n_params, hidden)
+        self.net = PriorNet(n_features, n_params, hidden, logvar_min)
         self.prior = {k: tuple(v) for k, v in prior.items()}
         self._val: list[tuple[torch.Tensor, torch.Tensor]] = []
 

@@ -195,6 +195,7 @@ def train_member(cfg: dict, dm: TwinPeakDataModule, seed: int, run_dir: Path, fa
         prior={k: list(v) for k, v in dm.prior.items()},
         hidden=list(cfg["network"]["hidden"]),
         p_unknown_push=float(cfg["network"].get("p_unknown_push", 0.3)),
+        logvar_min=float(cfg["network"].get("logvar_min", -9.0)),
         max_epochs=cfg["trainer"]["max_epochs"],
         **cfg["optim"],
     )
