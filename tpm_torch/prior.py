@@ -99,6 +99,10 @@ def from_box(u: Tensor, prior: Mapping[str, Sequence], names: Sequence[str]) -> 
     return out
 
 
+#: log-variance floor of networks whose architecture record does not name one (trained with it)
+LOGVAR_MIN = -9.0
+
+
 class PriorNet(nn.Module):
     """MLP: [features, descriptor inputs] -> (mean [B, P], log-variance [B, P]) in the box space.
 
@@ -116,7 +120,7 @@ class PriorNet(nn.Module):
     """
 
     def __init__(
-        self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192), logvar_min: float = -9.0
+        self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192), logvar_min: float = LOGVAR_MIN
     ) -> None:
         super().__init__()
         self.n_features, self.n_params, self.hidden = int(n_features), int(n_params), tuple(int(h) for h in hidden)
@@ -175,15 +179,12 @@ class PriorEnsemble(nn.Module):
         n_params: int,
         hidden: Sequence[int] = (384, 384, 192),
         members: int = 2,
-        logvar_min: float = -9.0,
+        logvar_min: float = LOGVAR_MIN,
     ) -> None:
         super().__init__()
         if int(members) < 2:
             raise ValueError(f"an ensemble needs members >= 2; got {members}")
         self.members = nn.ModuleList(PriorNet(n_features, n_params, hidden, logvar_min) for _ in range(int(members)))
-        self.n_features, self.n_params = int(n_features), int(n_params)
-        self.hidden = tuple(int(h) for h in hidden)
-        self.logvar_min = float(logvar_min)
 
     @classmethod
     def of(cls, nets: Sequence[PriorNet]) -> PriorEnsemble:
@@ -201,13 +202,7 @@ class PriorEnsemble(nn.Module):
         return means.mean(0), torch.log(var)
 
     def config(self) -> dict[str, Any]:
-        return {
-            "n_features": self.n_features,
-            "n_params": self.n_params,
-            "hidden": list(self.hidden),
-            "members": len(self.members),
-            "logvar_min": self.logvar_min,
-        }
+        return {**self.members[0].config(), "members": len(self.members)}
 
 
 def build_net(arch: Mapping[str, Any]) -> PriorNet | PriorEnsemble:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import lightning as L
 import torch
 
-from tpm_torch.prior import PriorNet, from_box
+from tpm_torch.prior import LOGVAR_MIN, PriorNet, from_box
 from tpm_torch.protocol import hide_push_sigma_z
 
 
@@ -29,7 +29,7 @@ class PriorModule(L.LightningModule):
         weight_decay: float = 1e-4,
         max_epochs: int = 30,
         p_unknown_push: float = 0.3,
-        logvar_min: float = -9.0,
+        logvar_min: float = LOGVAR_MIN,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()

@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 
 import tpm_torch
 from tpm_torch.datasets import TwinPeakDataset, generate_dataset
-from tpm_torch.prior import PriorEnsemble, load_checkpoint_net, read_checkpoint_config, save_checkpoint
+from tpm_torch.prior import LOGVAR_MIN, PriorEnsemble, load_checkpoint_net, read_checkpoint_config, save_checkpoint
 from tpm_torch.protocol import FeatureGrid, hide_push_sigma_z
 
 from .data import TwinPeakDataModule
@@ -195,7 +195,7 @@ def train_member(cfg: dict, dm: TwinPeakDataModule, seed: int, run_dir: Path, fa
         prior={k: list(v) for k, v in dm.prior.items()},
         hidden=list(cfg["network"]["hidden"]),
         p_unknown_push=float(cfg["network"].get("p_unknown_push", 0.3)),
-        logvar_min=float(cfg["network"].get("logvar_min", -9.0)),
+        logvar_min=float(cfg["network"].get("logvar_min", LOGVAR_MIN)),
         max_epochs=cfg["trainer"]["max_epochs"],
         **cfg["optim"],
     )
