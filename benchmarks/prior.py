@@ -1,6 +1,6 @@
 """Learned prior evaluation (markdown tables): accuracy, calibration, validity, refinement, speed.
 
-    python benchmarks/prior.py [--model kv] [--cases 60] [--refine 200]
+    python benchmarks/prior.py [--model kv] [--cases 200] [--fit-cases 60] [--refine 200]
 
 Held-out cases drawn like real acquisitions: three protocols (the paper's grid, the paper's ex vivo
 window, the in vivo window) with finite pushes (axial std 2-10 mm, log-uniform), eq. 24 noise
@@ -79,7 +79,7 @@ def prior_metrics(prior, truth, vs, acqs, known: bool):
 def fit_scatter(model, truth, vs, acqs):
     """3D TPM fits with the true axial push std, the fit's defaults (automatic ranges), grid start."""
     errs = {n: np.zeros(len(vs)) for n in truth}
-    for i, (v, a) in enumerate(zip(vs, acqs)):
+    for i, (v, a) in enumerate(zip(vs, acqs)):  # the first len(vs) cases
         d = SWEData(v.numpy(), a.x_array(), a.t_array())
         r = fit_batch(d, model, dims=3, push_sigma_z=a.push_sigma_z, init="grid", uncertainty="none")[0]
         for n in truth:
@@ -113,7 +113,8 @@ def table_rows(label, names, err, z, valid, fit_err=None):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="kv")
-    ap.add_argument("--cases", type=int, default=60)
+    ap.add_argument("--cases", type=int, default=200, help="held-out cases per protocol for the prior")
+    ap.add_argument("--fit-cases", type=int, default=60, help="of those, how many the 3D TPM fit also runs on")
     ap.add_argument("--refine", type=int, default=200)
     ap.add_argument("--no-fits", action="store_true", help="skip the 3D TPM fits beside the prior")
     args = ap.parse_args()
@@ -137,9 +138,13 @@ def main() -> None:
         + " | flagged valid | valid within 3 sigma | 3D TPM fit median " + "/".join(names)
         + " | 3D TPM fit p90 " + "/".join(names) + " |"
     )  # fmt: skip
+    n_fit = min(args.fit_cases, args.cases)
     print("## Prior alone on held-out cases (noise 0.30 / 0.007, finite push 2-10 mm)\n")
+    half = 100 * np.sqrt(0.68 * 0.32 / args.cases)
     print(
-        "Beside it, the 3D TPM fit of the same cases with the true axial push length and the fit's "
+        f"{args.cases} cases per protocol (a 68 % coverage is measured to +-{half:.1f} points, one binomial "
+        f"standard deviation). Beside it, the 3D TPM fit of the first {n_fit} of these cases with the true "
+        "axial push length and the fit's "
         "defaults (automatic ranges, Tukey window, one cell of peak smoothing; grid start). The mean signed "
         "error is (truth - estimate) / sigma in the box space: near 0 for an unbiased estimate, and a "
         "coverage below 68 % with a mean far from 0 is a bias rather than a too-narrow spread.\n"
@@ -149,7 +154,7 @@ def main() -> None:
     all_z, all_valid = [], []
     for i, (label, (grid, _fr, _kr)) in enumerate(PROTOCOLS.items()):
         truth, _, vs, acqs = simulate_cases(args.model, grid, args.cases, 100 + i)
-        fit_err = None if args.no_fits else fit_scatter(args.model, truth, vs, acqs)
+        fit_err = None if args.no_fits else fit_scatter(args.model, truth, vs[:n_fit], acqs[:n_fit])
         for known in (True, False):
             err, z, valid = prior_metrics(prior, truth, vs, acqs, known)
             all_z.append(z)

@@ -422,6 +422,33 @@ def test_factorised_modal_velocity_matches_the_closed_form(window):
     assert float(((got - ref).abs() / scale).max()) < 1e-12
 
 
+def test_modal_response_holds_no_subnormal_numbers():
+    """Lightly damped high-kappa modes (the Kelvin-Voigt reference of a spring-pot's frequency route)
+    decay through the float32 range along the addition-formula series; subnormal numbers there
+    make every later product orders of magnitude slower. Factors and modal blocks hold none, and
+    the flush leaves the modal velocity within float32 rounding of the closed form."""
+    from tpm_torch.forward import get_simulator, kv_modal_blocks, kv_modal_factors, kv_modal_velocity
+
+    acq = Acquisition.paper()
+    sim = get_simulator(acq, "kv", 2, "auto", torch.float32)
+    c2 = torch.tensor([8.36, 21.7, 40.6])
+    tau = torch.tensor([1.6e-5, 3.2e-5, 9.8e-5])
+    factors = kv_modal_factors(sim.kappa, c2, tau, sim.blocks)
+    tiny = torch.finfo(torch.float32).tiny
+    for f in (*factors, kv_modal_blocks(*factors)):
+        assert int(((f != 0) & (f.abs() < tiny)).sum()) == 0
+    t = torch.tensor(acq.t_array(), dtype=torch.float64)
+    k64, c64, tau64 = sim.kappa.double(), c2.double(), tau.double()
+
+    def g(tt):
+        return kv_impulse_response(k64, c64, tau64, tt.clamp_min(0)) * (tt > 0)[None, :, None]
+
+    ref = g(t) - g(t - acq.push_duration)
+    got = kv_modal_velocity(sim.kappa, c2, tau, sim.blocks).double()
+    scale = ref.abs().amax(dim=(1, 2), keepdim=True)
+    assert float(((got - ref).abs() / scale).max()) < 2e-5
+
+
 @pytest.mark.parametrize("window", sorted(_WINDOWS))
 @pytest.mark.parametrize(
     "model, params",

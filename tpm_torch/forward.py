@@ -75,6 +75,7 @@ _SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
 _CHUNK_ELEMENTS = 2**19
 _FREQ_CHUNK_ELEMENTS = 2**18
+_TINY_ROOT = {dt: math.sqrt(torch.finfo(dt).tiny) for dt in (torch.float32, torch.float64)}
 
 
 @dataclass(frozen=True)
@@ -309,11 +310,11 @@ def _series(c0: Tensor, s0: Tensor, ch: Tensor, sh: Tensor, b: Tensor, n: int) -
         while known < n:
             take = min(known, n - known)
             c, s_ = torch.cat(cs)[:take], torch.cat(ss)[:take]
-            cs.append(c * ch - b * s_ * sh)
-            ss.append(s_ * ch + c * sh)
+            cs.append(_flushed(c * ch - b * s_ * sh))
+            ss.append(_flushed(s_ * ch + c * sh))
             known += take
             if known < n:
-                ch, sh = ch * ch - b * sh * sh, 2.0 * ch * sh
+                ch, sh = _flushed(ch * ch - b * sh * sh), _flushed(2.0 * ch * sh)
         return torch.cat(cs), torch.cat(ss)
     # no autograd: write into preallocated outputs (no concatenation copies)
     cs = c0.new_empty(n, *c0.shape)
@@ -324,12 +325,29 @@ def _series(c0: Tensor, s0: Tensor, ch: Tensor, sh: Tensor, b: Tensor, n: int) -
         take = min(known, n - known)
         c, s_ = cs[:take], ss[:take]
         bsh = b * sh
-        torch.mul(c, ch, out=cs[known : known + take]).addcmul_(s_, bsh, value=-1.0)
-        torch.mul(s_, ch, out=ss[known : known + take]).addcmul_(c, sh)
+        _flush_(torch.mul(c, ch, out=cs[known : known + take]).addcmul_(s_, bsh, value=-1.0))
+        _flush_(torch.mul(s_, ch, out=ss[known : known + take]).addcmul_(c, sh))
         known += take
         if known < n:  # (C, S) of twice the span
-            ch, sh = ch * ch - bsh * sh, 2.0 * ch * sh
+            ch, sh = _flush_(ch * ch - bsh * sh), _flush_(2.0 * ch * sh)
     return cs, ss
+
+
+def _flush_(t: Tensor) -> Tensor:
+    """Zero, in place, the values of ``t`` below sqrt(tiny) of its dtype (1.1e-19 in float32).
+
+    Strongly damped modes decay geometrically along the addition-formula series; without this
+    they pass through subnormal numbers, whose arithmetic is orders of magnitude slower on CPUs
+    (a spring-pot's Kelvin-Voigt reference ran 7-12x slower in its matrix products), and the
+    product of two flushed values is never subnormal. C reaches 1 and S about 1e-4 s, so the
+    values flushed are far below float32 rounding of the response.
+    """
+    return t.masked_fill_(t.abs() < _TINY_ROOT[t.dtype], 0.0)
+
+
+def _flushed(t: Tensor) -> Tensor:
+    """:func:`_flush_` out of place (differentiable; zero gradient where flushed)."""
+    return torch.where(t.abs() < _TINY_ROOT[t.dtype], 0.0, t)
 
 
 def _needs_grad(*tensors: Tensor) -> bool:
@@ -409,6 +427,53 @@ def kv_modal_velocity(kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks
     return _to_sample_times(kv_modal_blocks(*kv_modal_factors(kappa, c2, tau, blocks)), blocks)
 
 
+@dataclass(frozen=True)
+class ModalParts:
+    """The modal velocity m(kappa, t) of a chunk of samples, kept in the layouts it is made in.
+
+    m = blocks (closed-form part on the padded block axis of ``time_blocks``, [b, n_padded, nk])
+    + weight[t] * samples[kappa, t] (Fourier part on the acquisition samples, [b, nk, nt], often a
+    strided view of an inverse FFT); either part may be absent. The forward only needs products of
+    m with acquisition-only operators, and each part is multiplied in its own layout (no gather,
+    transpose or sum of the full m).
+    """
+
+    time_blocks: TimeBlocks
+    blocks: Tensor | None
+    samples: Tensor | None = None
+    weight: Tensor | None = None
+
+    def right(self, op: Tensor) -> Tensor:
+        """sum_kappa m(t, kappa) op[kappa, c] on the acquisition samples, [b, nt, c]."""
+        out = None
+        if self.blocks is not None:
+            out = _to_sample_times(torch.bmm(self.blocks, op.expand(self.blocks.shape[0], *op.shape)), self.time_blocks)
+        if self.samples is not None:
+            four = torch.bmm(self.samples.transpose(1, 2), op.expand(self.samples.shape[0], *op.shape))
+            four = four * self.weight[:, None]
+            out = four if out is None else out + four
+        return out
+
+    def left(self, op_blocks: Tensor, op_samples: Tensor | None) -> Tensor:
+        """sum_t op(r, t) m(t, kappa), [b, r, nk]: ``op_blocks`` [r, n_padded] on the block axis
+        (zero at padding rows), ``op_samples`` [r, nt] on the samples with ``weight`` folded in."""
+        out = None
+        if self.blocks is not None:
+            out = torch.bmm(op_blocks.expand(self.blocks.shape[0], *op_blocks.shape), self.blocks)
+        if self.samples is not None:
+            four = torch.bmm(op_samples.expand(self.samples.shape[0], *op_samples.shape), self.samples.transpose(1, 2))
+            out = four if out is None else out + four
+        return out
+
+    def dense(self) -> Tensor:
+        """m [b, nt, nk] on the acquisition samples."""
+        out = None if self.blocks is None else _to_sample_times(self.blocks, self.time_blocks)
+        if self.samples is not None:
+            four = self.samples.transpose(1, 2) * self.weight[None, :, None]
+            out = four if out is None else out + four
+        return out
+
+
 class Simulator(nn.Module):
     """Forward model for one acquisition; the acquisition-only kernels are buffers.
 
@@ -465,12 +530,10 @@ class Simulator(nn.Module):
         self.register_buffer("kernel_t", torch.tensor(kern.T.copy(), dtype=dtype, device=device))
         self._cross_cache: dict[tuple, tuple] = {}
         self.blocks = time_blocks(acquisition.t0, acquisition.dt, acquisition.nt, acquisition.push_duration)
-        if self.method == "time":
-            # the time route works on the padded block axis; the frequency route on the samples
-            self.n_rows, self.n_zero, gather = self.blocks.n_padded, self.blocks.n_zero, self.blocks.gather
-        else:
-            self.n_rows, self.n_zero, gather = acquisition.nt, 0, np.arange(acquisition.nt)
-        self.register_buffer("row_gather", torch.tensor(gather, dtype=torch.long, device=device))
+        # closed-form modal responses live on the padded block axis (the time route and the frequency
+        # route's reference); the frequency route's Fourier part on the acquisition samples
+        self.n_rows, self.n_zero = self.blocks.n_padded, self.blocks.n_zero
+        self.register_buffer("row_gather", torch.tensor(self.blocks.gather, dtype=torch.long, device=device))
         if self.method == "frequency":
             self._build_frequency_plan(dtype, device)
 
@@ -515,9 +578,9 @@ class Simulator(nn.Module):
     def _frequency_modal(self, params: Mapping[str, Tensor]) -> Tensor:
         """m(kappa, t_n) [B, nt, nk] of any model by the frequency route (see the module docstring)."""
         if not self.frequency_reference:
-            return self._frequency_modal_plain(params)
+            return self._frequency_plain_parts(params).dense()
         setup = self._frequency_setup(params)
-        return self._frequency_chunk(setup, 0, setup[0].shape[1])
+        return self._frequency_chunk(setup, 0, setup[0].shape[1]).dense()
 
     def _frequency_setup(self, params: Mapping[str, Tensor]) -> tuple[Tensor, tuple[Tensor, ...]]:
         """Per-sample parts of the frequency route with its Kelvin-Voigt reference: the spectrum
@@ -540,35 +603,43 @@ class Simulator(nn.Module):
         coefs = torch.stack([t for z in (a, bq, c, lead) for t in (z.real, z.imag)])
         return coefs, kv_modal_factors(self.kappa, c2_ref, tau_ref, self.blocks)
 
-    def _frequency_chunk(self, setup: tuple[Tensor, tuple[Tensor, ...]], lo: int, size: int) -> Tensor:
-        """m [size, nt, nk] of batch rows lo .. lo + size - 1 from :meth:`_frequency_setup`."""
-        acq = self.acquisition
+    def _frequency_chunk(self, setup: tuple[Tensor, tuple[Tensor, ...]], lo: int, size: int) -> ModalParts:
+        """m of batch rows lo .. lo + size - 1 from :meth:`_frequency_setup`, as :class:`ModalParts`:
+        the closed-form reference on the block axis and the Fourier correction on the samples."""
         coefs, factors = setup
         x = (self.kappa * self.kappa)[None, :, None]  # [1, nk, 1]
         ix = torch.reciprocal(x)
         nf, nk = coefs.shape[-1], self.kappa.numel()
-
-        def modal(cf: Tensor) -> Tensor:
-            ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf.unbind(1))  # [b, 1, nf] each
+        cf_all = coefs.narrow(1, lo, size).transpose(0, 1)  # [size, 8, nf]
+        grad = _needs_grad(cf_all)
+        # without autograd the inverse FFTs write into one buffer (no concatenation copy)
+        sig = [] if grad else cf_all.new_empty(size, nk, self.freq_n)
+        per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
+        for i in range(0, size, per):
+            ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf_all[i : i + per].unbind(1))  # [b, 1, nf]
             # real arithmetic on separate real and imaginary parts: contiguous, vectorised passes
             # (a complex reciprocal is several times slower)
             pr = torch.addcmul(torch.addcmul(-br, ar, x), cr, ix)  # [b, nk, nf]
             pi = torch.addcmul(torch.addcmul(-bi, ai, x), ci, ix)
             inv = torch.reciprocal(torch.addcmul(pr * pr, pi, pi))
-            sr = torch.addcmul(pr * lr, pi, li) * inv  # L conj(P) / |P|^2
-            si = torch.addcmul(pr * li, pi, lr, value=-1.0) * inv
+            sr = torch.addcmul(pr * lr, pi, li).mul_(inv)  # L conj(P) / |P|^2
+            si = torch.addcmul(pr * li, pi, lr, value=-1.0).mul_(inv)
             # only the difference to the closed-form reference goes through the FFT; it is smooth
             # in time, so the truncated Fourier series converges fast
-            sig = torch.fft.irfft(torch.complex(sr, si), n=self.freq_n, dim=-1)
-            sig = sig[..., : acq.nt * self.freq_sub : self.freq_sub]
-            return sig.transpose(1, 2) * self.undo_weight[None, :, None]  # [b, nt, nk]
+            spec = torch.complex(sr, si)
+            if grad:
+                sig.append(torch.fft.irfft(spec, n=self.freq_n, dim=-1))
+            else:
+                torch.fft.irfft(spec, n=self.freq_n, dim=-1, out=sig[i : i + per])
+        sig = torch.cat(sig) if grad else sig
+        ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors))
+        return ModalParts(self.blocks, ref, self._fine_samples(sig), self.undo_weight)
 
-        per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
-        corr = in_chunks(modal, size, per, coefs.narrow(1, lo, size).transpose(0, 1))
-        ref = _to_sample_times(kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors)), self.blocks)
-        return corr + ref
+    def _fine_samples(self, sig: Tensor) -> Tensor:
+        """The acquisition samples [b, nk, nt] (a strided view) of an inverse FFT on the fine grid."""
+        return sig[..., : self.acquisition.nt * self.freq_sub : self.freq_sub]
 
-    def _frequency_modal_plain(self, params: Mapping[str, Tensor]) -> Tensor:
+    def _frequency_plain_parts(self, params: Mapping[str, Tensor]) -> ModalParts:
         """The plain Fourier route (no reference): 1 / (x g - w^2) through the inverse FFT."""
         acq = self.acquisition
         w = self.omega_c
@@ -579,11 +650,10 @@ class Simulator(nn.Module):
 
         def modal(g_: Tensor) -> Tensor:
             spec = num / (x[None, :, None] * g_[:, None, :] - (w * w)[None, None, :])
-            sig = torch.fft.irfft(spec, n=self.freq_n, dim=-1)[..., : acq.nt * self.freq_sub : self.freq_sub]
-            return sig.transpose(1, 2) * self.undo_weight[None, :, None]
+            return self._fine_samples(torch.fft.irfft(spec, n=self.freq_n, dim=-1)).contiguous()
 
         per = int(_FREQ_CHUNK_ELEMENTS // (w.numel() * x.numel())) or 1
-        return in_chunks(modal, g.shape[0], per, g)
+        return ModalParts(self.blocks, None, in_chunks(modal, g.shape[0], per, g), self.undo_weight)
 
     def _kv_reference(self, params: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Kelvin-Voigt oscillator matching G* at the fine grid's Nyquist frequency (per sample)."""
@@ -598,12 +668,7 @@ class Simulator(nn.Module):
         """v [B, nx, nt] for a dict of [B] parameter tensors."""
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
-
-        def velocity(m: Tensor) -> Tensor:
-            v = torch.bmm(m, self.kernel_t.expand(m.shape[0], *self.kernel_t.shape))  # [b, rows, nx]
-            return self._to_samples(v).transpose(1, 2)
-
-        return self._per_chunk(p, velocity).contiguous()
+        return self._per_chunk(p, lambda m: m.right(self.kernel_t).transpose(1, 2)).contiguous()
 
     def twin_peaks(self, params: Mapping[str, Tensor], f_range, k_range) -> TwinPeaks:
         """Twin peaks of the simulated v, without forming v.
@@ -616,40 +681,35 @@ class Simulator(nn.Module):
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
         plan = cross_plan(self.acquisition, f_range, k_range)
-        h_rows, k_cols, e_cols, w_t = self._cross_operators(plan)
+        h_rows, k_cols, e_rows, e_samples, w_t = self._cross_operators(plan)
 
-        def lines(m: Tensor) -> tuple[Tensor, Tensor]:
-            b = m.shape[0]
+        def lines(m: ModalParts) -> tuple[Tensor, Tensor]:
             # f(k) lines: the spatial DFT at the k bins is folded into the radial kernel
-            rows = torch.bmm(m, h_rows.expand(b, *h_rows.shape))[..., : 2 * plan.n_k]
-            rows = self._to_samples(rows) * w_t[None, :, None]
+            rows = m.right(h_rows)[..., : 2 * plan.n_k] * w_t[None, :, None]
             # k(f) lines: the temporal DFT of every mode at the f bins, then the radial sum
-            modal_f = torch.bmm(e_cols.expand(b, *e_cols.shape), m)  # [b, 2 Nf, nk]
-            cols = torch.bmm(modal_f, k_cols.expand(b, *k_cols.shape))  # [b, 2 Nf, nx]
+            modal_f = m.left(e_rows, e_samples)  # [b, 2 Nf, nk]
+            cols = torch.bmm(modal_f, k_cols.expand(modal_f.shape[0], *k_cols.shape))  # [b, 2 Nf, nx]
             return rows.transpose(1, 2), cols  # [b, 2 Nk, nt], [b, 2 Nf, nx]
 
         rows, cols = self._per_chunk(p, lines)
         return plan.peaks(rows, cols)
 
-    def _to_samples(self, y: Tensor) -> Tensor:
-        """[b, n_rows, ...] on the modal time axis -> [b, nt, ...] on the acquisition samples."""
-        return _to_sample_times(y, self.blocks) if self.method == "time" else y
-
     def _per_chunk(self, p: Mapping[str, Tensor], fn):
-        """fn(m) over chunks of the batch, m the modal velocity [b, n_rows, nk] of each chunk.
+        """fn(m) over chunks of the batch, m the :class:`ModalParts` of each chunk.
 
         Every product is a batched GEMM of one sample's matrices, so a sample's result does not
         depend on the size or the other members of its batch (bit for bit).
         """
+        nk = self.kappa.numel()
         if self.method == "frequency":
             if not self.frequency_reference:
-                return fn(self._frequency_modal_plain(p))
+                return fn(self._frequency_plain_parts(p))
             setup = self._frequency_setup(p)
             n = setup[0].shape[1]
             return in_chunks(
                 lambda index: fn(self._frequency_chunk(setup, int(index[0]), index.numel())),
                 n,
-                self._chunk_rows(),
+                _CHUNK_ELEMENTS // (nk * self.n_rows),
                 torch.arange(n),
             )
         # the factors are small: computed for the whole batch, m chunk by chunk
@@ -658,14 +718,15 @@ class Simulator(nn.Module):
 
         def chunk(index: Tensor):
             lo, size = int(index[0]), index.numel()
-            return fn(kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors)))
+            return fn(ModalParts(self.blocks, kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors))))
 
-        return in_chunks(chunk, n, self._chunk_rows(), torch.arange(n))
+        return in_chunks(chunk, n, _CHUNK_ELEMENTS // (nk * self.n_rows), torch.arange(n))
 
-    def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
         """Kernels of :meth:`twin_peaks` for one plan, cached on the simulator: K^T diag(wx) Ax
-        [nk, 2 Nk], K^T diag(wx) [nk, nx], the tapered temporal DFT on the modal time axis
-        [2 Nf, n_rows] (zero at padding rows), and wt [nt]."""
+        [nk, 2 Nk], K^T diag(wx) [nk, nx], the tapered temporal DFT on the block time axis
+        [2 Nf, n_rows] (zero at padding rows) and, for the frequency route, on the samples with
+        the route's weight folded in [2 Nf, nt], and wt [nt]."""
         key = (id(plan), self.kernel_t.dtype, self.kernel_t.device)
         hit = self._cross_cache.get(key)
         if hit is not None and hit[0] is plan:
@@ -677,18 +738,18 @@ class Simulator(nn.Module):
             e_rows = e_samples.new_zeros(e_samples.shape[0], self.n_rows)
             e_rows[:, self.row_gather] = e_samples[:, self.n_zero :]
             e_rows = e_rows.contiguous()
+            e_weighted = None
+            if self.method == "frequency":
+                e_weighted = (e_samples * self.undo_weight[None, :]).contiguous()
             h_rows = k_cols @ ax
             # a multiple of 8 columns keeps MKL on its fast kernels (38 -> 40: 55 -> 75 GFLOP/s here)
             pad = (-h_rows.shape[1]) % 8
             h_rows = torch.cat([h_rows, h_rows.new_zeros(h_rows.shape[0], pad)], 1) if pad else h_rows
-            ops = (h_rows, k_cols, e_rows, wt)
+            ops = (h_rows, k_cols, e_rows, e_weighted, wt)
         if len(self._cross_cache) > 16:
             self._cross_cache.clear()
         self._cross_cache[key] = (plan, ops)
         return ops
-
-    def _chunk_rows(self) -> int:
-        return int(_CHUNK_ELEMENTS // (self.kappa.numel() * self.n_rows))
 
     def _check_speed(self, p: Mapping[str, Tensor]) -> None:
         c = torch.sqrt(self.model.elastic_modulus(p).detach().max() / self.acquisition.density).item()
