@@ -1,6 +1,6 @@
 """Learned prior evaluation (markdown tables): accuracy, calibration, validity, refinement, speed.
 
-    python benchmarks/prior.py [--model kv] [--cases 200] [--fit-cases 60] [--refine 200]
+    python benchmarks/prior.py [--model kv] [--cases 400] [--fit-cases 60] [--refine 200]
 
 Held-out cases drawn like real acquisitions: three protocols (the paper's grid, the paper's ex vivo
 window, the in vivo window) with finite pushes (axial std 2-10 mm, log-uniform), eq. 24 noise
@@ -113,7 +113,7 @@ def table_rows(label, names, err, z, valid, fit_err=None):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="kv")
-    ap.add_argument("--cases", type=int, default=200, help="held-out cases per protocol for the prior")
+    ap.add_argument("--cases", type=int, default=400, help="held-out cases per protocol for the prior")
     ap.add_argument("--fit-cases", type=int, default=60, help="of those, how many the 3D TPM fit also runs on")
     ap.add_argument("--refine", type=int, default=200)
     ap.add_argument("--no-fits", action="store_true", help="skip the 3D TPM fits beside the prior")
