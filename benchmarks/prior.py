@@ -235,12 +235,15 @@ def main() -> None:
     other = {"tau": torch.full((b,), 4e-4)} if args.model == "kv" else {"alpha": torch.full((b,), 0.4)}
     vb = simulate(args.model, {"G0": g0, **other}, acq)
     prior.predict(vb[:64], acq, warn=False)
-    t0 = time.perf_counter()
-    prior.predict(vb, acq, warn=False)
-    dt = time.perf_counter() - t0
+    times = []
+    for _ in range(5):  # the fastest of five runs: the least disturbed by other work on the machine
+        t0 = time.perf_counter()
+        prior.predict(vb, acq, warn=False)
+        times.append(time.perf_counter() - t0)
     print(
-        f"\nInference: {b / dt:.0f} acquisitions/s for a batch of {b} paper-grid acquisitions (x-t data in, "
-        f"peak extraction and the network included, {torch.get_num_threads()} threads; target >= 5000)."
+        f"\nInference: {b / min(times):.0f} acquisitions/s for a batch of {b} paper-grid acquisitions (x-t data in, "
+        f"peak extraction and the network included, {torch.get_num_threads()} threads, fastest of 5 runs; median "
+        f"{b / np.median(times):.0f}/s; target >= 5000)."
     )
 
 
