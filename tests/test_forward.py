@@ -531,3 +531,19 @@ def test_3d_kernel_node_rule_matches_a_dense_rule(grid, sz):
     got = radial_kernel(acq, quad)
     assert 16 <= gl_nodes(acq) <= 160
     assert np.abs(got - ref).max() <= 1e-13 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("reference", [True, False])
+def test_frequency_modal_velocity_is_what_the_radial_sum_reads(reference):
+    """The frequency route keeps its closed-form reference and its Fourier part apart inside the forward;
+    the dense modal velocity it reports, summed with the radial kernel, is the forward's v."""
+    acq = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40)
+    sim = Simulator(acq, "springpot", 2, dtype=torch.float64, frequency_reference=reference)
+    p = {
+        "G0": torch.tensor([2000.0, 8000.0], dtype=torch.float64),
+        "alpha": torch.tensor([0.3, 0.7], dtype=torch.float64),
+    }
+    m = sim.modal_velocity(p)
+    assert m.shape == (2, acq.nt, sim.kappa.numel())
+    v = sim(p)
+    assert float(((m @ sim.kernel_t).transpose(1, 2) - v).abs().max() / v.abs().max()) < 1e-12
