@@ -365,16 +365,20 @@ class CrossPlan:
         sm = acq.peak_smoothing
 
         def f_of_k(r: Tensor) -> tuple[Tensor, Tensor]:
-            line = torch.complex(r[:, :nk], r[:, nk:])  # [b, Nk, nt], contiguous along t
-            spec = torch.fft.fft(line, n=nft, dim=-1)[..., : nft // 2 + 1]
-            pos, top = _line_argmax(spec, sm * nft / acq.nt)
+            # FFT of the complex line re + i im at f >= 0 from one real FFT of both parts, which
+            # are the contiguous rows of r: FFT(re) + i FFT(im), no complex copy of the line
+            h = torch.fft.rfft(r, n=nft, dim=-1)  # [b, 2 Nk, nft // 2 + 1]
+            a, b = h[:, :nk], h[:, nk:]
+            pos, top = _line_argmax(a.real - b.imag, a.imag + b.real, sm * nft / acq.nt)
             return pos * self.df, top
 
         def k_of_f(c: Tensor) -> tuple[Tensor, Tensor]:
-            line = torch.complex(c[:, :nf], c[:, nf:])  # [b, Nf, nx], contiguous along x
-            spec = torch.fft.ifft(line, n=nfx, dim=-1)[..., : nfx // 2 + 1]  # e^{+ikx}: outward quadrant
-            pos, top = _line_argmax(spec, sm * nfx / acq.nx)
-            return pos * self.dk, top * nfx  # undo ifft's 1/n: levels on the scale of the f(k) lines
+            # inverse FFT (e^{+ikx}: the outward quadrant) of re + i im at k >= 0, without its 1/n
+            # (levels on the scale of the f(k) lines): conj(FFT(re)) + i conj(FFT(im))
+            h = torch.fft.rfft(c, n=nfx, dim=-1)  # [b, 2 Nf, nfx // 2 + 1]
+            a, b = h[:, :nf], h[:, nf:]
+            pos, top = _line_argmax(a.real + b.imag, b.real - a.imag, sm * nfx / acq.nx)
+            return pos * self.dk, top
 
         # a few samples at a time: the padded spectra stay in cache and their memory is reused
         out_f, lev_f = in_chunks(f_of_k, rows.shape[0], _PEAK_CHUNK // max(1, nk * nft), rows)
@@ -389,23 +393,22 @@ class CrossPlan:
 _PEAK_CHUNK = 2**20  # complex spectrum elements per chunk
 
 
-def _line_argmax(spec: Tensor, smoothing_bins: float) -> tuple[Tensor, Tensor]:
-    """Refined argmax (bins >= 1) of |spec| along the last axis, and |spec| there (smoothed if so).
+def _line_argmax(re: Tensor, im: Tensor, smoothing_bins: float) -> tuple[Tensor, Tensor]:
+    """Refined argmax (bins >= 1) of |re + i im| along the last axis, and the magnitude there
+    (smoothed if so).
 
-    Without smoothing the search runs on |spec|^2 (same maximum) and only the three values the
-    parabola needs are square-rooted.
+    Without smoothing the search runs on the squared magnitude (same maximum) and only the three
+    values the parabola needs are square-rooted.
     """
     if smoothing_bins > 0:
-        return _refined(_smooth(_magnitude(spec), smoothing_bins), lo=1, sqrt=False)
-    re, im = spec.real, spec.imag
+        return _refined(_smooth(_magnitude(re, im), smoothing_bins), lo=1, sqrt=False)
     return _refined(torch.addcmul(re * re, im, im), lo=1, sqrt=True)
 
 
-def _magnitude(spec: Tensor) -> Tensor:
-    """|spec| as sqrt(re^2 + im^2): several times faster than a complex abs on CPU. The squares
-    are those the unsmoothed search uses (measured lines are brought to a safe scale first, see
+def _magnitude(re: Tensor, im: Tensor) -> Tensor:
+    """sqrt(re^2 + im^2): several times faster than a complex abs on CPU. The squares are those
+    the unsmoothed search uses (measured lines are brought to a safe scale first, see
     :func:`measured_lines`); the floor keeps the gradient finite at an exact zero."""
-    re, im = spec.real, spec.imag
     return torch.addcmul(re * re, im, im).clamp_min(torch.finfo(re.dtype).tiny).sqrt()
 
 
