@@ -103,10 +103,15 @@ def test_bad_ranges(paper_acq, f_range, k_range, match):
 def test_bad_data(paper_acq):
     with pytest.raises(ValueError, match=r"\[\.\.\., 120, 150\]"):
         twin_peaks(torch.zeros(150, 120), paper_acq, (100, 500), (500, 1500))
-    v = torch.zeros(paper_acq.nx, paper_acq.nt)
-    v[3, 4] = float("nan")
-    with pytest.raises(ValueError, match="NaN"):
-        twin_peaks(v, paper_acq, (100, 500), (500, 1500))
+    from tpm_torch.protocol import prior_features
+
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        v = torch.randn(3, paper_acq.nx, paper_acq.nt)
+        v[1, 3, 4] = bad
+        with pytest.raises(ValueError, match="1 NaN or inf"):
+            twin_peaks(v, paper_acq, (100, 500), (500, 1500))
+        with pytest.raises(ValueError, match="1 NaN or inf"):
+            prior_features(v, paper_acq)
     with pytest.raises(ValueError, match="real"):
         twin_peaks(
             torch.zeros(paper_acq.nx, paper_acq.nt, dtype=torch.complex64),

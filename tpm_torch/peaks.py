@@ -80,8 +80,9 @@ class TwinPeaks:
         return {n: getattr(self, n).detach().cpu().tolist() for n in ("k", "f_of_k", "f", "k_of_f")}
 
 
-def check_data(v: Tensor, acq: Acquisition, name: str = "v") -> Tensor:
-    """Validate x-t data against the acquisition: shape [..., nx, nt], real, finite."""
+def check_data(v: Tensor, acq: Acquisition, name: str = "v", finite: bool = True) -> Tensor:
+    """Validate x-t data against the acquisition: shape [..., nx, nt], real and (unless ``finite``
+    is False, for callers that check it on the way, as :func:`measured_lines` does) finite."""
     if not isinstance(v, Tensor):
         v = torch.as_tensor(np.asarray(v))
     if v.is_complex() or not v.is_floating_point():
@@ -92,11 +93,15 @@ def check_data(v: Tensor, acq: Acquisition, name: str = "v") -> Tensor:
             f"got {tuple(v.shape)}"
         )
     # a sum is NaN or inf when any value is (one cheap pass); only then count them
-    if not bool(torch.isfinite(v.detach().sum())):
-        n_bad = int((~torch.isfinite(v.detach())).sum())
-        if n_bad:
-            raise ValueError(f"{name} contains {n_bad} NaN or inf values")
+    if finite and not bool(torch.isfinite(v.detach().sum())):
+        _raise_if_not_finite(v, name)
     return v
+
+
+def _raise_if_not_finite(v: Tensor, name: str) -> None:
+    n_bad = int((~torch.isfinite(v.detach())).sum())
+    if n_bad:
+        raise ValueError(f"{name} contains {n_bad} NaN or inf values")
 
 
 def check_range(rng: Sequence[float], name: str, unit: str, nyquist: float) -> tuple[float, float]:
@@ -286,7 +291,7 @@ def twin_peaks(
     reaches the same two lines from the modal response without forming v.
     """
     acq = acquisition
-    v = check_data(v, acq)
+    v = check_data(v, acq, finite=False)  # measured_lines checks finiteness on its scan of v
     plan = cross_plan(acq, f_range, k_range)
     return plan.peaks(*measured_lines(v, plan)).reshape(v.shape[:-2])
 
@@ -296,10 +301,13 @@ def measured_lines(v: Tensor, plan: CrossPlan) -> tuple[Tensor, Tensor]:
 
     Peaks do not depend on the scale of v; magnitudes whose squared transforms could overflow or
     reach subnormals are brought to a unit peak first (the scale is a constant for autograd).
+    Raises ValueError when v holds NaN or inf (the scale, a max and a min, is then not finite).
     """
     acq = plan.acquisition
     ax, et, _, _ = plan.tensors(v.dtype, v.device)
-    scale = _scale(v)
+    scale, peak = _scale(v, with_peak=True)
+    if not bool(torch.isfinite(peak).all()):  # a max or min is NaN or inf when any value is
+        _raise_if_not_finite(v, "v")
     lo, hi = _SAFE_SCALE[v.dtype]
     if not bool(((scale >= lo) & (scale <= hi)).all()):
         v = v / scale
@@ -474,12 +482,14 @@ def _plan_tensors(plan: CrossPlan, dtype, device):
 _SAFE_SCALE = {torch.float32: (1e-12, 1e12), torch.float64: (1e-100, 1e100), torch.float16: (1e-2, 1e2)}
 
 
-def _scale(v: Tensor) -> Tensor:
-    """max |v| per acquisition [..., 1, 1] (1 where v is zero), detached."""
+def _scale(v: Tensor, with_peak: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+    """max |v| per acquisition [..., 1, 1] (1 where v is zero), detached; with ``with_peak`` also
+    max |v| itself (NaN or inf where v holds either)."""
     # min and max instead of abs().amax(): no temporary as large as v
     d = v.detach()
     m = torch.maximum(d.amax(dim=(-2, -1), keepdim=True), -d.amin(dim=(-2, -1), keepdim=True))
-    return torch.where(m > 0, m, torch.ones_like(m))
+    scale = torch.where(m > 0, m, torch.ones_like(m))
+    return (scale, m) if with_peak else scale
 
 
 def outward_fraction(v: Tensor, acquisition: Acquisition, f_range: Sequence[float]) -> Tensor:

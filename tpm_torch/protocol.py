@@ -342,7 +342,7 @@ def prior_features(v: Tensor, acquisition: Acquisition, grid: FeatureGrid = DEFA
     grid wavenumber likewise with f(k); zeros outside the band. Processing: :func:`prior_acquisition`.
     """
     acq = prior_acquisition(acquisition, grid)
-    v = check_data(torch.as_tensor(v), acq)
+    v = check_data(torch.as_tensor(v), acq, finite=False)  # measured_lines checks finiteness
     v = v.reshape(-1, acq.nx, acq.nt)
     b = v.shape[0]
     f_bins, k_bins, f_pos, k_pos = _prior_bins(acq, grid)
