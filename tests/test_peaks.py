@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from tpm_torch import TwinPeaks, add_noise, fk_spectrum, objective, twin_peaks
+from tpm_torch import Acquisition, TwinPeaks, add_noise, fk_spectrum, objective, twin_peaks
 
 
 def _plane_wave(acq, f0, k0, decay_t=None):
@@ -112,6 +112,12 @@ def test_bad_data(paper_acq):
             twin_peaks(v, paper_acq, (100, 500), (500, 1500))
         with pytest.raises(ValueError, match="1 NaN or inf"):
             prior_features(v, paper_acq)
+    # a 0.16 ms window shows none of the prior's frequencies (20-3000 Hz): no peak lines, still checked
+    short = Acquisition.from_grid(1e-3, 0.25e-3, 16, 0.0, 0.01e-3, 16)
+    v = torch.randn(2, 16, 16)
+    v[0, 1, 1] = float("nan")
+    with pytest.raises(ValueError, match="1 NaN or inf"):
+        prior_features(v, short)
     with pytest.raises(ValueError, match="real"):
         twin_peaks(
             torch.zeros(paper_acq.nx, paper_acq.nt, dtype=torch.complex64),

@@ -305,9 +305,10 @@ def measured_lines(v: Tensor, plan: CrossPlan) -> tuple[Tensor, Tensor]:
     """
     acq = plan.acquisition
     ax, et, _, _ = plan.tensors(v.dtype, v.device)
-    scale, peak = _scale(v, with_peak=True)
+    peak = _peak_abs(v)
     if not bool(torch.isfinite(peak).all()):  # a max or min is NaN or inf when any value is
         _raise_if_not_finite(v, "v")
+    scale = _unit(peak)
     lo, hi = _SAFE_SCALE[v.dtype]
     if not bool(((scale >= lo) & (scale <= hi)).all()):
         v = v / scale
@@ -482,14 +483,21 @@ def _plan_tensors(plan: CrossPlan, dtype, device):
 _SAFE_SCALE = {torch.float32: (1e-12, 1e12), torch.float64: (1e-100, 1e100), torch.float16: (1e-2, 1e2)}
 
 
-def _scale(v: Tensor, with_peak: bool = False) -> Tensor | tuple[Tensor, Tensor]:
-    """max |v| per acquisition [..., 1, 1] (1 where v is zero), detached; with ``with_peak`` also
-    max |v| itself (NaN or inf where v holds either)."""
+def _peak_abs(v: Tensor) -> Tensor:
+    """max |v| per acquisition [..., 1, 1], detached (NaN or inf where v holds either)."""
     # min and max instead of abs().amax(): no temporary as large as v
     d = v.detach()
-    m = torch.maximum(d.amax(dim=(-2, -1), keepdim=True), -d.amin(dim=(-2, -1), keepdim=True))
-    scale = torch.where(m > 0, m, torch.ones_like(m))
-    return (scale, m) if with_peak else scale
+    return torch.maximum(d.amax(dim=(-2, -1), keepdim=True), -d.amin(dim=(-2, -1), keepdim=True))
+
+
+def _unit(peak: Tensor) -> Tensor:
+    """The scale that brings a peak to 1 (1 where v is zero)."""
+    return torch.where(peak > 0, peak, torch.ones_like(peak))
+
+
+def _scale(v: Tensor) -> Tensor:
+    """max |v| per acquisition [..., 1, 1] (1 where v is zero), detached."""
+    return _unit(_peak_abs(v))
 
 
 def outward_fraction(v: Tensor, acquisition: Acquisition, f_range: Sequence[float]) -> Tensor:

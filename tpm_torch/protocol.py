@@ -348,6 +348,7 @@ def prior_features(v: Tensor, acquisition: Acquisition, grid: FeatureGrid = DEFA
     f_bins, k_bins, f_pos, k_pos = _prior_bins(acq, grid)
     out = v.new_zeros(b, grid.n_features)
     if f_bins.size == 0 or k_bins.size == 0:
+        check_data(v, acq)  # no measured_lines below to check finiteness
         return out
     plan = cross_plan_bins(acq, tuple(int(i) for i in f_bins), tuple(int(i) for i in k_bins))
     pk, lev_f, lev_k = plan.peaks(*measured_lines(v, plan), levels=True)
