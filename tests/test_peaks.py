@@ -241,3 +241,55 @@ def test_peak_smoothing_is_the_same_for_few_and_many_rows():
     for rows in (3, 140):  # both sides of the switch
         xs = x[:rows, :9].clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda t: _smooth(t, 1.0), (xs,))
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 1.0])
+def test_peak_gradient_from_the_bins_at_the_maximum_equals_the_full_spectrum_route(paper_acq, smoothing):
+    """With autograd, twin_peaks evaluates again only the bins its parabola reads (and their smoothing
+    taps, reflections at the line ends included); its values and gradient equal autograd through the
+    whole padded f-k spectrum (fk_spectrum, a reflect-padded conv1d, argmax and parabola written out)."""
+    acq = paper_acq.replace(peak_smoothing=smoothing, taper="tukey")
+    v0 = add_noise(
+        _plane_wave(acq, 300.0, 1000.0, decay_t=4e-3)[None].repeat(3, 1, 1),
+        0.3,
+        0.02,
+        generator=torch.Generator().manual_seed(5),
+    )
+    f_range, k_range = (20.0, 4000.0), (100.0, 11000.0)  # lines whose maxima lie near both ends too
+    v = v0.clone().requires_grad_(True)
+    pk = twin_peaks(v, acq, f_range, k_range)
+    wf = torch.linspace(1.0, 2.0, pk.f_of_k.shape[-1], dtype=v.dtype)
+    wk = torch.linspace(2.0, 1.0, pk.k_of_f.shape[-1], dtype=v.dtype)
+    (g,) = torch.autograd.grad((pk.f_of_k * wf).sum() + (pk.k_of_f * wk).sum() * 1e-3, v)
+
+    vr = v0.clone().requires_grad_(True)
+    f, k, mag = fk_spectrum(vr, acq)  # [3, nk, nf]
+    nfx, nft = acq.fft_shape
+
+    def search(lines, width):  # lines [..., n]: refined argmax over bins >= 1
+        n = lines.shape[-1]
+        if width > 0:
+            half = int(math.ceil(3 * width))
+            pad = min(half, n - 1)
+            w = torch.exp(-0.5 * (torch.arange(-half, half + 1, dtype=lines.dtype) / width) ** 2)
+            w = (w[half - pad : half + pad + 1] / w[half - pad : half + pad + 1].sum()).view(1, 1, -1)
+            flat = torch.nn.functional.pad(lines.reshape(-1, 1, n), (pad, pad), mode="reflect")
+            lines = torch.nn.functional.conv1d(flat, w).reshape(lines.shape)
+        i = torch.argmax(lines[..., 1:], -1, keepdim=True) + 1
+        y0, y1 = lines.gather(-1, i - 1)[..., 0], lines.gather(-1, i)[..., 0]
+        y2 = lines.gather(-1, (i + 1).clamp_max(n - 1))[..., 0]
+        den = y0 - 2 * y1 + y2
+        ok = (den < 0) & (i[..., 0] < n - 1)
+        delta = torch.where(ok, 0.5 * (y0 - y2) / torch.where(ok, den, -torch.ones_like(den)), 0 * den)
+        return i[..., 0] + delta.clamp(-0.5, 0.5)
+
+    kb = torch.round(pk.k / k[1]).long()
+    fb = torch.round(pk.f / f[1]).long()
+    f_of_k = search(mag[:, kb, :], smoothing * nft / acq.nt) * f[1]
+    k_of_f = search(mag[:, :, fb].transpose(1, 2), smoothing * nfx / acq.nx) * k[1]
+    (g_ref,) = torch.autograd.grad((f_of_k * wf).sum() + (k_of_f * wk).sum() * 1e-3, vr)
+    torch.testing.assert_close(pk.f_of_k, f_of_k, rtol=1e-10, atol=0)
+    torch.testing.assert_close(pk.k_of_f, k_of_f, rtol=1e-10, atol=0)
+    # some maxima lie within the smoothing's reach of both ends of their lines (the reflections)
+    assert bool((pk.f_of_k < 14 * f[1]).any()) and bool((pk.k_of_f > k[-14]).any())
+    torch.testing.assert_close(g, g_ref, rtol=0, atol=1e-9 * float(g_ref.abs().max()))

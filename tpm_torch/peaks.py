@@ -187,18 +187,22 @@ def fk_spectrum(v: Tensor, acq: Acquisition) -> tuple[Tensor, Tensor, Tensor]:
     return f, k, spec.abs()
 
 
-def _smooth(mag: Tensor, width_bins: float) -> Tensor:
-    """Gaussian smoothing (std ``width_bins``) along the last axis, edges reflected."""
-    if width_bins <= 0:
-        return mag
+def _smooth_taps(width_bins: float, n: int) -> tuple[tuple[float, ...], int]:
+    """Weights and half-width of the Gaussian smoothing (std ``width_bins``) of a line of n bins."""
     half = int(math.ceil(3 * width_bins))
-    n = mag.shape[-1]
     pad = min(half, n - 1)
     xs = np.arange(-half, half + 1, dtype=float)
     w = np.exp(-0.5 * (xs / width_bins) ** 2)
     if pad < half:
         w = w[half - pad : half + pad + 1]
-    weights = tuple((w / w.sum()).tolist())
+    return tuple((w / w.sum()).tolist()), pad
+
+
+def _smooth(mag: Tensor, width_bins: float) -> Tensor:
+    """Gaussian smoothing (std ``width_bins``) along the last axis, edges reflected."""
+    if width_bins <= 0:
+        return mag
+    weights, pad = _smooth_taps(width_bins, mag.shape[-1])
     return _Smooth.apply(mag, weights, pad)
 
 
@@ -376,17 +380,23 @@ class CrossPlan:
         def f_of_k(r: Tensor) -> tuple[Tensor, Tensor]:
             # FFT of the complex line re + i im at f >= 0 from one real FFT of both parts, which
             # are the contiguous rows of r: FFT(re) + i FFT(im), no complex copy of the line
-            h = torch.fft.rfft(r, n=nft, dim=-1)  # [b, 2 Nk, nft // 2 + 1]
-            a, b = h[:, :nk], h[:, nk:]
-            pos, top = _line_argmax(a.real - b.imag, a.imag + b.real, sm * nft / acq.nt)
+            def search(r_: Tensor) -> tuple[Tensor, bool]:
+                h = torch.fft.rfft(r_, n=nft, dim=-1)  # [b, 2 Nk, nft // 2 + 1]
+                a, b = h[:, :nk], h[:, nk:]
+                return _line_values(a.real - b.imag, a.imag + b.real, sm * nft / acq.nt)
+
+            pos, top = _line_peak(search, r, nk, nft, -1, sm * nft / acq.nt)
             return pos * self.df, top
 
         def k_of_f(c: Tensor) -> tuple[Tensor, Tensor]:
             # inverse FFT (e^{+ikx}: the outward quadrant) of re + i im at k >= 0, without its 1/n
             # (levels on the scale of the f(k) lines): conj(FFT(re)) + i conj(FFT(im))
-            h = torch.fft.rfft(c, n=nfx, dim=-1)  # [b, 2 Nf, nfx // 2 + 1]
-            a, b = h[:, :nf], h[:, nf:]
-            pos, top = _line_argmax(a.real + b.imag, b.real - a.imag, sm * nfx / acq.nx)
+            def search(c_: Tensor) -> tuple[Tensor, bool]:
+                h = torch.fft.rfft(c_, n=nfx, dim=-1)  # [b, 2 Nf, nfx // 2 + 1]
+                a, b = h[:, :nf], h[:, nf:]
+                return _line_values(a.real + b.imag, b.real - a.imag, sm * nfx / acq.nx)
+
+            pos, top = _line_peak(search, c, nf, nfx, +1, sm * nfx / acq.nx)
             return pos * self.dk, top
 
         # a few samples at a time: the padded spectra stay in cache and their memory is reused
@@ -402,16 +412,73 @@ class CrossPlan:
 _PEAK_CHUNK = 2**20  # complex spectrum elements per chunk
 
 
-def _line_argmax(re: Tensor, im: Tensor, smoothing_bins: float) -> tuple[Tensor, Tensor]:
-    """Refined argmax (bins >= 1) of |re + i im| along the last axis, and the magnitude there
-    (smoothed if so).
-
-    Without smoothing the search runs on the squared magnitude (same maximum) and only the three
-    values the parabola needs are square-rooted.
-    """
+def _line_values(re: Tensor, im: Tensor, smoothing_bins: float) -> tuple[Tensor, bool]:
+    """What the peak search of |re + i im| runs on along the last axis, and whether those values
+    are squares: the smoothed magnitude, or without smoothing the squared magnitude (same maximum;
+    only the three values the parabola needs are square-rooted)."""
     if smoothing_bins > 0:
-        return _refined(_smooth(_magnitude(re, im), smoothing_bins), lo=1, sqrt=False)
-    return _refined(torch.addcmul(re * re, im, im), lo=1, sqrt=True)
+        return _smooth(_magnitude(re, im), smoothing_bins), False
+    return torch.addcmul(re * re, im, im), True
+
+
+def _line_peak(search, r: Tensor, n_lines: int, n_fft: int, sign: int, smoothing_bins: float) -> tuple[Tensor, Tensor]:
+    """Refined peak (bins >= 1) and its value of the lines ``r`` [b, 2 L, n] (real parts, then
+    imaginary parts), whose spectra sum_t z(t) e^{sign i 2 pi m t / n_fft} ``search`` maps to the
+    values of the search.
+
+    The position depends on the data only through the values at the maximum and its two
+    neighbours, and those (smoothed) values only through a few bins around it. With autograd the
+    maximum is found without a graph and only those bins are evaluated again, by a direct DFT, so
+    the backward pass is a few small products instead of the adjoint of every padded transform.
+    """
+    if not (torch.is_grad_enabled() and r.requires_grad):
+        values, squared = search(r)
+        return _refined(values, lo=1, sqrt=squared)
+    with torch.no_grad():
+        values, _ = search(r)
+        idx = torch.argmax(values[..., 1:], dim=-1) + 1
+    del values
+    return _local_peak(r[:, :n_lines], r[:, n_lines:], idx, n_fft, sign, smoothing_bins)
+
+
+def _local_peak(
+    re: Tensor, im: Tensor, idx: Tensor, n_fft: int, sign: int, smoothing_bins: float
+) -> tuple[Tensor, Tensor]:
+    """The parabola of :func:`_refined` at the given maxima ``idx`` [b, L] of the lines
+    re + i im [b, L, n], from their spectra at the bins it needs alone (see :func:`_line_peak`)."""
+    n, nb = re.shape[-1], n_fft // 2 + 1
+    weights, pad = _smooth_taps(smoothing_bins, nb) if smoothing_bins > 0 else ((1.0,), 0)
+    width = min(nb, 3 + 2 * pad)
+    # a block of bins holding every bin the three (smoothed) values read, reflections included
+    start = (idx - 1 - pad).clamp(0, nb - width)
+    c_t, s_t = _block_dft(n, n_fft, sign, width, re.dtype, re.device)  # [n, width]
+    t = torch.arange(n, device=re.device)
+    # demodulate each line by its block's first bin: z e^{sign i 2 pi start t / n_fft}
+    phase = ((start[..., None] * t) % n_fft).to(torch.float64) * (2 * math.pi / n_fft)  # exact below 2 pi
+    cp, sp = torch.cos(phase).to(re.dtype), (sign * torch.sin(phase)).to(re.dtype)
+    dr, di = re * cp - im * sp, re * sp + im * cp
+    zr, zi = dr @ c_t - di @ s_t, dr @ s_t + di @ c_t  # [b, L, width]
+    mag = _magnitude(zr, zi)
+    three = torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(nb - 1)], -1)  # [b, L, 3]
+    taps = three[..., None] + torch.arange(-pad, pad + 1, device=re.device)  # [b, L, 3, taps]
+    taps = torch.where(taps < 0, -taps, taps)
+    taps = torch.where(taps > nb - 1, 2 * (nb - 1) - taps, taps)  # the reflection of _smooth
+    rel = (taps - start[..., None, None]).flatten(-2)
+    w = torch.tensor(weights, dtype=re.dtype, device=re.device)
+    vals = (torch.gather(mag, -1, rel).unflatten(-1, (3, -1)) * w).sum(-1)
+    prev, cur, nxt = vals.unbind(-1)
+    return _parabola(idx, prev, cur, nxt, nb, re.dtype), cur
+
+
+@lru_cache(maxsize=64)
+def _block_dft(n: int, n_fft: int, sign: int, width: int, dtype, device) -> tuple[Tensor, Tensor]:
+    """cos and sign * sin of 2 pi w t / n_fft for t < n, w < width: [n, width] each (cached)."""
+    wt = np.outer(np.arange(n), np.arange(width)) % n_fft * (2 * np.pi / n_fft)
+    with torch.inference_mode(False):
+        return (
+            torch.as_tensor(np.cos(wt), dtype=dtype, device=device),
+            torch.as_tensor(sign * np.sin(wt), dtype=dtype, device=device),
+        )
 
 
 def _magnitude(re: Tensor, im: Tensor) -> Tensor:
