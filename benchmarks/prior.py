@@ -3,10 +3,11 @@
     python benchmarks/prior.py [--model kv] [--cases 400] [--fit-cases 60] [--refine 200]
 
 Held-out cases drawn like real acquisitions: three protocols (the paper's grid, the paper's ex vivo
-window, the in vivo window) with finite pushes (axial std 2-10 mm, log-uniform), eq. 24 noise
-0.30 / 0.007, G0 1-10 kPa and tau 0.1-1.2 ms (log-uniform) for Kelvin-Voigt (spring-pot: G0 1-10
-kPa, alpha 0.1-0.8); plus fresh draws from the training protocol itself. For each: the prior alone
-with the axial push length told and unknown (median / p90 relative error, 1-, 2- and 3-sigma
+window, the in vivo window) with finite pushes (axial std 2-10 mm, log-uniform), eq. 24 noise 0.30 /
+0.007, G0 1-10 kPa and tau 0.1-1.2 ms (log-uniform) for Kelvin-Voigt (spring-pot: G0 1-10 kPa, alpha
+0.1-0.8; Maxwell: G0 1-10 kPa, tau 1-10 ms log-uniform; Zener: G0 1-10 kPa, Ginf 0.3-0.9 G0, beta
+200-2000 1/s log-uniform); plus fresh draws from the training protocol itself. For each: the prior
+alone with the axial push length told and unknown (median / p90 relative error, 1-, 2- and 3-sigma
 coverage in the prior's box space, the mean signed error (truth - estimate) in sigmas, which tells a
 bias from a too-narrow spread, how many estimates are flagged valid, and how many valid ones lie
 within 3 sigmas), beside the scatter of the full 3D TPM fit on the same cases. Then refinement from
@@ -41,6 +42,16 @@ def draw_truth(model: str, n: int, rng) -> dict[str, np.ndarray]:
     g0 = np.exp(rng.uniform(np.log(1000), np.log(10000), n))
     if model == "kv":
         return {"G0": g0, "tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n))}
+    if model == "maxwell":  # relaxation times whose viscosity the 20-1500 Hz bands of the protocols see
+        return {"G0": g0, "tau": np.exp(rng.uniform(np.log(1e-3), np.log(10e-3), n))}
+    if model == "zener":  # relaxed modulus 30-90 % of G0, relaxation rates inside the bands (30-300 Hz)
+        return {
+            "G0": g0,
+            "Ginf": g0 * rng.uniform(0.3, 0.9, n),
+            "beta": np.exp(rng.uniform(np.log(200.0), np.log(2000.0), n)),
+        }
+    if model != "springpot":
+        raise SystemExit(f"benchmarks/prior.py has no test distribution for model {model!r}")
     return {"G0": g0, "alpha": rng.uniform(0.1, 0.8, n)}
 
 
@@ -232,7 +243,11 @@ def main() -> None:
     # throughput: predict on a batch of paper-grid acquisitions, peak extraction included
     b = 2048
     g0 = torch.tensor(np.exp(np.random.default_rng(9).uniform(np.log(1000), np.log(10000), b)), dtype=torch.float32)
-    other = {"tau": torch.full((b,), 4e-4)} if args.model == "kv" else {"alpha": torch.full((b,), 0.4)}
+    other = {
+        "kv": {"tau": torch.full((b,), 4e-4)},
+        "maxwell": {"tau": torch.full((b,), 3e-3)},
+        "zener": {"Ginf": 0.5 * g0, "beta": torch.full((b,), 600.0)},
+    }.get(args.model, {"alpha": torch.full((b,), 0.4)})
     vb = simulate(args.model, {"G0": g0, **other}, acq)
     prior.predict(vb[:64], acq, warn=False)
     times = []
