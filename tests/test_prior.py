@@ -95,7 +95,7 @@ def test_ensemble_is_the_mixture_of_its_members(tmp_path):
         PriorEnsemble(F, 2, (16,), members=1)
 
 
-@pytest.mark.parametrize("model", ["kv", "springpot"])
+@pytest.mark.parametrize("model", ["kv", "springpot", "maxwell"])
 def test_shipped_checkpoint_metadata(model):
     cfg = json.loads(LearnedPrior.find(model).with_suffix(".json").read_text())
     assert cfg["model"] == model
@@ -110,11 +110,11 @@ def _held_out(model, n, seed, grid=(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150)):
     """Noisy cases with finite pushes (2-10 mm), drawn like the benchmark's (another seed)."""
     rng = np.random.default_rng(seed)
     g0 = np.exp(rng.uniform(np.log(1000), np.log(10000), n))
-    other = (
-        {"tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n))}
-        if model == "kv"
-        else {"alpha": rng.uniform(0.1, 0.8, n)}
-    )
+    other = {
+        "kv": lambda: {"tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n))},
+        "maxwell": lambda: {"tau": np.exp(rng.uniform(np.log(1e-3), np.log(10e-3), n))},
+        "springpot": lambda: {"alpha": rng.uniform(0.1, 0.8, n)},
+    }[model]()
     truth = {"G0": g0, **other}
     sz = np.exp(rng.uniform(np.log(2e-3), np.log(10e-3), n))
     cases = []
@@ -148,6 +148,23 @@ def test_shipped_kv_prior_accuracy_and_coverage(grid):
     us = torch.stack([e.u_sigma[0] for e in est])
     cover = ((ut - um).abs() <= us).double().mean(0)
     assert bool(((cover > 0.5) & (cover < 0.9)).all()), cover
+    assert all(bool(e.valid[0]) for e in est)
+
+
+def test_shipped_maxwell_prior_accuracy_and_coverage():
+    """64 held-out noisy finite-push Maxwell cases on the paper grid: G0 to about 1 %, tau (which
+    the 100-1500 Hz band sees only through a small loss) to tens of percent, and a G0 interval that
+    covers the truth about as often as it should."""
+    prior = LearnedPrior.load("maxwell")
+    truth, cases = _held_out("maxwell", 64, 321)
+    est = [prior.predict(v, a, warn=False) for v, a in cases]
+    err = {n: np.abs(np.array([float(e.params[n][0]) for e in est]) / truth[n] - 1) for n in prior.names}
+    assert np.median(err["G0"]) < 0.02 and np.median(err["tau"]) < 0.3, {n: np.median(x) for n, x in err.items()}
+    ut = to_box({k: torch.as_tensor(v) for k, v in truth.items()}, prior.prior, prior.names)
+    um = torch.stack([e.u_mean[0] for e in est])
+    us = torch.stack([e.u_sigma[0] for e in est])
+    cover = ((ut - um).abs() <= us).double().mean(0)
+    assert 0.45 < float(cover[0]) < 0.85 and 0.5 < float(cover[1]) < 0.98, cover
     assert all(bool(e.valid[0]) for e in est)
 
 
