@@ -152,11 +152,15 @@ def main() -> None:
     n_fit = min(args.fit_cases, args.cases)
     print("## Prior alone on held-out cases (noise 0.30 / 0.007, finite push 2-10 mm)\n")
     half = 100 * np.sqrt(0.68 * 0.32 / args.cases)
+    beside = (
+        "The 3D TPM fit was not run (--no-fits)."
+        if args.no_fits
+        else f"Beside it, the 3D TPM fit of the first {n_fit} of these cases with the true axial push length "
+        "and the fit's defaults (automatic ranges, Tukey window, one cell of peak smoothing; grid start)."
+    )
     print(
         f"{args.cases} cases per protocol (a 68 % coverage is measured to +-{half:.1f} points, one binomial "
-        f"standard deviation). Beside it, the 3D TPM fit of the first {n_fit} of these cases with the true "
-        "axial push length and the fit's "
-        "defaults (automatic ranges, Tukey window, one cell of peak smoothing; grid start). The mean signed "
+        f"standard deviation). {beside} The mean signed "
         "error is (truth - estimate) / sigma in the box space: near 0 for an unbiased estimate, and a "
         "coverage below 68 % with a mean far from 0 is a bias rather than a too-narrow spread.\n"
     )
@@ -193,7 +197,7 @@ def main() -> None:
     print(
         f"\nOver the three protocols: {v_all.sum()}/{v_all.size} estimates flagged valid, "
         f"{100 * np.all(np.abs(z_all[v_all]) <= 3, axis=1).mean():.1f} % of them within 3 sigmas of the truth "
-        "(both parameters).\n"
+        f"({'both parameters' if len(names) == 2 else f'all {len(names)} parameters'}).\n"
     )
 
     # out of the domain: each flagged with its reason

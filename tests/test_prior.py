@@ -95,7 +95,7 @@ def test_ensemble_is_the_mixture_of_its_members(tmp_path):
         PriorEnsemble(F, 2, (16,), members=1)
 
 
-@pytest.mark.parametrize("model", ["kv", "springpot", "maxwell"])
+@pytest.mark.parametrize("model", ["kv", "springpot", "maxwell", "zener"])
 def test_shipped_checkpoint_metadata(model):
     cfg = json.loads(LearnedPrior.find(model).with_suffix(".json").read_text())
     assert cfg["model"] == model
