@@ -436,7 +436,7 @@ def _line_peak(search, r: Tensor, n_lines: int, n_fft: int, sign: int, smoothing
         return _refined(values, lo=1, sqrt=squared)
     with torch.no_grad():
         values, _ = search(r)
-        idx = torch.argmax(values[..., 1:], dim=-1) + 1
+        idx = _argmax_from(values, 1)
     del values
     return _local_peak(r[:, :n_lines], r[:, n_lines:], idx, n_fft, sign, smoothing_bins)
 
@@ -459,8 +459,7 @@ def _local_peak(
     dr, di = re * cp - im * sp, re * sp + im * cp
     zr, zi = dr @ c_t - di @ s_t, dr @ s_t + di @ c_t  # [b, L, width]
     mag = _magnitude(zr, zi)
-    three = torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(nb - 1)], -1)  # [b, L, 3]
-    taps = three[..., None] + torch.arange(-pad, pad + 1, device=re.device)  # [b, L, 3, taps]
+    taps = _around(idx, nb)[..., None] + torch.arange(-pad, pad + 1, device=re.device)  # [b, L, 3, taps]
     taps = torch.where(taps < 0, -taps, taps)
     taps = torch.where(taps > nb - 1, 2 * (nb - 1) - taps, taps)  # the reflection of _smooth
     rel = (taps - start[..., None, None]).flatten(-2)
@@ -492,11 +491,20 @@ def _refined(values: Tensor, lo: int, sqrt: bool) -> tuple[Tensor, Tensor]:
     """(refined argmax, value at the maximum) of ``values`` (or of their square roots) along the
     last axis, searched over indices >= lo; square roots are taken at three points only."""
     n = values.shape[-1]
-    idx = torch.argmax(values[..., lo:], dim=-1) + lo
-    three = torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(n - 1)], -1)
-    pts = torch.gather(values, -1, three)
+    idx = _argmax_from(values, lo)
+    pts = torch.gather(values, -1, _around(idx, n))
     prev, cur, nxt = (pts.clamp_min(0).sqrt() if sqrt else pts).unbind(-1)
     return _parabola(idx, prev, cur, nxt, n, values.dtype), cur
+
+
+def _argmax_from(values: Tensor, lo: int) -> Tensor:
+    """Index of the maximum along the last axis among indices >= lo."""
+    return torch.argmax(values[..., lo:], dim=-1) + lo
+
+
+def _around(idx: Tensor, n: int) -> Tensor:
+    """The maximum and its two neighbours, clamped to [0, n - 1]: [..., 3]."""
+    return torch.stack([(idx - 1).clamp_min(0), idx, (idx + 1).clamp_max(n - 1)], -1)
 
 
 def _parabola(idx: Tensor, prev: Tensor, cur: Tensor, nxt: Tensor, n: int, dtype) -> Tensor:
