@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tpm_torch import SWEData, fit, simulate
+from tpm_torch import SWEData, add_noise, fit, landscape, simulate
 from tpm_torch.fitting.refine import assess, verify
 from tpm_torch.optim import STATUS, batched_lbfgs
 
@@ -138,9 +138,25 @@ def kv_data(paper_acq):
 def test_fit_success_is_a_verified_minimum(kv_data):
     r = fit(kv_data, "kv", init="grid", uncertainty="none")
     assert r.success and r.status == "converged" and r.verification["passed"]
-    # checkable: every compass neighbour at +-1 % is higher than the end point
     assert r.verification["lowest_neighbour"] >= r.fun
-    assert r.verification["neighbours"] == 8
+    assert r.verification["neighbours"] == 4
+
+
+def test_verification_repeats_with_landscape(paper_acq):
+    """The compass check of a noisy fit, repeated independently on a landscape grid at +-1 %."""
+    v = simulate("kv", {"G0": torch.tensor([3000.0], dtype=D), "tau": torch.tensor([4e-4], dtype=D)}, paper_acq)
+    v = add_noise(v, 0.30, 0.007, generator=torch.Generator().manual_seed(5))[0]
+    d = SWEData(v.numpy(), paper_acq.x_array(), paper_acq.t_array())
+    r = fit(d, "kv", init="grid", uncertainty="none")
+    assert r.success and 1e-3 < r.fun < 0.1
+    s = np.exp([-0.01, 0.0, 0.01])
+    grid = {"G0": r.params["G0"] * s, "tau": r.params["tau"] * s}
+    land = landscape(d, "kv", grid, r.f_range, r.k_range, max_wave_speed=r.verification["max_wave_speed"])
+    obj = land["objective"]
+    assert obj[1, 1] == pytest.approx(r.fun, rel=1e-9)
+    axis = np.array([obj[0, 1], obj[2, 1], obj[1, 0], obj[1, 2]])
+    assert axis.min() == pytest.approx(r.verification["lowest_neighbour"], rel=1e-9)
+    assert (axis > r.fun).all()
 
 
 @pytest.mark.filterwarnings("ignore:poor fit")

@@ -370,21 +370,33 @@ class LearnedPrior:
     def predict_data(self, datasets, push: Mapping[str, Any], push_sigma_z_known: bool = True) -> PriorEstimate:
         """Estimates for a list of SWEData with the push ``push`` (push_duration, push_sigma,
         push_sigma_z, density, SI): one :class:`PriorEstimate` for all of them, in order."""
-        parts = [
-            self.predict(d.v, d.acquisition(**push), push_sigma_z_known=push_sigma_z_known, warn=False)
-            for d in datasets
-        ]
+        # one batch per acquisition (a pipeline's datasets mostly share one grid)
+        groups: dict[Any, tuple[Acquisition, list[int]]] = {}
+        for i, d in enumerate(datasets):
+            acq = d.acquisition(**push)
+            groups.setdefault(acq.key(), (acq, []))[1].append(i)
+        parts, order = [], []
+        for acq, idx in groups.values():
+            v = np.stack([np.asarray(datasets[i].v) for i in idx])
+            parts.append(self.predict(v, acq, push_sigma_z_known=push_sigma_z_known, warn=False))
+            order += idx
+        back = torch.argsort(torch.tensor(order))
+
+        def cat(ts: list[Tensor]) -> Tensor:
+            return torch.cat(ts)[back]
+
+        reasons = [r for p in parts for r in p.reasons]
         out = PriorEstimate(
-            params={n: torch.cat([p.params[n] for p in parts]) for n in self.names},
-            std={n: torch.cat([p.std[n] for p in parts]) for n in self.names},
+            params={n: cat([p.params[n] for p in parts]) for n in self.names},
+            std={n: cat([p.std[n] for p in parts]) for n in self.names},
             interval={
-                n: (torch.cat([p.interval[n][0] for p in parts]), torch.cat([p.interval[n][1] for p in parts]))
+                n: (cat([p.interval[n][0] for p in parts]), cat([p.interval[n][1] for p in parts]))
                 for n in self.names
             },  # fmt: skip
-            valid=torch.cat([p.valid for p in parts]),
-            reasons=[r for p in parts for r in p.reasons],
-            u_mean=torch.cat([p.u_mean for p in parts]),
-            u_sigma=torch.cat([p.u_sigma for p in parts]),
+            valid=cat([p.valid for p in parts]),
+            reasons=[reasons[int(j)] for j in back],
+            u_mean=cat([p.u_mean for p in parts]),
+            u_sigma=cat([p.u_sigma for p in parts]),
         )
         bad = [r for r in out.reasons if r]
         if bad:

@@ -20,7 +20,7 @@ from ..io import SWEData
 from ..optim import STATUS, batched_lbfgs
 from ..rheology import RheologyModel, get_model
 from .options import FitOptions
-from .problem import DTYPE, Objective, build_objective
+from .problem import DTYPE, Objective, build_objective, wave_speed_needed
 from .quality import assess_quality
 from .result import FitResult
 from .starts import starts, theta_of_u, u_of_theta
@@ -57,7 +57,13 @@ class Verification:
     n_neighbours: int
 
 
-def _offsets(p: int) -> Tensor:
+def _offsets(p: int, stencil: str = "full") -> Tensor:
+    """Neighbour directions: every corner, edge and face of the unit cube (3^P - 1, ``"full"``)
+    or the 2P coordinate directions (``"axes"``, a positive spanning set: where the objective is
+    smooth and not stationary, one of them descends for a small enough step)."""
+    if stencil == "axes":
+        eye = torch.eye(p, dtype=DTYPE)
+        return torch.cat([eye, -eye])
     offs = torch.stack(torch.meshgrid(*([torch.tensor([-1.0, 0.0, 1.0], dtype=DTYPE)] * p), indexing="ij"), -1)
     offs = offs.reshape(-1, p)
     return offs[offs.abs().sum(-1) > 0]
@@ -72,12 +78,12 @@ def _own_bins(peaks, term, j: int):
 
 
 @torch.no_grad()
-def _neighbour_losses(obj: Objective, u: Tensor, rows: Tensor, h: float) -> tuple[Tensor, Tensor]:
-    """Losses [n, M] and points [n, M, P] of the 3^P - 1 compass neighbours (search-coordinate step h)
-    of the problem rows ``rows`` [n] at u [n, P]."""
+def _neighbour_losses(obj: Objective, u: Tensor, rows: Tensor, h: float, stencil: str) -> tuple[Tensor, Tensor]:
+    """Losses [n, M] and points [n, M, P] of the M compass neighbours (search-coordinate step h,
+    directions of ``stencil``) of the problem rows ``rows`` [n] at u [n, P]."""
     mdl, bnd = obj.model, obj.bounds
     n, p = u.shape
-    offs = _offsets(p)
+    offs = _offsets(p, stencil)
     m = offs.shape[0]
     theta = theta_of_u(mdl, bnd, u)
     cand = u_of_theta(mdl, bnd, (theta[:, None, :] + h * offs[None]).reshape(-1, p))
@@ -85,8 +91,11 @@ def _neighbour_losses(obj: Objective, u: Tensor, rows: Tensor, h: float) -> tupl
     return obj.expanded(m).loss(cand, exp_rows).view(n, m), cand.view(n, m, p)
 
 
-def compass(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, h: float, passes: int, final_check: bool):
-    """Compass search at step h for the rows selected by the mask ``rows`` [B].
+def compass(
+    obj: Objective, u: Tensor, f: Tensor, rows: Tensor, h: float, passes: int, final_check: bool, stencil: str = "full"
+):
+    """Compass search at step h (directions of ``stencil``, see :func:`_offsets`) for the rows
+    selected by the mask ``rows`` [B].
 
     Each pass evaluates the neighbours of the active rows and moves each to its lowest neighbour
     where that is lower; rows that did not move drop out. With ``final_check`` the last pass only
@@ -96,14 +105,14 @@ def compass(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, h: float, passes
     u, f = u.clone(), f.clone()
     moved = torch.zeros(n, dtype=torch.long)
     nfev = torch.zeros(n, dtype=torch.long)
-    m = _offsets(u.shape[1]).shape[0]
+    m = _offsets(u.shape[1], stencil).shape[0]
     last = torch.full((n, m), math.nan, dtype=DTYPE)
     active = rows.clone()
     for k in range(passes):
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
-        fc, cand = _neighbour_losses(obj, u[idx], idx, h)
+        fc, cand = _neighbour_losses(obj, u[idx], idx, h, stencil)
         nfev[idx] += m
         last[idx] = fc
         if final_check and k == passes - 1:
@@ -122,9 +131,10 @@ def compass(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, h: float, passes
 
 
 def verify(obj: Objective, u: Tensor, f: Tensor, h: float = VERIFY_STEP, moves: int = 4) -> Verification:
-    """Compass check at step h: move to a lower neighbour (at most ``moves`` times), then check."""
+    """Compass check at step h along the 2P coordinate directions: move to a lower neighbour (at
+    most ``moves`` times), then check. (The polish before it searches all 3^P - 1 directions.)"""
     n = u.shape[0]
-    u2, f2, moved, nfev, last = compass(obj, u, f, torch.ones(n, dtype=torch.bool), h, moves + 1, True)
+    u2, f2, moved, nfev, last = compass(obj, u, f, torch.ones(n, dtype=torch.bool), h, moves + 1, True, "axes")
     finite = torch.isfinite(last).all(1)
     lowest = torch.where(torch.isfinite(last), last, torch.full_like(last, math.inf)).min(1).values
     passed = finite & (lowest >= f2 * (1 - _LOWER)) & torch.isfinite(f2)
@@ -272,6 +282,8 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     obj, choices = build_objective(problems, mdl, options)
     bnd = obj.bounds
     n_prob, p = obj.n, len(mdl.parameters)
+    # the simulator's wave-speed limit (what tpm.landscape needs to repeat the verification)
+    c_max = wave_speed_needed(mdl, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
     u0, methods = starts(obj, problems, options)
     n_s = u0.shape[1]
     expanded = obj.expanded(n_s)
@@ -375,6 +387,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
                     if math.isfinite(float(ver.lowest[i]))
                     else None,
                     "passed": bool(ver.passed[i]),
+                    "max_wave_speed": c_max,
                 },
             )
         )

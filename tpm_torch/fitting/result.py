@@ -11,9 +11,11 @@ __all__ = ["FitResult", "SUCCESS_DEFINITION"]
 
 SUCCESS_DEFINITION = """\
 ``success`` is True only for a verified local minimum inside the bounds: after the refinement, the
-objective at each of the 3^P - 1 compass neighbours of the end point (every parameter moved by -h, 0
+objective at each of the 2P compass neighbours of the end point (one parameter at a time moved by -h
 or +h in its search coordinate: the logarithm for positive parameters, h = 0.01, i.e. +-1 %; the
 value itself for bounded ones such as alpha, h = 0.01) is finite and no lower than at the end point.
+(The 2P coordinate directions span every direction positively: where the objective is smooth and
+not stationary, one of them descends for a small enough step.)
 Anything else is ``success=False`` with a message that says which: a neighbour still lower after the
 last allowed move, the objective flat around the end point (the peaks do not determine the
 parameters), the L-BFGS iteration limit, a non-finite objective, or an end point on a bound."""
@@ -41,7 +43,8 @@ class FitResult:
         ``"non_finite"`` or ``"on_bound"``.
     nit, nfev : int
         Iterations (L-BFGS iterations and compass moves) and objective evaluations (line searches
-        and compass neighbours included; the grid of starts excluded).
+        and compass neighbours included; the grid of starts and the 2P evaluations of the
+        Gauss-Newton matrix that starts L-BFGS excluded).
     init : dict
         ``{"method": "grid" | "learned" | "explicit", "params": {...}, "n_starts": S}``: the start that
         led to the result, and how many starts were refined.
@@ -59,7 +62,8 @@ class FitResult:
         peak curve far larger than the fitted curve's), ``poor`` and ``notes`` (why it is poor).
     verification : dict
         The compass check of the end point: ``step`` (h), ``neighbours``, ``lowest_neighbour``
-        (objective, eq. 23), ``passed``.
+        (objective, eq. 23), ``passed`` and ``max_wave_speed`` (m/s, the simulator's limit; give it to
+        :func:`tpm_torch.landscape` to repeat the check).
     ranges : dict
         ``{"f": [lo, hi], "k": [lo, hi], "how": ...}``: the matching ranges (Hz, rad/m) and how
         they were chosen ("given", or the tests of the automatic choice).
