@@ -389,10 +389,7 @@ class LearnedPrior:
         out = PriorEstimate(
             params={n: cat([p.params[n] for p in parts]) for n in self.names},
             std={n: cat([p.std[n] for p in parts]) for n in self.names},
-            interval={
-                n: (cat([p.interval[n][0] for p in parts]), cat([p.interval[n][1] for p in parts]))
-                for n in self.names
-            },  # fmt: skip
+            interval={n: tuple(cat([p.interval[n][j] for p in parts]) for j in (0, 1)) for n in self.names},
             valid=cat([p.valid for p in parts]),
             reasons=[reasons[int(j)] for j in back],
             u_mean=cat([p.u_mean for p in parts]),
