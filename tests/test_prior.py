@@ -114,6 +114,10 @@ def _held_out(model, n, seed, grid=(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150)):
         "kv": lambda: {"tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n))},
         "maxwell": lambda: {"tau": np.exp(rng.uniform(np.log(1e-3), np.log(10e-3), n))},
         "springpot": lambda: {"alpha": rng.uniform(0.1, 0.8, n)},
+        "zener": lambda: {
+            "Ginf": g0 * rng.uniform(0.3, 0.9, n),
+            "beta": np.exp(rng.uniform(np.log(200.0), np.log(2000.0), n)),
+        },
     }[model]()
     truth = {"G0": g0, **other}
     sz = np.exp(rng.uniform(np.log(2e-3), np.log(10e-3), n))
@@ -151,20 +155,32 @@ def test_shipped_kv_prior_accuracy_and_coverage(grid):
     assert all(bool(e.valid[0]) for e in est)
 
 
-def test_shipped_maxwell_prior_accuracy_and_coverage():
-    """64 held-out noisy finite-push Maxwell cases on the paper grid: G0 to about 1 %, tau (which
-    the 100-1500 Hz band sees only through a small loss) to tens of percent, and a G0 interval that
-    covers the truth about as often as it should."""
-    prior = LearnedPrior.load("maxwell")
-    truth, cases = _held_out("maxwell", 64, 321)
+@pytest.mark.parametrize(
+    "model, median_below, cover_within",
+    [
+        # tau is seen by the 100-1500 Hz band only through a small loss: tens of percent
+        ("maxwell", {"G0": 0.02, "tau": 0.3}, {"G0": (0.45, 0.85), "tau": (0.5, 0.98)}),
+        (
+            "zener",
+            {"G0": 0.02, "Ginf": 0.25, "beta": 0.35},
+            {"G0": (0.4, 0.85), "Ginf": (0.45, 0.95), "beta": (0.45, 0.95)},
+        ),
+    ],
+)
+def test_shipped_prior_accuracy_and_coverage(model, median_below, cover_within):
+    """64 held-out noisy finite-push cases on the paper grid: median errors and how often the
+    one-sigma interval covers the truth."""
+    prior = LearnedPrior.load(model)
+    truth, cases = _held_out(model, 64, 321)
     est = [prior.predict(v, a, warn=False) for v, a in cases]
     err = {n: np.abs(np.array([float(e.params[n][0]) for e in est]) / truth[n] - 1) for n in prior.names}
-    assert np.median(err["G0"]) < 0.02 and np.median(err["tau"]) < 0.3, {n: np.median(x) for n, x in err.items()}
+    medians = {n: float(np.median(x)) for n, x in err.items()}
+    assert all(medians[n] < lim for n, lim in median_below.items()), medians
     ut = to_box({k: torch.as_tensor(v) for k, v in truth.items()}, prior.prior, prior.names)
     um = torch.stack([e.u_mean[0] for e in est])
     us = torch.stack([e.u_sigma[0] for e in est])
-    cover = ((ut - um).abs() <= us).double().mean(0)
-    assert 0.45 < float(cover[0]) < 0.85 and 0.5 < float(cover[1]) < 0.98, cover
+    cover = dict(zip(prior.names, ((ut - um).abs() <= us).double().mean(0).tolist()))
+    assert all(lo < cover[n] < hi for n, (lo, hi) in cover_within.items()), cover
     assert all(bool(e.valid[0]) for e in est)
 
 
