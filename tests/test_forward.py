@@ -422,6 +422,57 @@ def test_factorised_modal_velocity_matches_the_closed_form(window):
     assert float(((got - ref).abs() / scale).max()) < 1e-12
 
 
+@pytest.mark.parametrize("window", sorted(_WINDOWS))
+def test_factorised_modal_velocity_gradient_matches_the_closed_form(window):
+    """The analytic backward of the factors (derivatives from the C and S values, a power series
+    near critical damping and t = 0) against autograd through the closed-form g(t) - g(t - T),
+    for every damping regime (tau = 0 included)."""
+    from tpm_torch.forward import get_simulator, kv_modal_velocity
+
+    acq = _WINDOWS[window][0]
+    sim = get_simulator(acq, "kv", 2, "auto", torch.float64)
+    c2 = torch.tensor([0.5, 2.0, 8.0, 45.0, 2.0, 2.0], dtype=torch.float64, requires_grad=True)
+    tau = torch.tensor([2e-3, 5e-4, 1e-4, 1e-6, 0.0, 1e-2], dtype=torch.float64, requires_grad=True)
+    t = torch.tensor(acq.t_array())
+    weight = torch.randn(6, acq.nt, sim.kappa.numel(), dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+
+    def g(tt):
+        return kv_impulse_response(sim.kappa, c2, tau, tt.clamp_min(0)) * (tt > 0)[None, :, None]
+
+    ref = torch.autograd.grad(((g(t) - g(t - acq.push_duration)) * weight).sum(), (c2, tau))
+    got = torch.autograd.grad((kv_modal_velocity(sim.kappa, c2, tau, sim.blocks) * weight).sum(), (c2, tau))
+    for r, x in zip(ref, got):
+        assert float(((x - r).abs() / r.abs()).max()) < 1e-11
+
+
+def test_modal_velocity_gradient_at_critical_damping():
+    """A medium critically damped at one mode of the quadrature (b = 0 to rounding), where the
+    closed form's own derivative cancels (sin(q t) / q with q -> 0): the gradient equals the mean
+    of the closed form's just below and just above critical damping, where it is well conditioned."""
+    from tpm_torch.forward import get_simulator, kv_modal_velocity
+
+    acq = Acquisition.paper()
+    sim = get_simulator(acq, "kv", 2, "auto", torch.float64)
+    tau_c = 2.0 / (math.sqrt(2.0) * float(sim.kappa[sim.kappa.numel() // 3]))
+    t = torch.tensor(acq.t_array())
+    weight = torch.randn(1, acq.nt, sim.kappa.numel(), dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+
+    def grads(tau_value, route):
+        c2 = torch.tensor([2.0], dtype=torch.float64, requires_grad=True)
+        tau = torch.tensor([tau_value], dtype=torch.float64, requires_grad=True)
+        if route == "factors":
+            m = kv_modal_velocity(sim.kappa, c2, tau, sim.blocks)
+        else:
+            g = kv_impulse_response(sim.kappa, c2, tau, t.clamp_min(0)) * (t > 0)[None, :, None]
+            tt = t - acq.push_duration
+            m = g - kv_impulse_response(sim.kappa, c2, tau, tt.clamp_min(0)) * (tt > 0)[None, :, None]
+        return np.array([float(x) for x in torch.autograd.grad((m * weight).sum(), (c2, tau))])
+
+    got = grads(tau_c, "factors")
+    ref = 0.5 * (grads(tau_c * (1 - 1e-5), "closed") + grads(tau_c * (1 + 1e-5), "closed"))
+    assert np.abs(got / ref - 1).max() < 1e-7, (got, ref)
+
+
 def test_modal_response_holds_no_subnormal_numbers():
     """Lightly damped high-kappa modes (the Kelvin-Voigt reference of a spring-pot's frequency route)
     decay through the float32 range along the addition-formula series; subnormal numbers there

@@ -232,12 +232,17 @@ class Acquisition:
         Equality and the hash both use this key, so equal acquisitions hash alike (grids rebuilt
         from start/step/count, or read back from a file, differ only in the last bits).
         """
+        cached = self.__dict__.get("_key")
+        if cached is not None:  # frozen: the key never changes (hashing is on every cache lookup)
+            return cached
         out = []
         for f in fields(self):
             if f.name in ("x", "t") or not f.init:
                 continue
             out.append(getattr(self, f.name))
-        return tuple(_canonical(v) for v in (self.x0, self.dx, self.nx, self.t0, self.dt, self.nt, *out))
+        key = tuple(_canonical(v) for v in (self.x0, self.dx, self.nx, self.t0, self.dt, self.nt, *out))
+        object.__setattr__(self, "_key", key)
+        return key
 
     def __hash__(self) -> int:
         return hash(self.key())

@@ -302,21 +302,9 @@ def _series(c0: Tensor, s0: Tensor, ch: Tensor, sh: Tensor, b: Tensor, n: int) -
     C(t + h) = C(t) C(h) - b S(t) S(h) and S(t + h) = S(t) C(h) + C(t) S(h).
 
     The known points are advanced by the span known so far (doubling), so n points take log2(n)
-    batched steps.
+    batched steps, written into preallocated outputs. Not differentiable by autograd (see
+    :func:`kv_modal_factors` for the gradient).
     """
-    if _needs_grad(c0, s0, ch, sh, b):
-        cs, ss = [c0[None]], [s0[None]]
-        known = 1
-        while known < n:
-            take = min(known, n - known)
-            c, s_ = torch.cat(cs)[:take], torch.cat(ss)[:take]
-            cs.append(_flushed(c * ch - b * s_ * sh))
-            ss.append(_flushed(s_ * ch + c * sh))
-            known += take
-            if known < n:
-                ch, sh = _flushed(ch * ch - b * sh * sh), _flushed(2.0 * ch * sh)
-        return torch.cat(cs), torch.cat(ss)
-    # no autograd: write into preallocated outputs (no concatenation copies)
     cs = c0.new_empty(n, *c0.shape)
     ss = c0.new_empty(n, *c0.shape)
     cs[0], ss[0] = c0, s0
@@ -345,11 +333,6 @@ def _flush_(t: Tensor) -> Tensor:
     return t.masked_fill_(t.abs() < _TINY_ROOT[t.dtype], 0.0)
 
 
-def _flushed(t: Tensor) -> Tensor:
-    """:func:`_flush_` out of place (differentiable; zero gradient where flushed)."""
-    return torch.where(t.abs() < _TINY_ROOT[t.dtype], 0.0, t)
-
-
 def _needs_grad(*tensors: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
@@ -365,24 +348,51 @@ def kv_modal_factors(
     every other value follows from the addition formula, whose step matrix has eigenvalues
     e^{-lambda h} <= 1 in every damping regime (no growth of rounding errors).
 
+    Differentiable in c2 and tau: every factor is C or S of :func:`damped_pair` at a known time, and
+    their derivatives follow from the values themselves (:func:`_pair_sensitivities`), so the
+    backward pass is a few elementwise passes instead of the adjoint of each recurrence step.
+
     Returns
     -------
     (U, W, C_in, S_in) : Tensors [NA, B, nk], [NA, B, nk], [L, B, nk], [L, B, nk] (time outermost)
     """
-    ln, dt = blocks.length, blocks.dt
-    times = [dt, ln * dt]
+    if torch.is_grad_enabled() and kappa.requires_grad:
+        raise ValueError("kv_modal_factors: gradients with respect to kappa are not implemented (c2 and tau only)")
+    if _needs_grad(c2, tau):
+        return _KVModalFactors.apply(kappa, c2, tau, blocks)
+    with torch.no_grad():
+        c_in, s_in, cb, sb = _kv_factor_series(kappa, c2, tau, blocks)
+        return (*_block_starts(cb, sb, blocks), c_in, s_in)
+
+
+def _factor_times(blocks: TimeBlocks) -> list[float]:
+    """dt, the block step L dt, then each range start (and for a push-off range, start - T)."""
+    times = [blocks.dt, blocks.length * blocks.dt]
     for start, is_off in zip(blocks.range_starts, blocks.off):
         times.append(start)
         if is_off:
             times.append(start - blocks.push_duration)
+    return times
+
+
+def _kv_factor_series(kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks) -> tuple[Tensor, ...]:
+    """(C_in, S_in) [L, B, nk] at beta dt and the block series (C, S) [n, R, B, nk] at
+    times[2 + r] + n L dt of :func:`_factor_times` (no autograd)."""
+    times = _factor_times(blocks)
     cd, sd = damped_pair(kappa, c2, tau, torch.tensor(times, dtype=kappa.dtype, device=kappa.device))
     cd, sd = cd.transpose(0, 1).contiguous(), sd.transpose(0, 1).contiguous()  # [times, B, nk]
     wn2 = c2[:, None] * (kappa * kappa)[None, :]
     half = 0.5 * wn2 * tau[:, None]
     bq = wn2 - half * half  # [B, nk]
-    c_in, s_in = _series(torch.ones_like(bq), torch.zeros_like(bq), cd[0], sd[0], bq, ln)
+    c_in, s_in = _series(torch.ones_like(bq), torch.zeros_like(bq), cd[0], sd[0], bq, blocks.length)
     # every block series shares the step L dt: one call advances all of them together
-    cb, sb = _series(cd[2:], sd[2:], cd[1], sd[1], bq, max(blocks.counts))  # [n, series, B, nk]
+    cb, sb = _series(cd[2:], sd[2:], cd[1], sd[1], bq, max(blocks.counts))
+    return c_in, s_in, cb, sb
+
+
+def _block_starts(cb: Tensor, sb: Tensor, blocks: TimeBlocks) -> tuple[Tensor, Tensor]:
+    """U and W [NA, B, nk] from the block series: S and C at the block starts, minus their values a
+    push duration earlier in the push-off range."""
     us, ws, j = [], [], 0
     for count, is_off in zip(blocks.counts, blocks.off):
         c_a, s_a = cb[:count, j], sb[:count, j]
@@ -392,7 +402,88 @@ def kv_modal_factors(
             j += 1
         us.append(s_a)
         ws.append(c_a)
-    return torch.cat(us), torch.cat(ws), c_in, s_in
+    return torch.cat(us), torch.cat(ws)
+
+
+#: |b| t^2 below this: dS/db from its power series (the closed form cancels near b t^2 = 0)
+_SERIES_LIMIT = 1.0
+#: n / (2n + 1)! for n = 1..9: dS/db = -e^{-a t} t^3 sum_n n z^(n-1) / (2n + 1)!, z = -b t^2
+_DSDB_COEFS = tuple(n / math.factorial(2 * n + 1) for n in range(1, 10))
+
+
+def _pair_sensitivities(parts: list[tuple[Tensor, ...]], a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """sum over every part and time of gc dC/d(a, b) + gs dS/d(a, b): two [B, nk] tensors.
+
+    C = e^{-a t} cos(q t) and S = e^{-a t} sin(q t) / q with q^2 = b (continued analytically into
+    the overdamped regime) give dC/da = -t C, dS/da = -t S, dC/db = -t S / 2 and
+    dS/db = (t C - S) / (2 b), the last from its power series where |b| t^2 < 1 (the closed form
+    cancels there). Each part is (C, S, t, gc, gs, sign): values and their gradients [T, B, nk] at
+    the times t [T], and the sign the part enters with; ``a`` and ``b`` are [B, nk].
+    """
+    sum_a = torch.zeros_like(b)  # sum t (gc C + gs S)
+    sum_far = torch.zeros_like(b)  # sum over |b| t^2 >= 1 of gs (t C - S)
+    sum_cs = torch.zeros_like(b)  # sum t gc S
+    near_part = torch.zeros_like(b)  # sum over |b| t^2 < 1 of gs dS/db
+    for c, s, t, gc, gs, sign in parts:
+        tt = t[:, None, None]
+        tc, ts = c * tt, s * tt
+        sum_a.add_(torch.addcmul(gc * tc, gs, ts).sum(0), alpha=sign)
+        sum_cs.add_((gc * ts).sum(0), alpha=sign)
+        far = (b * (tt * tt)).abs() >= _SERIES_LIMIT
+        sum_far.add_(torch.where(far, gs * (tc - s), 0.0).sum(0), alpha=sign)
+        if not bool(far.all()):
+            it, ib, ik = (~far).nonzero(as_tuple=True)
+            t_n, a_n, b_n = t[it], a[ib, ik], b[ib, ik]
+            z = -b_n * t_n * t_n
+            poly = torch.full_like(z, _DSDB_COEFS[-1])
+            for coef in _DSDB_COEFS[-2::-1]:
+                poly = poly * z + coef
+            dsdb = -torch.exp(torch.clamp(-a_n * t_n, min=-40.0)) * t_n**3 * poly
+            near_part.index_put_((ib, ik), sign * gs[it, ib, ik] * dsdb, accumulate=True)
+    # where b = 0 every time is near and sum_far is exactly 0
+    gb = sum_far / (2.0 * torch.where(b == 0, torch.ones_like(b), b)) + near_part - 0.5 * sum_cs
+    return -sum_a, gb
+
+
+class _KVModalFactors(torch.autograd.Function):
+    """:func:`kv_modal_factors` with its derivatives in c2 and tau from the factor values."""
+
+    @staticmethod
+    def forward(ctx, kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks):
+        c_in, s_in, cb, sb = _kv_factor_series(kappa, c2, tau, blocks)
+        ctx.blocks = blocks
+        ctx.save_for_backward(kappa, c2, tau, c_in, s_in, cb, sb)
+        return (*_block_starts(cb, sb, blocks), c_in, s_in)
+
+    @staticmethod
+    def backward(ctx, g_u: Tensor, g_w: Tensor, g_cin: Tensor, g_sin: Tensor):
+        kappa, c2, tau, c_in, s_in, cb, sb = ctx.saved_tensors
+        blocks = ctx.blocks
+        k2 = (kappa * kappa)[None, :]
+        wn2 = c2[:, None] * k2
+        a = 0.5 * wn2 * tau[:, None]
+        b = wn2 - a * a
+        dt, ln = blocks.dt, blocks.length
+        t_in = torch.arange(ln, dtype=c2.dtype, device=c2.device) * dt
+        parts = [(c_in, s_in, t_in, g_cin, g_sin, 1.0)]
+        # U and W: S and C of the block series at the block starts, minus their values a push
+        # duration earlier in the push-off range (series j + 1)
+        starts = _factor_times(blocks)[2:]
+        steps = torch.arange(cb.shape[0], dtype=c2.dtype, device=c2.device) * (ln * dt)
+        j = row = 0
+        for count, is_off in zip(blocks.counts, blocks.off):
+            g_s, g_c = g_u[row : row + count], g_w[row : row + count]
+            parts.append((cb[:count, j], sb[:count, j], steps[:count] + starts[j], g_c, g_s, 1.0))
+            j += 1
+            if is_off:
+                parts.append((cb[:count, j], sb[:count, j], steps[:count] + starts[j], g_c, g_s, -1.0))
+                j += 1
+            row += count
+        ga, gb = _pair_sensitivities(parts, a, b)
+        # a = wn2 tau / 2, b = wn2 - a^2, wn2 = c2 kappa^2
+        grad_c2 = (ga * (0.5 * k2 * tau[:, None]) + gb * (k2 * (1.0 - a * tau[:, None]))).sum(-1)
+        grad_tau = (ga * (0.5 * wn2) - gb * (a * wn2)).sum(-1)
+        return None, grad_c2, grad_tau, None
 
 
 def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor) -> Tensor:
