@@ -50,6 +50,12 @@ def draw_truth(model: str, n: int, rng) -> dict[str, np.ndarray]:
             "Ginf": g0 * rng.uniform(0.3, 0.9, n),
             "beta": np.exp(rng.uniform(np.log(200.0), np.log(2000.0), n)),
         }
+    if model == "fkv":  # relaxation times like the Kelvin-Voigt draws, orders 0.3-0.9
+        return {
+            "G0": g0,
+            "tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n)),
+            "alpha": rng.uniform(0.3, 0.9, n),
+        }
     if model != "springpot":
         raise SystemExit(f"benchmarks/prior.py has no test distribution for model {model!r}")
     return {"G0": g0, "alpha": rng.uniform(0.1, 0.8, n)}
@@ -251,6 +257,7 @@ def main() -> None:
         "kv": {"tau": torch.full((b,), 4e-4)},
         "maxwell": {"tau": torch.full((b,), 3e-3)},
         "zener": {"Ginf": 0.5 * g0, "beta": torch.full((b,), 600.0)},
+        "fkv": {"tau": torch.full((b,), 4e-4), "alpha": torch.full((b,), 0.6)},
     }.get(args.model, {"alpha": torch.full((b,), 0.4)})
     vb = simulate(args.model, {"G0": g0, **other}, acq)
     prior.predict(vb[:64], acq, warn=False)

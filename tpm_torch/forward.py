@@ -33,7 +33,10 @@ Two temporal routes share K:
 * ``method="time"`` (Kelvin-Voigt only): closed-form g from paper eqs. 19-20, evaluated in a form that
   is finite for under-, critically and over-damped modes (no overflow, no 0/0):
   underdamped e^{-a t} sin(q t) / q; overdamped e^{-lambda_s t} (1 - e^{-2 s t}) / (2 s) with
-  lambda_s = omega_n^2 / (a + s) (no cancellation); critical t e^{-a t}.
+  lambda_s = omega_n^2 / (a + s) (no cancellation); critical t e^{-a t}. Its gradient in G0 and tau
+  is analytic: with C = e^{-a t} cos(q t) and S = g, dC/da = -t C, dS/da = -t S, dC/db = -t S / 2,
+  dS/db = (t C - S) / (2 b) (b = q^2; a power series where |b| t^2 < 1), evaluated on the values
+  the forward pass made, so the backward pass costs a few elementwise passes.
 * ``method="frequency"`` (any model): M(kappa, omega) = (1 - e^{-i omega T}) / (G*(omega) kappa^2 / rho
   - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P = 3 t_max, eta set so
   wrap-around is damped by 1e-5), inverse real FFT, undo the e^{-eta t} weight, and sample at the
