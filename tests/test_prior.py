@@ -95,7 +95,7 @@ def test_ensemble_is_the_mixture_of_its_members(tmp_path):
         PriorEnsemble(F, 2, (16,), members=1)
 
 
-@pytest.mark.parametrize("model", ["kv", "springpot", "maxwell", "zener"])
+@pytest.mark.parametrize("model", ["kv", "springpot", "maxwell", "zener", "fkv"])
 def test_shipped_checkpoint_metadata(model):
     cfg = json.loads(LearnedPrior.find(model).with_suffix(".json").read_text())
     assert cfg["model"] == model
@@ -117,6 +117,10 @@ def _held_out(model, n, seed, grid=(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150)):
         "zener": lambda: {
             "Ginf": g0 * rng.uniform(0.3, 0.9, n),
             "beta": np.exp(rng.uniform(np.log(200.0), np.log(2000.0), n)),
+        },
+        "fkv": lambda: {
+            "tau": np.exp(rng.uniform(np.log(0.1e-3), np.log(1.2e-3), n)),
+            "alpha": rng.uniform(0.3, 0.9, n),
         },
     }[model]()
     truth = {"G0": g0, **other}
@@ -164,6 +168,12 @@ def test_shipped_kv_prior_accuracy_and_coverage(grid):
             "zener",
             {"G0": 0.02, "Ginf": 0.25, "beta": 0.35},
             {"G0": (0.4, 0.85), "Ginf": (0.45, 0.95), "beta": (0.45, 0.95)},
+        ),
+        # G0, tau and alpha trade off in (i omega tau)^alpha: G0 to a few percent
+        (
+            "fkv",
+            {"G0": 0.08, "tau": 0.3, "alpha": 0.08},
+            {"G0": (0.45, 0.88), "tau": (0.45, 0.88), "alpha": (0.45, 0.88)},
         ),
     ],
 )
