@@ -473,6 +473,18 @@ def test_modal_velocity_gradient_at_critical_damping():
     assert np.abs(got / ref - 1).max() < 1e-7, (got, ref)
 
 
+def test_modal_velocity_refuses_second_derivatives(paper_acq):
+    """The analytic backward is not itself differentiable: a Hessian raises instead of coming out wrong."""
+    from tpm_torch.forward import get_simulator, kv_modal_velocity
+
+    sim = get_simulator(paper_acq, "kv", 2, "auto", torch.float64)
+    c2 = torch.tensor([2.0], dtype=torch.float64, requires_grad=True)
+    tau = torch.tensor([5e-4], dtype=torch.float64, requires_grad=True)
+    (g,) = torch.autograd.grad(kv_modal_velocity(sim.kappa, c2, tau, sim.blocks).square().sum(), c2, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        g.sum().backward()
+
+
 def test_modal_response_holds_no_subnormal_numbers():
     """Lightly damped high-kappa modes (the Kelvin-Voigt reference of a spring-pot's frequency route)
     decay through the float32 range along the addition-formula series; subnormal numbers there

@@ -56,6 +56,7 @@ import numpy as np
 import torch
 from scipy import special
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from ._batching import in_chunks
 from .acquisition import Acquisition, next_fast_len
@@ -459,6 +460,7 @@ class _KVModalFactors(torch.autograd.Function):
         return (*_block_starts(cb, sb, blocks), c_in, s_in)
 
     @staticmethod
+    @once_differentiable  # second derivatives would need the graph of the values: refuse them
     def backward(ctx, g_u: Tensor, g_w: Tensor, g_cin: Tensor, g_sin: Tensor):
         kappa, c2, tau, c_in, s_in, cb, sb = ctx.saved_tensors
         blocks = ctx.blocks
