@@ -20,7 +20,7 @@ from ..io import SWEData
 from ..optim import STATUS, batched_lbfgs
 from ..rheology import RheologyModel, get_model
 from .options import FitOptions
-from .problem import DTYPE, Objective, build_objective, wave_speed_needed
+from .problem import DTYPE, Objective, build_objective
 from .quality import assess_quality
 from .result import FitResult
 from .starts import starts, theta_of_u, u_of_theta
@@ -282,8 +282,6 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     obj, choices = build_objective(problems, mdl, options)
     bnd = obj.bounds
     n_prob, p = obj.n, len(mdl.parameters)
-    # the simulator's wave-speed limit (what tpm.landscape needs to repeat the verification)
-    c_max = wave_speed_needed(mdl, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
     u0, methods = starts(obj, problems, options)
     n_s = u0.shape[1]
     expanded = obj.expanded(n_s)
@@ -387,7 +385,8 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
                     if math.isfinite(float(ver.lowest[i]))
                     else None,
                     "passed": bool(ver.passed[i]),
-                    "max_wave_speed": c_max,
+                    # the simulator's wave-speed limit: what tpm.landscape needs to repeat the check
+                    "max_wave_speed": entries[0][0].sim.acquisition.max_wave_speed,
                 },
             )
         )
