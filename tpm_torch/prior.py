@@ -59,6 +59,8 @@ __all__ = [
 CHECKPOINT_FORMAT = 4
 #: an estimate whose box logit is beyond this (within 1 % of an end of the box) is at its edge
 _EDGE_LOGIT = math.log(99.0)
+#: acquisitions per prediction batch in :meth:`LearnedPrior.predict_data`
+_PREDICT_BATCH = 2048
 
 
 def checkpoint_dirs() -> list[Path]:
@@ -370,16 +372,19 @@ class LearnedPrior:
     def predict_data(self, datasets, push: Mapping[str, Any], push_sigma_z_known: bool = True) -> PriorEstimate:
         """Estimates for a list of SWEData with the push ``push`` (push_duration, push_sigma,
         push_sigma_z, density, SI): one :class:`PriorEstimate` for all of them, in order."""
-        # one batch per acquisition (a pipeline's datasets mostly share one grid)
+        # one batch per acquisition (a pipeline's datasets mostly share one grid), of at most
+        # _PREDICT_BATCH acquisitions (bounds the memory of the spectra)
         groups: dict[Any, tuple[Acquisition, list[int]]] = {}
         for i, d in enumerate(datasets):
             acq = d.acquisition(**push)
             groups.setdefault(acq.key(), (acq, []))[1].append(i)
         parts, order = [], []
-        for acq, idx in groups.values():
-            v = np.stack([np.asarray(datasets[i].v) for i in idx])
-            parts.append(self.predict(v, acq, push_sigma_z_known=push_sigma_z_known, warn=False))
-            order += idx
+        for acq, members in groups.values():
+            for lo in range(0, len(members), _PREDICT_BATCH):
+                idx = members[lo : lo + _PREDICT_BATCH]
+                v = np.stack([np.asarray(datasets[i].v) for i in idx])
+                parts.append(self.predict(v, acq, push_sigma_z_known=push_sigma_z_known, warn=False))
+                order += idx
         back = torch.argsort(torch.tensor(order))
 
         def cat(ts: list[Tensor]) -> Tensor:
