@@ -5,7 +5,7 @@ import pytest
 import torch
 from conftest import kv
 
-from tpm_torch import Acquisition, SWEData, add_noise, fit, simulate
+from tpm_torch import Acquisition, FitOptions, SWEData, add_noise, fit, simulate
 from tpm_torch.prior import LearnedPrior, PriorEnsemble, PriorNet, build_net, from_box, save_checkpoint, to_box
 from tpm_torch.protocol import DEFAULT_GRID, descriptors
 
@@ -375,3 +375,24 @@ def test_checkpoint_integrity(tmp_path, monkeypatch):
     monkeypatch.setenv("TPM_CHECKPOINTS", str(tmp_path))
     with pytest.raises(ValueError, match="not 'springpot'"):
         LearnedPrior.load("springpot")
+
+
+def test_predict_data_batches_by_grid_and_keeps_the_order(paper_acq):
+    """Datasets on two grids, interleaved: one batch per grid, results back in the input order,
+    equal to one prediction at a time."""
+    prior = LearnedPrior.load("kv")
+    truth, cases = _held_out("kv", 4, 5)
+    short = Acquisition.from_grid(0.25e-3, 0.25e-3, 80, 0.0, 0.1e-3, 150)
+    data = []
+    for v, a in cases:
+        data.append(SWEData(v.numpy(), a.x_array(), a.t_array()))
+        data.append(SWEData(v[:80].numpy(), short.x_array(), short.t_array()))
+    opts = FitOptions(push_sigma_z=5e-3)
+    push = {k: getattr(opts, k) for k in ("push_duration", "push_sigma", "push_sigma_z", "density")}
+    got = prior.predict_data(data, push)
+    for j, d in enumerate(data):
+        one = prior.predict(d.v, d.acquisition(**push), warn=False)
+        for n in prior.names:
+            assert float(got.params[n][j]) == pytest.approx(float(one.params[n][0]), rel=1e-5)
+            assert float(got.std[n][j]) == pytest.approx(float(one.std[n][0]), rel=1e-5)
+        assert bool(got.valid[j]) == bool(one.valid[0]) and got.reasons[j] == one.reasons[0]
