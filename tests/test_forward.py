@@ -446,9 +446,10 @@ def test_factorised_modal_velocity_gradient_matches_the_closed_form(window):
 
 
 def test_modal_velocity_gradient_at_critical_damping():
-    """A medium critically damped at one mode of the quadrature (b = 0 to rounding), where the
-    closed form's own derivative cancels (sin(q t) / q with q -> 0): the gradient equals the mean
-    of the closed form's just below and just above critical damping, where it is well conditioned."""
+    """A medium critically damped at one mode of the quadrature (b = 0 to rounding), where
+    sin(q t) / q has a derivative in b that cancels as q -> 0: the gradient of the factorised route
+    and of the closed form (both by power series there) equals the mean of the closed form's just
+    below and just above critical damping, where the regular forms are well conditioned."""
     from tpm_torch.forward import get_simulator, kv_modal_velocity
 
     acq = Acquisition.paper()
@@ -468,9 +469,10 @@ def test_modal_velocity_gradient_at_critical_damping():
             m = g - kv_impulse_response(sim.kappa, c2, tau, tt.clamp_min(0)) * (tt > 0)[None, :, None]
         return np.array([float(x) for x in torch.autograd.grad((m * weight).sum(), (c2, tau))])
 
-    got = grads(tau_c, "factors")
     ref = 0.5 * (grads(tau_c * (1 - 1e-5), "closed") + grads(tau_c * (1 + 1e-5), "closed"))
-    assert np.abs(got / ref - 1).max() < 1e-7, (got, ref)
+    for route in ("factors", "closed"):
+        got = grads(tau_c, route)
+        assert np.abs(got / ref - 1).max() < 1e-7, (route, got, ref)
 
 
 def test_modal_velocity_refuses_second_derivatives(paper_acq):

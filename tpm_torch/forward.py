@@ -206,7 +206,15 @@ def kv_impulse_response(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -
         -torch.expm1(-2.0 * s_safe[:, None, :] * t) / (2.0 * s_safe[:, None, :]),
         t,
     )
-    return decay * torch.where(under[:, None, :], osc_under, osc_over)
+    regular = decay * torch.where(under[:, None, :], osc_under, osc_over)
+    # near critical damping (|b| t^2 < 1) the power series e^{-a t} t sum_n (-b t^2)^n / (2n + 1)!:
+    # the same values, and a derivative in b that does not cancel (sqrt(b) -> 0 in the forms above)
+    bt2 = b[:, None, :] * (t * t)
+    poly = torch.full_like(bt2, _SINC_COEFS[-1])
+    for coef in _SINC_COEFS[-2::-1]:
+        poly = poly * -bt2 + coef
+    series = torch.exp(torch.clamp(-a[:, None, :] * t, min=-40.0)) * t * poly
+    return torch.where(bt2.abs() < _SERIES_LIMIT, series, regular)
 
 
 def damped_pair(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> tuple[Tensor, Tensor]:
@@ -411,6 +419,8 @@ def _block_starts(cb: Tensor, sb: Tensor, blocks: TimeBlocks) -> tuple[Tensor, T
 
 #: |b| t^2 below this: dS/db from its power series (the closed form cancels near b t^2 = 0)
 _SERIES_LIMIT = 1.0
+#: 1 / (2n + 1)! for n = 0..10: S = e^{-a t} t sum_n z^n / (2n + 1)!, z = -b t^2
+_SINC_COEFS = tuple(1.0 / math.factorial(2 * n + 1) for n in range(11))
 #: n / (2n + 1)! for n = 1..9: dS/db = -e^{-a t} t^3 sum_n n z^(n-1) / (2n + 1)!, z = -b t^2
 _DSDB_COEFS = tuple(n / math.factorial(2 * n + 1) for n in range(1, 10))
 
