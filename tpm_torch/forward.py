@@ -210,10 +210,7 @@ def kv_impulse_response(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -
     # near critical damping (|b| t^2 < 1) the power series e^{-a t} t sum_n (-b t^2)^n / (2n + 1)!:
     # the same values, and a derivative in b that does not cancel (sqrt(b) -> 0 in the forms above)
     bt2 = b[:, None, :] * (t * t)
-    poly = torch.full_like(bt2, _SINC_COEFS[-1])
-    for coef in _SINC_COEFS[-2::-1]:
-        poly = poly * -bt2 + coef
-    series = torch.exp(torch.clamp(-a[:, None, :] * t, min=-40.0)) * t * poly
+    series = torch.exp(torch.clamp(-a[:, None, :] * t, min=-40.0)) * t * _power_series(-bt2, _SINC_COEFS)
     return torch.where(bt2.abs() < _SERIES_LIMIT, series, regular)
 
 
@@ -402,27 +399,47 @@ def _kv_factor_series(kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks
     return c_in, s_in, cb, sb
 
 
+def _block_terms(blocks: TimeBlocks) -> list[tuple[int, int, int, float]]:
+    """How U and W are made of the block series: (first block, block count, series, sign) per term.
+
+    Each range's blocks take the values of its own series; a push-off range also subtracts those
+    of the series a push duration earlier (the next one)."""
+    terms, j, row = [], 0, 0
+    for count, is_off in zip(blocks.counts, blocks.off):
+        terms.append((row, count, j, 1.0))
+        if is_off:
+            terms.append((row, count, j + 1, -1.0))
+        j += 2 if is_off else 1
+        row += count
+    return terms
+
+
 def _block_starts(cb: Tensor, sb: Tensor, blocks: TimeBlocks) -> tuple[Tensor, Tensor]:
     """U and W [NA, B, nk] from the block series: S and C at the block starts, minus their values a
-    push duration earlier in the push-off range."""
-    us, ws, j = [], [], 0
-    for count, is_off in zip(blocks.counts, blocks.off):
-        c_a, s_a = cb[:count, j], sb[:count, j]
-        j += 1
-        if is_off:
-            c_a, s_a = c_a - cb[:count, j], s_a - sb[:count, j]
-            j += 1
-        us.append(s_a)
-        ws.append(c_a)
-    return torch.cat(us), torch.cat(ws)
+    push duration earlier in the push-off range (:func:`_block_terms`)."""
+    n_blocks = sum(blocks.counts)
+    u = cb.new_zeros(n_blocks, *cb.shape[2:])
+    w = cb.new_zeros(n_blocks, *cb.shape[2:])
+    for row, count, j, sign in _block_terms(blocks):
+        u[row : row + count].add_(sb[:count, j], alpha=sign)
+        w[row : row + count].add_(cb[:count, j], alpha=sign)
+    return u, w
 
 
-#: |b| t^2 below this: dS/db from its power series (the closed form cancels near b t^2 = 0)
+#: |b| t^2 below this: S and dS/db from their power series (the closed forms cancel near b t^2 = 0)
 _SERIES_LIMIT = 1.0
 #: 1 / (2n + 1)! for n = 0..10: S = e^{-a t} t sum_n z^n / (2n + 1)!, z = -b t^2
 _SINC_COEFS = tuple(1.0 / math.factorial(2 * n + 1) for n in range(11))
 #: n / (2n + 1)! for n = 1..9: dS/db = -e^{-a t} t^3 sum_n n z^(n-1) / (2n + 1)!, z = -b t^2
 _DSDB_COEFS = tuple(n / math.factorial(2 * n + 1) for n in range(1, 10))
+
+
+def _power_series(z: Tensor, coefs: tuple[float, ...]) -> Tensor:
+    """sum_n coefs[n] z^n (Horner)."""
+    out = torch.full_like(z, coefs[-1])
+    for coef in coefs[-2::-1]:
+        out = out * z + coef
+    return out
 
 
 def _pair_sensitivities(parts: list[tuple[Tensor, ...]], a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
@@ -448,10 +465,7 @@ def _pair_sensitivities(parts: list[tuple[Tensor, ...]], a: Tensor, b: Tensor) -
         if not bool(far.all()):
             it, ib, ik = (~far).nonzero(as_tuple=True)
             t_n, a_n, b_n = t[it], a[ib, ik], b[ib, ik]
-            z = -b_n * t_n * t_n
-            poly = torch.full_like(z, _DSDB_COEFS[-1])
-            for coef in _DSDB_COEFS[-2::-1]:
-                poly = poly * z + coef
+            poly = _power_series(-b_n * t_n * t_n, _DSDB_COEFS)
             dsdb = -torch.exp(torch.clamp(-a_n * t_n, min=-40.0)) * t_n**3 * poly
             near_part.index_put_((ib, ik), sign * gs[it, ib, ik] * dsdb, accumulate=True)
     # where b = 0 every time is near and sum_far is exactly 0
@@ -485,15 +499,9 @@ class _KVModalFactors(torch.autograd.Function):
         # duration earlier in the push-off range (series j + 1)
         starts = _factor_times(blocks)[2:]
         steps = torch.arange(cb.shape[0], dtype=c2.dtype, device=c2.device) * (ln * dt)
-        j = row = 0
-        for count, is_off in zip(blocks.counts, blocks.off):
+        for row, count, j, sign in _block_terms(blocks):
             g_s, g_c = g_u[row : row + count], g_w[row : row + count]
-            parts.append((cb[:count, j], sb[:count, j], steps[:count] + starts[j], g_c, g_s, 1.0))
-            j += 1
-            if is_off:
-                parts.append((cb[:count, j], sb[:count, j], steps[:count] + starts[j], g_c, g_s, -1.0))
-                j += 1
-            row += count
+            parts.append((cb[:count, j], sb[:count, j], steps[:count] + starts[j], g_c, g_s, sign))
         ga, gb = _pair_sensitivities(parts, a, b)
         # a = wn2 tau / 2, b = wn2 - a^2, wn2 = c2 kappa^2
         grad_c2 = (ga * (0.5 * k2 * tau[:, None]) + gb * (k2 * (1.0 - a * tau[:, None]))).sum(-1)
