@@ -242,7 +242,7 @@ def test_modal_response_limits():
 def test_buffers_and_device_moves(paper_acq):
     sim = Simulator(paper_acq, "kv", 2, "time", torch.float32)
     names = set(dict(sim.named_buffers()))
-    assert {"kappa", "kernel_t", "row_gather"} <= names
+    assert {"kappa", "kernel_t"} <= names
     sim.twin_peaks(kv(2000.0, 5e-4, torch.float32), (100, 500), (500, 1500))  # caches float32 operators
     sim64 = sim.double()
     v = sim64(kv(2000.0, 5e-4))
@@ -500,7 +500,7 @@ def test_modal_response_holds_no_subnormal_numbers():
     tau = torch.tensor([1.6e-5, 3.2e-5, 9.8e-5])
     factors = kv_modal_factors(sim.kappa, c2, tau, sim.blocks)
     tiny = torch.finfo(torch.float32).tiny
-    for f in (*factors, kv_modal_blocks(*factors)):
+    for f in (*factors, kv_modal_blocks(*factors, sim.blocks)):
         assert int(((f != 0) & (f.abs() < tiny)).sum()) == 0
     t = torch.tensor(acq.t_array(), dtype=torch.float64)
     k64, c64, tau64 = sim.kappa.double(), c2.double(), tau.double()

@@ -262,24 +262,25 @@ class TimeBlocks:
 
     Samples at t <= 0 are zero; the others fall in a *push-on* range (0 < t <= T: only g(t)) and a
     *push-off* range (t > T: g(t) - g(t - T)). Each range is cut into ``counts[r]`` blocks of
-    ``length`` consecutive samples from ``range_starts[r]``; within a block t = start + beta dt.
-    The blocks, flattened, form a padded time axis of ``n_padded`` rows; ``gather`` [nt - n_zero]
-    gives the row of each sample on it and ``valid`` [n_padded] marks the rows that are samples.
+    ``length`` consecutive samples from ``range_starts[r]`` (the last one of a range shorter:
+    ``sizes`` holds the samples of every block); within a block t = start + beta dt. The blocks,
+    flattened, form the *block axis*: the ``n_rows`` = nt - n_zero samples at t > 0, in order.
+    ``valid`` [sum(counts) * length] marks the rows of the full blocks that are samples.
     """
 
     length: int
     range_starts: tuple[float, ...]
     counts: tuple[int, ...]
     off: tuple[bool, ...]
-    gather: np.ndarray
+    sizes: tuple[int, ...]
     valid: np.ndarray
     n_zero: int
     dt: float
     push_duration: float
 
     @property
-    def n_padded(self) -> int:
-        return sum(self.counts) * self.length
+    def n_rows(self) -> int:
+        return sum(self.sizes)
 
 
 @lru_cache(maxsize=64)
@@ -290,7 +291,7 @@ def time_blocks(t0: float, dt: float, nt: int, push_duration: float) -> TimeBloc
     n_zero = int(np.sum(t <= tol))
     n_on_end = int(np.sum(t <= push_duration + tol))
     length = max(2, int(math.ceil(math.sqrt(nt))))
-    starts, counts, off, gather = [], [], [], []
+    starts, counts, off, sizes, rows = [], [], [], [], []
     for lo, hi, is_off in ((n_zero, n_on_end, False), (n_on_end, nt, True)):
         if hi <= lo:
             continue
@@ -298,11 +299,11 @@ def time_blocks(t0: float, dt: float, nt: int, push_duration: float) -> TimeBloc
         starts.append(float(t[lo]))
         counts.append(int(math.ceil((hi - lo) / length)))
         off.append(is_off)
-        gather.extend(first + np.arange(hi - lo))
-    gather = np.asarray(gather, np.int64)
+        sizes.extend(min(length, hi - lo - i * length) for i in range(counts[-1]))
+        rows.extend(first + np.arange(hi - lo))
     valid = np.zeros(sum(counts) * length, bool)
-    valid[gather] = True
-    return TimeBlocks(length, tuple(starts), tuple(counts), tuple(off), gather, valid, n_zero, dt, push_duration)
+    valid[np.asarray(rows, np.int64)] = True
+    return TimeBlocks(length, tuple(starts), tuple(counts), tuple(off), tuple(sizes), valid, n_zero, dt, push_duration)
 
 
 def _series(c0: Tensor, s0: Tensor, ch: Tensor, sh: Tensor, b: Tensor, n: int) -> tuple[Tensor, Tensor]:
@@ -351,7 +352,7 @@ def _needs_grad(*tensors: Tensor) -> bool:
 def kv_modal_factors(
     kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Factors of the Kelvin-Voigt modal velocity on the padded block time axis.
+    """Factors of the Kelvin-Voigt modal velocity on the block time axis.
 
     m(kappa, start_a + beta dt) = U[a] C(beta dt) + W[a] S(beta dt), with U, W the values of
     g(t) - g(t - T) H(t - T) and of its C-companion at the block starts. The transcendental
@@ -376,14 +377,26 @@ def kv_modal_factors(
         return (*_block_starts(cb, sb, blocks), c_in, s_in)
 
 
-def _factor_times(blocks: TimeBlocks) -> list[float]:
-    """dt, the block step L dt, then each range start (and for a push-off range, start - T)."""
-    times = [blocks.dt, blocks.length * blocks.dt]
+def _series_starts(blocks: TimeBlocks) -> tuple[list[float], list[int]]:
+    """The distinct start times of the block series and, for each range start (and for a push-off
+    range, start - T, next), the index of its series among them.
+
+    Starts within 1e-9 dt of each other share one series: when the push lasts a whole number of
+    samples, the push-off range's start - T often equals the push-on range's start."""
+    distinct, index = [], []
     for start, is_off in zip(blocks.range_starts, blocks.off):
-        times.append(start)
-        if is_off:
-            times.append(start - blocks.push_duration)
-    return times
+        for time in (start, start - blocks.push_duration) if is_off else (start,):
+            hit = next((i for i, d in enumerate(distinct) if abs(d - time) <= 1e-9 * blocks.dt), None)
+            if hit is None:
+                distinct.append(time)
+                hit = len(distinct) - 1
+            index.append(hit)
+    return distinct, index
+
+
+def _factor_times(blocks: TimeBlocks) -> list[float]:
+    """dt, the block step L dt, then the distinct block series starts (:func:`_series_starts`)."""
+    return [blocks.dt, blocks.length * blocks.dt, *_series_starts(blocks)[0]]
 
 
 def _kv_factor_series(kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks) -> tuple[Tensor, ...]:
@@ -405,12 +418,13 @@ def _block_terms(blocks: TimeBlocks) -> list[tuple[int, int, int, float]]:
     """How U and W are made of the block series: (first block, block count, series, sign) per term.
 
     Each range's blocks take the values of its own series; a push-off range also subtracts those
-    of the series a push duration earlier (the next one)."""
+    of the series a push duration earlier (series as indexed by :func:`_series_starts`)."""
+    series = _series_starts(blocks)[1]
     terms, j, row = [], 0, 0
     for count, is_off in zip(blocks.counts, blocks.off):
-        terms.append((row, count, j, 1.0))
+        terms.append((row, count, series[j], 1.0))
         if is_off:
-            terms.append((row, count, j + 1, -1.0))
+            terms.append((row, count, series[j + 1], -1.0))
         j += 2 if is_off else 1
         row += count
     return terms
@@ -511,28 +525,37 @@ class _KVModalFactors(torch.autograd.Function):
         return None, grad_c2, grad_tau, None
 
 
-def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor) -> Tensor:
-    """m on the padded block time axis [B, NA * L, nk] (one contiguous matrix per sample), from the
-    factors of :func:`kv_modal_factors`."""
+def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, blocks: TimeBlocks) -> Tensor:
+    """m on the block axis [B, n_rows, nk] (one contiguous matrix per sample, rows = the samples at
+    t > 0), from the factors of :func:`kv_modal_factors`."""
     na, b, nk = u.shape
     ln = c_in.shape[0]
     u, w = u.transpose(0, 1), w.transpose(0, 1)  # [B, NA, nk]
     c_in, s_in = c_in.transpose(0, 1).contiguous(), s_in.transpose(0, 1).contiguous()  # [B, L, nk]
     if b <= 4 or _needs_grad(u, w, c_in, s_in):
-        # one broadcast expression: fewest operations (small batches, autograd)
-        m = torch.addcmul(u[:, :, None] * c_in[:, None], w[:, :, None], s_in[:, None])
-        return m.reshape(b, na * ln, nk)
-    m = u.new_empty(b, na, ln, nk)
+        # one broadcast expression: fewest operations (small batches, autograd); the rows past the
+        # end of a range's last block are dropped
+        m = torch.addcmul(u[:, :, None] * c_in[:, None], w[:, :, None], s_in[:, None]).reshape(b, na * ln, nk)
+        if blocks.n_rows < na * ln:
+            m = m.index_select(1, _valid_rows(blocks, m.device))
+        return m
+    m = u.new_empty(b, blocks.n_rows, nk)
     # one block at a time: each operation broadcasts a single row of factors (a fast path)
-    for a in range(na):
-        torch.mul(c_in, u[:, a : a + 1], out=m[:, a])
-        m[:, a].addcmul_(s_in, w[:, a : a + 1])
-    return m.view(b, na * ln, nk)
+    row = 0
+    for a, size in enumerate(blocks.sizes):
+        torch.mul(c_in[:, :size], u[:, a : a + 1], out=m[:, row : row + size])
+        m[:, row : row + size].addcmul_(s_in[:, :size], w[:, a : a + 1])
+        row += size
+    return m
+
+
+def _valid_rows(blocks: TimeBlocks, device) -> Tensor:
+    """Indices of the sample rows among the rows of the full blocks (see :class:`TimeBlocks`)."""
+    return torch.as_tensor(np.flatnonzero(blocks.valid), device=device)
 
 
 def _to_sample_times(y: Tensor, blocks: TimeBlocks) -> Tensor:
-    """[B, n_padded, ...] on the padded block axis -> [B, nt, ...] on the samples (zeros for t <= 0)."""
-    y = y.index_select(1, torch.as_tensor(blocks.gather, device=y.device))
+    """[B, n_rows, ...] on the block axis -> [B, nt, ...] on the samples (zeros for t <= 0)."""
     if blocks.n_zero:
         y = torch.cat([y.new_zeros(y.shape[0], blocks.n_zero, *y.shape[2:]), y], 1)
     return y
@@ -540,14 +563,14 @@ def _to_sample_times(y: Tensor, blocks: TimeBlocks) -> Tensor:
 
 def kv_modal_velocity(kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks) -> Tensor:
     """Modal velocity m(kappa, t_n) = g(t_n) - g(t_n - T) H(t_n - T) [B, nt, nk] (Kelvin-Voigt)."""
-    return _to_sample_times(kv_modal_blocks(*kv_modal_factors(kappa, c2, tau, blocks)), blocks)
+    return _to_sample_times(kv_modal_blocks(*kv_modal_factors(kappa, c2, tau, blocks), blocks), blocks)
 
 
 @dataclass(frozen=True)
 class ModalParts:
     """The modal velocity m(kappa, t) of a chunk of samples, kept in the layouts it is made in.
 
-    m = blocks (closed-form part on the padded block axis of ``time_blocks``, [b, n_padded, nk])
+    m = blocks (closed-form part on the block axis of ``time_blocks``, [b, n_rows, nk])
     + weight[t] * samples[kappa, t] (Fourier part on the acquisition samples, [b, nk, nt], often a
     strided view of an inverse FFT); either part may be absent. The forward only needs products of
     m with acquisition-only operators, and each part is multiplied in its own layout (no gather,
@@ -571,8 +594,8 @@ class ModalParts:
         return out
 
     def left(self, op_blocks: Tensor, op_samples: Tensor | None) -> Tensor:
-        """sum_t op(r, t) m(t, kappa), [b, r, nk]: ``op_blocks`` [r, n_padded] on the block axis
-        (zero at padding rows), ``op_samples`` [r, nt] on the samples with ``weight`` folded in."""
+        """sum_t op(r, t) m(t, kappa), [b, r, nk]: ``op_blocks`` [r, n_rows] on the block axis,
+        ``op_samples`` [r, nt] on the samples with ``weight`` folded in."""
         out = None
         if self.blocks is not None:
             out = torch.bmm(op_blocks.expand(self.blocks.shape[0], *op_blocks.shape), self.blocks)
@@ -646,10 +669,9 @@ class Simulator(nn.Module):
         self.register_buffer("kernel_t", torch.tensor(kern.T.copy(), dtype=dtype, device=device))
         self._cross_cache: dict[tuple, tuple] = {}
         self.blocks = time_blocks(acquisition.t0, acquisition.dt, acquisition.nt, acquisition.push_duration)
-        # closed-form modal responses live on the padded block axis (the time route and the frequency
+        # closed-form modal responses live on the block axis (the time route and the frequency
         # route's reference); the frequency route's Fourier part on the acquisition samples
-        self.n_rows, self.n_zero = self.blocks.n_padded, self.blocks.n_zero
-        self.register_buffer("row_gather", torch.tensor(self.blocks.gather, dtype=torch.long, device=device))
+        self.n_rows, self.n_zero = self.blocks.n_rows, self.blocks.n_zero
         if self.method == "frequency":
             self._build_frequency_plan(dtype, device)
 
@@ -748,7 +770,7 @@ class Simulator(nn.Module):
             else:
                 torch.fft.irfft(spec, n=self.freq_n, dim=-1, out=sig[i : i + per])
         sig = torch.cat(sig) if grad else sig
-        ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors))
+        ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)
         return ModalParts(self.blocks, ref, self._fine_samples(sig), self.undo_weight)
 
     def _fine_samples(self, sig: Tensor) -> Tensor:
@@ -834,14 +856,14 @@ class Simulator(nn.Module):
 
         def chunk(index: Tensor):
             lo, size = int(index[0]), index.numel()
-            return fn(ModalParts(self.blocks, kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors))))
+            return fn(ModalParts(self.blocks, kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)))
 
         return in_chunks(chunk, n, _CHUNK_ELEMENTS // (nk * self.n_rows), torch.arange(n))
 
     def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
         """Kernels of :meth:`twin_peaks` for one plan, cached on the simulator: K^T diag(wx) Ax
         [nk, 2 Nk], K^T diag(wx) [nk, nx], the tapered temporal DFT on the block time axis
-        [2 Nf, n_rows] (zero at padding rows) and, for the frequency route, on the samples with
+        [2 Nf, n_rows] and, for the frequency route, on the samples with
         the route's weight folded in [2 Nf, nt], and wt [nt]."""
         key = (id(plan), self.kernel_t.dtype, self.kernel_t.device)
         hit = self._cross_cache.get(key)
@@ -851,9 +873,7 @@ class Simulator(nn.Module):
         with torch.inference_mode(False):
             k_cols = self.kernel_t * wx[None, :]  # [nk, nx]
             e_samples = (et * wt[:, None]).T  # [2 Nf, nt]
-            e_rows = e_samples.new_zeros(e_samples.shape[0], self.n_rows)
-            e_rows[:, self.row_gather] = e_samples[:, self.n_zero :]
-            e_rows = e_rows.contiguous()
+            e_rows = e_samples[:, self.n_zero :].contiguous()  # the block axis: the samples at t > 0
             e_weighted = None
             if self.method == "frequency":
                 e_weighted = (e_samples * self.undo_weight[None, :]).contiguous()
