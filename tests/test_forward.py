@@ -612,3 +612,22 @@ def test_frequency_modal_velocity_is_what_the_radial_sum_reads(reference):
     assert m.shape == (2, acq.nt, sim.kappa.numel())
     v = sim(p)
     assert float(((m @ sim.kernel_t).transpose(1, 2) - v).abs().max() / v.abs().max()) < 1e-12
+
+
+def test_add_noise_is_eq24_and_the_in_place_path_equals_the_differentiable_one():
+    """Eq. 24 with the draws the generator gives, per acquisition max|v|; without autograd the noise
+    is written into the draws, which must give the same bits as the differentiable expression."""
+    from tpm_torch import add_noise
+
+    v = torch.randn(3, 7, 11, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    am, aa = torch.tensor([0.1, 0.3, 0.0], dtype=torch.float64), torch.tensor([0.007, 0.0, 0.02], dtype=torch.float64)
+    gen = torch.Generator().manual_seed(9)
+    e1 = torch.randn(v.shape, generator=gen, dtype=torch.float64)
+    e2 = torch.randn(v.shape, generator=gen, dtype=torch.float64)
+    vmax = v.abs().flatten(1).max(1).values
+    expected = v * (1 + am[:, None, None] * e1) + aa[:, None, None] * e2 * vmax[:, None, None]
+    plain = add_noise(v, am, aa, generator=torch.Generator().manual_seed(9))
+    torch.testing.assert_close(plain, expected, rtol=1e-15, atol=0)
+    with_grad = add_noise(v.clone().requires_grad_(True), am, aa, generator=torch.Generator().manual_seed(9))
+    assert with_grad.requires_grad and torch.equal(with_grad.detach(), plain)
+    assert torch.equal(plain[1], v[1] * (1 + 0.3 * e1[1]))  # additive level 0: multiplicative noise only

@@ -39,4 +39,7 @@ def add_noise(
     e1 = torch.randn(v.shape, generator=generator, dtype=v.dtype, device=v.device)
     e2 = torch.randn(v.shape, generator=generator, dtype=v.dtype, device=v.device)
     vmax = v.abs().amax(dim=(-2, -1), keepdim=True)
-    return v * (1 + am * e1) + aa * e2 * vmax
+    if torch.is_grad_enabled() and v.requires_grad:
+        return v * (1 + am * e1) + aa * e2 * vmax
+    # the same operations in the same order, written into the draws (no temporaries of v's size)
+    return e1.mul_(am).add_(1).mul_(v).add_(e2.mul_(aa).mul_(vmax))
