@@ -69,11 +69,20 @@ class Objective:
     def params(self, u: Tensor) -> dict[str, Tensor]:
         return self.model.from_unconstrained(u, self.bounds)
 
-    def simulated_peaks(self, term: Term, u: Tensor) -> TwinPeaks:
-        return term.sim.twin_peaks(self.params(u), term.f_range, term.k_range)
+    def simulated_peaks(self, term: Term, u: Tensor, coarse: bool = False) -> TwinPeaks:
+        """Simulated peaks of ``term`` at u; ``coarse``: by the float32 simulator (no gradient; half the
+        cost, peaks within ~1e-3 bin), for decisions that the float64 objective then confirms."""
+        if not coarse:
+            return term.sim.twin_peaks(self.params(u), term.f_range, term.k_range)
+        s = term.sim
+        sim32 = get_simulator(s.acquisition, s.model, s.dims, s.method, torch.float32, s.kappa.device)
+        with torch.no_grad():
+            pk = sim32.twin_peaks(self.params(u), term.f_range, term.k_range)
+        return TwinPeaks(term.measured.k, pk.f_of_k.to(DTYPE), term.measured.f, pk.k_of_f.to(DTYPE))
 
-    def loss(self, u: Tensor, rows: Tensor) -> Tensor:
-        """Squared objective [n] at points u [n, P] of the problem rows ``rows`` [n]."""
+    def loss(self, u: Tensor, rows: Tensor, coarse: bool = False) -> Tensor:
+        """Squared objective [n] at points u [n, P] of the problem rows ``rows`` [n] (``coarse``: see
+        :meth:`simulated_peaks`)."""
         pos = torch.full((self.n,), -1, dtype=torch.long)
         pos[rows] = torch.arange(rows.numel())
         total = u.new_zeros(rows.numel())
@@ -83,7 +92,7 @@ class Objective:
             if not sel.any():
                 continue
             tgt = where[sel]
-            sim = self.simulated_peaks(term, u[tgt])
+            sim = self.simulated_peaks(term, u[tgt], coarse)
             f2 = objective(term.measured[sel], sim, True, term.f_weight[sel], term.k_weight[sel])
             total = total.index_add(0, tgt, term.weight * f2)
         return total
@@ -101,10 +110,11 @@ class Objective:
             (g,) = torch.autograd.grad(f.sum(), u)
         return f.detach(), g.detach()
 
-    def residuals(self, u: Tensor, rows: Tensor | None = None) -> Tensor:
+    def residuals(self, u: Tensor, rows: Tensor | None = None, coarse: bool = False) -> Tensor:
         """Residual vector r [B, N] with sum(r^2) = loss, at u [B, P] (B = every problem row).
 
-        With ``rows``, only those problems are simulated (the others' residuals are zero).
+        With ``rows``, only those problems are simulated (the others' residuals are zero);
+        ``coarse``: see :meth:`simulated_peaks`.
         """
         parts = []
         for term in self.terms:
@@ -114,7 +124,7 @@ class Objective:
             full = u.new_zeros(self.n, n_res)
             if bool(sel.any()):
                 prob = term.problem[sel]
-                sim = self.simulated_peaks(term, u[prob])
+                sim = self.simulated_peaks(term, u[prob], coarse)
                 wf, wk = term.f_weight[sel], term.k_weight[sel]
                 rk = wf * (sim.k_of_f - m.k_of_f[sel]) / (wf * m.k_of_f[sel]).norm(dim=-1, keepdim=True)
                 rf = wk * (sim.f_of_k - m.f_of_k[sel]) / (wk * m.f_of_k[sel]).norm(dim=-1, keepdim=True)

@@ -43,8 +43,9 @@ class FitResult:
         ``"non_finite"`` or ``"on_bound"``.
     nit, nfev : int
         Iterations (L-BFGS iterations and compass moves) and objective evaluations (line searches
-        and compass neighbours included; the grid of starts and the 2P evaluations of the
-        Gauss-Newton matrix that starts L-BFGS excluded).
+        and compass neighbours included, the polish's float32 ranking of its neighbours counted like
+        float64 evaluations; the grid of starts and the 2P evaluations of the Gauss-Newton matrix
+        that starts L-BFGS excluded).
     init : dict
         ``{"method": "grid" | "learned" | "explicit", "params": {...}, "n_starts": S}``: the start that
         led to the result, and how many starts were refined.
