@@ -568,49 +568,38 @@ def kv_modal_velocity(kappa: Tensor, c2: Tensor, tau: Tensor, blocks: TimeBlocks
 
 @dataclass(frozen=True)
 class ModalParts:
-    """The modal velocity m(kappa, t) of a chunk of samples, kept in the layouts it is made in.
+    """The modal velocity m(kappa, t) of a chunk of samples, kept in the layout it is made in.
 
-    m = blocks (closed-form part on the block axis of ``time_blocks``, [b, n_rows, nk])
-    + weight[t] * samples[kappa, t] (Fourier part on the acquisition samples, [b, nk, nt], often a
-    strided view of an inverse FFT); either part may be absent. The forward only needs products of
-    m with acquisition-only operators, and each part is multiplied in its own layout (no gather,
-    transpose or sum of the full m).
+    Either ``blocks`` (the time route: m on the block axis of ``time_blocks``, [b, n_rows, nk]) or
+    ``samples`` (the frequency route: m on the acquisition samples, [b, nk, nt]). The forward only
+    needs products of m with acquisition-only operators, and each layout is multiplied as it is
+    (no gather or transpose of the full m).
     """
 
     time_blocks: TimeBlocks
-    blocks: Tensor | None
+    blocks: Tensor | None = None
     samples: Tensor | None = None
-    weight: Tensor | None = None
 
     def right(self, op: Tensor) -> Tensor:
         """sum_kappa m(t, kappa) op[kappa, c] on the acquisition samples, [b, nt, c]."""
-        out = None
         if self.blocks is not None:
-            out = _to_sample_times(torch.bmm(self.blocks, op.expand(self.blocks.shape[0], *op.shape)), self.time_blocks)
-        if self.samples is not None:
-            four = torch.bmm(self.samples.transpose(1, 2), op.expand(self.samples.shape[0], *op.shape))
-            four = four * self.weight[:, None]
-            out = four if out is None else out + four
-        return out
+            return _to_sample_times(
+                torch.bmm(self.blocks, op.expand(self.blocks.shape[0], *op.shape)), self.time_blocks
+            )
+        return torch.bmm(self.samples.transpose(1, 2), op.expand(self.samples.shape[0], *op.shape))
 
-    def left(self, op_blocks: Tensor, op_samples: Tensor | None) -> Tensor:
-        """sum_t op(r, t) m(t, kappa), [b, r, nk]: ``op_blocks`` [r, n_rows] on the block axis,
-        ``op_samples`` [r, nt] on the samples with ``weight`` folded in."""
-        out = None
+    def left(self, op_rows: Tensor, op_samples: Tensor) -> Tensor:
+        """sum_t op(r, t) m(t, kappa), [b, r, nk], for an operator given on the block axis
+        (``op_rows`` [r, n_rows]) and on the acquisition samples (``op_samples`` [r, nt])."""
         if self.blocks is not None:
-            out = torch.bmm(op_blocks.expand(self.blocks.shape[0], *op_blocks.shape), self.blocks)
-        if self.samples is not None:
-            four = torch.bmm(op_samples.expand(self.samples.shape[0], *op_samples.shape), self.samples.transpose(1, 2))
-            out = four if out is None else out + four
-        return out
+            return torch.bmm(op_rows.expand(self.blocks.shape[0], *op_rows.shape), self.blocks)
+        return torch.bmm(op_samples.expand(self.samples.shape[0], *op_samples.shape), self.samples.transpose(1, 2))
 
     def dense(self) -> Tensor:
         """m [b, nt, nk] on the acquisition samples."""
-        out = None if self.blocks is None else _to_sample_times(self.blocks, self.time_blocks)
-        if self.samples is not None:
-            four = self.samples.transpose(1, 2) * self.weight[None, :, None]
-            out = four if out is None else out + four
-        return out
+        if self.blocks is not None:
+            return _to_sample_times(self.blocks, self.time_blocks)
+        return self.samples.transpose(1, 2)
 
 
 class Simulator(nn.Module):
@@ -770,8 +759,16 @@ class Simulator(nn.Module):
             else:
                 torch.fft.irfft(spec, n=self.freq_n, dim=-1, out=sig[i : i + per])
         sig = torch.cat(sig) if grad else sig
-        ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)
-        return ModalParts(self.blocks, ref, self._fine_samples(sig), self.undo_weight)
+        ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)  # [b, n_rows, nk]
+        # the reference joins the correction on the samples: one matrix per sample for the products
+        nz = self.blocks.n_zero
+        if grad:
+            m = self._fine_samples(sig) * self.undo_weight
+            m = m + torch.nn.functional.pad(ref.transpose(1, 2), (nz, 0))
+        else:
+            m = torch.mul(self._fine_samples(sig), self.undo_weight)
+            m[..., nz:].add_(ref.transpose(1, 2))
+        return ModalParts(self.blocks, samples=m)
 
     def _fine_samples(self, sig: Tensor) -> Tensor:
         """The acquisition samples [b, nk, nt] (a strided view) of an inverse FFT on the fine grid."""
@@ -788,10 +785,10 @@ class Simulator(nn.Module):
 
         def modal(g_: Tensor) -> Tensor:
             spec = num / (x[None, :, None] * g_[:, None, :] - (w * w)[None, None, :])
-            return self._fine_samples(torch.fft.irfft(spec, n=self.freq_n, dim=-1)).contiguous()
+            return self._fine_samples(torch.fft.irfft(spec, n=self.freq_n, dim=-1)) * self.undo_weight
 
         per = int(_FREQ_CHUNK_ELEMENTS // (w.numel() * x.numel())) or 1
-        return ModalParts(self.blocks, None, in_chunks(modal, g.shape[0], per, g), self.undo_weight)
+        return ModalParts(self.blocks, samples=in_chunks(modal, g.shape[0], per, g))
 
     def _kv_reference(self, params: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Kelvin-Voigt oscillator matching G* at the fine grid's Nyquist frequency (per sample)."""
@@ -856,15 +853,16 @@ class Simulator(nn.Module):
 
         def chunk(index: Tensor):
             lo, size = int(index[0]), index.numel()
-            return fn(ModalParts(self.blocks, kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)))
+            return fn(
+                ModalParts(self.blocks, blocks=kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks))
+            )
 
         return in_chunks(chunk, n, _CHUNK_ELEMENTS // (nk * self.n_rows), torch.arange(n))
 
-    def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
+    def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Kernels of :meth:`twin_peaks` for one plan, cached on the simulator: K^T diag(wx) Ax
         [nk, 2 Nk], K^T diag(wx) [nk, nx], the tapered temporal DFT on the block time axis
-        [2 Nf, n_rows] and, for the frequency route, on the samples with
-        the route's weight folded in [2 Nf, nt], and wt [nt]."""
+        [2 Nf, n_rows] and on the samples [2 Nf, nt], and wt [nt]."""
         key = (id(plan), self.kernel_t.dtype, self.kernel_t.device)
         hit = self._cross_cache.get(key)
         if hit is not None and hit[0] is plan:
@@ -872,16 +870,13 @@ class Simulator(nn.Module):
         ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
         with torch.inference_mode(False):
             k_cols = self.kernel_t * wx[None, :]  # [nk, nx]
-            e_samples = (et * wt[:, None]).T  # [2 Nf, nt]
+            e_samples = (et * wt[:, None]).T.contiguous()  # [2 Nf, nt]
             e_rows = e_samples[:, self.n_zero :].contiguous()  # the block axis: the samples at t > 0
-            e_weighted = None
-            if self.method == "frequency":
-                e_weighted = (e_samples * self.undo_weight[None, :]).contiguous()
             h_rows = k_cols @ ax
             # a multiple of 8 columns keeps MKL on its fast kernels (38 -> 40: 55 -> 75 GFLOP/s here)
             pad = (-h_rows.shape[1]) % 8
             h_rows = torch.cat([h_rows, h_rows.new_zeros(h_rows.shape[0], pad)], 1) if pad else h_rows
-            ops = (h_rows, k_cols, e_rows, e_weighted, wt)
+            ops = (h_rows, k_cols, e_rows, e_samples, wt)
         if len(self._cross_cache) > 16:
             self._cross_cache.clear()
         self._cross_cache[key] = (plan, ops)
