@@ -739,8 +739,10 @@ class Simulator(nn.Module):
         nf, nk = coefs.shape[-1], self.kappa.numel()
         cf_all = coefs.narrow(1, lo, size).transpose(0, 1)  # [size, 8, nf]
         grad = _needs_grad(cf_all)
-        # without autograd the inverse FFTs write into one buffer (no concatenation copy)
-        sig = [] if grad else cf_all.new_empty(size, nk, self.freq_n)
+        # without autograd each inverse FFT's samples go straight into m (weighted): the full
+        # fine-grid signal is never copied (a copy into one buffer took as long as the FFTs)
+        sig = [] if grad else None
+        m = None if grad else cf_all.new_empty(size, nk, self.acquisition.nt)
         per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
         for i in range(0, size, per):
             ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf_all[i : i + per].unbind(1))  # [b, 1, nf]
@@ -754,19 +756,18 @@ class Simulator(nn.Module):
             # only the difference to the closed-form reference goes through the FFT; it is smooth
             # in time, so the truncated Fourier series converges fast
             spec = torch.complex(sr, si)
+            fine = torch.fft.irfft(spec, n=self.freq_n, dim=-1)
             if grad:
-                sig.append(torch.fft.irfft(spec, n=self.freq_n, dim=-1))
+                sig.append(fine)
             else:
-                torch.fft.irfft(spec, n=self.freq_n, dim=-1, out=sig[i : i + per])
-        sig = torch.cat(sig) if grad else sig
+                torch.mul(self._fine_samples(fine), self.undo_weight, out=m[i : i + per])
         ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)  # [b, n_rows, nk]
         # the reference joins the correction on the samples: one matrix per sample for the products
         nz = self.blocks.n_zero
         if grad:
-            m = self._fine_samples(sig) * self.undo_weight
+            m = self._fine_samples(torch.cat(sig)) * self.undo_weight
             m = m + torch.nn.functional.pad(ref.transpose(1, 2), (nz, 0))
         else:
-            m = torch.mul(self._fine_samples(sig), self.undo_weight)
             m[..., nz:].add_(ref.transpose(1, 2))
         return ModalParts(self.blocks, samples=m)
 
