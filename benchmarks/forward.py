@@ -6,21 +6,28 @@ float64, 2D and 3D Kelvin-Voigt and the frequency route of every other model; th
 fit pays; and, in the same run, a plain numpy/scipy implementation of the same computation
 (complex-arithmetic modal response, J0 kernel, padded 2D FFT, argmax + parabola).
 
-    python benchmarks/forward.py [--batch 256] [--repeats 5] [--device cpu|cuda]
+    python benchmarks/forward.py [--batch 256] [--repeats 5] [--device cpu|cuda] [--default-allocator]
+
+Freed memory is retained for reuse (``tpm_torch.retain_freed_memory``, as the ``tpm`` command
+does) unless ``--default-allocator``; the headline row is then also measured in a separate process
+with the allocator's defaults.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
 import torch
 from machine import machine_line
 
-from tpm_torch import Acquisition, Simulator, twin_peaks
+from tpm_torch import Acquisition, Simulator, retain_freed_memory, twin_peaks
 from tpm_torch.forward import radial_kernel, wavenumber_grid
 
 F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
@@ -84,7 +91,13 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--default-allocator", action="store_true", help="leave glibc's allocator settings as they are")
+    ap.add_argument("--headline", action="store_true", help=argparse.SUPPRESS)  # one row, JSON (child process)
     args = ap.parse_args()
+    retained = False if args.default_allocator else retain_freed_memory()
+    if args.headline:
+        print(json.dumps({"ms_per_sample": headline(args) * 1e3}))
+        return
     dev = torch.device(args.device)
     acq = Acquisition.paper()
     acq3 = acq.replace(push_sigma_z=5e-3)
@@ -164,6 +177,8 @@ def main() -> None:
     t_kern = _timeit(lambda: radial_kernel(acq3, quad3), 1)
 
     print(machine_line(str(dev)))
+    allocator = "freed memory retained for reuse (tpm_torch.retain_freed_memory)" if retained else "glibc defaults"
+    print(f"Allocator: {allocator}")
     print(
         f"Grid: {acq.nx} x {acq.nt} (paper), FFT {acq.fft_shape}, f {F_RANGE} Hz, k {K_RANGE} rad/m, "
         "push_sigma 0.3 mm\n"
@@ -190,6 +205,16 @@ def main() -> None:
         f"- forward + twin peaks, float32 2D batch {b_big}: {1 / b2[4]:.0f} samples/s fused "
         f"({1 / b2[5]:.0f} samples/s through v); target >= 2500: {'met' if 1 / b2[4] >= 2500 else 'missed'}"
     )
+    if retained:
+        cmd = [sys.executable, __file__, "--headline", "--default-allocator", "--batch", str(b_big)]
+        cmd += ["--repeats", str(args.repeats), "--device", args.device]
+        child = json.loads(
+            subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+        )
+        print(
+            f"- the same with the allocator's defaults (a separate process): {1e3 / child['ms_per_sample']:.0f} "
+            f"samples/s fused"
+        )
     print(
         f"- 3D / 2D cost (fused, batched float32): {b3[4] / b2[4]:.2f}x (target <= 1.3x); 3D kernel {t_kern:.2f} s once"
     )
@@ -208,6 +233,23 @@ def main() -> None:
         f"- torch vs numpy/scipy reference: max |f(k)| difference {dev_f:.2e} Hz, max |k(f)| difference "
         f"{dev_k:.2e} rad/m; speed-up {t_np / s2[4]:.0f}x single, {t_np / b2[4]:.0f}x batched"
     )
+
+
+def headline(args) -> float:
+    """Seconds per sample of the fused Kelvin-Voigt 2D float32 forward at the benchmark's batch."""
+    dev = torch.device(args.device)
+    acq = Acquisition.paper()
+    rng = np.random.default_rng(0)
+    b = args.batch
+    g0 = torch.as_tensor(np.exp(rng.uniform(np.log(1000), np.log(8000), b)), dtype=torch.float32, device=dev)
+    tau = torch.as_tensor(np.exp(rng.uniform(np.log(1e-4), np.log(1e-3), b)), dtype=torch.float32, device=dev)
+    sim = Simulator(acq, "kv", 2, "time", torch.float32, dev)
+
+    def fused():
+        with torch.inference_mode():
+            sim.twin_peaks({"G0": g0, "tau": tau}, F_RANGE, K_RANGE)
+
+    return _timeit(fused, args.repeats) / b
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Dataset generation throughput per model (markdown): ``tpm generate`` as a library call.
 
-    python benchmarks/generation.py [--samples 8192] [--workers 2] [--models kv,springpot,...]
+    python benchmarks/generation.py [--samples 8192] [--workers 2] [--models kv,...] [--default-allocator]
 
 Each model generates ``--samples`` samples of the training protocol (finite pushes with the 3D
 model, random grids and windows, eq. 24 noise, prior features) into a temporary directory with
@@ -19,6 +19,7 @@ from pathlib import Path
 
 from machine import machine_line
 
+from tpm_torch import retain_freed_memory
 from tpm_torch.datasets import generate_dataset
 
 TARGET = 1000.0  # samples/s with 2 workers
@@ -29,8 +30,13 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=8192)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--models", default="kv,springpot,zener,fkv,maxwell")
+    ap.add_argument("--default-allocator", action="store_true", help="leave glibc's allocator settings as they are")
     args = ap.parse_args()
-    print(machine_line() + "\n")
+    # as the tpm command does (the forked workers inherit it)
+    retained = False if args.default_allocator else retain_freed_memory()
+    print(machine_line())
+    allocator = "freed memory retained for reuse (tpm_torch.retain_freed_memory)" if retained else "glibc defaults"
+    print(f"Allocator: {allocator}\n")
     print(f"{args.samples} samples per model, {args.workers} worker processes (one thread each), group size 128\n")
     print("| model | forward route | time (s) | samples/s |")
     print("|---|---|---|---|")

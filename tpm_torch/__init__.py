@@ -8,6 +8,7 @@ from .acquisition import Acquisition
 from .fitting import FitOptions, FitResult, fit, fit_batch, landscape
 from .forward import Simulator, simulate
 from .io import SWEData, load, save
+from .memory import retain_freed_memory
 from .noise import add_noise
 from .objective import objective
 from .peaks import TwinPeaks, fk_spectrum, twin_peaks
@@ -33,6 +34,7 @@ __all__ = [
     "load",
     "objective",
     "register",
+    "retain_freed_memory",
     "save",
     "simulate",
     "twin_peaks",

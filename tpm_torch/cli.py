@@ -858,8 +858,13 @@ def _warning_printer(seen: set[str]):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .memory import retain_unless_disabled
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    # batched simulations and fits reuse freed memory instead of faulting in fresh pages
+    # (TPM_TORCH_RETAIN_MEMORY=0 keeps the allocator's defaults; forked workers inherit it)
+    retain_unless_disabled()
     handler = COMMANDS[args.command]
     try:
         with warnings.catch_warnings():
