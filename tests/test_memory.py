@@ -33,17 +33,19 @@ print(json.dumps({"applied": applied, "faults": faults() - f0}))
 
 
 def _faults(mode: str) -> dict:
+    """Minor page faults of ten batches in a fresh process (``mode`` "retain" or "default")."""
     out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.skipif(not GLIBC, reason="glibc's allocator only")
 def test_retained_memory_stops_the_page_faults_of_repeated_large_allocations():
-    default, retained = _faults("default"), _faults("retain")
-    assert retained["applied"] is True and default["applied"] is False
-    # with the defaults the freed heap top is trimmed after every batch: 6 x 2048 fresh pages each
-    assert default["faults"] > 10 * 6000
-    assert retained["faults"] < default["faults"] / 20
+    retained = _faults("retain")
+    assert retained["applied"] is True
+    # ten batches of six 8 MB blocks: with glibc's defaults the freed heap top is usually trimmed
+    # after every batch (6 x 2048 fresh pages each, 116870 faults here; the layout of the address
+    # space sometimes spares it); retained, the pages of the first batches are reused
+    assert retained["faults"] < 6 * 2048 / 2
 
 
 def test_the_command_line_switch(monkeypatch):
