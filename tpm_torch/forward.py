@@ -265,7 +265,7 @@ class TimeBlocks:
     ``length`` consecutive samples from ``range_starts[r]`` (the last one of a range shorter:
     ``sizes`` holds the samples of every block); within a block t = start + beta dt. The blocks,
     flattened, form the *block axis*: the ``n_rows`` = nt - n_zero samples at t > 0, in order.
-    ``valid`` [sum(counts) * length] marks the rows of the full blocks that are samples.
+    ``full_rows`` [n_rows] indexes them among the sum(counts) * length rows of the full blocks.
     """
 
     length: int
@@ -273,7 +273,7 @@ class TimeBlocks:
     counts: tuple[int, ...]
     off: tuple[bool, ...]
     sizes: tuple[int, ...]
-    valid: np.ndarray
+    full_rows: np.ndarray
     n_zero: int
     dt: float
     push_duration: float
@@ -301,9 +301,8 @@ def time_blocks(t0: float, dt: float, nt: int, push_duration: float) -> TimeBloc
         off.append(is_off)
         sizes.extend(min(length, hi - lo - i * length) for i in range(counts[-1]))
         rows.extend(first + np.arange(hi - lo))
-    valid = np.zeros(sum(counts) * length, bool)
-    valid[np.asarray(rows, np.int64)] = True
-    return TimeBlocks(length, tuple(starts), tuple(counts), tuple(off), tuple(sizes), valid, n_zero, dt, push_duration)
+    rows = np.asarray(rows, np.int64)
+    return TimeBlocks(length, tuple(starts), tuple(counts), tuple(off), tuple(sizes), rows, n_zero, dt, push_duration)
 
 
 def _series(c0: Tensor, s0: Tensor, ch: Tensor, sh: Tensor, b: Tensor, n: int) -> tuple[Tensor, Tensor]:
@@ -537,7 +536,7 @@ def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, blocks: Ti
         # end of a range's last block are dropped
         m = torch.addcmul(u[:, :, None] * c_in[:, None], w[:, :, None], s_in[:, None]).reshape(b, na * ln, nk)
         if blocks.n_rows < na * ln:
-            m = m.index_select(1, _valid_rows(blocks, m.device))
+            m = m.index_select(1, torch.as_tensor(blocks.full_rows, device=m.device))
         return m
     m = u.new_empty(b, blocks.n_rows, nk)
     # one block at a time: each operation broadcasts a single row of factors (a fast path)
@@ -547,11 +546,6 @@ def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, blocks: Ti
         m[:, row : row + size].addcmul_(s_in[:, :size], w[:, a : a + 1])
         row += size
     return m
-
-
-def _valid_rows(blocks: TimeBlocks, device) -> Tensor:
-    """Indices of the sample rows among the rows of the full blocks (see :class:`TimeBlocks`)."""
-    return torch.as_tensor(np.flatnonzero(blocks.valid), device=device)
 
 
 def _to_sample_times(y: Tensor, blocks: TimeBlocks) -> Tensor:
@@ -739,8 +733,8 @@ class Simulator(nn.Module):
         nf, nk = coefs.shape[-1], self.kappa.numel()
         cf_all = coefs.narrow(1, lo, size).transpose(0, 1)  # [size, 8, nf]
         grad = _needs_grad(cf_all)
-        # without autograd each inverse FFT's samples go straight into m (weighted): the full
-        # fine-grid signal is never copied (a copy into one buffer took as long as the FFTs)
+        # without autograd each inverse FFT's samples go straight into m (weighted): no buffer of
+        # the chunk's fine-grid signals, no copy into one
         sig = [] if grad else None
         m = None if grad else cf_all.new_empty(size, nk, self.acquisition.nt)
         per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
