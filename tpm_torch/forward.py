@@ -466,23 +466,24 @@ def _pair_sensitivities(parts: list[tuple[Tensor, ...]], a: Tensor, b: Tensor) -
     cancels there). Each part is (C, S, t, gc, gs, sign): values and their gradients [T, B, nk] at
     the times t [T], and the sign the part enters with; ``a`` and ``b`` are [B, nk].
     """
-    sum_a = torch.zeros_like(b)  # sum t (gc C + gs S)
-    sum_far = torch.zeros_like(b)  # sum over |b| t^2 >= 1 of gs (t C - S)
-    sum_cs = torch.zeros_like(b)  # sum t gc S
+    # every part along one time axis (signs folded into the gradients): one pass of each operation
+    c, s = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    t = torch.cat([p[2] for p in parts])
+    gc = torch.cat([p[3] if p[5] == 1.0 else p[3] * p[5] for p in parts])
+    gs = torch.cat([p[4] if p[5] == 1.0 else p[4] * p[5] for p in parts])
+    tt = t[:, None, None]
+    tc, ts = c * tt, s * tt
+    sum_a = torch.addcmul(gc * tc, gs, ts).sum(0)  # sum t (gc C + gs S)
+    sum_cs = (gc * ts).sum(0)  # sum t gc S
+    far = (b * (tt * tt)).abs() >= _SERIES_LIMIT
+    sum_far = torch.where(far, gs * (tc - s), 0.0).sum(0)  # sum over |b| t^2 >= 1 of gs (t C - S)
     near_part = torch.zeros_like(b)  # sum over |b| t^2 < 1 of gs dS/db
-    for c, s, t, gc, gs, sign in parts:
-        tt = t[:, None, None]
-        tc, ts = c * tt, s * tt
-        sum_a.add_(torch.addcmul(gc * tc, gs, ts).sum(0), alpha=sign)
-        sum_cs.add_((gc * ts).sum(0), alpha=sign)
-        far = (b * (tt * tt)).abs() >= _SERIES_LIMIT
-        sum_far.add_(torch.where(far, gs * (tc - s), 0.0).sum(0), alpha=sign)
-        if not bool(far.all()):
-            it, ib, ik = (~far).nonzero(as_tuple=True)
-            t_n, a_n, b_n = t[it], a[ib, ik], b[ib, ik]
-            poly = _power_series(-b_n * t_n * t_n, _DSDB_COEFS)
-            dsdb = -torch.exp(torch.clamp(-a_n * t_n, min=-40.0)) * t_n**3 * poly
-            near_part.index_put_((ib, ik), sign * gs[it, ib, ik] * dsdb, accumulate=True)
+    if not bool(far.all()):
+        it, ib, ik = (~far).nonzero(as_tuple=True)
+        t_n, a_n, b_n = t[it], a[ib, ik], b[ib, ik]
+        poly = _power_series(-b_n * t_n * t_n, _DSDB_COEFS)
+        dsdb = -torch.exp(torch.clamp(-a_n * t_n, min=-40.0)) * t_n**3 * poly
+        near_part.index_put_((ib, ik), gs[it, ib, ik] * dsdb, accumulate=True)
     # where b = 0 every time is near and sum_far is exactly 0
     gb = sum_far / (2.0 * torch.where(b == 0, torch.ones_like(b), b)) + near_part - 0.5 * sum_cs
     return -sum_a, gb
