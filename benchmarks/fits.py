@@ -22,7 +22,7 @@ import warnings
 
 import numpy as np
 import torch
-from machine import machine_line
+from machine import allocator_line, machine_line
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, retain_freed_memory, simulate
 
@@ -80,8 +80,7 @@ def main() -> None:
     data = acquisitions(args.n)
     singles = [SWEData(data.v[i], data.x, data.t) for i in range(args.singles)]
     print(machine_line())
-    allocator = "freed memory retained for reuse (tpm_torch.retain_freed_memory)" if retained else "glibc defaults"
-    print(f"Allocator: {allocator}\n")
+    print(allocator_line(retained) + "\n")
     print(f"{args.n} noisy paper-grid acquisitions (Kelvin-Voigt, noise 0.30 / 0.007), float64 fits\n")
     print(
         "| start | one fit at a time (ms/fit) | fit_batch (ms/fit) | batched speed-up | "

@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 import torch
-from machine import machine_line
+from machine import allocator_line, machine_line
 
 from tpm_torch import Acquisition, Simulator, retain_freed_memory, twin_peaks
 from tpm_torch.forward import radial_kernel, wavenumber_grid
@@ -177,8 +177,7 @@ def main() -> None:
     t_kern = _timeit(lambda: radial_kernel(acq3, quad3), 1)
 
     print(machine_line(str(dev)))
-    allocator = "freed memory retained for reuse (tpm_torch.retain_freed_memory)" if retained else "glibc defaults"
-    print(f"Allocator: {allocator}")
+    print(allocator_line(retained))
     print(
         f"Grid: {acq.nx} x {acq.nt} (paper), FFT {acq.fft_shape}, f {F_RANGE} Hz, k {K_RANGE} rad/m, "
         "push_sigma 0.3 mm\n"

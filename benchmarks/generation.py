@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from machine import machine_line
+from machine import allocator_line, machine_line
 
 from tpm_torch import retain_freed_memory
 from tpm_torch.datasets import generate_dataset
@@ -35,8 +35,7 @@ def main() -> None:
     # as the tpm command does (the forked workers inherit it)
     retained = False if args.default_allocator else retain_freed_memory()
     print(machine_line())
-    allocator = "freed memory retained for reuse (tpm_torch.retain_freed_memory)" if retained else "glibc defaults"
-    print(f"Allocator: {allocator}\n")
+    print(allocator_line(retained) + "\n")
     print(f"{args.samples} samples per model, {args.workers} worker processes (one thread each), group size 128\n")
     print("| model | forward route | time (s) | samples/s |")
     print("|---|---|---|---|")

@@ -36,6 +36,12 @@ def machine_line(device: str = "cpu") -> str:
     )
 
 
+def allocator_line(retained: bool) -> str:
+    """Which allocator settings a benchmark ran with (see ``tpm_torch.retain_freed_memory``)."""
+    how = "freed memory retained for reuse (tpm_torch.retain_freed_memory)" if retained else "glibc defaults"
+    return f"Allocator: {how}"
+
+
 def compare(a: float, b: float, lower: str = "lower", higher: str = "higher", same: str = "equal", rel=1e-3) -> str:
     """The word for how a stands to b (``same`` within ``rel``): sentences computed from their numbers."""
     if abs(a - b) <= rel * max(abs(a), abs(b)):

@@ -7,7 +7,6 @@ import warnings
 import torch
 from torch import Tensor
 
-from ..forward import get_simulator
 from ..io import SWEData
 from ..objective import objective
 from ..peaks import TwinPeaks
@@ -52,12 +51,9 @@ def grid_losses(obj: Objective, grid: Tensor) -> Tensor:
     out = grid.new_zeros(obj.n, grid.shape[0])
     chunk = 64
     for term in obj.terms:
-        s = term.sim
-        coarse = get_simulator(s.acquisition, s.model, s.dims, s.method, torch.float32, s.kappa.device)
+        meas = term.measured
         for i in range(0, grid.shape[0], chunk):
-            pk = coarse.twin_peaks(obj.params(grid[i : i + chunk]), term.f_range, term.k_range)  # batch [g]
-            meas = term.measured
-            sim = TwinPeaks(meas.k, pk.f_of_k.to(DTYPE), meas.f, pk.k_of_f.to(DTYPE))
+            sim = obj.simulated_peaks(term, grid[i : i + chunk], coarse=True)  # batch [g]
             f2 = objective(
                 TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None]),
                 sim,
