@@ -631,3 +631,39 @@ def test_add_noise_is_eq24_and_the_in_place_path_equals_the_differentiable_one()
     with_grad = add_noise(v.clone().requires_grad_(True), am, aa, generator=torch.Generator().manual_seed(9))
     assert with_grad.requires_grad and torch.equal(with_grad.detach(), plain)
     assert torch.equal(plain[1], v[1] * (1 + 0.3 * e1[1]))  # additive level 0: multiplicative noise only
+
+
+@pytest.mark.parametrize(
+    "model, params, dims, oversample",
+    [
+        ("springpot", {"G0": [1500.0, 6000.0], "alpha": [0.25, 0.7]}, 2, 1),
+        ("zener", {"G0": [4000.0], "Ginf": [1500.0], "beta": [800.0]}, 3, 1),
+        ("maxwell", {"G0": [3000.0], "tau": [4e-3]}, 2, 2),
+    ],
+)
+def test_frequency_route_gradient_matches_finite_differences(model, params, dims, oversample):
+    """The frequency route's analytic backward (dS/dg = -num x / (g x - w^2)^2 through the adjoint
+    FFT) against central differences of the forward in the log-parameters, float64, with the
+    Kelvin-Voigt reference held where it is (the gradient treats it as a constant: it is subtracted
+    from the spectrum and added back in closed form)."""
+    acq = Acquisition.from_grid(2e-3, 0.25e-3, 24, 0.1e-3, 0.1e-3, 60, push_sigma_z=4e-3 if dims == 3 else None)
+    sim = Simulator(acq, model, dims, "frequency", torch.float64, frequency_oversample=oversample)
+    w = torch.randn(len(params["G0"]), acq.nx, acq.nt, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    log0 = {k: torch.tensor(v, dtype=torch.float64).log() for k, v in params.items()}
+    held = sim._kv_reference({k: v.exp() for k, v in log0.items()})
+    sim._kv_reference = lambda _params: held
+
+    def f(logs):
+        return (sim({k: v.exp() for k, v in logs.items()}) * w).sum()
+
+    q = {k: v.clone().requires_grad_(True) for k, v in log0.items()}
+    grads = torch.autograd.grad(f(q), list(q.values()))
+    h = 1e-5
+    for (name, base), grad in zip(log0.items(), grads):
+        for i in range(base.numel()):
+            hi = {k: v.clone() for k, v in log0.items()}
+            lo = {k: v.clone() for k, v in log0.items()}
+            hi[name][i] += h
+            lo[name][i] -= h
+            fd = ((f(hi) - f(lo)) / (2 * h)).item()
+            assert grad[i].item() == pytest.approx(fd, rel=1e-6), (name, i)

@@ -525,6 +525,25 @@ class _KVModalFactors(torch.autograd.Function):
         return None, grad_c2, grad_tau, None
 
 
+class _FrequencyCorrection(torch.autograd.Function):
+    """m [b, nk, nt] of the frequency route (its Fourier correction plus the reference ``ref``) as a
+    function of g = G*/rho at the frequencies [b, nf]; the backward pass is analytic
+    (:meth:`Simulator._correction_grad`): one FFT per mode and a few elementwise passes, instead of
+    the adjoint of every operation of the spectrum, and no intermediate kept for it."""
+
+    @staticmethod
+    def forward(ctx, g: Tensor, cf: Tensor, ref: Tensor, sim: Simulator):
+        ctx.save_for_backward(g.detach())
+        ctx.sim = sim
+        return sim._correction_samples(cf, ref)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_m: Tensor):
+        (g,) = ctx.saved_tensors
+        return ctx.sim._correction_grad(g, grad_m.contiguous()), None, None, None
+
+
 def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, blocks: TimeBlocks) -> Tensor:
     """m on the block axis [B, n_rows, nk] (one contiguous matrix per sample, rows = the samples at
     t > 0), from the factors of :func:`kv_modal_factors`."""
@@ -687,6 +706,9 @@ class Simulator(nn.Module):
         # weighted signal v e^{-eta t}, whose Fourier coefficients are V(omega - i eta)
         shift = np.exp(1j * omega * acq.t0)
         self.register_buffer("shift", torch.tensor(shift, dtype=cdtype, device=device))
+        # the push's spectrum with the phase shift: the numerator of every modal spectrum
+        num = (1 - np.exp(-1j * (omega - 1j * eta) * acq.push_duration)) * shift
+        self.register_buffer("freq_num", torch.tensor(num, dtype=cdtype, device=device))
         tt = acq.t_array()
         self.register_buffer("undo_weight", torch.tensor(np.exp(eta * tt) / dt_fine, dtype=dtype, device=device))
 
@@ -702,12 +724,13 @@ class Simulator(nn.Module):
         if not self.frequency_reference:
             return self._frequency_plain_parts(params).dense()
         setup = self._frequency_setup(params)
-        return self._frequency_chunk(setup, 0, setup[0].shape[1]).dense()
+        return self._frequency_chunk(setup, 0, setup[0].shape[0]).dense()
 
-    def _frequency_setup(self, params: Mapping[str, Tensor]) -> tuple[Tensor, tuple[Tensor, ...]]:
-        """Per-sample parts of the frequency route with its Kelvin-Voigt reference: the spectrum
-        coefficients [8, B, nf] (real and imaginary parts of A, Bq, C, L below) and the reference's
-        modal factors (:func:`kv_modal_factors`).
+    def _frequency_setup(self, params: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, ...]]:
+        """Per-sample parts of the frequency route with its Kelvin-Voigt reference: g = G*/rho at
+        the frequencies [B, nf] (complex, differentiable in the parameters), the spectrum
+        coefficients [8, B, nf] (real and imaginary parts of A, Bq, C, L below; no autograd) and
+        the reference's modal factors (:func:`kv_modal_factors`).
 
         The correction's spectrum is x (r - g) / ((g x - w^2)(r x - w^2)) = L / P(x) with x = kappa^2,
         L = num (r - g) and P(x) = A x - Bq + C / x, A = g r, Bq = w^2 (g + r), C = w^4 (the
@@ -719,28 +742,35 @@ class Simulator(nn.Module):
         p = {k: v[:, None] for k, v in params.items()}
         g = self.model.complex_modulus(w, p) / acq.density  # [B, nf]: G*(omega) / rho
         c2_ref, tau_ref = self._kv_reference(params)
-        num = (1 - torch.exp(-1j * w * acq.push_duration)) * self.shift  # [nf]
-        r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])  # [B, nf]: the reference's G* / rho
-        a, bq, c, lead = g * r, w2 * (g + r), (w2 * w2).expand_as(g), num * (r - g)
-        coefs = torch.stack([t for z in (a, bq, c, lead) for t in (z.real, z.imag)])
-        return coefs, kv_modal_factors(self.kappa, c2_ref, tau_ref, self.blocks)
+        with torch.no_grad():
+            gd = g.detach()
+            r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])  # [B, nf]: the reference's G* / rho
+            a, bq, c, lead = gd * r, w2 * (gd + r), (w2 * w2).expand_as(gd), self.freq_num * (r - gd)
+            coefs = torch.stack([t for z in (a, bq, c, lead) for t in (z.real, z.imag)])
+        return g, coefs, kv_modal_factors(self.kappa, c2_ref, tau_ref, self.blocks)
 
-    def _frequency_chunk(self, setup: tuple[Tensor, tuple[Tensor, ...]], lo: int, size: int) -> ModalParts:
+    def _frequency_chunk(self, setup: tuple[Tensor, Tensor, tuple[Tensor, ...]], lo: int, size: int) -> ModalParts:
         """m of batch rows lo .. lo + size - 1 from :meth:`_frequency_setup`, as :class:`ModalParts`:
-        the closed-form reference on the block axis and the Fourier correction on the samples."""
-        coefs, factors = setup
+        the Fourier correction on the samples with the closed-form reference added."""
+        g, coefs, factors = setup
+        ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)  # [b, n_rows, nk]
+        cf = coefs.narrow(1, lo, size).transpose(0, 1)  # [size, 8, nf]
+        if _needs_grad(g):
+            m = _FrequencyCorrection.apply(g.narrow(0, lo, size), cf, ref, self)
+        else:
+            m = self._correction_samples(cf, ref)
+        return ModalParts(self.blocks, samples=m)
+
+    def _correction_samples(self, cf: Tensor, ref: Tensor) -> Tensor:
+        """m [b, nk, nt] from the spectrum coefficients cf [b, 8, nf] and the reference on the block
+        axis ref [b, n_rows, nk] (no autograd): each inverse FFT's samples go straight into m."""
         x = (self.kappa * self.kappa)[None, :, None]  # [1, nk, 1]
         ix = torch.reciprocal(x)
-        nf, nk = coefs.shape[-1], self.kappa.numel()
-        cf_all = coefs.narrow(1, lo, size).transpose(0, 1)  # [size, 8, nf]
-        grad = _needs_grad(cf_all)
-        # without autograd each inverse FFT's samples go straight into m (weighted): no buffer of
-        # the chunk's fine-grid signals, no copy into one
-        sig = [] if grad else None
-        m = None if grad else cf_all.new_empty(size, nk, self.acquisition.nt)
+        size, nf, nk = cf.shape[0], cf.shape[-1], self.kappa.numel()
+        m = cf.new_empty(size, nk, self.acquisition.nt)
         per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
         for i in range(0, size, per):
-            ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf_all[i : i + per].unbind(1))  # [b, 1, nf]
+            ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf[i : i + per].unbind(1))  # [b, 1, nf]
             # real arithmetic on separate real and imaginary parts: contiguous, vectorised passes
             # (a complex reciprocal is several times slower)
             pr = torch.addcmul(torch.addcmul(-br, ar, x), cr, ix)  # [b, nk, nf]
@@ -750,21 +780,50 @@ class Simulator(nn.Module):
             si = torch.addcmul(pr * li, pi, lr, value=-1.0).mul_(inv)
             # only the difference to the closed-form reference goes through the FFT; it is smooth
             # in time, so the truncated Fourier series converges fast
-            spec = torch.complex(sr, si)
-            fine = torch.fft.irfft(spec, n=self.freq_n, dim=-1)
-            if grad:
-                sig.append(fine)
+            fine = torch.fft.irfft(torch.complex(sr, si), n=self.freq_n, dim=-1)
+            torch.mul(self._fine_samples(fine), self.undo_weight, out=m[i : i + per])
+        m[..., self.blocks.n_zero :].add_(ref.transpose(1, 2))
+        return m
+
+    def _correction_grad(self, g: Tensor, grad_m: Tensor) -> Tensor:
+        """The gradient with respect to g [b, nf] of sum(grad_m * m) for :meth:`_correction_samples`.
+
+        The spectrum S = num / (g x - w^2) - num / (r x - w^2) is holomorphic in g with
+        dS/dg = -num x / (g x - w^2)^2, and the sampled, weighted inverse FFT is real-linear in S,
+        its adjoint a forward FFT: grad_g = sum_k conj(dS/dg) c_f FFT(undo_weight grad_m) with
+        c_f = 2 / n inside the spectrum and 1 / n at its ends (PyTorch's convention for complex
+        gradients, grad = dL/dRe + i dL/dIm).
+        """
+        n, sub, nt = self.freq_n, self.freq_sub, self.acquisition.nt
+        nk, nf = self.kappa.numel(), g.shape[-1]
+        x = (self.kappa * self.kappa)[None, :, None]
+        w2 = self.omega_c * self.omega_c
+        cfac = torch.full((nf,), 2.0 / n, dtype=x.dtype, device=x.device)
+        cfac[0] = 1.0 / n
+        if n % 2 == 0:
+            cfac[-1] = 1.0 / n
+        lead = -(self.freq_num.conj() * cfac)  # [nf]: conj(-num) c_f
+        out = torch.empty_like(g)
+        per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
+        for i in range(0, g.shape[0], per):
+            gw = grad_m[i : i + per] * self.undo_weight  # [b, nk, nt]
+            if sub == 1:
+                gs = torch.fft.rfft(gw, n=n, dim=-1)
             else:
-                torch.mul(self._fine_samples(fine), self.undo_weight, out=m[i : i + per])
-        ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)  # [b, n_rows, nk]
-        # the reference joins the correction on the samples: one matrix per sample for the products
-        nz = self.blocks.n_zero
-        if grad:
-            m = self._fine_samples(torch.cat(sig)) * self.undo_weight
-            m = m + torch.nn.functional.pad(ref.transpose(1, 2), (nz, 0))
-        else:
-            m[..., nz:].add_(ref.transpose(1, 2))
-        return ModalParts(self.blocks, samples=m)
+                full = gw.new_zeros(*gw.shape[:-1], n)
+                full[..., : nt * sub : sub] = gw
+                gs = torch.fft.rfft(full, dim=-1)
+            gb = g[i : i + per, None, :]
+            # conj(1 / Q1) = Q1 / |Q1|^2 with Q1 = g x - w^2 = qr + i qi
+            qr = torch.addcmul(-w2.real, gb.real, x)
+            qi = torch.addcmul(-w2.imag, gb.imag, x)
+            inv = torch.reciprocal(torch.addcmul(qr * qr, qi, qi))
+            cq = torch.complex(qr.mul_(inv), qi.mul_(inv))
+            prod = gs.mul_(cq).mul_(cq)  # FFT(grad) conj(1 / Q1)^2
+            # the sum over kappa with the weight x: one matrix product on the real view
+            red = torch.matmul(x[0, :, 0], torch.view_as_real(prod).reshape(prod.shape[0], nk, 2 * nf))
+            out[i : i + per] = torch.view_as_complex(red.view(-1, nf, 2).contiguous()) * lead
+        return out
 
     def _fine_samples(self, sig: Tensor) -> Tensor:
         """The acquisition samples [b, nk, nt] (a strided view) of an inverse FFT on the fine grid."""
@@ -776,7 +835,7 @@ class Simulator(nn.Module):
         w = self.omega_c
         p = {k: v[:, None] for k, v in params.items()}
         g = self.model.complex_modulus(w, p) / acq.density
-        num = (1 - torch.exp(-1j * w * acq.push_duration)) * self.shift
+        num = self.freq_num
         x = (self.kappa * self.kappa).to(w.real.dtype)
 
         def modal(g_: Tensor) -> Tensor:
@@ -836,7 +895,7 @@ class Simulator(nn.Module):
             if not self.frequency_reference:
                 return fn(self._frequency_plain_parts(p))
             setup = self._frequency_setup(p)
-            n = setup[0].shape[1]
+            n = setup[0].shape[0]
             return in_chunks(
                 lambda index: fn(self._frequency_chunk(setup, int(index[0]), index.numel())),
                 n,
