@@ -41,7 +41,13 @@ Two temporal routes share K:
   - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P = 3 t_max, eta set so
   wrap-around is damped by 1e-5), inverse real FFT, undo the e^{-eta t} weight, and sample at the
   acquisition times (the time step resolves c_max kappa_max, so content above the acquisition Nyquist
-  aliases exactly as it does in sampled data).
+  aliases exactly as it does in sampled data). With the closed-form reference (the default) only the
+  difference S to a matched Kelvin-Voigt oscillator goes through the FFT; its gradient is analytic:
+  S is holomorphic in g = G*/rho with dS/dg = -num kappa^2 / (g kappa^2 - omega^2)^2, and the adjoint
+  of the sampled inverse FFT is a forward FFT, so the backward pass costs about what the forward does.
+  The reference is held constant in the gradient (m depends on where it sits only through the
+  truncation of the Fourier series): on the paper grid the gradients of spring-pot twin peaks agree
+  with central differences of the forward to 7e-4 relative.
 """
 
 from __future__ import annotations
