@@ -148,10 +148,8 @@ def main() -> None:
         p = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in make(b_big).items()}
         rows.append((f"{model} 2D (frequency route)", torch.float32, b_big, sim.kappa.numel(), *time_sim(sim, p, acq)))
     # gradient cost (what a fit pays per evaluation of one row)
-    sim = Simulator(acq, "kv", 2, "time", torch.float64, dev)
-
-    def with_grad(b):
-        p = kv_params(b, torch.float64)
+    def with_grad(sim, p):
+        b = next(iter(p.values())).numel()
         q = {k: v.clone().requires_grad_(True) for k, v in p.items()}
 
         def run():
@@ -160,7 +158,14 @@ def main() -> None:
 
         return _timeit(run, args.repeats) / b
 
-    t_grad1, t_grad64 = with_grad(1), with_grad(64)
+    sim = Simulator(acq, "kv", 2, "time", torch.float64, dev)
+    t_grad1, t_grad64 = with_grad(sim, kv_params(1, torch.float64)), with_grad(sim, kv_params(64, torch.float64))
+    sim_sp = Simulator(acq, "springpot", 2, "frequency", torch.float64, dev)
+
+    def sp_params(b):
+        return {k: torch.as_tensor(v, dtype=torch.float64, device=dev) for k, v in model_params["springpot"](b).items()}
+
+    t_sp1, t_sp64 = with_grad(sim_sp, sp_params(1)), with_grad(sim_sp, sp_params(64))
     # the numpy/scipy reference, same quadrature
     quad = wavenumber_grid(acq, 2)
     kern = radial_kernel(acq, quad)
@@ -227,6 +232,10 @@ def main() -> None:
     print(
         f"- float64 fused peaks with gradient (a fit's evaluation): {t_grad1 * 1e3:.1f} ms for one row, "
         f"{t_grad64 * 1e3:.2f} ms per row in a batch of 64"
+    )
+    print(
+        f"- the same for the spring-pot (frequency route): {t_sp1 * 1e3:.1f} ms for one row, "
+        f"{t_sp64 * 1e3:.2f} ms per row in a batch of 64"
     )
     print(
         f"- torch vs numpy/scipy reference: max |f(k)| difference {dev_f:.2e} Hz, max |k(f)| difference "
