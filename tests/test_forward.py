@@ -291,6 +291,49 @@ def test_speed_warning(paper_acq):
         simulate("kv", kv(80e3, 1e-4), paper_acq)
 
 
+@pytest.mark.parametrize("window", ["paper", "delayed"])
+def test_frequency_route_period_converged(paper_acq, window, monkeypatch):
+    """The frequency route's period (2.5 t_end, wrap-around damped to 1e-4) against 6 t_end with
+    1e-8: random samples of every non-Kelvin-Voigt model, peaks within 1e-8 in eq. 23 terms and v
+    within 5e-4 of max |v| (a period of 2 t_end fails both)."""
+    from tpm_torch import forward
+
+    acq = paper_acq
+    if window == "delayed":
+        acq = Acquisition(x=paper_acq.x, t=tuple(0.5e-3 + 1e-4 * np.arange(250)), push_duration=300e-6)
+    rng = np.random.default_rng(3)
+    n = 16
+    draws = {
+        "springpot": {"G0": np.exp(rng.uniform(np.log(200), np.log(3e4), n)), "alpha": rng.uniform(0.0, 0.95, n)},
+        "maxwell": {"G0": np.exp(rng.uniform(np.log(300), np.log(2e4), n)), "tau": np.exp(rng.uniform(-10, -2.3, n))},
+        "fkv": {
+            "G0": np.exp(rng.uniform(np.log(300), np.log(2e4), n)),
+            "tau": np.exp(rng.uniform(-14, -6, n)),
+            "alpha": rng.uniform(0.05, 0.95, n),
+        },
+        "zener": {
+            "G0": np.exp(rng.uniform(np.log(1e3), np.log(2e4), n)),
+            "Ginf": np.exp(rng.uniform(np.log(300), np.log(900), n)),
+            "beta": np.exp(rng.uniform(4, 10, n)),
+        },
+    }
+
+    def run(model, p):
+        sim = Simulator(acq, model, 2, "frequency", torch.float64)
+        return sim.twin_peaks(p, F_RANGE, K_RANGE), sim(p)
+
+    for model, values in draws.items():
+        p = {k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}
+        pk, v = run(model, p)
+        with monkeypatch.context() as m:
+            m.setattr(forward, "_REFERENCE_PERIOD", (6.0, 1e8))
+            pk_long, v_long = run(model, p)
+        e23 = objective(pk_long, pk, squared=True)
+        dv = (v - v_long).abs().amax((-2, -1)) / v_long.abs().amax((-2, -1))
+        assert e23.max() < 1e-8, (model, e23.max())
+        assert dv.max() < 5e-4, (model, dv.max())
+
+
 @pytest.mark.parametrize(
     "model, params",
     [

@@ -38,10 +38,11 @@ Two temporal routes share K:
   dS/db = (t C - S) / (2 b) (b = q^2; a power series where |b| t^2 < 1), evaluated on the values
   the forward pass made, so the backward pass costs a few elementwise passes.
 * ``method="frequency"`` (any model): M(kappa, omega) = (1 - e^{-i omega T}) / (G*(omega) kappa^2 / rho
-  - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P = 3 t_max, eta set so
-  wrap-around is damped by 1e-5), inverse real FFT, undo the e^{-eta t} weight, and sample at the
-  acquisition times (the time step resolves c_max kappa_max, so content above the acquisition Nyquist
-  aliases exactly as it does in sampled data). With the closed-form reference (the default) only the
+  - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P >= 2.5 t_max with the
+  closed-form reference, 3 t_max without; eta set so wrap-around is damped by 1e-4, 1e-5), inverse
+  real FFT, undo the e^{-eta t} weight, and sample at the acquisition times (without the reference,
+  the time step resolves c_max kappa_max, so content above the acquisition Nyquist aliases exactly
+  as it does in sampled data). With the closed-form reference (the default) only the
   difference S to a matched Kelvin-Voigt oscillator goes through the FFT; its gradient is analytic:
   S is holomorphic in g = G*/rho with dS/dg = -num kappa^2 / (g kappa^2 - omega^2)^2, and the adjoint
   of the sampled inverse FFT is a forward FFT, so the backward pass costs about what the forward does.
@@ -85,6 +86,8 @@ _SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
 _CHUNK_ELEMENTS = 2**19
 _FREQ_CHUNK_ELEMENTS = 2**18
+# frequency route: (minimum period / t_end, wrap-around damping) with and without the reference
+_REFERENCE_PERIOD, _PLAIN_PERIOD = (2.5, 1e4), (3.0, 1e5)
 _TINY_ROOT = {dt: math.sqrt(torch.finfo(dt).tiny) for dt in (torch.float32, torch.float64)}
 
 
@@ -688,22 +691,28 @@ class Simulator(nn.Module):
     def _build_frequency_plan(self, dtype, device) -> None:
         acq = self.acquisition
         t_end = max(acq.t_max, acq.push_duration)
-        # a period of 3 t_end: the e^{eta t} that undoes the wrap-around damping amplifies rounding
-        # by 1e5^(1/2) at t_end; 4 t_end instead changes spring-pot peaks by < 5e-5 in eq. 23 (float32)
-        period_min = 3.0 * t_end
         if self.frequency_reference:
-            # the closed-form reference carries the content above the acquisition's Nyquist
-            # frequency (it matches G* there), so the difference needs no finer time step
+            # only the difference to the closed-form reference goes through the FFT: a period of
+            # 2.5 t_end with wrap-around damped to 1e-4 (rounding amplified by 1e4^(1/1.5) = 464 at
+            # t_end). Against a period of 6 t_end (random spring-pot, Maxwell, fractional KV and
+            # Zener samples; paper grid, 3D push, delayed and finer windows; float64) the peaks stay
+            # within 7e-10 in eq. 23 terms (95th percentile) and v within 2e-4 of max |v|; the FFT
+            # length on the paper grid drops from 450 to 384
+            factor, damping = _REFERENCE_PERIOD
+            # the reference carries the content above the acquisition's Nyquist frequency (it
+            # matches G* there), so the difference needs no finer time step
             dt_fine = acq.dt / max(1, self.frequency_oversample)
         else:
+            # the whole response goes through the FFT
+            factor, damping = _PLAIN_PERIOD
             omega_max = acq.max_wave_speed * float(self.quadrature.kappa[-1])
             dt_fine = min(acq.dt, math.pi / omega_max, acq.push_duration / 4)
         # an integer number of fine steps per acquisition step keeps the sampling exact
         sub = int(math.ceil(acq.dt / dt_fine - 1e-9))
         dt_fine = acq.dt / sub
-        n = next_fast_len(int(math.ceil(period_min / dt_fine)))
+        n = _frequency_length(int(math.ceil(factor * t_end / dt_fine)))
         period = n * dt_fine
-        eta = math.log(1e5) / (period - t_end)
+        eta = math.log(damping) / (period - t_end)
         omega = 2 * math.pi * np.arange(n // 2 + 1) / period
         self.freq_n, self.freq_sub, self.freq_period, self.freq_eta = n, sub, period, eta
         cdtype = torch.complex128 if dtype == torch.float64 else torch.complex64
@@ -952,6 +961,18 @@ class Simulator(nn.Module):
                 "raise max_wave_speed",
                 stacklevel=3,
             )
+
+
+def _frequency_length(n: int) -> int:
+    """The frequency route's FFT length: the smallest 5-smooth multiple of 16 >= n.
+
+    Lengths with a large power of two run several times faster through the inverse real FFT than
+    other 5-smooth lengths (450 = 2 3^2 5^2: 0.69 ns per output; 384 = 2^7 3: 0.25 ns; 480 = 2^5 3 5:
+    0.32 ns; complex64, 2 threads, batches of 990 transforms)."""
+    m = next_fast_len(max(16, n))
+    while m % 16:
+        m = next_fast_len(m + 1)
+    return m
 
 
 def _resolve_method(model: RheologyModel, method: str) -> str:
