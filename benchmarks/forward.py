@@ -147,6 +147,7 @@ def main() -> None:
         sim = Simulator(acq, model, 2, "frequency", torch.float32, dev)
         p = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in make(b_big).items()}
         rows.append((f"{model} 2D (frequency route)", torch.float32, b_big, sim.kappa.numel(), *time_sim(sim, p, acq)))
+
     # gradient cost (what a fit pays per evaluation of one row)
     def with_grad(sim, p):
         b = next(iter(p.values())).numel()
