@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .acquisition import Acquisition
-from .forward import Simulator
+from .forward import Simulator, wavenumber_grid
 from .noise import add_noise
 from .protocol import (
     DEFAULT_GRID,
@@ -62,6 +62,25 @@ class Group:
     xt: np.ndarray | None = None
 
 
+def _draw_setup(model: str, seed: int, index: int, group_size: int, protocol: Protocol):
+    """The first draws of group ``index``: its random streams, acquisition (``max_wave_speed``
+    raised to 1.05 times the fastest sample's wave speed), push kind and parameters."""
+    ss = np.random.SeedSequence([int(seed), int(index)])
+    rng = np.random.default_rng(ss)
+    acq, line = protocol.draw(rng)
+    params = draw_parameters(model, group_size, rng)
+    g = get_model(model).elastic_modulus({k: torch.as_tensor(v) for k, v in params.items()})
+    c = float(np.sqrt(float(g.max()) / protocol.density))
+    return ss, rng, acq.replace(max_wave_speed=max(acq.max_wave_speed, 1.05 * c)), line, params
+
+
+def _group_cost(model: str, seed: int, index: int, group_size: int, protocol: Protocol) -> float:
+    """Relative compute of group ``index``: modes x (samples + positions) (explains 93 % of the
+    variance of measured group times for the fractional Kelvin-Voigt model)."""
+    _, _, acq, line, _ = _draw_setup(model, seed, index, group_size, protocol)
+    return float(wavenumber_grid(acq, 2 if line else 3).n * (acq.nt + acq.nx))
+
+
 def draw_group(
     model: str,
     seed: int,
@@ -78,15 +97,9 @@ def draw_group(
     push with the 2D one), the parameters from :data:`tpm_torch.protocol.PRIORS`, the noise levels
     per sample; the features are :func:`tpm_torch.protocol.prior_features` of the noisy data.
     """
-    ss = np.random.SeedSequence([int(seed), int(index)])
-    rng = np.random.default_rng(ss)
-    acq, line = protocol.draw(rng)
-    params = draw_parameters(model, group_size, rng)
+    ss, rng, acq, line, params = _draw_setup(model, seed, index, group_size, protocol)
     noise = protocol.draw_noise(rng, group_size)
     mdl = get_model(model)
-    g = mdl.elastic_modulus({k: torch.as_tensor(v) for k, v in params.items()})
-    c = float(np.sqrt(float(g.max()) / protocol.density))
-    acq = acq.replace(max_wave_speed=max(acq.max_wave_speed, 1.05 * c))
     sim = Simulator(acq, mdl, 2 if line else 3, "auto", torch.float32, device)
     p = {k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in params.items()}
     gen = torch.Generator(device=device).manual_seed(int(ss.generate_state(1)[0]))
@@ -120,6 +133,16 @@ class _Job:
     keep_xt: bool = False
 
 
+def _shard_groups(job: _Job) -> range:
+    """The group indices of a shard."""
+    first = job.shard * job.groups_per_shard
+    return range(first, min(first + job.groups_per_shard, math.ceil(job.n_total / job.group_size)))
+
+
+def _shard_cost(job: _Job) -> float:
+    return sum(_group_cost(job.model, job.seed, g, job.group_size, job.protocol) for g in _shard_groups(job))
+
+
 def _write_shard(job: _Job) -> dict[str, Any]:
     import h5py
 
@@ -133,12 +156,9 @@ def _write_shard(job: _Job) -> dict[str, Any]:
             return info
     if job.device == "cpu":
         torch.set_num_threads(1)  # identical arithmetic whatever the number of workers
-    first = job.shard * job.groups_per_shard
     groups = []
-    for g in range(first, first + job.groups_per_shard):
+    for g in _shard_groups(job):
         start = g * job.group_size
-        if start >= job.n_total:
-            break
         grp = draw_group(job.model, job.seed, g, job.group_size, job.protocol, job.grid, job.device, job.keep_xt)
         take = min(job.group_size, job.n_total - start)
         groups.append((g, take, grp))
@@ -301,6 +321,9 @@ def generate_dataset(
         # fork: no re-import of the caller's script; each worker computes with one thread
         # (as DataLoader workers do), which keeps intra-op thread pools out of forked children
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+        # the costliest shards first (shards differ several-fold in grid size): the last worker
+        # to finish then waits least for the others
+        jobs = sorted(jobs, key=lambda j: -_shard_cost(j))
         with ctx.Pool(min(workers, len(jobs)), initializer=torch.set_num_threads, initargs=(1,)) as pool:
             for info in pool.imap_unordered(_write_shard, jobs):
                 infos[int(info["file"][6:11])] = info
