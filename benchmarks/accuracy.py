@@ -6,8 +6,9 @@
 
 Sections: inverse crime (2D data, 2D model); the paper's Table 1 analogue (3D data, 2D and 3D
 models); near field (the paper's ex vivo window); noise (eq. 24, 10 draws per tau) with the paper's
-processing and with the fit's defaults; spring-pot; speed (single and batched fits); robustness
-from grid init against a dense grid. Every section but ``noise_defaults`` uses the paper's raw
+processing and with the fit's defaults; spring-pot; the frequency route's time step (the
+acquisition's against 16x finer); speed (single and batched fits); robustness from grid init
+against a dense grid. Every section but ``noise_defaults`` uses the paper's raw
 processing (``RAW_PROCESSING``: no window, raw argmax) and its hand-picked ranges, as the paper did.
 """
 
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 from machine import machine_line
 
-from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, objective, simulate, twin_peaks
+from tpm_torch import Acquisition, Simulator, SWEData, add_noise, fit, fit_batch, objective, simulate, twin_peaks
 from tpm_torch.fitting import RAW_PROCESSING as RAW
 from tpm_torch.forward import get_simulator
 
@@ -170,6 +171,57 @@ def section_springpot():
     print()
 
 
+def section_frequency_step(n: int = 48):
+    """The frequency route on the acquisition's time step against ``frequency_oversample=16``."""
+    acq = Acquisition.paper()
+    fr, kr = (100.0, 500.0), (500.0, 1500.0)
+    rng = np.random.default_rng(2)
+
+    def logu(lo, hi):
+        return np.exp(rng.uniform(np.log(lo), np.log(hi), n))
+
+    draws = {
+        "springpot": {"G0": logu(200, 3e4), "alpha": rng.uniform(0.0, 0.95, n)},
+        "maxwell": {"G0": logu(300, 2e4), "tau": logu(3e-5, 1e-1)},
+        "fkv": {"G0": logu(300, 2e4), "tau": logu(1e-6, 3e-3), "alpha": rng.uniform(0.05, 0.95, n)},
+        "zener": {"G0": logu(1e3, 2e4), "Ginf": logu(300, 900), "beta": np.exp(rng.uniform(4, 10, n))},
+    }
+    i_push = int(round(acq.push_duration / acq.dt))  # the sample at t = T (t0 = 0)
+    print(
+        f"## Frequency route: the acquisition's time step against 16x finer (paper grid, 2D, {n} random samples "
+        "per model, float64)\n"
+    )
+    print(
+        "| model | frequency_oversample | eq. 23 median | 95th percentile | max | samples with a peak jump "
+        "(> 5 % at one bin) | v at t = 0 and T (of max abs v) | the samples after | elsewhere |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for model, values in draws.items():
+        p = {k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}
+        with torch.inference_mode():
+            ref = Simulator(acq, model, 2, "frequency", torch.float64, frequency_oversample=16)
+            pk_ref, v_ref = ref.twin_peaks(p, fr, kr), ref(p)
+            for ov in (1, 2):
+                sim = Simulator(acq, model, 2, "frequency", torch.float64, frequency_oversample=ov)
+                pk = sim.twin_peaks(p, fr, kr)
+                e = objective(pk_ref, pk, squared=True)
+                rel = torch.cat([(pk.f_of_k / pk_ref.f_of_k - 1).abs(), (pk.k_of_f / pk_ref.k_of_f - 1).abs()], -1)
+                jumps = int((rel.amax(-1) > 0.05).sum())
+                err = (sim(p) - v_ref).abs().amax(-2) / v_ref.abs().amax((-2, -1))[:, None]  # [n, nt]
+                kink = err[:, [0, i_push]].max().item()
+                after = err[:, [1, i_push + 1]].max().item()
+                rest = torch.cat([err[:, 2:i_push], err[:, i_push + 2 :]], 1).max().item()
+                q = torch.quantile(e, torch.tensor([0.5, 0.95], dtype=e.dtype))
+                print(
+                    f"| {model} | {ov} | {q[0]:.0e} | {q[1]:.0e} | {e.max():.0e} | {jumps} | {kink:.1e} | "
+                    f"{after:.1e} | {rest:.1e} |"
+                )
+    print(
+        "\nThe modal response has kinks at t = 0 and t = T, where a Fourier series converges slowest. A peak "
+        "jump is a peak line with two near-equal maxima that swap between the two time steps.\n"
+    )
+
+
 def section_speed(n_batch: int = 100):
     acq = Acquisition.paper()
     fr, kr = (100.0, 500.0), (500.0, 1500.0)
@@ -285,6 +337,7 @@ SECTIONS = {
     "noise": section_noise,
     "noise_defaults": lambda: section_noise(processing="defaults"),
     "springpot": section_springpot,
+    "frequency_step": section_frequency_step,
     "speed": section_speed,
     "robustness": section_robustness,
 }

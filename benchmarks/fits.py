@@ -1,11 +1,13 @@
 """Fit throughput: one fit at a time against fit_batch, in the same run (markdown).
 
-    python benchmarks/fits.py [--n 64] [--singles 16] [--memory-batch 256] [--default-allocator]
+    python benchmarks/fits.py [--n 64] [--singles 16] [--repeats 3] [--memory-batch 256] [--default-allocator]
 
 Noisy paper-grid acquisitions (Kelvin-Voigt, G0 1-8 kPa and tau 0.1-1 ms log-uniform, eq. 24 noise
 0.30 / 0.007), learned and grid starts. Reports time per fit, the batched speed-up, the largest
 relative difference between a batched result and its single fit, iterations and evaluations, and
-the peak resident memory of fit_batch on a batch of ``--memory-batch`` (a separate process).
+the peak resident memory of fit_batch on a batch of ``--memory-batch`` (a separate process). Each
+time is the median of ``--repeats`` rounds that alternate the single fits and the batch, so a
+change in the machine's speed during the run reaches both sides alike.
 Freed memory is retained for reuse (``tpm_torch.retain_freed_memory``, as the ``tpm`` command does)
 unless ``--default-allocator``; the batched learned-start fit is then also timed in a separate
 process with the allocator's defaults.
@@ -72,6 +74,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--singles", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--memory-batch", type=int, default=256)
     ap.add_argument("--default-allocator", action="store_true", help="leave glibc's allocator settings as they are")
     args = ap.parse_args()
@@ -87,15 +90,22 @@ def main() -> None:
         "max abs(batched / single - 1) | median iterations | median evaluations | converged |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    summary = {}
+    summary, spread = {}, []
     for init in ("learned", "grid"):
         fit(singles[0], "kv", init=init, uncertainty="none")  # warm caches
-        t0 = time.perf_counter()
-        one = [fit(d, "kv", init=init, uncertainty="none") for d in singles]
-        t_one = (time.perf_counter() - t0) / len(singles)
-        t0 = time.perf_counter()
-        many = fit_batch(data, "kv", init=init, uncertainty="none")
-        t_many = (time.perf_counter() - t0) / args.n
+        t_ones, t_manys = [], []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            one = [fit(d, "kv", init=init, uncertainty="none") for d in singles]
+            t_ones.append((time.perf_counter() - t0) / len(singles))
+            t0 = time.perf_counter()
+            many = fit_batch(data, "kv", init=init, uncertainty="none")
+            t_manys.append((time.perf_counter() - t0) / args.n)
+        t_one, t_many = float(np.median(t_ones)), float(np.median(t_manys))
+        spread.append(
+            f"{init}: one at a time {min(t_ones) * 1e3:.0f}-{max(t_ones) * 1e3:.0f}, "
+            f"fit_batch {min(t_manys) * 1e3:.0f}-{max(t_manys) * 1e3:.0f}"
+        )
         diff = max(abs(a.params[k] / b.params[k] - 1) for a, b in zip(one, many) for k in a.params)
         summary[init] = (t_one, t_many)
         print(
@@ -103,6 +113,7 @@ def main() -> None:
             f"{np.median([r.nit for r in many]):.0f} | {np.median([r.nfev for r in many]):.0f} | "
             f"{sum(r.success for r in many)}/{args.n} |"
         )
+    print(f"\nMedians of {args.repeats} alternating rounds; their range (ms/fit): " + "; ".join(spread) + ".")
     mem = peak_memory(args.memory_batch, retained)
     print(
         f"\nPeak resident memory of fit_batch on {args.memory_batch} acquisitions (learned start, separate "

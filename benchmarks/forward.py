@@ -239,9 +239,29 @@ def main() -> None:
         f"{t_sp64 * 1e3:.2f} ms per row in a batch of 64"
     )
     print(
+        f"- the frequency route's inverse real FFT (FFT length {sim_sp.freq_n} on the paper grid), ns per "
+        "output for batches of 3 x 330 transforms (complex64): "
+        + ", ".join(f"{n}: {t * 1e9:.2f}" for n, t in fft_lengths(args.repeats, dev).items())
+    )
+    print(
         f"- torch vs numpy/scipy reference: max |f(k)| difference {dev_f:.2e} Hz, max |k(f)| difference "
         f"{dev_k:.2e} rad/m; speed-up {t_np / s2[4]:.0f}x single, {t_np / b2[4]:.0f}x batched"
     )
+
+
+def fft_lengths(repeats: int, dev) -> dict[int, float]:
+    """Seconds per output sample of torch.fft.irfft at 5-smooth lengths near the paper grid's
+    frequency-route length (the multiples of 16 that ``_frequency_length`` picks and the others)."""
+    out = {}
+    for n in (375, 384, 400, 432, 450, 480, 500, 512):
+        spec = torch.randn(3, 330, n // 2 + 1, dtype=torch.complex64, device=dev)
+
+        def run(spec=spec, n=n):
+            for _ in range(20):
+                torch.fft.irfft(spec, n=n, dim=-1)
+
+        out[n] = _timeit(run, repeats) / (20 * 3 * 330 * n)
+    return out
 
 
 def headline(args) -> float:
