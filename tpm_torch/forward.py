@@ -966,9 +966,8 @@ class Simulator(nn.Module):
 def _frequency_length(n: int) -> int:
     """The frequency route's FFT length: the smallest 5-smooth multiple of 16 >= n.
 
-    Lengths with a large power of two run several times faster through the inverse real FFT than
-    other 5-smooth lengths (450 = 2 3^2 5^2: 0.69 ns per output; 384 = 2^7 3: 0.25 ns; 480 = 2^5 3 5:
-    0.32 ns; complex64, 2 threads, batches of 990 transforms)."""
+    Lengths with a large power of two run two to three times faster through the inverse real FFT
+    than other 5-smooth lengths such as 450 = 2 3^2 5^2 (``benchmarks/forward.py`` times both)."""
     m = next_fast_len(max(16, n))
     while m % 16:
         m = next_fast_len(m + 1)
