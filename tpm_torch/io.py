@@ -152,7 +152,8 @@ def _pick(names: Sequence[str], store: Mapping[str, Any], role: str, path: Path)
 def _read_raw(path: Path) -> dict[str, np.ndarray]:
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:
+        # the file handle is ours: numpy leaves it open when a corrupt archive fails to open
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             return {k: np.asarray(z[k]) for k in z.files}
     if suffix == ".mat":
         import h5py
