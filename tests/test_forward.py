@@ -295,7 +295,7 @@ def test_speed_warning(paper_acq):
 def test_frequency_route_period_converged(paper_acq, window, monkeypatch):
     """The frequency route's period (2.5 t_end, wrap-around damped to 1e-4) against 6 t_end with
     1e-8: random samples of every non-Kelvin-Voigt model, peaks within 1e-8 in eq. 23 terms and v
-    within 5e-4 of max |v| (a period of 2 t_end fails both)."""
+    within 5e-4 of max |v| (a period of 2 t_end fails the peak bound)."""
     from tpm_torch import forward
 
     acq = paper_acq
