@@ -619,6 +619,42 @@ def test_fused_peak_gradients_match_finite_differences(paper_acq):
     assert float(tau.grad) == pytest.approx(fd_t, rel=2e-2)
 
 
+@pytest.mark.parametrize("dims", [2, 3])
+def test_batched_fused_peak_gradients_match_finite_differences(dims):
+    """The time route's analytic backward through both peak lines (chunks of the batch, the
+    product-and-sum form of small chunks and the slice form of large ones), row by row, against
+    central differences of the forward (float64, relative step 1e-6)."""
+    from tpm_torch.forward import get_simulator
+
+    acq = Acquisition.paper(push_sigma_z=5e-3)
+    sim = get_simulator(acq, "kv", dims, "auto", torch.float64)
+    n = sim._time_chunk() + 3  # a full chunk, then one of 3 rows
+    rng = np.random.default_rng(3)
+    g0 = torch.tensor(np.exp(rng.uniform(np.log(1e3), np.log(8e3), n)), dtype=torch.float64)
+    tau = torch.tensor(np.exp(rng.uniform(np.log(1e-4), np.log(1e-3), n)), dtype=torch.float64)
+    w_f = torch.tensor(rng.uniform(0.5, 1.5, (n, 5)), dtype=torch.float64)
+    w_k = torch.tensor(rng.uniform(0.5, 1.5, (n, 7)), dtype=torch.float64)
+    fr, kr = (150.0, 400.0), (600.0, 1400.0)
+
+    def value(g, t):
+        pk = sim.twin_peaks({"G0": g, "tau": t}, fr, kr)
+        nf, nk = pk.f_of_k.shape[-1], pk.k_of_f.shape[-1]
+        # weights on every bin, varied per row, so both lines of every row carry gradient
+        wf = w_f.repeat(1, nf // 5 + 1)[:, :nf]
+        wk = w_k.repeat(1, nk // 7 + 1)[:, :nk]
+        return (pk.f_of_k * wf).sum(-1) / 300.0 + (pk.k_of_f * wk).sum(-1) / 1000.0
+
+    g_ = g0.clone().requires_grad_()
+    t_ = tau.clone().requires_grad_()
+    grad_g, grad_t = torch.autograd.grad(value(g_, t_).sum(), (g_, t_))
+    h = 1e-6
+    with torch.no_grad():
+        fd_g = (value(g0 * (1 + h), tau) - value(g0 * (1 - h), tau)) / (2 * h * g0)
+        fd_t = (value(g0, tau * (1 + h)) - value(g0, tau * (1 - h))) / (2 * h * tau)
+    torch.testing.assert_close(grad_g * g0, fd_g * g0, rtol=1e-5, atol=1e-7 * float((fd_g * g0).abs().max()))
+    torch.testing.assert_close(grad_t * tau, fd_t * tau, rtol=1e-5, atol=1e-7 * float((fd_t * tau).abs().max()))
+
+
 @pytest.mark.parametrize(
     "grid, sz",
     [

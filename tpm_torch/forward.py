@@ -466,6 +466,10 @@ def _power_series(z: Tensor, coefs: tuple[float, ...]) -> Tensor:
     return out
 
 
+#: below this many elements (B nk times) the parts of :func:`_pair_sensitivities` are concatenated
+_MERGE_PARTS = 2**16
+
+
 def _pair_sensitivities(parts: list[tuple[Tensor, ...]], a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     """sum over every part and time of gc dC/d(a, b) + gs dS/d(a, b): two [B, nk] tensors.
 
@@ -475,24 +479,37 @@ def _pair_sensitivities(parts: list[tuple[Tensor, ...]], a: Tensor, b: Tensor) -
     cancels there). Each part is (C, S, t, gc, gs, sign): values and their gradients [T, B, nk] at
     the times t [T], and the sign the part enters with; ``a`` and ``b`` are [B, nk].
     """
-    # every part along one time axis (signs folded into the gradients): one pass of each operation
-    c, s = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-    t = torch.cat([p[2] for p in parts])
-    gc = torch.cat([p[3] if p[5] == 1.0 else p[3] * p[5] for p in parts])
-    gs = torch.cat([p[4] if p[5] == 1.0 else p[4] * p[5] for p in parts])
-    tt = t[:, None, None]
-    tc, ts = c * tt, s * tt
-    sum_a = torch.addcmul(gc * tc, gs, ts).sum(0)  # sum t (gc C + gs S)
-    sum_cs = (gc * ts).sum(0)  # sum t gc S
-    far = (b * (tt * tt)).abs() >= _SERIES_LIMIT
-    sum_far = torch.where(far, gs * (tc - s), 0.0).sum(0)  # sum over |b| t^2 >= 1 of gs (t C - S)
+    if b.numel() * sum(p[2].numel() for p in parts) <= _MERGE_PARTS:
+        # a small batch: one part along a concatenated time axis takes fewer operations
+        parts = [
+            (
+                *(torch.cat([p[i] for p in parts]) for i in range(3)),
+                *(torch.cat([p[i] if p[5] == 1.0 else p[i] * p[5] for p in parts]) for i in (3, 4)),
+                1.0,
+            )
+        ]
+    sum_a = torch.zeros_like(b)  # sum t (gc C + gs S)
+    sum_cs = torch.zeros_like(b)  # sum t gc S
+    sum_far = torch.zeros_like(b)  # sum over |b| t^2 >= 1 of gs (t C - S)
     near_part = torch.zeros_like(b)  # sum over |b| t^2 < 1 of gs dS/db
-    if not bool(far.all()):
-        it, ib, ik = (~far).nonzero(as_tuple=True)
-        t_n, a_n, b_n = t[it], a[ib, ik], b[ib, ik]
-        poly = _power_series(-b_n * t_n * t_n, _DSDB_COEFS)
-        dsdb = -torch.exp(torch.clamp(-a_n * t_n, min=-40.0)) * t_n**3 * poly
-        near_part.index_put_((ib, ik), gs[it, ib, ik] * dsdb, accumulate=True)
+    # |b| t^2 < 1 <=> t < 1 / sqrt(|b|) (t >= 0; every time is near where b = 0)
+    limit = torch.rsqrt(b.abs())
+    for c, s, t, gc, gs, sign in parts:
+        # each part on its own (no concatenated copies); the times enter as the weights of a
+        # matrix product over the time axis
+        tw = (t * sign)[None, :]
+        flat = (c.shape[0], -1)
+        sum_a.view(1, -1).addmm_(tw, torch.addcmul(gc * c, gs, s).reshape(flat))
+        sum_cs.view(1, -1).addmm_(tw, (gc * s).reshape(flat))
+        near = t[:, None, None] < limit
+        far_term = torch.addcmul(-s, c, t[:, None, None]).mul_(gs).masked_fill_(near, 0.0)
+        sum_far.add_(far_term.sum(0), alpha=sign)
+        if bool(near.any()):
+            it, ib, ik = near.nonzero(as_tuple=True)
+            t_n, a_n, b_n = t[it], a[ib, ik], b[ib, ik]
+            poly = _power_series(-b_n * t_n * t_n, _DSDB_COEFS)
+            dsdb = -torch.exp(torch.clamp(-a_n * t_n, min=-40.0)) * t_n**3 * poly
+            near_part.index_put_((ib, ik), sign * gs[it, ib, ik] * dsdb, accumulate=True)
     # where b = 0 every time is near and sum_far is exactly 0
     gb = sum_far / (2.0 * torch.where(b == 0, torch.ones_like(b), b)) + near_part - 0.5 * sum_cs
     return -sum_a, gb
@@ -551,6 +568,30 @@ class _FrequencyCorrection(torch.autograd.Function):
     def backward(ctx, grad_m: Tensor):
         (g,) = ctx.saved_tensors
         return ctx.sim._correction_grad(g, grad_m.contiguous()), None, None, None
+
+
+class _KVLines(torch.autograd.Function):
+    """The two lines of :meth:`Simulator.twin_peaks` (time route) as a function of the Kelvin-Voigt
+    factors (:func:`kv_modal_factors`), with an analytic backward pass.
+
+    The lines are linear in m, and m is bilinear in the factors (m[a L + beta] = U[a] C_in[beta] +
+    W[a] S_in[beta]), so the gradient of each factor is a contraction of dL/dm with the other
+    factor of its product. Nothing but the factors is kept for it (not m, nor the broadcast
+    products autograd would keep), and the batch is chunked inside, so a chunk's gradient is
+    written into the whole batch's once instead of added over zeros of its full size.
+    """
+
+    @staticmethod
+    def forward(ctx, u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, sim: Simulator, ops: tuple):
+        ctx.save_for_backward(u, w, c_in, s_in)
+        ctx.sim, ctx.ops = sim, ops
+        return sim._kv_lines((u, w, c_in, s_in), ops)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_rows: Tensor, g_cols: Tensor):
+        grads = ctx.sim._kv_lines_grad(ctx.saved_tensors, ctx.ops, g_rows, g_cols)
+        return (*grads, None, None)
 
 
 def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, blocks: TimeBlocks) -> Tensor:
@@ -886,18 +927,111 @@ class Simulator(nn.Module):
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
         plan = cross_plan(self.acquisition, f_range, k_range)
-        h_rows, k_cols, e_rows, e_samples, w_t = self._cross_operators(plan)
-
-        def lines(m: ModalParts) -> tuple[Tensor, Tensor]:
-            # f(k) lines: the spatial DFT at the k bins is folded into the radial kernel
-            rows = m.right(h_rows)[..., : 2 * plan.n_k] * w_t[None, :, None]
-            # k(f) lines: the temporal DFT of every mode at the f bins, then the radial sum
-            modal_f = m.left(e_rows, e_samples)  # [b, 2 Nf, nk]
-            cols = torch.bmm(modal_f, k_cols.expand(modal_f.shape[0], *k_cols.shape))  # [b, 2 Nf, nx]
-            return rows.transpose(1, 2), cols  # [b, 2 Nk, nt], [b, 2 Nf, nx]
-
-        rows, cols = self._per_chunk(p, lines)
+        ops = (*self._cross_operators(plan), 2 * plan.n_k)
+        if self.method == "time" and _needs_grad(p["G0"], p["tau"]):
+            factors = kv_modal_factors(self.kappa, p["G0"] / self.acquisition.density, p["tau"], self.blocks)
+            rows, cols = _KVLines.apply(*factors, self, ops)
+        else:
+            rows, cols = self._per_chunk(p, lambda m: self._lines(m, ops))
         return plan.peaks(rows, cols)
+
+    def _lines(self, m: ModalParts, ops: tuple) -> tuple[Tensor, Tensor]:
+        """The f(k) lines [b, 2 Nk, nt] and the k(f) lines [b, 2 Nf, nx] of :meth:`twin_peaks` from m,
+        with ``ops`` the kernels of :meth:`_cross_operators` and 2 Nk."""
+        h_rows, k_cols, e_rows, e_samples, w_t, n2k = ops
+        # f(k) lines: the spatial DFT at the k bins is folded into the radial kernel
+        rows = m.right(h_rows)[..., :n2k] * w_t[None, :, None]
+        # k(f) lines: the temporal DFT of every mode at the f bins, then the radial sum
+        modal_f = m.left(e_rows, e_samples)  # [b, 2 Nf, nk]
+        cols = torch.bmm(modal_f, k_cols.expand(modal_f.shape[0], *k_cols.shape))  # [b, 2 Nf, nx]
+        return rows.transpose(1, 2), cols
+
+    def _time_chunk(self) -> int:
+        return _CHUNK_ELEMENTS // (self.kappa.numel() * self.n_rows)
+
+    def _time_parts(self, factors: tuple[Tensor, ...], fn):
+        """fn(m) over chunks of the batch for the time route, m made chunk by chunk from the
+        factors of the whole batch (:func:`kv_modal_factors`)."""
+        n = factors[0].shape[1]
+
+        def chunk(index: Tensor):
+            lo, size = int(index[0]), index.numel()
+            m = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)
+            return fn(ModalParts(self.blocks, blocks=m))
+
+        return in_chunks(chunk, n, self._time_chunk(), torch.arange(n))
+
+    def _kv_lines(self, factors: tuple[Tensor, ...], ops: tuple) -> tuple[Tensor, Tensor]:
+        """:meth:`_lines` of the time route from the factors, without autograd."""
+        with torch.no_grad():
+            return self._time_parts(factors, lambda m: self._lines(m, ops))
+
+    def _adjoint_operators(self, ops: tuple, n_full: int) -> tuple:
+        """The operators of :meth:`_kv_lines_grad` for the kernels ``ops`` (cached with them): the
+        block rows of the samples at t > 0, K^T diag(wx) Ax transposed [2 Nk, nk], the temporal DFT
+        on the full block axis [n_full, 2 Nf] (zero past a range's last sample), K^T diag(wx)
+        transposed [nx, nk], the taper at t > 0 and 2 Nk."""
+        key = ("adjoint", id(ops[0]), n_full)
+        hit = self._cross_cache.get(key)
+        if hit is not None and hit[0] is ops[0]:
+            return hit[1]
+        h_rows, k_cols, e_rows, _, w_t, n2k = ops
+        with torch.inference_mode(False):
+            full = torch.as_tensor(self.blocks.full_rows, device=h_rows.device)
+            e_t = e_rows.new_zeros(n_full, e_rows.shape[0])
+            e_t[full] = e_rows.T
+            adj = (full, h_rows[:, :n2k].T.contiguous(), e_t, k_cols.T.contiguous(), w_t[self.n_zero :], n2k)
+        self._cross_cache[key] = (ops[0], adj)
+        return adj
+
+    def _kv_lines_grad(
+        self, factors: tuple[Tensor, ...], ops: tuple, g_rows: Tensor, g_cols: Tensor
+    ) -> tuple[Tensor, ...]:
+        """Gradients of sum(g_rows * rows) + sum(g_cols * cols) of :meth:`_kv_lines` with respect
+        to the factors (U, W, C_in, S_in), each in its factor's layout.
+
+        dL/dm comes from the adjoints of the two lines' products, on the full block axis (rows
+        past a range's last sample are zero there); then, with G[a, beta] = dL/dm[a L + beta],
+        dL/dU[a] = sum_beta G[a, beta] C_in[beta], dL/dC_in[beta] = sum_a G[a, beta] U[a], and
+        likewise W and S_in.
+        """
+        u, w, c_in, s_in = factors
+        na, n, nk = u.shape
+        ln = c_in.shape[0]
+        n_zero = self.n_zero
+        full, h_t, e_t, k_t, w_pos, n2k = self._adjoint_operators(ops, na * ln)
+        out = [torch.empty_like(f) for f in factors]
+        per = max(1, self._time_chunk())
+        for lo in range(0, n, per):
+            b = min(per, n - lo)
+            gr = u.new_zeros(b, na * ln, n2k)
+            gr[:, full] = (g_rows[lo : lo + b, :, n_zero:] * w_pos).transpose(1, 2)
+            gm = torch.bmm(gr, h_t.expand(b, *h_t.shape))  # [b, na L, nk]
+            gmf = torch.bmm(g_cols[lo : lo + b], k_t.expand(b, *k_t.shape))  # [b, 2 Nf, nk]
+            gm.baddbmm_(e_t.expand(b, *e_t.shape), gmf)
+            g4 = gm.view(b, na, ln, nk)
+            cu, cw, cc, cs = (o.narrow(1, lo, b) for o in out)  # [na | L, b, nk] views
+            fu, fw, fc, fs = (f.narrow(1, lo, b) for f in factors)
+            if b <= 4:
+                # fewest operations: a product and a sum per factor
+                cu.copy_((g4 * fc.transpose(0, 1)[:, None]).sum(2).transpose(0, 1))
+                cw.copy_((g4 * fs.transpose(0, 1)[:, None]).sum(2).transpose(0, 1))
+                cc.copy_((g4 * fu.transpose(0, 1)[:, :, None]).sum(1).transpose(0, 1))
+                cs.copy_((g4 * fw.transpose(0, 1)[:, :, None]).sum(1).transpose(0, 1))
+                continue
+            # one slice at a time: no temporary of the size of G
+            ga = g4.transpose(0, 1)  # [na, b, L, nk]
+            torch.mul(ga[:, :, 0], fc[0], out=cu)
+            torch.mul(ga[:, :, 0], fs[0], out=cw)
+            for beta in range(1, ln):
+                cu.addcmul_(ga[:, :, beta], fc[beta])
+                cw.addcmul_(ga[:, :, beta], fs[beta])
+            torch.mul(ga[0].transpose(0, 1), fu[0], out=cc)
+            torch.mul(ga[0].transpose(0, 1), fw[0], out=cs)
+            for a in range(1, na):
+                cc.addcmul_(ga[a].transpose(0, 1), fu[a])
+                cs.addcmul_(ga[a].transpose(0, 1), fw[a])
+        return tuple(out)
 
     def _per_chunk(self, p: Mapping[str, Tensor], fn):
         """fn(m) over chunks of the batch, m the :class:`ModalParts` of each chunk.
@@ -919,15 +1053,7 @@ class Simulator(nn.Module):
             )
         # the factors are small: computed for the whole batch, m chunk by chunk
         factors = kv_modal_factors(self.kappa, p["G0"] / self.acquisition.density, p["tau"], self.blocks)
-        n = factors[0].shape[1]
-
-        def chunk(index: Tensor):
-            lo, size = int(index[0]), index.numel()
-            return fn(
-                ModalParts(self.blocks, blocks=kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks))
-            )
-
-        return in_chunks(chunk, n, _CHUNK_ELEMENTS // (nk * self.n_rows), torch.arange(n))
+        return self._time_parts(factors, fn)
 
     def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Kernels of :meth:`twin_peaks` for one plan, cached on the simulator: K^T diag(wx) Ax

@@ -178,13 +178,25 @@ def fk_spectrum(v: Tensor, acq: Acquisition) -> tuple[Tensor, Tensor, Tensor]:
     magnitude : Tensor [..., nk, nf]
         |V| in m^2 (m/s times m times s).
     """
+    f, k, spec = fk_transform(v, acq)
+    return f, k, spec.abs()
+
+
+def fk_transform(v: Tensor, acq: Acquisition, f_major: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """V(k, f) (complex, m^2) on the outward-wave quadrant: :func:`fk_spectrum` before the magnitude,
+    [..., nk, nf], or with ``f_major`` its transpose [..., nf, nk] (contiguous; the spatial transform
+    then runs along the last axis, which spares the copy a transform along x makes)."""
     v = check_data(v, acq)
     nfx, nft = acq.fft_shape
     spec_t = torch.fft.rfft(tapered(v, acq), n=nft, dim=-1)
-    spec = torch.fft.ifft(spec_t, n=nfx, dim=-2)[..., : nfx // 2 + 1, :] * (nfx * acq.dx * acq.dt)
+    if f_major:
+        spec = torch.fft.ifft(spec_t.transpose(-1, -2), n=nfx, dim=-1)[..., : nfx // 2 + 1]
+    else:
+        spec = torch.fft.ifft(spec_t, n=nfx, dim=-2)[..., : nfx // 2 + 1, :]
+    spec = spec * (nfx * acq.dx * acq.dt)
     f = torch.arange(nft // 2 + 1, dtype=v.dtype, device=v.device) / (nft * acq.dt)
     k = torch.arange(nfx // 2 + 1, dtype=v.dtype, device=v.device) * (2 * math.pi / (nfx * acq.dx))
-    return f, k, spec.abs()
+    return f, k, spec
 
 
 def _smooth_taps(width_bins: float, n: int) -> tuple[tuple[float, ...], int]:
@@ -209,20 +221,18 @@ def _smooth(mag: Tensor, width_bins: float) -> Tensor:
 def _shifted_sum(flat: Tensor, weights: Sequence[float], n: int) -> Tensor:
     """sum_j weights[j] * flat[:, j : j + n] for flat [M, n + len(weights) - 1].
 
-    A one-channel conv1d for a few rows (one call); for many rows a weighted sum of shifted
-    views, which on CPU is several times faster than the conv1d there (the cross-over is near
-    200 rows of 300 bins).
+    A one-channel conv1d for a few rows (one call); for more rows a weighted sum of shifted
+    views (one pass per tap), which on CPU is several times faster than the conv1d there. On an
+    Intel Xeon, lines of 300 bins, the two cost the same near 8 rows for 7 taps and near 40 rows
+    for 25 taps (float64); the conv1d took 2.3x longer at 117 rows of 25 taps.
     """
-    if flat.shape[0] <= _CONV_ROWS:
+    if flat.shape[0] <= len(weights):
         w = torch.tensor(weights, dtype=flat.dtype, device=flat.device).view(1, 1, -1)
         return torch.nn.functional.conv1d(flat[:, None, :], w)[:, 0]
     out = flat[..., :n] * weights[0]
     for j in range(1, len(weights)):
         out.add_(flat[..., j : j + n], alpha=weights[j])
     return out
-
-
-_CONV_ROWS = 128
 
 
 class _Smooth(torch.autograd.Function):

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from ..acquisition import Acquisition
-from ..peaks import _smooth, fk_spectrum, refined_argmax
+from ..peaks import _smooth, fk_transform, refined_argmax
 
 __all__ = [
     "RangeChoice",
@@ -75,10 +75,10 @@ class RangeChoice:
 
 def _line_quality(mag: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refined peak position (axis units), |V| at the peak and peak-to-background ratio of each
-    line [L, n]."""
+    line [..., L, n]."""
     pos = refined_argmax(torch.as_tensor(mag), lo=1).numpy()
-    peak = mag[:, 1:].max(axis=1)
-    background = np.median(mag[:, 1:], axis=1)
+    peak = mag[..., 1:].max(axis=-1)
+    background = np.median(mag[..., 1:], axis=-1)
     return np.interp(pos, np.arange(axis.size), axis), peak, peak / np.maximum(background, 1e-300)
 
 
@@ -119,27 +119,23 @@ def _runs(good: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
-def _choose(lines: list[np.ndarray], axis: np.ndarray, peak_axis: np.ndarray, lo: float, hi: float, name: str):
-    """Range along ``axis`` for lines [L, n] (one array per acquisition), searched within [lo, hi]."""
-    sel = (axis >= lo) & (axis <= hi)
-    if sel.sum() < MIN_BINS:
-        return (float(lo), float(hi)), f"{name}: fewer than {MIN_BINS} bins in the admissible band; the whole band"
-    quality = [_line_quality(m[sel], peak_axis) for m in lines]
-    peaks = np.stack([q[0] for q in quality])  # [n_sets, L]
-    level = np.median(np.stack([q[1] for q in quality]), axis=0)
-    pbr = np.median(np.stack([q[2] for q in quality]), axis=0)
+def _decide(peaks: np.ndarray, level: np.ndarray, pbr: np.ndarray, ax: np.ndarray, name: str):
+    """Range along ``ax`` (the admissible bins) from the line quality of one problem's
+    acquisitions (peaks, levels and peak-to-background ratios, [n_sets, L] each)."""
+    n_sets = peaks.shape[0]
+    level = np.median(level, axis=0)
+    pbr = np.median(pbr, axis=0)
     kinks = np.max(np.stack([_kinks(p) for p in peaks]), axis=0)
     good = (level >= MIN_RELATIVE_LEVEL * level.max()) & (pbr >= MIN_PEAK_TO_BACKGROUND) & (kinks <= MAX_KINK)
     tests = (
         f"peak >= {MIN_RELATIVE_LEVEL:g} x the band's strongest and >= {MIN_PEAK_TO_BACKGROUND:g} x its line's "
         f"median, continuous peaks (kink <= {MAX_KINK:g})"
     )
-    if len(lines) > 1:
+    if n_sets > 1:
         spread = peaks.std(axis=0) / np.maximum(np.abs(peaks.mean(axis=0)), 1e-300)
         good &= spread <= MAX_SPREAD
-        tests += f", repeatable over {len(lines)} acquisitions (spread <= {MAX_SPREAD:g})"
+        tests += f", repeatable over {n_sets} acquisitions (spread <= {MAX_SPREAD:g})"
     runs = _runs(good)
-    ax = axis[sel]
     if not runs:
         # fall back on the strong part alone: the bins around the strongest peak down to half its |V|
         top = int(np.argmax(level))
@@ -168,28 +164,42 @@ def auto_ranges(
     admissible band and are not used by the caller.
     """
     acq = acquisition
-    mags = []
-    f = k = None
     nfx, nft = acq.fft_shape
-    for v in vs:
-        f_t, k_t, mag = fk_spectrum(torch.as_tensor(np.asarray(v), dtype=torch.float64), acq)
-        mags.append(mag)  # [nk, nf] outward quadrant
-        f, k = f_t.numpy(), k_t.numpy()
+    f = np.arange(nft // 2 + 1) / (nft * acq.dt)
+    k = np.arange(nfx // 2 + 1) * (2 * math.pi / (nfx * acq.dx))
     f_lo = F_LO_PERIODS / (acq.nt * acq.dt)
     f_hi = min(0.45 * acq.f_nyquist, 0.8 / acq.push_duration)
     k_lo = K_LO_PERIODS * 2 * math.pi / (acq.nx * acq.dx)
     k_hi = 0.6 * acq.k_nyquist
+    f_sel = np.nonzero((f >= f_lo) & (f <= f_hi))[0]
+    k_sel = np.nonzero((k >= k_lo) & (k <= k_hi))[0]
+    judge_f, judge_k = need_f and f_sel.size >= MIN_BINS, need_k and k_sel.size >= MIN_BINS
+    qual_f, qual_k = [], []
+    # one acquisition at a time (its spectrum stays in cache: a batch of 8 took 2.8x longer per
+    # acquisition); only the lines of the admissible band are judged (smoothing runs along a
+    # line, so the others do not enter)
+    for x in vs if (judge_f or judge_k) else ():
+        spec = fk_transform(torch.as_tensor(np.asarray(x), dtype=torch.float64), acq, f_major=True)[2]  # [nf, nk]
+        if judge_f:  # k(f): for each frequency a line over every wavenumber
+            lines = spec[f_sel[0] : f_sel[-1] + 1].abs()
+            qual_f.append(_line_quality(_smooth(lines, ASSESS_SMOOTHING * nfx / acq.nx).numpy(), k))
+        if judge_k:  # f(k): for each wavenumber a line over every frequency
+            lines = spec[:, k_sel[0] : k_sel[-1] + 1].abs().T
+            qual_k.append(_line_quality(_smooth(lines, ASSESS_SMOOTHING * nft / acq.nt).numpy(), f))
+    narrow = "{}: fewer than " + str(MIN_BINS) + " bins in the admissible band; the whole band"
     parts = []
     f_range, k_range = (f_lo, f_hi), (k_lo, k_hi)
     if need_f:
-        # k(f): for each frequency a line over every wavenumber
-        lines = [_smooth(m.T.contiguous(), ASSESS_SMOOTHING * nfx / acq.nx).numpy() for m in mags]
-        f_range, how = _choose(lines, f, k, f_lo, f_hi, "f")
+        if judge_f:
+            f_range, how = _decide(*(np.stack(q) for q in zip(*qual_f)), f[f_sel], "f")
+        else:
+            how = narrow.format("f")
         parts.append(how)
     if need_k:
-        # f(k): for each wavenumber a line over every frequency
-        lines = [_smooth(m, ASSESS_SMOOTHING * nft / acq.nt).numpy() for m in mags]
-        k_range, how = _choose(lines, k, f, k_lo, k_hi, "k")
+        if judge_k:
+            k_range, how = _decide(*(np.stack(q) for q in zip(*qual_k)), k[k_sel], "k")
+        else:
+            how = narrow.format("k")
         parts.append(how)
     how = ("replicates" if len(vs) > 1 else "one acquisition") + "; " + "; ".join(parts)
     return RangeChoice(f_range, k_range, how)
