@@ -36,7 +36,9 @@ Two temporal routes share K:
   lambda_s = omega_n^2 / (a + s) (no cancellation); critical t e^{-a t}. Its gradient in G0 and tau
   is analytic: with C = e^{-a t} cos(q t) and S = g, dC/da = -t C, dS/da = -t S, dC/db = -t S / 2,
   dS/db = (t C - S) / (2 b) (b = q^2; a power series where |b| t^2 < 1), evaluated on the values
-  the forward pass made, so the backward pass costs a few elementwise passes.
+  the forward pass made, so the backward pass costs a few elementwise passes. Through the fused
+  twin peaks, the gradient of each factor of the modal response is a contraction of the lines'
+  adjoint with the other factor (:class:`_KVLines`), so the modal response is never kept.
 * ``method="frequency"`` (any model): M(kappa, omega) = (1 - e^{-i omega T}) / (G*(omega) kappa^2 / rho
   - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P >= 2.5 t_max with the
   closed-form reference, 3 t_max without; eta set so wrap-around is damped by 1e-4, 1e-5), inverse
