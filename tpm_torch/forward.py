@@ -587,7 +587,7 @@ class _KVLines(torch.autograd.Function):
     def forward(ctx, u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, sim: Simulator, ops: tuple):
         ctx.save_for_backward(u, w, c_in, s_in)
         ctx.sim, ctx.ops = sim, ops
-        return sim._kv_lines((u, w, c_in, s_in), ops)
+        return sim._time_parts((u, w, c_in, s_in), lambda m: sim._lines(m, ops))
 
     @staticmethod
     @once_differentiable
@@ -963,11 +963,6 @@ class Simulator(nn.Module):
 
         return in_chunks(chunk, n, self._time_chunk(), torch.arange(n))
 
-    def _kv_lines(self, factors: tuple[Tensor, ...], ops: tuple) -> tuple[Tensor, Tensor]:
-        """:meth:`_lines` of the time route from the factors, without autograd."""
-        with torch.no_grad():
-            return self._time_parts(factors, lambda m: self._lines(m, ops))
-
     def _adjoint_operators(self, ops: tuple, n_full: int) -> tuple:
         """The operators of :meth:`_kv_lines_grad` for the kernels ``ops`` (cached with them): the
         block rows of the samples at t > 0, K^T diag(wx) Ax transposed [2 Nk, nk], the temporal DFT
@@ -989,7 +984,7 @@ class Simulator(nn.Module):
     def _kv_lines_grad(
         self, factors: tuple[Tensor, ...], ops: tuple, g_rows: Tensor, g_cols: Tensor
     ) -> tuple[Tensor, ...]:
-        """Gradients of sum(g_rows * rows) + sum(g_cols * cols) of :meth:`_kv_lines` with respect
+        """Gradients of sum(g_rows * rows) + sum(g_cols * cols) of :meth:`_lines` with respect
         to the factors (U, W, C_in, S_in), each in its factor's layout.
 
         dL/dm comes from the adjoints of the two lines' products, on the full block axis (rows
