@@ -619,14 +619,22 @@ def test_fused_peak_gradients_match_finite_differences(paper_acq):
     assert float(tau.grad) == pytest.approx(fd_t, rel=2e-2)
 
 
-@pytest.mark.parametrize("dims", [2, 3])
-def test_batched_fused_peak_gradients_match_finite_differences(dims):
+@pytest.mark.parametrize(
+    "dims, t0, nt",
+    [
+        (2, 0.0, 150),  # the paper grid: one zero sample, push-on and push-off blocks, a partial block
+        (3, 0.0, 150),
+        (2, 0.5e-3, 150),  # a delayed window: push-off blocks only, no zero sample
+        (2, -0.3e-3, 144),  # samples before the push: four zeros
+    ],
+)
+def test_batched_fused_peak_gradients_match_finite_differences(dims, t0, nt):
     """The time route's analytic backward through both peak lines (chunks of the batch, the
     product-and-sum form of small chunks and the slice form of large ones), row by row, against
     central differences of the forward (float64, relative step 1e-6)."""
     from tpm_torch.forward import get_simulator
 
-    acq = Acquisition.paper(push_sigma_z=5e-3)
+    acq = Acquisition.from_grid(0.25e-3, 0.25e-3, 120, t0, 1e-4, nt, push_sigma_z=5e-3)
     sim = get_simulator(acq, "kv", dims, "auto", torch.float64)
     n = sim._time_chunk() + 3  # a full chunk, then one of 3 rows
     rng = np.random.default_rng(3)
