@@ -833,12 +833,17 @@ class Simulator(nn.Module):
             # (a complex reciprocal is several times slower)
             pr = torch.addcmul(torch.addcmul(-br, ar, x), cr, ix)  # [b, nk, nf]
             pi = torch.addcmul(torch.addcmul(-bi, ai, x), ci, ix)
-            inv = torch.reciprocal(torch.addcmul(pr * pr, pi, pi))
-            sr = torch.addcmul(pr * lr, pi, li).mul_(inv)  # L conj(P) / |P|^2
-            si = torch.addcmul(pr * li, pi, lr, value=-1.0).mul_(inv)
+            if pr.dtype == torch.float64:
+                # one complex division (float64: 1.6x faster than the real passes below)
+                spec = torch.complex(lr, li) / torch.complex(pr, pi)
+            else:
+                inv = torch.reciprocal(torch.addcmul(pr * pr, pi, pi))
+                sr = torch.addcmul(pr * lr, pi, li).mul_(inv)  # L conj(P) / |P|^2
+                si = torch.addcmul(pr * li, pi, lr, value=-1.0).mul_(inv)
+                spec = torch.complex(sr, si)
             # only the difference to the closed-form reference goes through the FFT; it is smooth
             # in time, so the truncated Fourier series converges fast
-            fine = torch.fft.irfft(torch.complex(sr, si), n=self.freq_n, dim=-1)
+            fine = torch.fft.irfft(spec, n=self.freq_n, dim=-1)
             torch.mul(self._fine_samples(fine), self.undo_weight, out=m[i : i + per])
         m[..., self.blocks.n_zero :].add_(ref.transpose(1, 2))
         return m
@@ -875,9 +880,14 @@ class Simulator(nn.Module):
             # conj(1 / Q1) = Q1 / |Q1|^2 with Q1 = g x - w^2 = qr + i qi
             qr = torch.addcmul(-w2.real, gb.real, x)
             qi = torch.addcmul(-w2.imag, gb.imag, x)
-            inv = torch.reciprocal(torch.addcmul(qr * qr, qi, qi))
-            cq = torch.complex(qr.mul_(inv), qi.mul_(inv))
-            prod = gs.mul_(cq).mul_(cq)  # FFT(grad) conj(1 / Q1)^2
+            if qr.dtype == torch.float64:
+                # FFT(grad) / conj(Q1)^2 by one complex division (float64: faster than real passes)
+                cq = torch.complex(qr, qi.neg_())
+                prod = gs.div_(cq.mul_(cq))
+            else:
+                inv = torch.reciprocal(torch.addcmul(qr * qr, qi, qi))
+                cq = torch.complex(qr.mul_(inv), qi.mul_(inv))
+                prod = gs.mul_(cq).mul_(cq)  # FFT(grad) conj(1 / Q1)^2
             # the sum over kappa with the weight x: one matrix product on the real view
             red = torch.matmul(x[0, :, 0], torch.view_as_real(prod).reshape(prod.shape[0], nk, 2 * nf))
             out[i : i + per] = torch.view_as_complex(red.view(-1, nf, 2).contiguous()) * lead
