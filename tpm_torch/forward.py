@@ -829,12 +829,12 @@ class Simulator(nn.Module):
         per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
         for i in range(0, size, per):
             ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf[i : i + per].unbind(1))  # [b, 1, nf]
-            # real arithmetic on separate real and imaginary parts: contiguous, vectorised passes
-            # (a complex reciprocal is several times slower)
+            # P from separate real and imaginary parts (contiguous, vectorised passes)
             pr = torch.addcmul(torch.addcmul(-br, ar, x), cr, ix)  # [b, nk, nf]
             pi = torch.addcmul(torch.addcmul(-bi, ai, x), ci, ix)
             if pr.dtype == torch.float64:
-                # one complex division (float64: 1.6x faster than the real passes below)
+                # one complex division: in float64 faster than the real passes below (622 vs 989 us
+                # per sample on one thread), in float32 no faster
                 spec = torch.complex(lr, li) / torch.complex(pr, pi)
             else:
                 inv = torch.reciprocal(torch.addcmul(pr * pr, pi, pi))
