@@ -2,8 +2,9 @@
 
 Prints a markdown table: per-sample time of the fused path (``Simulator.twin_peaks``, no v
 formed), of v followed by ``twin_peaks`` and of v alone, single and batched (B = 256), float32 and
-float64, 2D and 3D Kelvin-Voigt and the frequency route of every other model; the gradient cost a
-fit pays; and, in the same run, a plain numpy/scipy implementation of the same computation
+float64, 2D and 3D Kelvin-Voigt and the frequency route of every other model; the 3D / 2D cost again in
+rounds that alternate the two (the machine's speed can change between the table's rows); the gradient
+cost a fit pays; and, in the same run, a plain numpy/scipy implementation of the same computation
 (complex-arithmetic modal response, J0 kernel, padded 2D FFT, argmax + parabola).
 
     python benchmarks/forward.py [--batch 256] [--repeats 5] [--device cpu|cuda] [--default-allocator]
@@ -43,6 +44,25 @@ def _timeit(fn, repeats: int) -> float:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def _paired_ratio(fn_num, fn_den, rounds: int) -> tuple[float, float, float]:
+    """Median, lowest and highest of fn_num's time over fn_den's in ``rounds`` rounds that alternate
+    which of the two runs first, so a change in the machine's speed reaches both alike."""
+    fn_num()
+    fn_den()
+    ratios = []
+    for r in range(rounds):
+        order = (("num", fn_num), ("den", fn_den)) if r % 2 == 0 else (("den", fn_den), ("num", fn_num))
+        times = {}
+        for name, fn in order:
+            t0 = time.perf_counter()
+            fn()
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            times[name] = time.perf_counter() - t0
+        ratios.append(times["num"] / times["den"])
+    return statistics.median(ratios), min(ratios), max(ratios)
 
 
 def numpy_reference(acq: Acquisition, G0: float, tau: float, quad, kern) -> tuple[np.ndarray, np.ndarray]:
@@ -181,6 +201,18 @@ def main() -> None:
     dev_f = np.abs(pk.f_of_k[0].numpy() - f_np).max()
     dev_k = np.abs(pk.k_of_f[0].numpy() - k_np).max()
     t_kern = _timeit(lambda: radial_kernel(acq3, quad3), 1)
+    # the 3D / 2D cost in alternating rounds (the table's rows are measured one after another)
+    p_big = kv_params(b_big, torch.float32)
+    sims = [Simulator(a, "kv", dims, "time", torch.float32, dev) for dims, a in ((3, acq3), (2, acq))]
+
+    def fused_of(sim):
+        def run():
+            with torch.inference_mode():
+                sim.twin_peaks(p_big, F_RANGE, K_RANGE)
+
+        return run
+
+    ratio_3d = _paired_ratio(fused_of(sims[0]), fused_of(sims[1]), 4 * args.repeats)
 
     print(machine_line(str(dev)))
     print(allocator_line(retained))
@@ -220,8 +252,11 @@ def main() -> None:
             f"- the same with the allocator's defaults (a separate process): {1e3 / child['ms_per_sample']:.0f} "
             f"samples/s fused"
         )
+    r3, lo3, hi3 = ratio_3d
     print(
-        f"- 3D / 2D cost (fused, batched float32): {b3[4] / b2[4]:.2f}x (target <= 1.3x); 3D kernel {t_kern:.2f} s once"
+        f"- 3D / 2D cost (fused, batched float32, median of {4 * args.repeats} alternating rounds, range "
+        f"{lo3:.2f}-{hi3:.2f}): {r3:.2f}x (target <= 1.3x: {'met' if r3 <= 1.3 else 'missed'}); the table's rows "
+        f"give {b3[4] / b2[4]:.2f}x; 3D kernel {t_kern:.2f} s once"
     )
     print(
         "- frequency route (fused, float32, batch "
