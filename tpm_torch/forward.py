@@ -88,6 +88,8 @@ _SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
 _CHUNK_ELEMENTS = 2**19
 _FREQ_CHUNK_ELEMENTS = 2**18
+#: batches up to this size form m and its gradient in one broadcast expression (fewest operations)
+_SMALL_BATCH = 4
 # frequency route: (minimum period / t_end, wrap-around damping) with and without the reference
 _REFERENCE_PERIOD, _PLAIN_PERIOD = (2.5, 1e4), (3.0, 1e5)
 _TINY_ROOT = {dt: math.sqrt(torch.finfo(dt).tiny) for dt in (torch.float32, torch.float64)}
@@ -494,8 +496,8 @@ def _pair_sensitivities(parts: list[tuple[Tensor, ...]], a: Tensor, b: Tensor) -
     sum_cs = torch.zeros_like(b)  # sum t gc S
     sum_far = torch.zeros_like(b)  # sum over |b| t^2 >= 1 of gs (t C - S)
     near_part = torch.zeros_like(b)  # sum over |b| t^2 < 1 of gs dS/db
-    # |b| t^2 < 1 <=> t < 1 / sqrt(|b|) (t >= 0; every time is near where b = 0)
-    limit = torch.rsqrt(b.abs())
+    # |b| t^2 < _SERIES_LIMIT <=> t < sqrt(_SERIES_LIMIT / |b|) (t >= 0; every time is near where b = 0)
+    limit = torch.rsqrt(b.abs() / _SERIES_LIMIT)
     for c, s, t, gc, gs, sign in parts:
         # each part on its own (no concatenated copies); the times enter as the weights of a
         # matrix product over the time axis
@@ -603,7 +605,7 @@ def kv_modal_blocks(u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, blocks: Ti
     ln = c_in.shape[0]
     u, w = u.transpose(0, 1), w.transpose(0, 1)  # [B, NA, nk]
     c_in, s_in = c_in.transpose(0, 1).contiguous(), s_in.transpose(0, 1).contiguous()  # [B, L, nk]
-    if b <= 4 or _needs_grad(u, w, c_in, s_in):
+    if b <= _SMALL_BATCH or _needs_grad(u, w, c_in, s_in):
         # one broadcast expression: fewest operations (small batches, autograd); the rows past the
         # end of a range's last block are dropped
         m = torch.addcmul(u[:, :, None] * c_in[:, None], w[:, :, None], s_in[:, None]).reshape(b, na * ln, nk)
@@ -959,6 +961,7 @@ class Simulator(nn.Module):
         return rows.transpose(1, 2), cols
 
     def _time_chunk(self) -> int:
+        """Batch rows per chunk: about _CHUNK_ELEMENTS elements of m."""
         return _CHUNK_ELEMENTS // (self.kappa.numel() * self.n_rows)
 
     def _time_parts(self, factors: tuple[Tensor, ...], fn):
@@ -1019,7 +1022,7 @@ class Simulator(nn.Module):
             g4 = gm.view(b, na, ln, nk)
             cu, cw, cc, cs = (o.narrow(1, lo, b) for o in out)  # [na | L, b, nk] views
             fu, fw, fc, fs = (f.narrow(1, lo, b) for f in factors)
-            if b <= 4:
+            if b <= _SMALL_BATCH:
                 # fewest operations: a product and a sum per factor
                 cu.copy_((g4 * fc.transpose(0, 1)[:, None]).sum(2).transpose(0, 1))
                 cw.copy_((g4 * fs.transpose(0, 1)[:, None]).sum(2).transpose(0, 1))
@@ -1046,7 +1049,6 @@ class Simulator(nn.Module):
         Every product is a batched GEMM of one sample's matrices, so a sample's result does not
         depend on the size or the other members of its batch (bit for bit).
         """
-        nk = self.kappa.numel()
         if self.method == "frequency":
             if not self.frequency_reference:
                 return fn(self._frequency_plain_parts(p))
@@ -1055,7 +1057,7 @@ class Simulator(nn.Module):
             return in_chunks(
                 lambda index: fn(self._frequency_chunk(setup, int(index[0]), index.numel())),
                 n,
-                _CHUNK_ELEMENTS // (nk * self.n_rows),
+                self._time_chunk(),
                 torch.arange(n),
             )
         # the factors are small: computed for the whole batch, m chunk by chunk
