@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from tpm_torch import Acquisition, SWEData, add_noise, fit, simulate
+from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, simulate
+from tpm_torch.fitting.quality import assess_quality, from_zero_fraction
 from tpm_torch.fitting.ranges import F_LO_PERIODS, K_LO_PERIODS, MIN_BINS, auto_ranges
 from tpm_torch.fitting.select import criterion, independent_residuals
+from tpm_torch.peaks import TwinPeaks
 
 D = torch.float64
 
@@ -47,6 +49,39 @@ def test_auto_ranges_use_the_repeatability_of_replicates(paper_acq):
     reps = [_noisy(paper_acq, seed=s, G0=2500.0, tau=5e-4).v for s in range(3)]
     r = auto_ranges(reps, paper_acq)
     assert r.how.startswith("replicates") and "repeatable over 3" in r.how
+
+
+def test_auto_ranges_skip_lines_that_fall_from_zero():
+    # a 6 ms window and a 0.94 m/s wave: below about 1000 rad/m the f(k) lines' frequencies lie
+    # under the window's resolution (1 / 6 ms), |V| along f falls from f = 0 on each of those lines,
+    # and their "peak" sits on bin 1 for any medium, moved only by the noise
+    acq = Acquisition.from_grid(0.543e-3, 0.303e-3, 157, 0.0, 0.0512e-3, 119, push_sigma=0.791e-3, push_duration=405e-6)
+    data = [_noisy(acq, seed=s, G0=884.6, tau=5.9e-5) for s in (25, 0, 1, 2)]
+    res = fit_batch(data, "kv", push_sigma=0.791e-3, push_duration=405e-6, init="grid", uncertainty="none")
+    for r in res:
+        df = float(r.measured.f[1] - r.measured.f[0])
+        assert from_zero_fraction(r.measured.f_of_k, df) == 0.0 and r.k_range[0] > 1000.0
+        assert r.quality["from_zero"]["f_of_k"] == 0.0
+    # with those lines in the k range (from 162 rad/m) the mean errors were 3.9 % (G0) and 20.5 % (tau)
+    assert np.mean([abs(r.params["G0"] / 884.6 - 1) for r in res]) < 0.02
+    assert np.mean([abs(r.params["tau"] / 5.9e-5 - 1) for r in res]) < 0.15
+
+
+def test_quality_flags_peaks_of_lines_that_fall_from_zero():
+    # the 3-point refinement puts a maximum on bin 1 that is not above bin 0 at 0.5 or 1 bin exactly
+    bins = torch.tensor([0.5, 1.0, 1.2, 3.7], dtype=D)
+    assert from_zero_fraction(bins * 40.0, 40.0) == 0.5
+    axis = torch.arange(1, 5, dtype=D) * 40.0
+    clean = TwinPeaks(axis, bins[2:].repeat(2) * 40.0, axis, torch.full((4,), 3.3, dtype=D) * 40.0)
+    half = TwinPeaks(axis, bins * 40.0, axis, torch.full((4,), 0.5, dtype=D) * 40.0)
+    flat = TwinPeaks(axis, torch.tensor([0.5, 1.0, 0.5, 3.7], dtype=D) * 40.0, axis, half.k_of_f)
+    assert not assess_quality([clean], [clean], 0.01, [0.9])["poor"]
+    # one curve without peaks leaves the other to determine the fit: not flagged
+    q = assess_quality([half], [half], 0.0, [0.9])
+    assert not q["poor"] and q["from_zero"] == {"f_of_k": 0.5, "k_of_f": 1.0}
+    q = assess_quality([flat], [flat], 0.0, [0.9])
+    assert q["poor"] and q["from_zero"] == {"f_of_k": 0.75, "k_of_f": 1.0}
+    assert any("fall from zero" in n for n in q["notes"])
 
 
 def test_fit_with_auto_ranges_reports_them(paper_acq, tmp_path, capsys):

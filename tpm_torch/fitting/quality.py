@@ -8,12 +8,24 @@ from torch import Tensor
 
 from ..peaks import TwinPeaks
 
-__all__ = ["peak_jump_fraction", "assess_quality", "POOR_OBJECTIVE", "POOR_JUMPS", "POOR_OUTWARD"]
+__all__ = [
+    "peak_jump_fraction",
+    "from_zero_fraction",
+    "assess_quality",
+    "POOR_OBJECTIVE",
+    "POOR_JUMPS",
+    "POOR_FROM_ZERO",
+    "POOR_OUTWARD",
+]
 
 #: eq. 23 above this: the model does not reproduce the measured peaks.
 POOR_OBJECTIVE = 0.3
 #: more than this share of peak-curve steps are jumps: the measured peaks are not one coherent wave.
 POOR_JUMPS = 0.2
+#: more than this share of the measured peaks of *both* curves from lines that fall from zero (no
+#: peak: a wavelength or period longer than the aperture or the window). One such curve alone
+#: leaves the other to determine the fit.
+POOR_FROM_ZERO = 0.5
 #: less than this share of the spectral energy travels away from the push: no dominant outward wave.
 POOR_OUTWARD = 0.6
 
@@ -31,12 +43,29 @@ def peak_jump_fraction(measured: Tensor, fitted: Tensor, bin_width: float) -> fl
     return float((dm > limit).double().mean())
 
 
+def from_zero_fraction(measured: Tensor, bin_width: float) -> float:
+    """Share of measured peaks of lines that fall from zero: the maximum (searched from bin 1) is
+    on bin 1 and not above bin 0.
+
+    The 3-point refinement puts such a maximum at exactly 0.5 bins (a concave triple, offset
+    clipped) or 1 bin (a convex one, no offset), while a true peak on bin 1 lies strictly between
+    them. Matching such "peaks" determines nothing: they sit there for any medium.
+    """
+    if measured.numel() == 0 or not bin_width > 0:
+        return 0.0
+    pos = measured / bin_width
+    hit = ((pos - 0.5).abs() < 1e-6) | ((pos - 1.0).abs() < 1e-6)
+    return float(hit.double().mean())
+
+
 def assess_quality(
     measured: list[TwinPeaks], fitted: list[TwinPeaks], fun: float, outward: list[float]
 ) -> dict[str, Any]:
     """Quality summary of one problem (one or several datasets)."""
     jf = max(peak_jump_fraction(m.f_of_k, s.f_of_k, _step(m.f)) for m, s in zip(measured, fitted))
     jk = max(peak_jump_fraction(m.k_of_f, s.k_of_f, _step(m.k)) for m, s in zip(measured, fitted))
+    ef = max(from_zero_fraction(m.f_of_k, _step(m.f)) for m in measured)
+    ek = max(from_zero_fraction(m.k_of_f, _step(m.k)) for m in measured)
     out_min = min(outward)
     notes = []
     if fun > POOR_OBJECTIVE:
@@ -46,6 +75,11 @@ def assess_quality(
             f"measured peaks jump in {100 * jf:.0f} % (f(k)) / {100 * jk:.0f} % (k(f)) of their steps: "
             "no coherent wave in the ranges"
         )
+    if min(ef, ek) > POOR_FROM_ZERO:
+        notes.append(
+            f"{100 * ef:.0f} % (f(k)) / {100 * ek:.0f} % (k(f)) of the measured peak lines fall from zero "
+            "and have no peak (waves longer than the aperture or the window): neither curve is whole"
+        )
     if out_min < POOR_OUTWARD:
         notes.append(
             f"only {100 * out_min:.0f} % of the spectral energy travels away from the push: no dominant outward wave"
@@ -54,6 +88,7 @@ def assess_quality(
         "objective": fun,
         "outward_fraction": out_min,
         "jumps": {"f_of_k": jf, "k_of_f": jk},
+        "from_zero": {"f_of_k": ef, "k_of_f": ek},
         "poor": bool(notes),
         "notes": notes,
     }

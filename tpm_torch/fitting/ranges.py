@@ -15,6 +15,12 @@ processing). A bin is *reliable* when
   peak |V| of the admissible band (the -6 dB band of the peak curve: beyond it the ridge is broad
   and low, and noise moves its maximum), and at least :data:`MIN_PEAK_TO_BACKGROUND` times the
   median |V| of its own line;
+* the line has a peak: its maximum (searched from bin 1) is above the bin before it and is not
+  the last bin. Where the wavelength or the period exceeds the aperture or the window, |V| falls
+  from zero along the line and its "peak" sits on bin 1 whatever the medium, moved only by noise
+  (a 6 ms window and a 0.94 m/s wave: the f(k) lines below about 1000 rad/m; four noisy grid-start
+  fits with them in the range erred by 4.0 % in G0 and 20.6 % in tau on average, 1.3 % and 11.2 %
+  without them);
 * the peak curve is continuous there: the peak is within :data:`MAX_KINK` (relative) of the
   straight line through its neighbours (the nearer of the pairs (i-1, i+1) and (i-2, i+2); at the
   ends, the line through the next two);
@@ -73,13 +79,17 @@ class RangeChoice:
         return {"f": list(self.f_range), "k": list(self.k_range), "how": self.how}
 
 
-def _line_quality(mag: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Refined peak position (axis units), |V| at the peak and peak-to-background ratio of each
-    line [..., L, n]."""
+def _line_quality(mag: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Refined peak position (axis units), |V| at the peak, peak-to-background ratio and whether
+    the line has a peak (its maximum over bins >= 1 is above the bin before it and is not the
+    last bin) of each line [..., L, n]."""
     pos = refined_argmax(torch.as_tensor(mag), lo=1).numpy()
-    peak = mag[..., 1:].max(axis=-1)
+    top = np.argmax(mag[..., 1:], axis=-1) + 1
+    peak = np.take_along_axis(mag, top[..., None], -1)[..., 0]
     background = np.median(mag[..., 1:], axis=-1)
-    return np.interp(pos, np.arange(axis.size), axis), peak, peak / np.maximum(background, 1e-300)
+    before = np.take_along_axis(mag, top[..., None] - 1, -1)[..., 0]
+    has_peak = (peak > before) & (top < mag.shape[-1] - 1)
+    return np.interp(pos, np.arange(axis.size), axis), peak, peak / np.maximum(background, 1e-300), has_peak
 
 
 def _kinks(peaks: np.ndarray) -> np.ndarray:
@@ -119,17 +129,20 @@ def _runs(good: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
-def _decide(peaks: np.ndarray, level: np.ndarray, pbr: np.ndarray, ax: np.ndarray, name: str):
+def _decide(peaks: np.ndarray, level: np.ndarray, pbr: np.ndarray, has_peak: np.ndarray, ax: np.ndarray, name: str):
     """Range along ``ax`` (the admissible bins) from the line quality of one problem's
-    acquisitions (peaks, levels and peak-to-background ratios, [n_sets, L] each)."""
+    acquisitions (peaks, levels, peak-to-background ratios and whether each line has a peak, [n_sets, L] each)."""
     n_sets = peaks.shape[0]
     level = np.median(level, axis=0)
     pbr = np.median(pbr, axis=0)
+    has_peak = has_peak.all(axis=0)
     kinks = np.max(np.stack([_kinks(p) for p in peaks]), axis=0)
-    good = (level >= MIN_RELATIVE_LEVEL * level.max()) & (pbr >= MIN_PEAK_TO_BACKGROUND) & (kinks <= MAX_KINK)
+    good = (
+        (level >= MIN_RELATIVE_LEVEL * level.max()) & (pbr >= MIN_PEAK_TO_BACKGROUND) & (kinks <= MAX_KINK) & has_peak
+    )
     tests = (
         f"peak >= {MIN_RELATIVE_LEVEL:g} x the band's strongest and >= {MIN_PEAK_TO_BACKGROUND:g} x its line's "
-        f"median, continuous peaks (kink <= {MAX_KINK:g})"
+        f"median, a peak above the bin before it, continuous peaks (kink <= {MAX_KINK:g})"
     )
     if n_sets > 1:
         spread = peaks.std(axis=0) / np.maximum(np.abs(peaks.mean(axis=0)), 1e-300)
@@ -147,9 +160,10 @@ def _decide(peaks: np.ndarray, level: np.ndarray, pbr: np.ndarray, ax: np.ndarra
             b += 1
         while b - a + 1 < min(MIN_BINS, ax.size):
             a, b = (a - 1, b) if a > 0 and (b == ax.size - 1 or level[a - 1] >= level[b + 1]) else (a, b + 1)
+        where = "" if has_peak.any() else " (no line of the band has a peak: each falls from zero)"
         return (float(ax[a]), float(ax[b])), (
             f"{name}: no run of {MIN_BINS} reliable bins ({tests}); the {b - a + 1} bins around the strongest "
-            f"peak down to {MIN_RELATIVE_LEVEL:g} of its |V|"
+            f"peak down to {MIN_RELATIVE_LEVEL:g} of its |V|{where}"
         )
     a, b = max(runs, key=lambda r: level[r[0] : r[1] + 1][good[r[0] : r[1] + 1]].sum())
     return (float(ax[a]), float(ax[b])), f"{name}: {b - a + 1} of {ax.size} bins reliable in a row ({tests})"

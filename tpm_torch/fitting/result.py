@@ -60,7 +60,8 @@ class FitResult:
     quality : dict
         How well the model explains the data: ``objective``, ``outward_fraction`` (share of the
         spectral energy travelling away from the push), ``jumps`` (share of steps of each measured
-        peak curve far larger than the fitted curve's), ``poor`` and ``notes`` (why it is poor).
+        peak curve far larger than the fitted curve's), ``from_zero`` (share of each curve's
+        measured peaks from lines that fall from zero: no peak), ``poor`` and ``notes`` (why it is poor).
     verification : dict
         The compass check of the end point: ``step`` (h), ``neighbours``, ``lowest_neighbour``
         (objective, eq. 23), ``passed`` and ``max_wave_speed`` (m/s, the simulator's limit; give it to
