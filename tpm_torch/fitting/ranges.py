@@ -15,12 +15,12 @@ processing). A bin is *reliable* when
   peak |V| of the admissible band (the -6 dB band of the peak curve: beyond it the ridge is broad
   and low, and noise moves its maximum), and at least :data:`MIN_PEAK_TO_BACKGROUND` times the
   median |V| of its own line;
-* the line has a peak: its maximum (searched from bin 1) is above the bin before it and is not
-  the last bin. Where the wavelength or the period exceeds the aperture or the window, |V| falls
-  from zero along the line and its "peak" sits on bin 1 whatever the medium, moved only by noise
-  (a 6 ms window and a 0.94 m/s wave: the f(k) lines below about 1000 rad/m; four noisy grid-start
-  fits with them in the range erred by 4.0 % in G0 and 20.6 % in tau on average, 1.3 % and 11.2 %
-  without them);
+* preferably, the line has a peak: its maximum (searched from bin 1) is above the bin before it
+  and is not the last bin. Where the wavelength or the period exceeds the aperture or the
+  window, |V| falls from zero along the line and its "peak" sits on bin 1 whatever the medium,
+  moved only by noise (a 6 ms window and a 0.94 m/s wave: the f(k) lines below about 1000 rad/m;
+  four noisy grid-start fits with them in the range erred by 4.0 % in G0 and 20.6 % in tau on
+  average, 1.3 % and 11.2 % without them);
 * the peak curve is continuous there: the peak is within :data:`MAX_KINK` (relative) of the
   straight line through its neighbours (the nearer of the pairs (i-1, i+1) and (i-2, i+2); at the
   ends, the line through the next two);
@@ -28,10 +28,12 @@ processing). A bin is *reliable* when
   the replicates is at most :data:`MAX_SPREAD`.
 
 Runs of reliable bins (single unreliable bins inside a run bridged) of at least :data:`MIN_BINS`
-bins are candidates; the range is the one carrying the most peak energy (sum of |V| at its peaks),
-so a short chance run out in the noise does not win over the band where the wave is. Without such a
-run the range is the contiguous band around the strongest peak down to :data:`MIN_RELATIVE_LEVEL`
-of its |V| (at least :data:`MIN_BINS` bins), and the reason says so.
+bins are candidates: runs of lines with a peak, and only where there is none, runs that pass the
+other tests (the reason then says how many of their lines have no peak). The range is the
+candidate carrying the most peak energy (sum of |V| at its peaks), so a short chance run out in
+the noise does not win over the band where the wave is. Without a candidate the range is the
+contiguous band around the strongest peak down to :data:`MIN_RELATIVE_LEVEL` of its |V| (at least
+:data:`MIN_BINS` bins), and the reason says so.
 """
 
 from __future__ import annotations
@@ -137,18 +139,23 @@ def _decide(peaks: np.ndarray, level: np.ndarray, pbr: np.ndarray, has_peak: np.
     pbr = np.median(pbr, axis=0)
     has_peak = has_peak.all(axis=0)
     kinks = np.max(np.stack([_kinks(p) for p in peaks]), axis=0)
-    good = (
-        (level >= MIN_RELATIVE_LEVEL * level.max()) & (pbr >= MIN_PEAK_TO_BACKGROUND) & (kinks <= MAX_KINK) & has_peak
-    )
+    good = (level >= MIN_RELATIVE_LEVEL * level.max()) & (pbr >= MIN_PEAK_TO_BACKGROUND) & (kinks <= MAX_KINK)
     tests = (
         f"peak >= {MIN_RELATIVE_LEVEL:g} x the band's strongest and >= {MIN_PEAK_TO_BACKGROUND:g} x its line's "
-        f"median, a peak above the bin before it, continuous peaks (kink <= {MAX_KINK:g})"
+        f"median, continuous peaks (kink <= {MAX_KINK:g})"
     )
     if n_sets > 1:
         spread = peaks.std(axis=0) / np.maximum(np.abs(peaks.mean(axis=0)), 1e-300)
         good &= spread <= MAX_SPREAD
         tests += f", repeatable over {n_sets} acquisitions (spread <= {MAX_SPREAD:g})"
-    runs = _runs(good)
+    # runs of lines with a peak first; without one, the runs of the other tests (where the
+    # simulated lines fall from zero alike, the fit can still use them)
+    peaked = _runs(good & has_peak)
+    note = ", a peak above the bin before it" if peaked else ""
+    if peaked:
+        good &= has_peak
+    runs = peaked or _runs(good)
+    tests += note
     if not runs:
         # fall back on the strong part alone: the bins around the strongest peak down to half its |V|
         top = int(np.argmax(level))
@@ -166,7 +173,8 @@ def _decide(peaks: np.ndarray, level: np.ndarray, pbr: np.ndarray, has_peak: np.
             f"peak down to {MIN_RELATIVE_LEVEL:g} of its |V|{where}"
         )
     a, b = max(runs, key=lambda r: level[r[0] : r[1] + 1][good[r[0] : r[1] + 1]].sum())
-    return (float(ax[a]), float(ax[b])), f"{name}: {b - a + 1} of {ax.size} bins reliable in a row ({tests})"
+    why = "" if peaked else f"; no run of lines with a peak, {int((~has_peak[a : b + 1]).sum())} of these without"
+    return (float(ax[a]), float(ax[b])), f"{name}: {b - a + 1} of {ax.size} bins reliable in a row ({tests}){why}"
 
 
 def auto_ranges(
