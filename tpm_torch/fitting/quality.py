@@ -78,7 +78,7 @@ def assess_quality(
     if min(ef, ek) > POOR_FROM_ZERO:
         notes.append(
             f"{100 * ef:.0f} % (f(k)) / {100 * ek:.0f} % (k(f)) of the measured peak lines fall from zero "
-            "and have no peak (waves longer than the aperture or the window): neither curve is whole"
+            "and have no peak (waves longer than the aperture or the window): most of each curve says nothing"
         )
     if out_min < POOR_OUTWARD:
         notes.append(
