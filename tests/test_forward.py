@@ -7,7 +7,7 @@ import torch
 from conftest import kv
 
 from tpm_torch import Acquisition, Simulator, objective, simulate, twin_peaks
-from tpm_torch.forward import kv_impulse_response, radial_kernel, wavenumber_grid
+from tpm_torch.forward import endpoint_correction, kv_impulse_response, radial_kernel, wavenumber_grid
 
 F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
 
@@ -91,9 +91,34 @@ def test_quadrature_converged(paper_acq):
     q2 = wavenumber_grid(paper_acq, 2, refine=2.0)
     sim.kappa = torch.tensor(q2.kappa)
     sim.kernel_t = torch.tensor(radial_kernel(paper_acq, q2).T.copy())
+    sim.endpoint = torch.tensor(endpoint_correction(paper_acq, q2))
     v2 = sim(p)
     rel = ((v1 - v2).norm() / v2.norm()).item()
-    assert rel < 2e-3, rel
+    assert rel < 2e-4, rel
+
+
+@pytest.mark.parametrize("model, params", [("kv", {"tau": 6.9e-4}), ("springpot", {"alpha": 0.3})])
+def test_2d_quadrature_endpoint_correction(model, params):
+    """A long window (22 ms) and a 2.5 m/s medium: the 2D midpoint rule's endpoint error, uniform in
+    x and growing with t, is what the correction removes. Against a quadrature 16x finer (dkappa
+    34.5 -> 2.2 rad/m) v agrees to 1.1e-3 (0.66 % without the correction, whose error falls as
+    dkappa^2 and not faster)."""
+    acq = Acquisition.from_grid(2.21e-3, 0.154e-3, 94, 0.0, 0.108e-3, 204, push_sigma=0.93e-3, push_duration=464e-6)
+    p = {
+        "G0": torch.tensor([6316.0], dtype=torch.float64),
+        **{k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()},
+    }
+    ref = simulate(model, p, acq.replace(max_wave_speed=96.0))
+    errs = []
+    for speed in (6.0, 12.0):
+        sim = Simulator(acq.replace(max_wave_speed=speed), model, 2, dtype=torch.float64)
+        v = sim(p)
+        errs.append(float((v - ref).norm() / ref.norm()))
+        plain = float((v - sim.endpoint - ref).norm() / ref.norm())
+        assert plain > 5 * errs[-1]
+    assert errs[0] < 1.5e-3 and errs[1] < 1.2e-4
+    # the remaining error falls as dkappa^4 (the step halves from 6 to 12 m/s)
+    assert errs[1] < errs[0] / 8
 
 
 def test_3d_tends_to_2d(paper_acq):
@@ -698,7 +723,7 @@ def test_frequency_modal_velocity_is_what_the_radial_sum_reads(reference):
     m = sim.modal_velocity(p)
     assert m.shape == (2, acq.nt, sim.kappa.numel())
     v = sim(p)
-    assert float(((m @ sim.kernel_t).transpose(1, 2) - v).abs().max() / v.abs().max()) < 1e-12
+    assert float(((m @ sim.kernel_t).transpose(1, 2) + sim.endpoint - v).abs().max() / v.abs().max()) < 1e-12
 
 
 def test_add_noise_is_eq24_and_the_in_place_path_equals_the_differentiable_one():

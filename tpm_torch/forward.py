@@ -23,7 +23,9 @@ u'' + (G*/rho) kappa^2 u = delta.
 Discretisation rule (:func:`wavenumber_grid`): a midpoint rule in kappa with step
 dkappa = 2 pi / R where R = 1.2 (x_max + c_max t_max + 4 sigma [+ min(4 sigma_z, c_max t_max)]),
 so the spurious images of a uniform radial quadrature (which sit R away) cannot reach the window
-before t_max for any wave speed up to ``Acquisition.max_wave_speed`` (c_max); the sum stops where the
+before t_max for any wave speed up to ``Acquisition.max_wave_speed`` (c_max). In 2D the integrand is
+odd in kappa with a non-zero slope at 0, and the midpoint rule's endpoint error (dkappa^2 / 24 times
+that slope, uniform in x) is subtracted in closed form (:func:`endpoint_correction`); the sum stops where the
 push spectrum has decayed to 1e-4 (kappa_max = 4.29 / sigma, and sqrt(that^2 + (4.29/sigma_z)^2) in
 3D): on the paper grid, a cut-off at 1e-7 instead changes v by < 2e-5 and the twin peaks by < 5e-6
 in eq. 23 terms, far below the error of the wavenumber step.
@@ -76,6 +78,7 @@ __all__ = [
     "Quadrature",
     "wavenumber_grid",
     "radial_kernel",
+    "endpoint_correction",
     "kv_impulse_response",
     "kv_modal_velocity",
     "damped_pair",
@@ -165,6 +168,23 @@ def radial_kernel(acq: Acquisition, quad: Quadrature, n_nodes: int | None = None
         kern[lo : lo + step] = np.einsum("gk,jgk->jk", inner, special.j0(x[lo : lo + step, None, :] * kr[None, :, :]))
     kern *= quad.kappa[None, :] / (2 * math.pi**2)
     return kern * quad.dkappa / acq.density
+
+
+def endpoint_correction(acq: Acquisition, quad: Quadrature) -> np.ndarray:
+    """The 2D quadrature's endpoint correction [nt] (zeros in 3D), added to v at every x.
+
+    The 2D integrand sigma^2 kappa J0(kappa x) exp(-kappa^2 sigma^2 / 2) m(kappa, t) / rho is odd in
+    kappa with slope sigma^2 m(0, t) / rho at kappa = 0, so the midpoint sum exceeds the integral by
+    dkappa^2 / 24 times that slope (Euler-Maclaurin), an error uniform in x that grows with t. The
+    mode without stiffness, m(0, t), is the integral of the push, min(max(t, 0), T), for every
+    rheology. Without the correction, v of a 2.5 m/s Kelvin-Voigt medium on a 22 ms window is off by
+    0.65 % (dkappa 34.5 rad/m); with it, by 0.10 %. In 3D the kernel vanishes like kappa^2 and the
+    slope is 0.
+    """
+    if quad.dims != 2:
+        return np.zeros(acq.nt)
+    m0 = np.clip(acq.t_array(), 0.0, acq.push_duration)
+    return -(quad.dkappa**2 / 24) * acq.push_sigma**2 / acq.density * m0
 
 
 def _check_dims(acq: Acquisition, dims: int) -> None:
@@ -724,6 +744,8 @@ class Simulator(nn.Module):
         kern = radial_kernel(acquisition, quad)
         self.register_buffer("kappa", torch.tensor(quad.kappa, dtype=dtype, device=device))
         self.register_buffer("kernel_t", torch.tensor(kern.T.copy(), dtype=dtype, device=device))
+        endpoint = endpoint_correction(acquisition, quad)
+        self.register_buffer("endpoint", torch.tensor(endpoint, dtype=dtype, device=device))
         self._cross_cache: dict[tuple, tuple] = {}
         self.blocks = time_blocks(acquisition.t0, acquisition.dt, acquisition.nt, acquisition.push_duration)
         # closed-form modal responses live on the block axis (the time route and the frequency
@@ -928,7 +950,8 @@ class Simulator(nn.Module):
         """v [B, nx, nt] for a dict of [B] parameter tensors."""
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
-        return self._per_chunk(p, lambda m: m.right(self.kernel_t).transpose(1, 2)).contiguous()
+        v = self._per_chunk(p, lambda m: m.right(self.kernel_t).transpose(1, 2))
+        return v + self.endpoint if self.dims == 2 else v.contiguous()
 
     def twin_peaks(self, params: Mapping[str, Tensor], f_range, k_range) -> TwinPeaks:
         """Twin peaks of the simulated v, without forming v.
@@ -947,7 +970,24 @@ class Simulator(nn.Module):
             rows, cols = _KVLines.apply(*factors, self, ops)
         else:
             rows, cols = self._per_chunk(p, lambda m: self._lines(m, ops))
+        if self.dims == 2:
+            rows_e, cols_e = self._endpoint_lines(plan)
+            rows, cols = rows + rows_e, cols + cols_e
         return plan.peaks(rows, cols)
+
+    def _endpoint_lines(self, plan: CrossPlan) -> tuple[Tensor, Tensor]:
+        """The two lines of :meth:`twin_peaks` of the field ``endpoint`` (uniform along x), [2 Nk, nt]
+        and [2 Nf, nx] (cached with the plan)."""
+        key = ("endpoint", id(plan), self.kernel_t.dtype, self.kernel_t.device)
+        hit = self._cross_cache.get(key)
+        if hit is not None and hit[0] is plan:
+            return hit[1]
+        ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
+        with torch.inference_mode(False):
+            e = self.endpoint * wt
+            lines = ((wx @ ax)[:, None] * e[None, :], (e @ et)[:, None] * wx[None, :])
+        self._cross_cache[key] = (plan, lines)
+        return lines
 
     def _lines(self, m: ModalParts, ops: tuple) -> tuple[Tensor, Tensor]:
         """The f(k) lines [b, 2 Nk, nt] and the k(f) lines [b, 2 Nf, nx] of :meth:`twin_peaks` from m,
