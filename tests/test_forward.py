@@ -81,7 +81,8 @@ def test_matches_brute_force_2d_fft(paper_acq, tau):
     ref = _brute_force_2d(acq, 2000.0, tau, t_idx)
     v = simulate("kv", kv(2000.0, tau), acq)[0].numpy()[:, t_idx]
     rel = np.linalg.norm(v - ref) / np.linalg.norm(ref)
-    assert rel < 2e-3, f"relative difference to the brute-force 2-D FFT: {rel:.3g}"
+    # 1.9e-5 and 1.1e-5; 2.8e-4 and 4.7e-4 without the 2D endpoint correction
+    assert rel < 1e-4, f"relative difference to the brute-force 2-D FFT: {rel:.3g}"
 
 
 def test_quadrature_converged(paper_acq):
