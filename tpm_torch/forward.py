@@ -716,7 +716,8 @@ class Simulator(nn.Module):
         are for convergence checks).
 
     ``forward(params)`` takes a dict of [B] tensors and returns v [B, nx, nt] (m/s per N/m^3 of
-    peak push force density).
+    peak push force density): the radial sum of the modal velocity with ``kernel_t`` plus, in 2D,
+    the quadrature's endpoint correction ``endpoint`` [nt] (:func:`endpoint_correction`).
     """
 
     def __init__(
