@@ -84,6 +84,8 @@ def numpy_reference(acq: Acquisition, G0: float, tau: float, quad, kern) -> tupl
 
     m = g(t) - np.where((t > acq.push_duration)[:, None], g(t - acq.push_duration), 0.0)
     v = kern @ m.T  # [nx, nt]
+    if quad.dims == 2:  # the midpoint rule's endpoint error (tpm_torch.forward.endpoint_correction)
+        v = v - (quad.dkappa**2 / 24) * acq.push_sigma**2 / acq.density * np.clip(t, 0.0, acq.push_duration)
     nfx, nft = acq.fft_shape
     spec = np.fft.ifft(np.fft.rfft(v, n=nft, axis=1), n=nfx, axis=0)[: nfx // 2 + 1]
     mag = np.abs(spec)
