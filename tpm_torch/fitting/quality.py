@@ -49,7 +49,7 @@ def from_zero_fraction(measured: Tensor, bin_width: float) -> float:
 
     The 3-point refinement puts such a maximum at exactly 0.5 bins (a concave triple, offset
     clipped) or 1 bin (a convex one, no offset), while a true peak on bin 1 lies strictly between
-    them. Matching such "peaks" determines nothing: they sit there for any medium.
+    them. Such "peaks" sit there over a wide range of media, so matching them determines little.
     """
     if measured.numel() == 0 or not bin_width > 0:
         return 0.0

@@ -17,10 +17,11 @@ processing). A bin is *reliable* when
   median |V| of its own line;
 * preferably, the line has a peak: its maximum (searched from bin 1) is above the bin before it
   and is not the last bin. Where the wavelength or the period exceeds the aperture or the
-  window, |V| falls from zero along the line and its "peak" sits on bin 1 whatever the medium,
-  moved only by noise (a 6 ms window and a 0.94 m/s wave: the f(k) lines below about 1000 rad/m;
-  four noisy grid-start fits with them in the range erred by 4.0 % in G0 and 20.6 % in tau on
-  average, 1.3 % and 11.2 % without them);
+  window, |V| falls from zero along the line and its "peak" sits on bin 1 over a wide range of
+  media, where only the noise moves it (a 6 ms window and a 0.94 m/s wave: the f(k) lines below
+  about 1000 rad/m; four noisy grid-start fits with them in the range erred by 4.0 % in G0 and
+  20.6 % in tau on average, 1.3 % and 11.2 % without them). Such lines still bound the medium
+  (its simulated lines must fall from zero too), so a run without them wins only where one exists;
 * the peak curve is continuous there: the peak is within :data:`MAX_KINK` (relative) of the
   straight line through its neighbours (the nearer of the pairs (i-1, i+1) and (i-2, i+2); at the
   ends, the line through the next two);
