@@ -102,7 +102,7 @@ def test_quadrature_converged(paper_acq):
 def test_2d_quadrature_endpoint_correction(model, params):
     """A long window (22 ms) and a 2.5 m/s medium: the 2D midpoint rule's endpoint error, uniform in
     x and growing with t, is what the correction removes. Against a quadrature 16x finer (dkappa
-    34.5 -> 2.2 rad/m) v agrees to 1.1e-3 (0.66 % without the correction, whose error falls as
+    34.5 -> 2.2 rad/m) v agrees to 1.1e-3 (0.67 % without the correction, whose error falls as
     dkappa^2 and not faster)."""
     acq = Acquisition.from_grid(2.21e-3, 0.154e-3, 94, 0.0, 0.108e-3, 204, push_sigma=0.93e-3, push_duration=464e-6)
     p = {

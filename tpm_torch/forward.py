@@ -178,7 +178,7 @@ def endpoint_correction(acq: Acquisition, quad: Quadrature) -> np.ndarray:
     dkappa^2 / 24 times that slope (Euler-Maclaurin), an error uniform in x that grows with t. The
     mode without stiffness, m(0, t), is the integral of the push, min(max(t, 0), T), for every
     rheology. Without the correction, v of a 2.5 m/s Kelvin-Voigt medium on a 22 ms window is off by
-    0.65 % (dkappa 34.5 rad/m); with it, by 0.10 %. In 3D the kernel vanishes like kappa^2 and the
+    0.67 % (dkappa 34.5 rad/m); with it, by 0.11 %. In 3D the kernel vanishes like kappa^2 and the
     slope is 0.
     """
     if quad.dims != 2:
