@@ -1,6 +1,7 @@
 """Beyond the paper: automatic ranges, model selection and bootstrap uncertainty."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -82,6 +83,20 @@ def test_quality_flags_peaks_of_lines_that_fall_from_zero():
     q = assess_quality([flat], [flat], 0.0, [0.9])
     assert q["poor"] and q["from_zero"] == {"f_of_k": 0.75, "k_of_f": 1.0}
     assert any("fall from zero" in n for n in q["notes"])
+
+
+def test_undetermined_parameters_have_no_finite_uncertainty():
+    # a 5.8 ms window from 1.37 ms and a 4 m/s viscous medium: every line of both searches falls
+    # from zero, the objective is flat, and the curvature says nothing about either parameter
+    acq = Acquisition.from_grid(4.7e-3, 0.38e-3, 119, 1.37e-3, 0.064e-3, 91, push_sigma=0.97e-3, push_duration=107e-6)
+    d = _noisy(acq, noise=None, G0=15635.0, tau=1.87e-3)
+    with pytest.warns(UserWarning, match="fall from zero"):
+        r = fit(d, "kv", push_sigma=0.97e-3, push_duration=107e-6, init="grid")
+    assert not r.success and r.status == "flat"
+    assert all(math.isinf(s) for s in r.std.values())
+    assert all(iv[0] == 0.0 and math.isinf(iv[1]) for iv in r.interval95.values())
+    out = json.loads(json.dumps(r.to_dict(), allow_nan=False))
+    assert out["std"] == {"G0": None, "tau": None} and out["interval95"]["G0"] == [0.0, None]
 
 
 def test_fit_with_auto_ranges_reports_them(paper_acq, tmp_path, capsys):

@@ -549,7 +549,9 @@ def _summary(r) -> dict:
     if r.candidates:
         out["candidates"] = r.candidates
     if r.bootstrap:
-        out.update(std=r.std, interval95=r.interval95, std_curvature=r.std_curvature)
+        from .fitting.result import json_safe
+
+        out.update(std=json_safe(r.std), interval95=json_safe(r.interval95), std_curvature=json_safe(r.std_curvature))
     return out
 
 

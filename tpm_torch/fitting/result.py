@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 from ..peaks import TwinPeaks
 
-__all__ = ["FitResult", "SUCCESS_DEFINITION"]
+__all__ = ["FitResult", "SUCCESS_DEFINITION", "json_safe"]
 
 SUCCESS_DEFINITION = """\
 ``success`` is True only for a verified local minimum inside the bounds: after the refinement, the
@@ -19,6 +20,18 @@ not stationary, one of them descends for a small enough step.)
 Anything else is ``success=False`` with a message that says which: a neighbour still lower after the
 last allowed move, the objective flat around the end point (the peaks do not determine the
 parameters), the L-BFGS iteration limit, a non-finite objective, or an end point on a bound."""
+
+
+def json_safe(values: dict) -> dict:
+    """``{name: float or [float, ...]}`` with every non-finite float as None (strict JSON has no
+    inf: an unbounded std or interval end is written as null)."""
+
+    def one(v):
+        if isinstance(v, (list, tuple)):
+            return [one(x) for x in v]
+        return float(v) if math.isfinite(float(v)) else None
+
+    return {k: one(v) for k, v in values.items()}
 
 
 @dataclass
@@ -130,7 +143,7 @@ class FitResult:
             "n_eval": int(self.nfev),
             "time_s": self.time_s,
             "init": self.init,
-            "std": dict(self.std),
+            "std": json_safe(self.std),
             "uncertainty": self.uncertainty,
             "dims": self.dims,
             "f_range": list(self.f_range),
@@ -140,10 +153,10 @@ class FitResult:
             "verification": self.verification,
             "ranges": self.ranges,
             "processing": self.processing,
-            "interval95": self.interval95,
+            "interval95": json_safe(self.interval95),
         }
         if self.std_curvature:
-            out["std_curvature"] = dict(self.std_curvature)
+            out["std_curvature"] = json_safe(self.std_curvature)
         if self.bootstrap:
             out["bootstrap"] = self.bootstrap
         if self.candidates:

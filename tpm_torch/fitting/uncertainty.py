@@ -19,7 +19,8 @@ CURVATURE_NOTE = (
 
 @torch.no_grad()
 def curvature_std(obj: Objective, u: Tensor, h: float = 1e-3) -> dict[str, Tensor] | None:
-    """Per-parameter std [B] (SI) at u [B, P], or None when the normal matrix cannot be inverted."""
+    """Per-parameter std [B] (SI) at u [B, P] (inf for a parameter the peaks do not determine), or
+    None when the normal matrix cannot be decomposed."""
     mdl, bnd = obj.model, obj.bounds
     params = mdl.from_unconstrained(u, bnd)
     theta = theta_of_u(mdl, bnd, u)
@@ -38,8 +39,14 @@ def curvature_std(obj: Objective, u: Tensor, h: float = 1e-3) -> dict[str, Tenso
     s2 = (r * r).sum(-1) / max(1, n_res - p)
     jtj = jac.transpose(1, 2) @ jac
     try:
-        cov = torch.linalg.pinv(jtj) * s2[:, None, None]
+        lam, vec = torch.linalg.eigh(jtj)  # [B, P], [B, P, P]
     except RuntimeError:
         return None
-    sd = torch.sqrt(torch.diagonal(cov, dim1=1, dim2=2).clamp_min(0))
+    # directions the peaks do not see (a flat objective) have no finite uncertainty: a parameter
+    # with a share in one of them gets std = inf, not the 0 a pseudo-inverse would give
+    null = lam <= 1e-12 * lam.amax(-1, keepdim=True).clamp_min(torch.finfo(lam.dtype).tiny)
+    inv = torch.where(null, torch.zeros_like(lam), 1.0 / torch.where(null, torch.ones_like(lam), lam))
+    var = ((vec * vec) * inv[:, None, :]).sum(-1) * s2[:, None]
+    unseen = ((vec.abs() > 1e-6) & null[:, None, :]).any(-1)
+    sd = torch.where(unseen, torch.full_like(var, torch.inf), torch.sqrt(var.clamp_min(0)))
     return {q.name: sd[:, j] * params[q.name] if q.log else sd[:, j] for j, q in enumerate(mdl.parameters)}
