@@ -277,7 +277,7 @@ def generate_dataset(
         "keep_xt": keep_xt,
         "versions": _versions(),
     }
-    rank, world, dist = _distributed()
+    rank, world, dist, owned = _distributed()
     if dist is not None and device.startswith("cuda") and ":" not in device:
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}"
     mpath = root / "manifest.json"
@@ -339,25 +339,34 @@ def generate_dataset(
         _write_json(mpath, manifest)
     if dist is not None:
         dist.barrier()
+        if owned:
+            # a group left to interpreter shutdown can abort the process there (gloo's worker
+            # threads still hold tensors when Python is torn down: SIGABRT, seen in 1 of 18 runs here)
+            dist.destroy_process_group()
     if log:
         log(f"wrote {n} samples in {n_shards} shards to {root} in {manifest['generation_time_s']} s")
     return manifest
 
 
 def _distributed():
-    """(rank, world size, torch.distributed) under torchrun (a gloo group is started from its
-    environment variables when none exists), else (0, 1, None)."""
+    """(rank, world size, torch.distributed, whether the group was started here) under torchrun
+    (a gloo group is started from its environment variables when none exists), else
+    (0, 1, None, False)."""
     import torch.distributed as dist
 
     if not dist.is_available():
-        return 0, 1, None
+        return 0, 1, None, False
+    owned = False
     if not dist.is_initialized():
         if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
-            return 0, 1, None
+            return 0, 1, None, False
         dist.init_process_group(backend="gloo")
+        owned = True
     if dist.get_world_size() <= 1:
-        return 0, 1, None
-    return dist.get_rank(), dist.get_world_size(), dist
+        if owned:
+            dist.destroy_process_group()
+        return 0, 1, None, False
+    return dist.get_rank(), dist.get_world_size(), dist, owned
 
 
 def _write_json(path: Path, obj: dict) -> None:
