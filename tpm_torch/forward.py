@@ -979,16 +979,26 @@ class Simulator(nn.Module):
     def _endpoint_lines(self, plan: CrossPlan) -> tuple[Tensor, Tensor]:
         """The two lines of :meth:`twin_peaks` of the field ``endpoint`` (uniform along x), [2 Nk, nt]
         and [2 Nf, nx] (cached with the plan)."""
-        key = ("endpoint", id(plan), self.kernel_t.dtype, self.kernel_t.device)
-        hit = self._cross_cache.get(key)
-        if hit is not None and hit[0] is plan:
-            return hit[1]
-        ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
-        with torch.inference_mode(False):
+
+        def build():
+            ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
             e = self.endpoint * wt
-            lines = ((wx @ ax)[:, None] * e[None, :], (e @ et)[:, None] * wx[None, :])
-        self._cross_cache[key] = (plan, lines)
-        return lines
+            return (wx @ ax)[:, None] * e[None, :], (e @ et)[:, None] * wx[None, :]
+
+        return self._cached(("endpoint", id(plan), self.kernel_t.dtype, self.kernel_t.device), plan, build)
+
+    def _cached(self, key: tuple, owner, build):
+        """``build()`` (outside inference mode, so autograd may use it), cached under ``key``, which
+        holds ``id(owner)``: a hit counts only while that object is the one cached with it."""
+        hit = self._cross_cache.get(key)
+        if hit is not None and hit[0] is owner:
+            return hit[1]
+        with torch.inference_mode(False):
+            value = build()
+        if len(self._cross_cache) > 16:
+            self._cross_cache.clear()
+        self._cross_cache[key] = (owner, value)
+        return value
 
     def _lines(self, m: ModalParts, ops: tuple) -> tuple[Tensor, Tensor]:
         """The f(k) lines [b, 2 Nk, nt] and the k(f) lines [b, 2 Nf, nx] of :meth:`twin_peaks` from m,
@@ -1022,18 +1032,15 @@ class Simulator(nn.Module):
         block rows of the samples at t > 0, K^T diag(wx) Ax transposed [2 Nk, nk], the temporal DFT
         on the full block axis [n_full, 2 Nf] (zero past a range's last sample), K^T diag(wx)
         transposed [nx, nk], the taper at t > 0 and 2 Nk."""
-        key = ("adjoint", id(ops[0]), n_full)
-        hit = self._cross_cache.get(key)
-        if hit is not None and hit[0] is ops[0]:
-            return hit[1]
         h_rows, k_cols, e_rows, _, w_t, n2k = ops
-        with torch.inference_mode(False):
+
+        def build():
             full = torch.as_tensor(self.blocks.full_rows, device=h_rows.device)
             e_t = e_rows.new_zeros(n_full, e_rows.shape[0])
             e_t[full] = e_rows.T
-            adj = (full, h_rows[:, :n2k].T.contiguous(), e_t, k_cols.T.contiguous(), w_t[self.n_zero :], n2k)
-        self._cross_cache[key] = (ops[0], adj)
-        return adj
+            return (full, h_rows[:, :n2k].T.contiguous(), e_t, k_cols.T.contiguous(), w_t[self.n_zero :], n2k)
+
+        return self._cached(("adjoint", id(h_rows), n_full), h_rows, build)
 
     def _kv_lines_grad(
         self, factors: tuple[Tensor, ...], ops: tuple, g_rows: Tensor, g_cols: Tensor
@@ -1109,12 +1116,9 @@ class Simulator(nn.Module):
         """Kernels of :meth:`twin_peaks` for one plan, cached on the simulator: K^T diag(wx) Ax
         [nk, 2 Nk], K^T diag(wx) [nk, nx], the tapered temporal DFT on the block time axis
         [2 Nf, n_rows] and on the samples [2 Nf, nt], and wt [nt]."""
-        key = (id(plan), self.kernel_t.dtype, self.kernel_t.device)
-        hit = self._cross_cache.get(key)
-        if hit is not None and hit[0] is plan:
-            return hit[1]
-        ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
-        with torch.inference_mode(False):
+
+        def build():
+            ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
             k_cols = self.kernel_t * wx[None, :]  # [nk, nx]
             e_samples = (et * wt[:, None]).T.contiguous()  # [2 Nf, nt]
             e_rows = e_samples[:, self.n_zero :].contiguous()  # the block axis: the samples at t > 0
@@ -1122,11 +1126,9 @@ class Simulator(nn.Module):
             # a multiple of 8 columns keeps MKL on its fast kernels (38 -> 40: 55 -> 75 GFLOP/s here)
             pad = (-h_rows.shape[1]) % 8
             h_rows = torch.cat([h_rows, h_rows.new_zeros(h_rows.shape[0], pad)], 1) if pad else h_rows
-            ops = (h_rows, k_cols, e_rows, e_samples, wt)
-        if len(self._cross_cache) > 16:
-            self._cross_cache.clear()
-        self._cross_cache[key] = (plan, ops)
-        return ops
+            return h_rows, k_cols, e_rows, e_samples, wt
+
+        return self._cached((id(plan), self.kernel_t.dtype, self.kernel_t.device), plan, build)
 
     def _check_speed(self, p: Mapping[str, Tensor]) -> None:
         c = torch.sqrt(self.model.elastic_modulus(p).detach().max() / self.acquisition.density).item()
