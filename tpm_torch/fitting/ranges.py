@@ -152,11 +152,10 @@ def _decide(peaks: np.ndarray, level: np.ndarray, pbr: np.ndarray, has_peak: np.
     # runs of lines with a peak first; without one, the runs of the other tests (where the
     # simulated lines fall from zero alike, the fit can still use them)
     peaked = _runs(good & has_peak)
-    note = ", a peak above the bin before it" if peaked else ""
     if peaked:
         good &= has_peak
+        tests += ", a peak above the bin before it"
     runs = peaked or _runs(good)
-    tests += note
     if not runs:
         # fall back on the strong part alone: the bins around the strongest peak down to half its |V|
         top = int(np.argmax(level))
