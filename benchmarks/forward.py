@@ -29,7 +29,7 @@ import torch
 from machine import allocator_line, machine_line
 
 from tpm_torch import Acquisition, Simulator, retain_freed_memory, twin_peaks
-from tpm_torch.forward import radial_kernel, wavenumber_grid
+from tpm_torch.forward import endpoint_correction, radial_kernel, wavenumber_grid
 
 F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
 
@@ -84,8 +84,7 @@ def numpy_reference(acq: Acquisition, G0: float, tau: float, quad, kern) -> tupl
 
     m = g(t) - np.where((t > acq.push_duration)[:, None], g(t - acq.push_duration), 0.0)
     v = kern @ m.T  # [nx, nt]
-    if quad.dims == 2:  # the midpoint rule's endpoint error (tpm_torch.forward.endpoint_correction)
-        v = v - (quad.dkappa**2 / 24) * acq.push_sigma**2 / acq.density * np.clip(t, 0.0, acq.push_duration)
+    v = v + endpoint_correction(acq, quad)  # the 2D midpoint rule's endpoint error (0 in 3D)
     nfx, nft = acq.fft_shape
     spec = np.fft.ifft(np.fft.rfft(v, n=nft, axis=1), n=nfx, axis=0)[: nfx // 2 + 1]
     mag = np.abs(spec)
