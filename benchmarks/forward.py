@@ -29,7 +29,14 @@ import torch
 from machine import allocator_line, machine_line
 
 from tpm_torch import Acquisition, Simulator, retain_freed_memory, twin_peaks
-from tpm_torch.forward import endpoint_correction, radial_kernel, wavenumber_grid
+from tpm_torch.forward import (
+    ENDPOINT_TERMS,
+    endpoint_correction,
+    kv_moments,
+    push_integrals,
+    radial_kernel,
+    wavenumber_grid,
+)
 
 F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
 
@@ -84,7 +91,10 @@ def numpy_reference(acq: Acquisition, G0: float, tau: float, quad, kern) -> tupl
 
     m = g(t) - np.where((t > acq.push_duration)[:, None], g(t - acq.push_duration), 0.0)
     v = kern @ m.T  # [nx, nt]
-    v = v + endpoint_correction(acq, quad)  # the 2D midpoint rule's endpoint error (0 in 3D)
+    # the 2D midpoint rule's endpoint error (0 in 3D), from the closed-form Kelvin-Voigt moments
+    r = torch.tensor(push_integrals(t, acq.push_duration, 2 * ENDPOINT_TERMS - 1))
+    moments = kv_moments(torch.tensor([c2], dtype=torch.float64), torch.tensor([tau], dtype=torch.float64), r)
+    v = v + endpoint_correction(acq, quad, moments)[0].numpy()
     nfx, nft = acq.fft_shape
     spec = np.fft.ifft(np.fft.rfft(v, n=nft, axis=1), n=nfx, axis=0)[: nfx // 2 + 1]
     mag = np.abs(spec)

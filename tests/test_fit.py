@@ -184,7 +184,8 @@ def test_landscape_of_a_stiff_medium_has_no_wrap_around(paper_acq):
     # a limit forced below the grid's speeds is the user's choice: wrap-around, and not silently
     with pytest.warns(UserWarning, match="max_wave_speed"):
         forced = landscape(d, "kv", grid, (100, 500), (150, 600), max_wave_speed=6.0)
-    assert forced["objective"][1, 1] > 1e-2
+    # 5.1e-3 against 2.7e-4 (the endpoint series takes up part of the wrapped field)
+    assert forced["objective"][1, 1] > 10 * land["objective"][1, 1]
 
 
 def test_data_travelling_towards_the_push_are_refused(paper_acq):

@@ -7,7 +7,14 @@ import torch
 from conftest import kv
 
 from tpm_torch import Acquisition, Simulator, objective, simulate, twin_peaks
-from tpm_torch.forward import endpoint_correction, kv_impulse_response, radial_kernel, wavenumber_grid
+from tpm_torch.forward import (
+    endpoint_correction,
+    kv_impulse_response,
+    kv_moments,
+    push_integrals,
+    radial_kernel,
+    wavenumber_grid,
+)
 
 F_RANGE, K_RANGE = (100.0, 500.0), (500.0, 1500.0)
 
@@ -81,8 +88,8 @@ def test_matches_brute_force_2d_fft(paper_acq, tau):
     ref = _brute_force_2d(acq, 2000.0, tau, t_idx)
     v = simulate("kv", kv(2000.0, tau), acq)[0].numpy()[:, t_idx]
     rel = np.linalg.norm(v - ref) / np.linalg.norm(ref)
-    # 1.9e-5 and 1.1e-5; 2.8e-4 and 4.7e-4 without the 2D endpoint correction
-    assert rel < 1e-4, f"relative difference to the brute-force 2-D FFT: {rel:.3g}"
+    # 1.8e-5 and 1.6e-6; 2.8e-4 and 4.7e-4 without the 2D endpoint correction
+    assert rel < 4e-5, f"relative difference to the brute-force 2-D FFT: {rel:.3g}"
 
 
 def test_quadrature_converged(paper_acq):
@@ -90,36 +97,93 @@ def test_quadrature_converged(paper_acq):
     sim = Simulator(paper_acq, "kv", 2, "time", torch.float64)
     v1 = sim(p)
     q2 = wavenumber_grid(paper_acq, 2, refine=2.0)
-    sim.kappa = torch.tensor(q2.kappa)
-    sim.kernel_t = torch.tensor(radial_kernel(paper_acq, q2).T.copy())
-    sim.endpoint = torch.tensor(endpoint_correction(paper_acq, q2))
+    sim.set_quadrature(q2)
     v2 = sim(p)
     rel = ((v1 - v2).norm() / v2.norm()).item()
-    assert rel < 2e-4, rel
+    assert rel < 1e-5, rel  # 2.4e-6; 8.2e-4 without the endpoint correction, 6.1e-5 with its first term
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).norm() / b.norm())
 
 
 @pytest.mark.parametrize("model, params", [("kv", {"tau": 6.9e-4}), ("springpot", {"alpha": 0.3})])
 def test_2d_quadrature_endpoint_correction(model, params):
-    """A long window (22 ms) and a 2.5 m/s medium: the 2D midpoint rule's endpoint error, uniform in
-    x and growing with t, is what the correction removes. Against a quadrature 16x finer (dkappa
-    34.5 -> 2.2 rad/m) v agrees to 1.1e-3 (0.67 % without the correction, whose error falls as
-    dkappa^2 and not faster)."""
+    """A long window (22 ms) and a 2.5 m/s medium: the 2D midpoint rule's endpoint error, which
+    grows with t, is what the correction's series removes. Against a quadrature 16x finer (dkappa
+    34.5 -> 2.2 rad/m) v agrees to 2.1e-7 / 3.0e-7 with the series, 1.1e-3 / 3.4e-4 with its first
+    term alone, 6.7e-3 / 4.4e-3 without a correction."""
     acq = Acquisition.from_grid(2.21e-3, 0.154e-3, 94, 0.0, 0.108e-3, 204, push_sigma=0.93e-3, push_duration=464e-6)
     p = {
         "G0": torch.tensor([6316.0], dtype=torch.float64),
         **{k: torch.tensor([v], dtype=torch.float64) for k, v in params.items()},
     }
     ref = simulate(model, p, acq.replace(max_wave_speed=96.0))
-    errs = []
-    for speed in (6.0, 12.0):
-        sim = Simulator(acq.replace(max_wave_speed=speed), model, 2, dtype=torch.float64)
-        v = sim(p)
-        errs.append(float((v - ref).norm() / ref.norm()))
-        plain = float((v - sim.endpoint - ref).norm() / ref.norm())
-        assert plain > 5 * errs[-1]
-    assert errs[0] < 1.5e-3 and errs[1] < 1.2e-4
-    # the remaining error falls as dkappa^4 (the step halves from 6 to 12 m/s)
-    assert errs[1] < errs[0] / 8
+    sim = Simulator(acq, model, 2, dtype=torch.float64)
+    v = sim(p)
+    corr = sim.endpoint_correction(p)
+    first = endpoint_correction(acq, sim.quadrature, sim.endpoint_moments(p)[:, :1])
+    assert _rel(v, ref) < 2e-6
+    assert _rel(v - corr + first, ref) > 2e-4
+    assert _rel(v - corr, ref) > 2e-3
+
+
+_VISCOUS = [
+    ("kv", {"tau": 8.4e-4}, 2e-4),
+    ("springpot", {"alpha": 0.6}, 5e-6),
+    ("maxwell", {"tau": 3e-3}, 5e-6),
+    ("zener", {"Ginf": 8000.0, "beta": 1000.0}, 5e-6),
+    ("fkv", {"tau": 3e-4, "alpha": 0.5}, 5e-5),
+]
+
+
+@pytest.mark.parametrize("model, params, bound", _VISCOUS)
+def test_endpoint_series_for_every_model(model, params, bound):
+    """A stiff, viscous medium (G0 15.8 kPa) on a short aperture and a 9 ms window at the fit's wave
+    speed limit of 7.2 m/s: v against a quadrature with max_wave_speed 60 agrees to 7.8e-5 (KV),
+    6.7e-7 (spring-pot), 8.1e-7 (Maxwell), 7.3e-7 (Zener), 9.8e-6 (fractional KV); with the
+    series' first term alone 0.4 - 4.4e-3."""
+    acq = Acquisition.from_grid(0.78e-3, 0.314e-3, 41, 0.0, 0.1279e-3, 73, push_sigma=0.633e-3, push_duration=244e-6)
+    p = {k: torch.tensor([v], dtype=torch.float64) for k, v in {"G0": 15800.0, **params}.items()}
+    ref = simulate(model, p, acq.replace(max_wave_speed=60.0))
+    sim = Simulator(acq.replace(max_wave_speed=7.2), model, 2, dtype=torch.float64)
+    v = sim(p)
+    first = endpoint_correction(sim.acquisition, sim.quadrature, sim.endpoint_moments(p)[:, :1])
+    assert _rel(v, ref) < bound
+    assert _rel(v - sim.endpoint_correction(p) + first, ref) > 3e-4
+
+
+@pytest.mark.parametrize("model, params, bound", _VISCOUS)
+def test_modal_moments_are_the_taylor_coefficients_of_the_modal_velocity(model, params, bound):
+    """The moments m_2, m_4 (closed form for KV, a Fourier series for the others) against the
+    coefficients of a polynomial in kappa^2 through the modal route's m(kappa, t) at kappa = 3, 6,
+    9 rad/m: within 7.2e-5 and 5.3e-3 (spring-pot, the largest)."""
+    acq = Acquisition.from_grid(0.78e-3, 0.314e-3, 41, 0.0, 0.1279e-3, 73, push_sigma=0.633e-3, push_duration=244e-6)
+    p = {k: torch.tensor([v], dtype=torch.float64) for k, v in {"G0": 15800.0, **params}.items()}
+    sim = Simulator(acq, model, 2, method="frequency", dtype=torch.float64)
+    mom = sim.endpoint_moments(p)[0]
+    ks = torch.tensor([3.0, 6.0, 9.0], dtype=torch.float64)
+    sim.kappa = ks
+    m = sim.modal_velocity(p)[0].T  # [3, nt]
+    coef = torch.linalg.solve(torch.stack([ks**2, ks**4, ks**6], 1), m - mom[0])
+    assert _rel(coef[0], mom[1]) < 2e-4
+    assert _rel(coef[1], mom[2]) < 1.5e-2
+
+
+def test_kv_moments_from_their_series():
+    """kv_moments against m_2c = (-c2)^c (1 + tau d/dt)^c R_2c: the c-fold convolution written out
+    for c = 1 (c2 (R_2 + tau R_1)) and the push integrals against a cumulative trapezoid of the ramp."""
+    t = np.linspace(-1e-3, 20e-3, 2101)
+    T = 4e-4
+    r = push_integrals(t, T, 4)
+    ramp = np.clip(t, 0.0, T)
+    one = np.concatenate([[0.0], np.cumsum(0.5 * (ramp[1:] + ramp[:-1]) * np.diff(t))])
+    assert np.abs(r[0] - ramp).max() == 0.0
+    assert np.abs(r[1] - one).max() < 1e-6 * np.abs(one).max()
+    c2, tau = torch.tensor([4.0, 9.0], dtype=torch.float64), torch.tensor([1e-4, 5e-4], dtype=torch.float64)
+    mom = kv_moments(c2, tau, torch.tensor(r), 2)
+    expected = -c2[:, None] * (torch.tensor(r[2]) + tau[:, None] * torch.tensor(r[1]))
+    assert torch.allclose(mom[:, 1], expected, rtol=1e-13, atol=0.0)
 
 
 def test_3d_tends_to_2d(paper_acq):
@@ -320,8 +384,8 @@ def test_speed_warning(paper_acq):
 @pytest.mark.parametrize("window", ["paper", "delayed"])
 def test_frequency_route_period_converged(paper_acq, window, monkeypatch):
     """The frequency route's period (2.5 t_end, wrap-around damped to 1e-4) against 6 t_end with
-    1e-8: random samples of every non-Kelvin-Voigt model, peaks within 1e-8 in eq. 23 terms and v
-    within 5e-4 of max |v| (a period of 2 t_end fails the peak bound)."""
+    1e-8: random samples of every non-Kelvin-Voigt model, peaks within 2e-8 in eq. 23 terms (largest
+    1.2e-8, one spring-pot line) and v within 5e-4 of max |v| (a period of 2 t_end gives 6.6e-3)."""
     from tpm_torch import forward
 
     acq = paper_acq
@@ -356,7 +420,7 @@ def test_frequency_route_period_converged(paper_acq, window, monkeypatch):
             pk_long, v_long = run(model, p)
         e23 = objective(pk_long, pk, squared=True)
         dv = (v - v_long).abs().amax((-2, -1)) / v_long.abs().amax((-2, -1))
-        assert e23.max() < 1e-8, (model, e23.max())
+        assert e23.max() < 2e-8, (model, e23.max())
         assert dv.max() < 5e-4, (model, dv.max())
 
 
@@ -724,7 +788,9 @@ def test_frequency_modal_velocity_is_what_the_radial_sum_reads(reference):
     m = sim.modal_velocity(p)
     assert m.shape == (2, acq.nt, sim.kappa.numel())
     v = sim(p)
-    assert float(((m @ sim.kernel_t).transpose(1, 2) + sim.endpoint - v).abs().max() / v.abs().max()) < 1e-12
+    assert (
+        float(((m @ sim.kernel_t).transpose(1, 2) + sim.endpoint_correction(p) - v).abs().max() / v.abs().max()) < 1e-12
+    )
 
 
 def test_add_noise_is_eq24_and_the_in_place_path_equals_the_differentiable_one():

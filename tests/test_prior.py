@@ -5,7 +5,7 @@ import pytest
 import torch
 from conftest import kv
 
-from tpm_torch import Acquisition, FitOptions, SWEData, add_noise, fit, simulate
+from tpm_torch import Acquisition, FitOptions, SWEData, add_noise, fit, fit_batch, simulate
 from tpm_torch.prior import LearnedPrior, PriorEnsemble, PriorNet, build_net, from_box, save_checkpoint, to_box
 from tpm_torch.protocol import DEFAULT_GRID, descriptors
 
@@ -230,6 +230,35 @@ def test_learned_init_in_fit_and_fallback(paper_acq):
     with pytest.warns(UserWarning, match="not valid"):
         r2 = fit(SWEData(vc.numpy(), coarse.x_array(), coarse.t_array()), "kv", (100, 400), (200, 1200), init="auto")
     assert r2.init["method"] == "grid"
+
+
+def test_fallback_takes_the_grid_starts_and_batches_like_single_fits(paper_acq):
+    """Outside the prior's domain (dt 48 us) the start is init="grid"'s: its two best distinct grid
+    points. One alone (the learned start's count) ended at G0 -93 % (not verified) on this window;
+    batched with an acquisition the prior covers, each fit equals its single fit."""
+    acq = Acquisition.from_grid(3.78e-3, 0.274e-3, 163, -0.179e-3, 0.0484e-3, 135, push_sigma=0.396e-3,
+                                push_duration=523e-6, max_wave_speed=12.0)  # fmt: skip
+    truth = {"G0": 5235.6, "tau": 5.737e-4}
+    v = simulate("kv", kv(*truth.values()), acq, method="frequency")[0]
+    far = SWEData(v.numpy(), acq.x_array(), acq.t_array())
+    pushed = paper_acq.replace(push_sigma=0.396e-3, push_duration=523e-6)
+    near = SWEData(simulate("kv", kv(2500.0, 4e-4), pushed)[0].numpy(), pushed.x_array(), pushed.t_array())
+    opts = {"push_sigma": 0.396e-3, "push_duration": 523e-6, "uncertainty": "none"}
+    with pytest.warns(UserWarning, match="not valid"):
+        auto = fit(far, "kv", **opts)
+    grid = fit(far, "kv", init="grid", **opts)
+    assert auto.init["method"] == "grid" and auto.init["n_starts"] == 2 and auto.success
+    for name, value in truth.items():
+        assert auto.params[name] == pytest.approx(value, rel=1e-3)
+        assert auto.params[name] == pytest.approx(grid.params[name], rel=1e-9)
+    single_near = fit(near, "kv", **opts)
+    with pytest.warns(UserWarning, match="not valid"):
+        both = fit_batch([near, far], "kv", **opts)
+    assert [r.init["method"] for r in both] == ["learned", "grid"]
+    assert [r.init["n_starts"] for r in both] == [1, 2]
+    for name in truth:
+        assert both[0].params[name] == pytest.approx(single_near.params[name], rel=1e-9)
+        assert both[1].params[name] == pytest.approx(auto.params[name], rel=1e-9)
 
 
 def test_cli_predict_json(tmp_path, capsys):

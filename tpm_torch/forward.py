@@ -24,11 +24,12 @@ Discretisation rule (:func:`wavenumber_grid`): a midpoint rule in kappa with ste
 dkappa = 2 pi / R where R = 1.2 (x_max + c_max t_max + 4 sigma [+ min(4 sigma_z, c_max t_max)]),
 so the spurious images of a uniform radial quadrature (which sit R away) cannot reach the window
 before t_max for any wave speed up to ``Acquisition.max_wave_speed`` (c_max). In 2D the integrand is
-odd in kappa with a non-zero slope at 0, and the midpoint rule's endpoint error (dkappa^2 / 24 times
-that slope, uniform in x) is subtracted in closed form (:func:`endpoint_correction`); the sum stops where the
+odd in kappa, and the midpoint rule's endpoint error (the Euler-Maclaurin series in dkappa^2, whose
+first term is uniform in x and the same for every rheology and whose later terms hold the medium's
+modal moments) is subtracted up to six terms (:func:`endpoint_series`); the sum stops where the
 push spectrum has decayed to 1e-4 (kappa_max = 4.29 / sigma, and sqrt(that^2 + (4.29/sigma_z)^2) in
 3D): on the paper grid, a cut-off at 1e-7 instead changes v by < 2e-5 and the twin peaks by < 5e-6
-in eq. 23 terms, far below the error of the wavenumber step.
+in eq. 23 terms.
 
 Two temporal routes share K:
 
@@ -78,7 +79,11 @@ __all__ = [
     "Quadrature",
     "wavenumber_grid",
     "radial_kernel",
+    "endpoint_series",
     "endpoint_correction",
+    "push_integrals",
+    "kv_moments",
+    "ENDPOINT_TERMS",
     "kv_impulse_response",
     "kv_modal_velocity",
     "damped_pair",
@@ -95,6 +100,14 @@ _FREQ_CHUNK_ELEMENTS = 2**18
 _SMALL_BATCH = 4
 # frequency route: (minimum period / t_end, wrap-around damping) with and without the reference
 _REFERENCE_PERIOD, _PLAIN_PERIOD = (2.5, 1e4), (3.0, 1e5)
+#: terms of the 2D endpoint correction's series (:func:`endpoint_series`), and the factor by which
+#: each must fall below the one before to be kept
+ENDPOINT_TERMS, _ENDPOINT_RATIO = 6, 0.8
+#: B_2k(1/2), k = 1..6: the Bernoulli polynomials at 1/2 of the midpoint rule's Euler-Maclaurin series
+_MIDPOINT_BERNOULLI = (-1 / 12, 7 / 240, -31 / 1344, 127 / 3840, -2555 / 33792, 1414477 / 5591040)
+#: the modal moments' Fourier route: (period / t_end, wrap-around damping); the moments grow like
+#: t^(2c + 1), so the damping is much stronger than the modal route's
+_MOMENT_PERIOD = (4.0, 1e10)
 _TINY_ROOT = {dt: math.sqrt(torch.finfo(dt).tiny) for dt in (torch.float32, torch.float64)}
 
 
@@ -170,21 +183,96 @@ def radial_kernel(acq: Acquisition, quad: Quadrature, n_nodes: int | None = None
     return kern * quad.dkappa / acq.density
 
 
-def endpoint_correction(acq: Acquisition, quad: Quadrature) -> np.ndarray:
-    """The 2D quadrature's endpoint correction [nt] (zeros in 3D), added to v at every x.
+def endpoint_series(acq: Acquisition, quad: Quadrature, n_terms: int = ENDPOINT_TERMS) -> np.ndarray:
+    """U [n_terms, n_terms, nx]: the 2D midpoint rule's error, term by term.
 
-    The 2D integrand sigma^2 kappa J0(kappa x) exp(-kappa^2 sigma^2 / 2) m(kappa, t) / rho is odd in
-    kappa with slope sigma^2 m(0, t) / rho at kappa = 0, so the midpoint sum exceeds the integral by
-    dkappa^2 / 24 times that slope (Euler-Maclaurin), an error uniform in x that grows with t. The
-    mode without stiffness, m(0, t), is the integral of the push, min(max(t, 0), T), for every
-    rheology. Without the correction, v of a 2.5 m/s Kelvin-Voigt medium on a 22 ms window is off by
-    0.67 % (dkappa 34.5 rad/m); with it, by 0.11 %. In 3D the kernel vanishes like kappa^2 and the
-    slope is 0.
+    The 2D integrand f(kappa) = sigma^2 kappa J0(kappa x) exp(-kappa^2 sigma^2 / 2) m(kappa, t) / rho
+    is odd in kappa, so the midpoint sum differs from the integral by the Euler-Maclaurin series
+    sum_k -B_2k(1/2) dkappa^2k / (2k)! f^(2k-1)(0), whose k-th term is the multipole of order k of
+    the field at the quadrature's image distance. With m(kappa, t) = sum_c m_2c(t) kappa^2c (the
+    modal moments, :func:`kv_moments`), term k is sum_{c < k} U[k - 1, c](x) m_2c(t). The first
+    term, dkappa^2 / 24 sigma^2 m_0(t) / rho with m_0 = min(max(t, 0), T), is uniform in x and the
+    same for every rheology; the later ones hold the medium through m_2c. Zeros in 3D, where the
+    integrand is even in kappa and the midpoint rule has no endpoint error.
     """
+    u = np.zeros((n_terms, n_terms, acq.nx))
     if quad.dims != 2:
-        return np.zeros(acq.nt)
-    m0 = np.clip(acq.t_array(), 0.0, acq.push_duration)
-    return -(quad.dkappa**2 / 24) * acq.push_sigma**2 / acq.density * m0
+        return u
+    x2 = acq.x_array() ** 2
+    s2 = acq.push_sigma**2
+    for k in range(1, n_terms + 1):
+        coef = -_MIDPOINT_BERNOULLI[k - 1] * quad.dkappa ** (2 * k) / (2 * k) * s2 / acq.density
+        for c in range(k):
+            j = k - 1 - c  # the order in kappa^2 left to J0(kappa x) exp(-kappa^2 sigma^2 / 2)
+            poly = sum(
+                (-x2 / 4) ** a / math.factorial(a) ** 2 * (-s2 / 2) ** (j - a) / math.factorial(j - a)
+                for a in range(j + 1)
+            )
+            u[k - 1, c] = coef * poly
+    return u
+
+
+def push_integrals(t: np.ndarray, push_duration: float, n: int) -> np.ndarray:
+    """R [n, nt]: R_i(t), the i-fold time integral of m_0(t) = min(max(t, 0), T) (R_0 = m_0).
+
+    R_i = (t+^(i+1) - (t - T)+^(i+1)) / (i + 1)!, written as T sum_l t^(i-l) (t - T)^l / (i + 1)!
+    after the push, which has no cancellation when t >> T.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    T = float(push_duration)
+    out = np.zeros((n, t.size))
+    during = (t > 0) & (t <= T)
+    after = t > T
+    for i in range(n):
+        out[i, during] = t[during] ** (i + 1)
+        ta = t[after]
+        out[i, after] = T * sum(ta ** (i - l) * (ta - T) ** l for l in range(i + 1))
+        out[i] /= math.factorial(i + 1)
+    return out
+
+
+def kv_moments(c2: Tensor, tau: Tensor, integrals: Tensor, n_terms: int = ENDPOINT_TERMS) -> Tensor:
+    """The modal moments m_2c(t) [B, n_terms, nt] of a Kelvin-Voigt medium (c2 = G0 / rho, tau; [B]).
+
+    m(kappa, omega) = m_0(omega) / (1 - g kappa^2 / omega^2) with g = c2 (1 + i omega tau), so
+    m_2c = (-c2)^c sum_i binom(c, i) tau^i R_(2c - i) with R = :func:`push_integrals` [>= 2 n_terms - 1, nt].
+    """
+    c2 = c2.to(integrals.dtype)[:, None]
+    tau = tau.to(integrals.dtype)[:, None]
+    out = [integrals[0].expand(c2.shape[0], -1)]
+    for c in range(1, n_terms):
+        terms = sum(math.comb(c, i) * tau**i * integrals[2 * c - i] for i in range(c + 1))
+        out.append((-c2) ** c * terms)
+    return torch.stack(out, 1)
+
+
+def endpoint_weights(series: Tensor, gram: Tensor, moments: Tensor) -> Tensor:
+    """W [B, n_terms, nx]: the correction is sum_c W[:, c](x) m_2c(t), minus the error terms kept.
+
+    The series is asymptotic for media whose fields spread diffusively (strongly viscous
+    Kelvin-Voigt): per sample, terms are kept while each is below 0.8 of the one before (the
+    norm over x and t, from ``gram`` [n_terms, n_terms, n_terms], the x inner products of the rows
+    of ``series``), which stops at the smallest term.
+    """
+    with torch.no_grad():
+        mm = moments @ moments.transpose(1, 2)  # [B, K, K]
+        norms = torch.einsum("kcd,bcd->bk", gram, mm).clamp_min(0.0).sqrt()
+        falls = norms[:, 1:] < _ENDPOINT_RATIO * norms[:, :-1]
+        first = torch.ones(falls.shape[0], 1, dtype=torch.bool, device=falls.device)
+        keep = torch.cat([first, falls], 1).cumprod(1).to(series.dtype)
+    return -torch.einsum("bk,kcx->bcx", keep, series)
+
+
+def endpoint_correction(acq: Acquisition, quad: Quadrature, moments: Tensor) -> Tensor:
+    """The 2D quadrature's endpoint correction [B, nx, nt] for modal moments [B, K, nt] (float64;
+    :func:`kv_moments`), added to v; zeros in 3D. See :func:`endpoint_series`.
+
+    Without it, v of a 2.5 m/s Kelvin-Voigt medium on a 22 ms window is off by 0.67 % (dkappa
+    34.5 rad/m); with its first term alone by 0.11 %; with the series, by 2.1e-7.
+    """
+    series = torch.as_tensor(endpoint_series(acq, quad, moments.shape[1]), dtype=moments.dtype, device=moments.device)
+    gram = torch.einsum("kcx,kdx->kcd", series, series)
+    return torch.einsum("bcx,bct->bxt", endpoint_weights(series, gram, moments), moments)
 
 
 def _check_dims(acq: Acquisition, dims: int) -> None:
@@ -717,7 +805,7 @@ class Simulator(nn.Module):
 
     ``forward(params)`` takes a dict of [B] tensors and returns v [B, nx, nt] (m/s per N/m^3 of
     peak push force density): the radial sum of the modal velocity with ``kernel_t`` plus, in 2D,
-    the quadrature's endpoint correction ``endpoint`` [nt] (:func:`endpoint_correction`).
+    the quadrature's endpoint correction (:meth:`endpoint_correction`, :func:`endpoint_series`).
     """
 
     def __init__(
@@ -740,20 +828,30 @@ class Simulator(nn.Module):
         self.model = get_model(model)
         self.dims = int(dims)
         self.method = _resolve_method(self.model, method)
-        quad = wavenumber_grid(acquisition, self.dims)
-        self.quadrature = quad
-        kern = radial_kernel(acquisition, quad)
-        self.register_buffer("kappa", torch.tensor(quad.kappa, dtype=dtype, device=device))
-        self.register_buffer("kernel_t", torch.tensor(kern.T.copy(), dtype=dtype, device=device))
-        endpoint = endpoint_correction(acquisition, quad)
-        self.register_buffer("endpoint", torch.tensor(endpoint, dtype=dtype, device=device))
         self._cross_cache: dict[tuple, tuple] = {}
+        self.set_quadrature(wavenumber_grid(acquisition, self.dims), dtype, device)
+        r = push_integrals(acquisition.t_array(), acquisition.push_duration, 2 * ENDPOINT_TERMS - 1)
+        self.register_buffer("push_integrals", torch.tensor(r, dtype=torch.float64, device=device))
         self.blocks = time_blocks(acquisition.t0, acquisition.dt, acquisition.nt, acquisition.push_duration)
         # closed-form modal responses live on the block axis (the time route and the frequency
         # route's reference); the frequency route's Fourier part on the acquisition samples
         self.n_rows, self.n_zero = self.blocks.n_rows, self.blocks.n_zero
         if self.method == "frequency":
             self._build_frequency_plan(dtype, device)
+            self._build_moment_plan(device)
+
+    def set_quadrature(self, quad: Quadrature, dtype=None, device=None) -> None:
+        """Use the kappa quadrature ``quad``: nodes, radial kernel and endpoint series (refinement checks)."""
+        if dtype is None:
+            dtype, device = self.kernel_t.dtype, self.kernel_t.device
+        self.quadrature = quad
+        kern = radial_kernel(self.acquisition, quad)
+        self.register_buffer("kappa", torch.tensor(quad.kappa, dtype=dtype, device=device))
+        self.register_buffer("kernel_t", torch.tensor(kern.T.copy(), dtype=dtype, device=device))
+        series = torch.tensor(endpoint_series(self.acquisition, quad), dtype=torch.float64, device=device)
+        self.register_buffer("endpoint_series", series)
+        self.register_buffer("endpoint_gram", torch.einsum("kcx,kdx->kcd", series, series))
+        self._cross_cache.clear()
 
     # ---------------------------------------------------------------- frequency plan
     def _build_frequency_plan(self, dtype, device) -> None:
@@ -794,6 +892,58 @@ class Simulator(nn.Module):
         self.register_buffer("freq_num", torch.tensor(num, dtype=cdtype, device=device))
         tt = acq.t_array()
         self.register_buffer("undo_weight", torch.tensor(np.exp(eta * tt) / dt_fine, dtype=dtype, device=device))
+
+    def _build_moment_plan(self, device) -> None:
+        """The Fourier grid of the modal moments of models without a closed form (float64)."""
+        acq = self.acquisition
+        t_end = max(acq.t_max, acq.push_duration)
+        factor, damping = _MOMENT_PERIOD
+        n = _frequency_length(int(math.ceil(factor * t_end / acq.dt)))
+        period = n * acq.dt
+        eta = math.log(damping) / (period - t_end)
+        omega = 2 * math.pi * np.arange(n // 2 + 1) / period
+        w = omega - 1j * eta
+        self.moment_n = n
+        self.register_buffer("moment_omega", torch.tensor(w, dtype=torch.complex128, device=device))
+        num = (1 - np.exp(-1j * w * acq.push_duration)) * np.exp(1j * omega * acq.t0)
+        self.register_buffer("moment_num", torch.tensor(num, dtype=torch.complex128, device=device))
+        undo = np.exp(eta * acq.t_array()) / acq.dt
+        self.register_buffer("moment_undo", torch.tensor(undo, dtype=torch.float64, device=device))
+
+    # ---------------------------------------------------------------- endpoint correction
+    def endpoint_moments(self, params: Mapping[str, Tensor]) -> Tensor:
+        """The modal moments m_2c(t) [B, ENDPOINT_TERMS, nt] (float64, differentiable): the Taylor
+        coefficients in kappa^2 of the modal velocity (:func:`endpoint_series`).
+
+        Kelvin-Voigt in closed form (:func:`kv_moments`); any other model as that of the frequency
+        route's Kelvin-Voigt reference plus the Fourier series of the difference,
+        -num (g^c - r^c) / w^(2c + 2) (g = G* / rho of the model, r of the reference), which is
+        smooth where the reference matches G* (at the Nyquist frequency).
+        """
+        rho = self.acquisition.density
+        p = {k: v.to(torch.float64) for k, v in params.items()}
+        if isinstance(self.model, KelvinVoigt):
+            return kv_moments(p["G0"] / rho, p["tau"], self.push_integrals)
+        c2_ref, tau_ref = (t.to(torch.float64) for t in self._kv_reference(params))
+        ref = kv_moments(c2_ref, tau_ref, self.push_integrals)
+        w = self.moment_omega
+        g = self.model.complex_modulus(w, {k: v[:, None] for k, v in p.items()}) / rho  # [B, nf]
+        r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])
+        diff = torch.stack([-self.moment_num * (g**c - r**c) / w ** (2 * c + 2) for c in range(1, ENDPOINT_TERMS)], 1)
+        fine = torch.fft.irfft(diff, n=self.moment_n, dim=-1)[..., : self.acquisition.nt] * self.moment_undo
+        return torch.cat([ref[:, :1], ref[:, 1:] + fine], 1)
+
+    def endpoint_correction(self, params: Mapping[str, Tensor]) -> Tensor:
+        """The 2D quadrature's endpoint correction [B, nx, nt] for ``params`` (zeros in 3D), which
+        :meth:`forward` adds to the radial sum (:func:`endpoint_series`)."""
+        p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
+        weights, moments = self._endpoint_parts(p)
+        return torch.einsum("bcx,bct->bxt", weights, moments).to(self.kernel_t.dtype)
+
+    def _endpoint_parts(self, p: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(W [B, K, nx], m [B, K, nt]) of :func:`endpoint_weights`, float64."""
+        moments = self.endpoint_moments(p)
+        return endpoint_weights(self.endpoint_series, self.endpoint_gram, moments), moments
 
     # ---------------------------------------------------------------- modal velocity
     def modal_velocity(self, params: Mapping[str, Tensor]) -> Tensor:
@@ -952,7 +1102,10 @@ class Simulator(nn.Module):
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
         v = self._per_chunk(p, lambda m: m.right(self.kernel_t).transpose(1, 2))
-        return v + self.endpoint if self.dims == 2 else v.contiguous()
+        if self.dims != 2:
+            return v.contiguous()
+        weights, moments = self._endpoint_parts(p)
+        return v + torch.einsum("bcx,bct->bxt", weights, moments).to(v.dtype)
 
     def twin_peaks(self, params: Mapping[str, Tensor], f_range, k_range) -> TwinPeaks:
         """Twin peaks of the simulated v, without forming v.
@@ -972,20 +1125,19 @@ class Simulator(nn.Module):
         else:
             rows, cols = self._per_chunk(p, lambda m: self._lines(m, ops))
         if self.dims == 2:
-            rows_e, cols_e = self._endpoint_lines(plan)
+            rows_e, cols_e = self._endpoint_lines(plan, p)
             rows, cols = rows + rows_e, cols + cols_e
         return plan.peaks(rows, cols)
 
-    def _endpoint_lines(self, plan: CrossPlan) -> tuple[Tensor, Tensor]:
-        """The two lines of :meth:`twin_peaks` of the field ``endpoint`` (uniform along x), [2 Nk, nt]
-        and [2 Nf, nx] (cached with the plan)."""
-
-        def build():
-            ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
-            e = self.endpoint * wt
-            return (wx @ ax)[:, None] * e[None, :], (e @ et)[:, None] * wx[None, :]
-
-        return self._cached(("endpoint", id(plan), self.kernel_t.dtype, self.kernel_t.device), plan, build)
+    def _endpoint_lines(self, plan: CrossPlan, p: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The two lines of :meth:`twin_peaks` of the field :meth:`endpoint_correction`, [B, 2 Nk, nt]
+        and [B, 2 Nf, nx]: a sum of K separable terms W_c(x) m_2c(t)."""
+        weights, moments = self._endpoint_parts(p)
+        ax, et, wx, wt = plan.tensors(torch.float64, self.kernel_t.device)
+        mw = moments * wt
+        rows = torch.einsum("bck,bct->bkt", (weights * wx) @ ax, mw)
+        cols = torch.einsum("bcf,bcx->bfx", mw @ et, weights * wx)
+        return rows.to(self.kernel_t.dtype), cols.to(self.kernel_t.dtype)
 
     def _cached(self, key: tuple, owner, build):
         """``build()`` (outside inference mode, so autograd may use it), cached under ``key``, which

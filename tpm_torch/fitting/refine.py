@@ -306,27 +306,33 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     obj, choices = build_objective(problems, mdl, options)
     bnd = obj.bounds
     n_prob, p = obj.n, len(mdl.parameters)
-    u0, methods = starts(obj, problems, options)
+    u0, methods, used = starts(obj, problems, options)
     n_s = u0.shape[1]
     expanded = obj.expanded(n_s)
     x0 = u0.reshape(-1, p).clone()
+    live = torch.nonzero(used.reshape(-1)).flatten()  # the rows that hold a start of their own
     # a first stage of at most _FIRST_STAGE iterations: the few rows that need more continue
     # after the polish, together with the rows it moved (one batch instead of a long tail)
     first = min(options.max_iter, _FIRST_STAGE)
     res = batched_lbfgs(
-        expanded.closure,
-        x0,
+        lambda x, r: expanded.closure(x, live[r]),
+        x0[live],
         max_iter=first,
-        value=expanded.value,
+        value=lambda x, r: expanded.value(x, live[r]),
         max_ls=_MAX_LS,
-        h0=gauss_newton_inverse(expanded, x0),
+        h0=gauss_newton_inverse(_RowView(expanded, live), x0[live]),
     )
-    fun = res.fun.view(n_prob, n_s)
-    best = torch.argmin(torch.where(torch.isfinite(fun), fun, torch.full_like(fun, math.inf)), dim=1)
+    fun = torch.full((n_prob * n_s,), math.inf, dtype=res.fun.dtype)
+    fun[live] = torch.where(torch.isfinite(res.fun), res.fun, torch.full_like(res.fun, math.inf))
+    best = torch.argmin(fun.view(n_prob, n_s), dim=1)
     pick = torch.arange(n_prob) * n_s + best
-    u, f = res.x[pick].clone(), res.fun[pick].clone()
-    status = res.status[pick].clone()
-    nit, nfev = res.nit[pick].clone(), res.nfev[pick].clone()
+    row = torch.full((n_prob * n_s,), -1, dtype=torch.long)
+    row[live] = torch.arange(live.numel())
+    # argmin never picks an empty slot: those are inf, and slot 0 always holds a start
+    pick_r = row[pick]
+    u, f = res.x[pick_r].clone(), res.fun[pick_r].clone()
+    status = res.status[pick_r].clone()
+    nit, nfev = res.nit[pick_r].clone(), res.nfev[pick_r].clone()
     unfinished = status == 2
     moved = torch.zeros_like(unfinished)
     if options.polish:
@@ -347,7 +353,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     with torch.no_grad():
         fitted = [obj.simulated_peaks(t, u[t.problem]) for t in obj.terms]
     params = mdl.from_unconstrained(u, bnd)
-    init_params = mdl.from_unconstrained(u0.reshape(-1, p)[pick], bnd)
+    init_params = mdl.from_unconstrained(x0[live][pick_r], bnd)
     elapsed = time.perf_counter() - t_start
     out = []
     for i in range(n_prob):
@@ -387,7 +393,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
                 init={
                     "method": methods[i],
                     "params": {k: float(v[i]) for k, v in init_params.items()},
-                    "n_starts": n_s,
+                    "n_starts": int(used[i].sum()),
                 },
                 measured=meas_i[0] if single else meas_i,
                 fitted=fit_i[0] if single else fit_i,

@@ -120,8 +120,9 @@ def _grid_starts(obj: Objective, n_starts: int) -> Tensor:
     return grid[distinct_starts(losses, n_axis, len(obj.model.parameters), n_starts)]  # [B, S, P]
 
 
-def starts(obj: Objective, problems: list[list[SWEData]], options: FitOptions) -> tuple[Tensor, list[str]]:
-    """Starting points u0 [B, S, P] and the method that produced each problem's starts."""
+def starts(obj: Objective, problems: list[list[SWEData]], options: FitOptions) -> tuple[Tensor, list[str], Tensor]:
+    """Starting points u0 [B, S, P], the method that produced each problem's starts, and which of
+    the S slots of each problem hold a start [B, S] (the others repeat one and need no fit)."""
     mdl, bnd = obj.model, obj.bounds
     how = resolve_init(options.init, mdl)
     b = obj.n
@@ -130,15 +131,19 @@ def starts(obj: Objective, problems: list[list[SWEData]], options: FitOptions) -
         if len(given) != b:
             raise ValueError(f"init gives {len(given)} starts for {b} problems")
         start = torch.cat([mdl.to_unconstrained(mdl.check_params(g, dtype=DTYPE), bnd) for g in given])
-        return start[:, None, :].clone(), ["explicit"] * b
+        return start[:, None, :].clone(), ["explicit"] * b, torch.ones(b, 1, dtype=torch.bool)
     if how == "grid":
-        return _grid_starts(obj, options.n_starts or 2), ["grid"] * b
+        n_g = options.n_starts or 2
+        return _grid_starts(obj, n_g), ["grid"] * b, torch.ones(b, n_g, dtype=torch.bool)
     return _learned_starts(obj, problems, options)
 
 
-def _learned_starts(obj: Objective, problems: list[list[SWEData]], options: FitOptions) -> tuple[Tensor, list[str]]:
+def _learned_starts(
+    obj: Objective, problems: list[list[SWEData]], options: FitOptions
+) -> tuple[Tensor, list[str], Tensor]:
     """The prior's estimate (joint fits: inverse-variance mean over their datasets) and, for
-    ``n_starts`` > 1, points one predicted sigma away along the diagonals of the search space."""
+    ``n_starts`` > 1, points one predicted sigma away along the diagonals of the search space.
+    Problems outside the prior's domain get the starts of ``init="grid"``."""
     from ..prior import LearnedPrior
 
     mdl, bnd = obj.model, obj.bounds
@@ -169,11 +174,23 @@ def _learned_starts(obj: Objective, problems: list[list[SWEData]], options: FitO
     n_s = options.n_starts or 1
     offsets = _offsets(p, n_s)  # [S, P]
     u0 = torch.stack([u_of_theta(mdl, bnd, theta_b + o * sd_b) for o in offsets], 1)  # [B, S, P]
+    used = torch.ones(b, n_s, dtype=torch.bool)
     if not bool(ok.all()):
-        # outside the prior's domain: grid starts for those problems
-        grid_u0 = _grid_starts(obj, n_s)
-        u0 = torch.where(ok[:, None, None], u0, grid_u0)
-    return u0, ["learned" if bool(v) else "grid" for v in ok]
+        # outside the prior's domain: the grid's starts for those problems, as many as init="grid"
+        # takes (one grid start alone lands in a wrong basin where the coarse grid is rough); the
+        # slots a problem does not use repeat its last start and are not fitted
+        n_g = options.n_starts or 2
+        size = max(n_s, n_g)
+        grid_u0 = _grid_starts(obj, n_g)
+        u0 = torch.where(ok[:, None, None], _pad(u0, size), _pad(grid_u0, size))
+        slot = torch.arange(size)[None, :]
+        used = torch.where(ok[:, None], slot < n_s, slot < n_g)
+    return u0, ["learned" if bool(v) else "grid" for v in ok], used
+
+
+def _pad(u0: Tensor, size: int) -> Tensor:
+    """u0 [B, S, P] with its last start repeated to ``size`` slots."""
+    return torch.cat([u0, u0[:, -1:].expand(-1, size - u0.shape[1], -1)], 1) if size > u0.shape[1] else u0
 
 
 def _offsets(p: int, n: int) -> list[Tensor]:
