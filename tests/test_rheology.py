@@ -125,3 +125,20 @@ def test_empty_parameter_batch_is_refused_clearly(paper_acq):
         get_model("springpot").check_params({"G0": torch.tensor([]), "alpha": torch.tensor([])})
     with pytest.raises(ValueError, match="empty"):
         simulate("kv", {"G0": [], "tau": []}, paper_acq)
+
+
+def test_fractional_power_equals_torch_pow_including_zero_base():
+    """The spring-pot and fractional KV power, exp(a log z), against torch.pow; 0 ** 0 = 1, 0 ** a = 0."""
+    from tpm_torch.rheology import _power
+
+    gen = torch.Generator().manual_seed(0)
+    z = torch.complex(torch.randn(7, 50, generator=gen), torch.randn(7, 50, generator=gen)).to(torch.complex128)
+    z[0, 0] = 0
+    a = torch.rand(7, 1, generator=gen, dtype=torch.float64)
+    a[0] = 0.0
+    a[1] = 0.5
+    ref = torch.pow(z, a)
+    out = _power(z, a)
+    assert torch.allclose(out[z != 0], ref[z != 0], rtol=1e-13, atol=0.0)
+    # torch.pow gives nan for a complex 0 ** 0; the modulus of a spring-pot with alpha 0 at omega 0 is G0
+    assert out[0, 0] == 1 and _power(z[:2], a[1:3])[0, 0] == 0

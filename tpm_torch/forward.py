@@ -107,7 +107,7 @@ ENDPOINT_TERMS, _ENDPOINT_RATIO = 6, 0.8
 _MIDPOINT_BERNOULLI = (-1 / 12, 7 / 240, -31 / 1344, 127 / 3840, -2555 / 33792, 1414477 / 5591040)
 #: the modal moments' Fourier route: (period / t_end, wrap-around damping); the moments grow like
 #: t^(2c + 1), so the damping is much stronger than the modal route's
-_MOMENT_PERIOD = (4.0, 1e10)
+_MOMENT_PERIOD = (3.0, 1e10)
 _TINY_ROOT = {dt: math.sqrt(torch.finfo(dt).tiny) for dt in (torch.float32, torch.float64)}
 
 
@@ -906,7 +906,9 @@ class Simulator(nn.Module):
         self.moment_n = n
         self.register_buffer("moment_omega", torch.tensor(w, dtype=torch.complex128, device=device))
         num = (1 - np.exp(-1j * w * acq.push_duration)) * np.exp(1j * omega * acq.t0)
-        self.register_buffer("moment_num", torch.tensor(num, dtype=torch.complex128, device=device))
+        # -num / w^(2c + 2), c = 1 .. K - 1: the factor of (g^c - r^c) in the moments' spectra
+        lead = np.stack([-num / w ** (2 * c + 2) for c in range(1, ENDPOINT_TERMS)])
+        self.register_buffer("moment_lead", torch.tensor(lead, dtype=torch.complex128, device=device))
         undo = np.exp(eta * acq.t_array()) / acq.dt
         self.register_buffer("moment_undo", torch.tensor(undo, dtype=torch.float64, device=device))
 
@@ -921,16 +923,19 @@ class Simulator(nn.Module):
         smooth where the reference matches G* (at the Nyquist frequency).
         """
         rho = self.acquisition.density
-        p = {k: v.to(torch.float64) for k, v in params.items()}
         if isinstance(self.model, KelvinVoigt):
-            return kv_moments(p["G0"] / rho, p["tau"], self.push_integrals)
+            return kv_moments(params["G0"].to(torch.float64) / rho, params["tau"], self.push_integrals)
         c2_ref, tau_ref = (t.to(torch.float64) for t in self._kv_reference(params))
         ref = kv_moments(c2_ref, tau_ref, self.push_integrals)
         w = self.moment_omega
-        g = self.model.complex_modulus(w, {k: v[:, None] for k, v in p.items()}) / rho  # [B, nf]
+        p = {k: v.to(torch.float64)[:, None] for k, v in params.items()}
+        g = self.model.complex_modulus(w, p) / rho  # [B, nf]
         r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])
-        diff = torch.stack([-self.moment_num * (g**c - r**c) / w ** (2 * c + 2) for c in range(1, ENDPOINT_TERMS)], 1)
-        fine = torch.fft.irfft(diff, n=self.moment_n, dim=-1)[..., : self.acquisition.nt] * self.moment_undo
+        # powers 1 .. K - 1 by a running product (a complex pow costs ~10x more), all c in one pass
+        size = (g.shape[0], ENDPOINT_TERMS - 1, g.shape[1])
+        powers = torch.cumprod(g[:, None, :].expand(size), 1) - torch.cumprod(r[:, None, :].expand(size), 1)
+        fine = torch.fft.irfft(self.moment_lead * powers, n=self.moment_n, dim=-1)[..., : self.acquisition.nt]
+        fine = fine * self.moment_undo
         return torch.cat([ref[:, :1], ref[:, 1:] + fine], 1)
 
     def endpoint_correction(self, params: Mapping[str, Tensor]) -> Tensor:
@@ -1132,12 +1137,14 @@ class Simulator(nn.Module):
     def _endpoint_lines(self, plan: CrossPlan, p: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """The two lines of :meth:`twin_peaks` of the field :meth:`endpoint_correction`, [B, 2 Nk, nt]
         and [B, 2 Nf, nx]: a sum of K separable terms W_c(x) m_2c(t)."""
-        weights, moments = self._endpoint_parts(p)
-        ax, et, wx, wt = plan.tensors(torch.float64, self.kernel_t.device)
+        # the parts in float64, their products in the simulator's dtype (the correction is a small
+        # part of v: float32 rounding of it is far below the float32 rounding of v)
+        weights, moments = (t.to(self.kernel_t.dtype) for t in self._endpoint_parts(p))
+        ax, et, wx, wt = plan.tensors(self.kernel_t.dtype, self.kernel_t.device)
         mw = moments * wt
-        rows = torch.einsum("bck,bct->bkt", (weights * wx) @ ax, mw)
-        cols = torch.einsum("bcf,bcx->bfx", mw @ et, weights * wx)
-        return rows.to(self.kernel_t.dtype), cols.to(self.kernel_t.dtype)
+        rows = torch.bmm(((weights * wx) @ ax).transpose(1, 2), mw)
+        cols = torch.bmm((mw @ et).transpose(1, 2), weights * wx)
+        return rows, cols
 
     def _cached(self, key: tuple, owner, build):
         """``build()`` (outside inference mode, so autograd may use it), cached under ``key``, which
