@@ -153,6 +153,27 @@ def test_endpoint_series_for_every_model(model, params, bound):
     assert _rel(v - sim.endpoint_correction(p) + first, ref) > 3e-4
 
 
+def test_endpoint_series_stops_at_its_smallest_term():
+    """For a strongly viscous medium (KV, tau 10 ms) the series is asymptotic: its second term is 0.81
+    of the first and the later ones grow. Kept while each falls below 0.8 of the one before (here the
+    first alone), v is within 2.8e-2 of a quadrature with max_wave_speed 60; without a correction
+    6.5e-2, with all six terms 1.3."""
+    from tpm_torch.forward import endpoint_series
+
+    acq = Acquisition.from_grid(0.78e-3, 0.314e-3, 41, 0.0, 0.1279e-3, 73, push_sigma=0.633e-3, push_duration=244e-6)
+    p = kv(15800.0, 1e-2)
+    ref = simulate("kv", p, acq.replace(max_wave_speed=60.0))
+    sim = Simulator(acq.replace(max_wave_speed=7.2), "kv", 2, dtype=torch.float64)
+    v = sim(p)
+    moments = sim.endpoint_moments(p)
+    plain = v - sim.endpoint_correction(p)
+    series = torch.tensor(endpoint_series(sim.acquisition, sim.quadrature))
+    every = -torch.einsum("kcx,bct->bxt", series, moments)
+    assert _rel(v, ref) < 3e-2
+    assert _rel(plain, ref) > 5e-2
+    assert _rel(plain + every, ref) > 0.5
+
+
 @pytest.mark.parametrize("model, params, bound", _VISCOUS)
 def test_modal_moments_are_the_taylor_coefficients_of_the_modal_velocity(model, params, bound):
     """The moments m_2, m_4 (closed form for KV, a Fourier series for the others) against the

@@ -235,15 +235,24 @@ def kv_moments(c2: Tensor, tau: Tensor, integrals: Tensor, n_terms: int = ENDPOI
     """The modal moments m_2c(t) [B, n_terms, nt] of a Kelvin-Voigt medium (c2 = G0 / rho, tau; [B]).
 
     m(kappa, omega) = m_0(omega) / (1 - g kappa^2 / omega^2) with g = c2 (1 + i omega tau), so
-    m_2c = (-c2)^c sum_i binom(c, i) tau^i R_(2c - i) with R = :func:`push_integrals` [>= 2 n_terms - 1, nt].
+    m_2c = (-c2)^c sum_i binom(c, i) tau^i R_(2c - i) with R = :func:`push_integrals` [>= 2 n_terms - 1, nt]:
+    one matrix product of the coefficients [B, n_terms, n_R] with R.
     """
-    c2 = c2.to(integrals.dtype)[:, None]
-    tau = tau.to(integrals.dtype)[:, None]
-    out = [integrals[0].expand(c2.shape[0], -1)]
-    for c in range(1, n_terms):
-        terms = sum(math.comb(c, i) * tau**i * integrals[2 * c - i] for i in range(c + 1))
-        out.append((-c2) ** c * terms)
-    return torch.stack(out, 1)
+    binom, power = (torch.as_tensor(a, device=integrals.device) for a in _kv_moment_table(n_terms, integrals.shape[0]))
+    ones = integrals.new_ones(c2.shape[0], 1)
+    # powers 0 .. n_terms - 1 by a running product (finite gradients at tau = 0)
+    c2_pow = torch.cumprod(torch.cat([ones, (-c2.to(integrals.dtype))[:, None].expand(-1, n_terms - 1)], 1), 1)
+    tau_pow = torch.cumprod(torch.cat([ones, tau.to(integrals.dtype)[:, None].expand(-1, n_terms - 1)], 1), 1)
+    coef = c2_pow[:, :, None] * binom.to(integrals.dtype) * tau_pow[:, power]  # [B, n_terms, n_R]
+    return coef @ integrals
+
+
+@lru_cache(maxsize=8)
+def _kv_moment_table(n_terms: int, n_r: int) -> tuple[np.ndarray, np.ndarray]:
+    """binom(c, 2c - j) (0 unless 0 <= 2c - j <= c) and the power 2c - j of tau, [n_terms, n_R]."""
+    c = np.arange(n_terms)[:, None]
+    i = 2 * c - np.arange(n_r)[None, :]
+    return special.comb(c, i), np.clip(i, 0, n_terms - 1)
 
 
 def endpoint_weights(series: Tensor, gram: Tensor, moments: Tensor) -> Tensor:
