@@ -951,6 +951,9 @@ class Simulator(nn.Module):
         """The 2D quadrature's endpoint correction [B, nx, nt] for ``params`` (zeros in 3D), which
         :meth:`forward` adds to the radial sum (:func:`endpoint_series`)."""
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
+        return self._endpoint_field(p)
+
+    def _endpoint_field(self, p: Mapping[str, Tensor]) -> Tensor:
         weights, moments = self._endpoint_parts(p)
         return torch.einsum("bcx,bct->bxt", weights, moments).to(self.kernel_t.dtype)
 
@@ -1116,10 +1119,7 @@ class Simulator(nn.Module):
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
         v = self._per_chunk(p, lambda m: m.right(self.kernel_t).transpose(1, 2))
-        if self.dims != 2:
-            return v.contiguous()
-        weights, moments = self._endpoint_parts(p)
-        return v + torch.einsum("bcx,bct->bxt", weights, moments).to(v.dtype)
+        return v + self._endpoint_field(p) if self.dims == 2 else v.contiguous()
 
     def twin_peaks(self, params: Mapping[str, Tensor], f_range, k_range) -> TwinPeaks:
         """Twin peaks of the simulated v, without forming v.

@@ -353,7 +353,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     with torch.no_grad():
         fitted = [obj.simulated_peaks(t, u[t.problem]) for t in obj.terms]
     params = mdl.from_unconstrained(u, bnd)
-    init_params = mdl.from_unconstrained(x0[live][pick_r], bnd)
+    init_params = mdl.from_unconstrained(x0[pick], bnd)
     elapsed = time.perf_counter() - t_start
     out = []
     for i in range(n_prob):
