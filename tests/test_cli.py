@@ -1,4 +1,5 @@
 import json
+import math
 import subprocess
 import sys
 
@@ -216,16 +217,32 @@ def test_fit_that_does_not_converge_exits_3_with_its_json(phantom, capsys):
 
 def test_processing_flags_reach_the_fit(phantom, tmp_path, capsys):
     out = {}
-    for name, flags in (("default", []), ("raw", ["--raw"]), ("taper", ["--taper", "none", "--peak-smoothing", "0"])):
+    runs = (
+        ("default", []),
+        ("default_3d", ["--dims", "3", "--push-sigma-z", "5e-3"]),
+        ("raw", ["--raw"]),
+        ("taper", ["--taper", "tukey", "--peak-smoothing", "1"]),
+        ("auto", ["--raw", "--peak-smoothing", "auto"]),
+    )
+    for name, flags in runs:
         res = tmp_path / f"{name}.json"
         rc = main(["fit", str(phantom), "--init", "grid", "--quiet", "--json", "--out", str(res), *flags])
         assert rc == 0
         capsys.readouterr()
         out[name] = json.loads(res.read_text())
     proc = {k: v["processing"] for k, v in out.items()}
-    assert proc["default"]["taper"] == "tukey" and proc["default"]["peak_smoothing"] == 1.0
-    assert proc["raw"]["taper"] is None and proc["raw"]["peak_smoothing"] == 0.0
-    assert proc["taper"] == proc["raw"]
+    # a 2D fit's automatic smoothing is none: the default is the raw processing
+    assert proc["default"]["taper"] is None and proc["default"]["peak_smoothing"] == 0.0
+    assert proc["default"]["peak_smoothing_k"] == 0.0
+    assert proc["raw"] == proc["default"] == proc["auto"]
+    assert proc["taper"]["taper"] == "tukey" and proc["taper"]["peak_smoothing"] == 1.0
+    # a 3D fit: half the lower end of each range in native cells (paper grid: 66.7 Hz, 209.4 rad/m),
+    # at most one cell, in quarter cells
+    f_lo, k_lo = out["default_3d"]["ranges"]["f"][0], out["default_3d"]["ranges"]["k"][0]
+    want_f = math.floor(4 * min(1.0, 0.5 * f_lo * 150 * 1e-4) + 1e-9) / 4
+    want_k = math.floor(4 * min(1.0, 0.5 * k_lo * 120 * 0.25e-3 / (2 * math.pi)) + 1e-9) / 4
+    assert proc["default_3d"]["peak_smoothing"] == want_f and proc["default_3d"]["peak_smoothing_k"] == want_k
+    assert want_f > 0 or want_k > 0
     assert out["default"]["ranges"]["how"].startswith("one acquisition")
 
 

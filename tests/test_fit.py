@@ -178,12 +178,15 @@ def test_landscape_of_a_stiff_medium_has_no_wrap_around(paper_acq):
     # data from a finer quadrature (10 m/s margin): an independent route to the same v
     d = _data(paper_acq.replace(max_wave_speed=10.0), G0=truth[0], tau=truth[1])
     grid = {"G0": np.array([40000.0, 45000.0, 50000.0]), "tau": np.array([1.5e-4, 2e-4, 2.5e-4])}
-    land = landscape(d, "kv", grid, (100, 500), (150, 600))
+    # one cell of smoothing: the bowl's floor stays below the wrapped field's (raw peaks move by
+    # the quadratures' difference too)
+    smooth = {"taper": "tukey", "peak_smoothing": 1.0}
+    land = landscape(d, "kv", grid, (100, 500), (150, 600), **smooth)
     assert land["objective"][1, 1] < 5e-3, land["objective"]
     assert land["objective"][1, 1] == land["objective"].min()
     # a limit forced below the grid's speeds is the user's choice: wrap-around, and not silently
     with pytest.warns(UserWarning, match="max_wave_speed"):
-        forced = landscape(d, "kv", grid, (100, 500), (150, 600), max_wave_speed=6.0)
+        forced = landscape(d, "kv", grid, (100, 500), (150, 600), max_wave_speed=6.0, **smooth)
     # 5.1e-3 against 2.7e-4 (the endpoint series takes up part of the wrapped field)
     assert forced["objective"][1, 1] > 10 * land["objective"][1, 1]
 

@@ -58,7 +58,8 @@ def test_auto_ranges_skip_lines_that_fall_from_zero():
     # and their "peak" sits on bin 1 for any medium, moved only by the noise
     acq = Acquisition.from_grid(0.543e-3, 0.303e-3, 157, 0.0, 0.0512e-3, 119, push_sigma=0.791e-3, push_duration=405e-6)
     data = [_noisy(acq, seed=s, G0=884.6, tau=5.9e-5) for s in (25, 0, 1, 2)]
-    res = fit_batch(data, "kv", push_sigma=0.791e-3, push_duration=405e-6, init="grid", uncertainty="none")
+    smooth = {"taper": "tukey", "peak_smoothing": 1.0}  # the processing these errors were measured with
+    res = fit_batch(data, "kv", push_sigma=0.791e-3, push_duration=405e-6, init="grid", uncertainty="none", **smooth)
     for r in res:
         df = float(r.measured.f[1] - r.measured.f[0])
         assert from_zero_fraction(r.measured.f_of_k, df) == 0.0 and r.k_range[0] > 1000.0
@@ -90,8 +91,10 @@ def test_undetermined_parameters_have_no_finite_uncertainty():
     # from zero, the objective is flat, and the curvature says nothing about either parameter
     acq = Acquisition.from_grid(4.7e-3, 0.38e-3, 119, 1.37e-3, 0.064e-3, 91, push_sigma=0.97e-3, push_duration=107e-6)
     d = _noisy(acq, noise=None, G0=15635.0, tau=1.87e-3)
+    # one cell of smoothing flattens every line's peak here (the raw lines keep theirs and determine both)
+    smooth = {"taper": "tukey", "peak_smoothing": 1.0}
     with pytest.warns(UserWarning, match="fall from zero"):
-        r = fit(d, "kv", push_sigma=0.97e-3, push_duration=107e-6, init="grid")
+        r = fit(d, "kv", push_sigma=0.97e-3, push_duration=107e-6, init="grid", **smooth)
     assert not r.success and r.status == "flat"
     assert all(math.isinf(s) for s in r.std.values())
     assert all(iv[0] == 0.0 and math.isinf(iv[1]) for iv in r.interval95.values())

@@ -97,7 +97,10 @@ class Acquisition:
     peak_smoothing : float
         Standard deviation of a Gaussian smoothing of |V| along the search axis before the argmax,
         in native resolution cells (1 / (nt dt) Hz for f(k), 2 pi / (nx dx) rad/m for k(f)).
-        0 (default) gives the paper's raw peaks; 0.5 lowers the scatter of noisy fits (README).
+        0 (default) gives the paper's raw peaks.
+    peak_smoothing_k : float or None
+        The smoothing of the k(f) lines (along k) in native cells when it differs from that of the
+        f(k) lines; ``None`` (default): ``peak_smoothing`` along both axes.
     max_wave_speed : float
         Largest shear wave speed the simulator must represent without wrap-around, m/s. Sets the
         wavenumber quadrature step (see :mod:`tpm_torch.forward`). The default 6 m/s covers
@@ -117,6 +120,7 @@ class Acquisition:
     dk: float | None = None
     taper: str | None = None
     peak_smoothing: float = 0.0
+    peak_smoothing_k: float | None = None
     max_wave_speed: float = 6.0
     # derived grid descriptors, filled in __post_init__
     x0: float = field(init=False, repr=False, compare=False)
@@ -149,8 +153,12 @@ class Acquisition:
         positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
         if not (self.pad_factor >= 1.0):
             raise ValueError(f"pad_factor must be >= 1; got {self.pad_factor}")
-        if not (math.isfinite(self.peak_smoothing) and 0 <= self.peak_smoothing <= 10):
-            raise ValueError(f"peak_smoothing must be in [0, 10] resolution cells; got {self.peak_smoothing}")
+        for name in ("peak_smoothing", "peak_smoothing_k"):
+            val = getattr(self, name)
+            if val is None and name == "peak_smoothing_k":
+                continue
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and 0 <= val <= 10):
+                raise ValueError(f"{name} must be a number in [0, 10] resolution cells; got {val!r}")
         if self.taper not in _TAPERS:
             raise ValueError(f"taper must be one of {_TAPERS}; got {self.taper!r}")
         for name, n in (("nfft_x", nx), ("nfft_t", nt)):
@@ -176,6 +184,12 @@ class Acquisition:
     def paper(cls, **kw: Any) -> Acquisition:
         """The paper's in silico grid: dx 0.25 mm, 120 points from 0.25 mm; dt 0.1 ms, 150 samples."""
         return cls.from_grid(0.25e-3, 0.25e-3, 120, 0.0, 0.1e-3, 150, **kw)
+
+    @property
+    def smoothing(self) -> tuple[float, float]:
+        """(along f for the f(k) lines, along k for the k(f) lines), in native resolution cells."""
+        sk = self.peak_smoothing if self.peak_smoothing_k is None else self.peak_smoothing_k
+        return float(self.peak_smoothing), float(sk)
 
     def replace(self, **kw: Any) -> Acquisition:
         """A copy with some fields changed (``x`` and ``t`` may be given as arrays)."""

@@ -40,6 +40,10 @@ def _float(text: str) -> float:
     return v
 
 
+def _smoothing(text: str) -> float | str:
+    return "auto" if text.strip().lower() == "auto" else _float(text)
+
+
 def _positive_float(text: str) -> float:
     v = _float(text)
     if v <= 0:
@@ -120,17 +124,18 @@ def _add_processing(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("f-k processing (the same for measured and simulated data)")
     g.add_argument(
         "--peak-smoothing",
-        type=_float,
+        type=_smoothing,
         default=None,
-        metavar="CELLS",
+        metavar="CELLS|auto",
         help="Gaussian smoothing of |V| along each search line, in native resolution cells "
-        f"(default {DEFAULT_PROCESSING['peak_smoothing']:g}; 0 = raw peaks)",
+        f"(default {DEFAULT_PROCESSING['peak_smoothing']}: none for a 2D fit, up to 1 cell for a 3D fit, "
+        "from the ranges; 0 = raw peaks)",
     )
     g.add_argument(
         "--taper",
         choices=("tukey", "hann", "none"),
         default=None,
-        help=f"window along x and t before the FFT (default {DEFAULT_PROCESSING['taper']})",
+        help=f"window along x and t before the FFT (default {DEFAULT_PROCESSING['taper'] or 'none'})",
     )
     g.add_argument(
         "--raw",
@@ -332,8 +337,8 @@ def cmd_moduli(args) -> int:
     if data.v.ndim != 2:
         raise CLIError(f"moduli takes one acquisition [nx, nt]; the file holds {data.v.shape}")
     data.check_signal()
-    acq = _acquisition(data, args)
     f_range, k_range, _ = _resolve_ranges(args, [data])
+    acq = _acquisition(data, args, f_range, k_range)
     mod = moduli(args.method, data.v, acq, f_range, k_range, model=args.model, dims=args.dims)
     out = mod.as_dict()
     if args.post_fit:
@@ -368,7 +373,8 @@ def cmd_predict(args) -> int:
         if args.f_range or args.k_range:
             from .fitting.ranges import auto_ranges
 
-            choice = auto_ranges([data.v], acq.replace(**_processing(args)), bool(args.f_range), bool(args.k_range))
+            taper = _processing(args)["taper"]
+            choice = auto_ranges([data.v], acq.replace(taper=taper), bool(args.f_range), bool(args.k_range))
             extra["ranges"] = {
                 **({"f": list(choice.f_range)} if args.f_range else {}),
                 **({"k": list(choice.k_range)} if args.k_range else {}),
@@ -469,15 +475,15 @@ def _load_all(args) -> list:
     ]
 
 
-def _acquisition(data, args):
-    """The acquisition of ``data`` with the command's push settings and f-k processing."""
-    return data.acquisition(
-        push_duration=args.push_duration,
-        push_sigma=args.push_sigma,
-        push_sigma_z=args.push_sigma_z,
-        density=args.density,
-        **(_processing(args) if hasattr(args, "raw") else {}),
-    )
+def _acquisition(data, args, f_range=None, k_range=None):
+    """The acquisition of ``data`` with the command's push settings and f-k processing (an automatic
+    peak smoothing resolved for the ranges ``f_range``, ``k_range`` as a fit resolves it)."""
+    from .fitting import FitOptions
+
+    proc = _processing(args) if hasattr(args, "raw") else {"taper": None, "peak_smoothing": 0.0}
+    opts = FitOptions(**_push_kwargs(args), **proc)
+    acq = opts.acquisition(data, 6.0)
+    return opts.processed(acq, f_range, k_range) if f_range is not None else acq
 
 
 def _push_kwargs(args) -> dict:
@@ -526,7 +532,7 @@ def cmd_fit(args) -> int:
         from .plots import fit_report
 
         r = results[0]
-        fit_report(r, datasets[0], _acquisition(datasets[0], args), args.plot)
+        fit_report(r, datasets[0], _acquisition(datasets[0], args, r.f_range, r.k_range), args.plot)
     if args.json:
         print(json.dumps(summaries if args.batch else summaries[0]))
     else:
@@ -714,9 +720,9 @@ def cmd_plot(args) -> int:
 
     args.files = [args.file]
     data = _load_all(args)[0]
-    acq = _acquisition(data, args)
-    v = torch.as_tensor(data.v if data.v.ndim == 2 else data.v.reshape(-1, acq.nx, acq.nt)[0])
     f_range, k_range, _ = _resolve_ranges(args, [data])
+    acq = _acquisition(data, args, f_range, k_range)
+    v = torch.as_tensor(data.v if data.v.ndim == 2 else data.v.reshape(-1, acq.nx, acq.nt)[0])
     meas = twin_peaks(v, acq, f_range, k_range)
     fitted, result = None, None
     if args.result:
@@ -761,7 +767,7 @@ def cmd_demo(args) -> int:
     import torch
 
     from .acquisition import Acquisition
-    from .fitting import DEFAULT_PROCESSING, PAPER_RANGES, RAW_PROCESSING, fit, landscape
+    from .fitting import PAPER_RANGES, RAW_PROCESSING, fit, landscape
     from .forward import simulate
     from .io import SWEData, save, save_json
     from .noise import add_noise
@@ -803,9 +809,9 @@ def cmd_demo(args) -> int:
         results[2].f_range,
         results[2].k_range,
     )
-    shown = acq.replace(**DEFAULT_PROCESSING)
-    fit_report(results[2], data, shown, out / "fit_2d.png", land=land, truth=truth)
-    fit_report(results[3], data, shown, out / "fit_3d.png", truth=truth)
+    for d, name in ((2, "fit_2d.png"), (3, "fit_3d.png")):
+        shown = acq.replace(**results[d].processing)
+        fit_report(results[d], data, shown, out / name, **({"land": land} if d == 2 else {}), truth=truth)
     save_json(
         out / "results.json",
         {

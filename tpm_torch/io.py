@@ -64,7 +64,8 @@ class SWEData:
             -1
         )
         _check_real(v, "v")
-        v = v.astype(np.float64, copy=False)
+        # contiguous: torch refuses the negative strides of reversed views (scipy.signal.filtfilt's output)
+        v = np.ascontiguousarray(v, dtype=np.float64)
         if v.ndim < 2:
             raise ValueError(f"v must have shape [nx, nt]; got {v.shape}")
         if v.shape[-2:] != (self.x.size, self.t.size):

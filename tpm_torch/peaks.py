@@ -385,7 +385,7 @@ class CrossPlan:
         acq = self.acquisition
         nfx, nft = acq.fft_shape
         nk, nf = self.n_k, self.n_f
-        sm = acq.peak_smoothing
+        sm_f, sm_k = acq.smoothing
 
         def f_of_k(r: Tensor) -> tuple[Tensor, Tensor]:
             # FFT of the complex line re + i im at f >= 0 from one real FFT of both parts, which
@@ -393,9 +393,9 @@ class CrossPlan:
             def search(r_: Tensor) -> tuple[Tensor, bool]:
                 h = torch.fft.rfft(r_, n=nft, dim=-1)  # [b, 2 Nk, nft // 2 + 1]
                 a, b = h[:, :nk], h[:, nk:]
-                return _line_values(a.real - b.imag, a.imag + b.real, sm * nft / acq.nt)
+                return _line_values(a.real - b.imag, a.imag + b.real, sm_f * nft / acq.nt)
 
-            pos, top = _line_peak(search, r, nk, nft, -1, sm * nft / acq.nt)
+            pos, top = _line_peak(search, r, nk, nft, -1, sm_f * nft / acq.nt)
             return pos * self.df, top
 
         def k_of_f(c: Tensor) -> tuple[Tensor, Tensor]:
@@ -404,9 +404,9 @@ class CrossPlan:
             def search(c_: Tensor) -> tuple[Tensor, bool]:
                 h = torch.fft.rfft(c_, n=nfx, dim=-1)  # [b, 2 Nf, nfx // 2 + 1]
                 a, b = h[:, :nf], h[:, nf:]
-                return _line_values(a.real + b.imag, b.real - a.imag, sm * nfx / acq.nx)
+                return _line_values(a.real + b.imag, b.real - a.imag, sm_k * nfx / acq.nx)
 
-            pos, top = _line_peak(search, c, nf, nfx, +1, sm * nfx / acq.nx)
+            pos, top = _line_peak(search, c, nf, nfx, +1, sm_k * nfx / acq.nx)
             return pos * self.dk, top
 
         # a few samples at a time: the padded spectra stay in cache and their memory is reused

@@ -10,21 +10,54 @@ from typing import Any
 from ..acquisition import Acquisition, positive
 from ..io import SWEData
 
-__all__ = ["FitOptions", "SPECTRUM_FIELDS", "UNCERTAINTY_METHODS"]
+__all__ = ["FitOptions", "SPECTRUM_FIELDS", "UNCERTAINTY_METHODS", "auto_smoothing", "MAX_AUTO_SMOOTHING"]
 
 #: Acquisition fields that set the f-k processing; measured and simulated peaks share them.
-SPECTRUM_FIELDS = ("pad_factor", "nfft_x", "nfft_t", "df", "dk", "taper", "peak_smoothing")
+SPECTRUM_FIELDS = ("pad_factor", "nfft_x", "nfft_t", "df", "dk", "taper", "peak_smoothing", "peak_smoothing_k")
 
-#: The fit's default processing of measured and simulated data alike: a Tukey (0.25) window along x
-#: and t before the FFT, and |V| smoothed by one resolution cell along each search line. On noisy
-#: finite-push data it lowers the scatter of the fit several-fold (README, "Noise robustness").
-DEFAULT_PROCESSING = {"taper": "tukey", "peak_smoothing": 1.0}
+#: The fit's default processing of measured and simulated data alike: no window, and |V| smoothed
+#: along each search line as :func:`auto_smoothing` chooses from the fit's model and ranges
+#: (``docs/benchmarks/defaults.md`` compares it with the raw processing on every protocol class).
+DEFAULT_PROCESSING = {"taper": None, "peak_smoothing": "auto"}
 #: The method paper's raw processing: no window, raw argmax of |V|.
 RAW_PROCESSING = {"taper": None, "peak_smoothing": 0.0}
 #: The paper's default matching ranges (Hz, rad/m), for ``f_range``/``k_range`` given by hand.
 PAPER_RANGES = ((100.0, 500.0), (500.0, 1500.0))
 UNCERTAINTY_METHODS = ("curvature", "bootstrap", "none")
 _INITS = ("auto", "grid", "learned")
+
+
+#: the largest smoothing the automatic rule chooses, in native resolution cells
+MAX_AUTO_SMOOTHING = 1.0
+#: the automatic smoothing is a multiple of this many cells
+AUTO_SMOOTHING_STEP = 0.25
+
+
+def auto_smoothing(acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float], dims: int):
+    """The peak smoothing of ``peak_smoothing="auto"``: (along f for f(k), along k for k(f)), in cells.
+
+    * A 2D fit gets none. Its model cannot represent a finite push, so the simulated and measured
+      ridges differ in shape near the push; smoothing spreads each peak search over more of that
+      mismatch and, on every finite-push protocol measured, raised the fit's bias.
+    * A 3D fit gets, along each axis, half the lower end of the matching range in native cells
+      (1 / (nt dt) Hz, 2 pi / (nx dx) rad/m), at most :data:`MAX_AUTO_SMOOTHING`. The Gaussian
+      reaches about two of its std from the peak; the peaks of a line lie at about the lower end of
+      its range or above, so the smoothing never folds a peak onto its reflection at zero, where
+      the lines of a short window (fewer than a few cells below the range) are set by the window.
+
+    Both are rounded down to a multiple of :data:`AUTO_SMOOTHING_STEP`, so that problems on one
+    grid with nearby ranges share one processing (and one batched simulation).
+    """
+    if dims != 3:
+        return 0.0, 0.0
+    f_cell = 1.0 / (acq.nt * acq.dt)
+    k_cell = 2 * math.pi / (acq.nx * acq.dx)
+
+    def rule(lo_cells: float) -> float:
+        s = min(MAX_AUTO_SMOOTHING, 0.5 * lo_cells)
+        return AUTO_SMOOTHING_STEP * math.floor(s / AUTO_SMOOTHING_STEP + 1e-9)
+
+    return rule(f_range[0] / f_cell), rule(k_range[0] / k_cell)
 
 
 def _pair(value: Any, name: str, unit: str) -> tuple[float, float]:
@@ -82,10 +115,11 @@ class FitOptions:
         Seed of the bootstrap's noise draws.
     polish : bool
         Compass-search polish after L-BFGS (escapes the shallow minima of noisy peaks).
-    pad_factor, nfft_x, nfft_t, df, dk, taper, peak_smoothing
+    pad_factor, nfft_x, nfft_t, df, dk, taper, peak_smoothing, peak_smoothing_k
         f-k processing (see :class:`tpm_torch.Acquisition`), the same for measured and simulated peaks.
-        Defaults :data:`DEFAULT_PROCESSING` (Tukey window, one cell of smoothing);
-        ``**RAW_PROCESSING`` gives the paper's raw peaks.
+        Defaults :data:`DEFAULT_PROCESSING` (no window; ``peak_smoothing="auto"``: chosen per
+        problem from the model and the ranges by :func:`auto_smoothing`, ``peak_smoothing_k`` then
+        ignored); ``**RAW_PROCESSING`` gives the paper's raw peaks.
     max_wave_speed : float or None
         Largest wave speed the simulator represents, m/s; ``None`` = the speed of the upper bound
         on the elastic modulus (so no fitted medium carries wrap-around).
@@ -112,7 +146,8 @@ class FitOptions:
     df: float | None = None
     dk: float | None = None
     taper: str | None = DEFAULT_PROCESSING["taper"]
-    peak_smoothing: float = DEFAULT_PROCESSING["peak_smoothing"]
+    peak_smoothing: float | str = DEFAULT_PROCESSING["peak_smoothing"]
+    peak_smoothing_k: float | None = None
     max_wave_speed: float | None = None
 
     def __post_init__(self) -> None:
@@ -159,6 +194,8 @@ class FitOptions:
             raise ValueError(f"n_boot must be an integer >= 2; got {self.n_boot!r}")
         if self.max_wave_speed is not None:
             positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
+        if isinstance(self.peak_smoothing, str) and self.peak_smoothing != "auto":
+            raise ValueError(f"peak_smoothing must be 'auto' or a number of cells; got {self.peak_smoothing!r}")
         # the spectrum settings are validated by Acquisition itself (same messages everywhere)
         Acquisition.paper(**self.spectrum())
 
@@ -183,11 +220,23 @@ class FitOptions:
 
     # ------------------------------------------------------------------ derived
     def spectrum(self) -> dict[str, Any]:
-        """The f-k processing settings as :class:`Acquisition` keyword arguments."""
-        return {k: getattr(self, k) for k in SPECTRUM_FIELDS}
+        """The f-k processing settings as :class:`Acquisition` keyword arguments (an automatic
+        smoothing as none: :meth:`processed` resolves it once the ranges are known)."""
+        out = {k: getattr(self, k) for k in SPECTRUM_FIELDS}
+        if out["peak_smoothing"] == "auto":
+            out["peak_smoothing"], out["peak_smoothing_k"] = 0.0, None
+        return out
+
+    def processed(self, acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float]) -> Acquisition:
+        """``acq`` with the peak smoothing of these ranges (see :func:`auto_smoothing`)."""
+        if self.peak_smoothing != "auto":
+            return acq
+        s_f, s_k = auto_smoothing(acq, f_range, k_range, self.dims)
+        return acq.replace(peak_smoothing=s_f, peak_smoothing_k=s_k)
 
     def acquisition(self, data: SWEData, max_wave_speed: float) -> Acquisition:
-        """The acquisition of ``data`` with this push, density and processing."""
+        """The acquisition of ``data`` with this push, density and processing (an automatic
+        smoothing not yet resolved; see :meth:`processed`)."""
         return data.acquisition(
             push_duration=self.push_duration,
             push_sigma=self.push_sigma,

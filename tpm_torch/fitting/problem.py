@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .._warn import warn_caller
 from ..acquisition import Acquisition
 from ..forward import Simulator, get_simulator
 from ..io import SWEData
@@ -21,7 +22,7 @@ from ..objective import objective
 from ..peaks import TwinPeaks, outward_fraction, twin_peaks
 from ..rheology import RheologyModel
 from .options import FitOptions
-from .ranges import RangeChoice, auto_ranges
+from .ranges import RangeChoice, auto_ranges, narrow_range_note, native_cells
 
 __all__ = [
     "Term",
@@ -194,6 +195,7 @@ def build_objective(
     c_max = wave_speed_needed(model, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
     acqs = [[options.acquisition(d, c_max) for d in datasets] for datasets in problems]
     choices = [problem_ranges(datasets, a, options, i) for i, (datasets, a) in enumerate(zip(problems, acqs))]
+    acqs = [[options.processed(a, c.f_range, c.k_range) for a in row] for row, c in zip(acqs, choices)]
     groups: dict[tuple, dict] = {}
     for pi, datasets in enumerate(problems):
         for slot, d in enumerate(datasets):
@@ -235,6 +237,7 @@ def problem_ranges(datasets: list[SWEData], acqs: list, options: FitOptions, ind
     f_given = options.f_range[index] if isinstance(options.f_range, list) else options.f_range
     k_given = options.k_range[index] if isinstance(options.k_range, list) else options.k_range
     need_f, need_k = f_given == "auto", k_given == "auto"
+    _warn_narrow(acqs, None if need_f else f_given, None if need_k else k_given)
     if not (need_f or need_k):
         return RangeChoice(f_given, k_given, "given")
     by_grid: dict[tuple, list[int]] = {}
@@ -254,6 +257,19 @@ def problem_ranges(datasets: list[SWEData], acqs: list, options: FitOptions, ind
     if not need_k:
         how += " (k_range given)"
     return RangeChoice(tuple(map(float, f_range)), tuple(map(float, k_range)), how)
+
+
+def _warn_narrow(acqs: list, f_given, k_given) -> None:
+    """One warning per range given by hand that the window cannot carry (see :func:`narrow_range_note`)."""
+    notes = []
+    for a in {a.key(): a for a in acqs}.values():
+        f_cell, k_cell = native_cells(a)
+        if f_given is not None:
+            notes.append(narrow_range_note(f_given, f_cell, "f_range", "Hz"))
+        if k_given is not None:
+            notes.append(narrow_range_note(k_given, k_cell, "k_range", "rad/m"))
+    for note in dict.fromkeys(n for n in notes if n):
+        warn_caller(note)
 
 
 def _check_direction(outward: Tensor, f_range: tuple[float, float]) -> None:

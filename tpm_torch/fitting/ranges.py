@@ -51,6 +51,9 @@ from ..peaks import _smooth, fk_transform, refined_argmax
 __all__ = [
     "RangeChoice",
     "auto_ranges",
+    "native_cells",
+    "narrow_range_note",
+    "MIN_GIVEN_CELLS",
     "MIN_PEAK_TO_BACKGROUND",
     "MIN_RELATIVE_LEVEL",
     "MAX_KINK",
@@ -68,6 +71,8 @@ MAX_SPREAD = 0.06
 MIN_BINS = 5
 F_LO_PERIODS = 1.0
 K_LO_PERIODS = 1.0
+#: a range given by hand narrower than this many native cells gets a warning
+MIN_GIVEN_CELLS = 3.0
 
 
 @dataclass
@@ -80,6 +85,35 @@ class RangeChoice:
 
     def as_dict(self) -> dict:
         return {"f": list(self.f_range), "k": list(self.k_range), "how": self.how}
+
+
+def native_cells(acq: Acquisition) -> tuple[float, float]:
+    """The native resolution cells of the window: 1 / (nt dt) Hz and 2 pi / (nx dx) rad/m."""
+    return 1.0 / (acq.nt * acq.dt), 2 * math.pi / (acq.nx * acq.dx)
+
+
+def narrow_range_note(rng: tuple[float, float], cell: float, name: str, unit: str) -> str | None:
+    """Why a range given by hand cannot carry the peaks of this window, or None where it can.
+
+    Below one native cell the wavelength (or the period) exceeds the aperture (or the window) and
+    the lines fall from zero; a range of fewer than :data:`MIN_GIVEN_CELLS` cells holds so few
+    independent peaks that the processing and the noise, not the medium, decide the fit.
+    """
+    lo, hi = rng
+    width = (hi - lo) / cell
+    why = []
+    if lo < cell * (1 - 1e-9):
+        why.append(f"starts below one native cell ({lo:g} < {cell:.4g} {unit})")
+    if width < MIN_GIVEN_CELLS * (1 - 1e-9):
+        why.append(f"spans {width:.2g} native cells of {cell:.4g} {unit}, fewer than {MIN_GIVEN_CELLS:g}")
+    if not why:
+        return None
+    start = max(lo, cell)
+    return (
+        f"{name} ({lo:g}, {hi:g}) {unit} " + " and ".join(why) + ": its peaks there depend on the window more "
+        f"than on the medium; widen it (e.g. ({start:.4g}, {start + MIN_GIVEN_CELLS * cell:.4g}) {unit}) or "
+        f"use {name}='auto'"
+    )
 
 
 def _line_quality(mag: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, ...]:

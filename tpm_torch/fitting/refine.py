@@ -19,7 +19,7 @@ from torch import Tensor
 from ..io import SWEData
 from ..optim import STATUS, batched_lbfgs
 from ..rheology import RheologyModel, get_model
-from .options import FitOptions
+from .options import SPECTRUM_FIELDS, FitOptions
 from .problem import DTYPE, Objective, build_objective
 from .quality import assess_quality
 from .result import FitResult
@@ -405,7 +405,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
                 f_range=choices[i].f_range,
                 k_range=choices[i].k_range,
                 ranges=choices[i].as_dict(),
-                processing=options.spectrum(),
+                processing=_processing(entries[0][0].sim.acquisition),
                 on_bound=on_bound,
                 quality=quality,
                 verification={
@@ -437,6 +437,13 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     return out
 
 
+def _processing(acq) -> dict:
+    """The f-k processing a fit used (its automatic smoothing resolved), as Acquisition settings."""
+    out = {k: getattr(acq, k) for k in SPECTRUM_FIELDS}
+    out["peak_smoothing_k"] = acq.smoothing[1]
+    return out
+
+
 def _normal_interval(mdl: RheologyModel, params: dict, std: dict) -> dict:
     """estimate * exp(+-1.96 sigma / estimate) for log-scaled parameters, estimate +- 1.96 sigma otherwise."""
     out = {}
@@ -444,7 +451,10 @@ def _normal_interval(mdl: RheologyModel, params: dict, std: dict) -> dict:
         if q.name not in std:
             continue
         v, s = params[q.name], std[q.name]
-        out[q.name] = (
-            [v * math.exp(-1.96 * s / v), v * math.exp(1.96 * s / v)] if q.log else [v - 1.96 * s, v + 1.96 * s]
-        )
+        out[q.name] = [v * _exp(-1.96 * s / v), v * _exp(1.96 * s / v)] if q.log else [v - 1.96 * s, v + 1.96 * s]
     return out
+
+
+def _exp(z: float) -> float:
+    """exp(z), inf beyond the float range (a std many times its estimate gives an unbounded interval)."""
+    return math.inf if z > 709.0 else math.exp(z)

@@ -8,13 +8,25 @@ from torch import Tensor
 from .problem import Objective
 from .starts import theta_of_u, u_of_theta
 
-__all__ = ["curvature_std", "CURVATURE_NOTE"]
+__all__ = ["curvature_std", "independent_cells", "CURVATURE_NOTE"]
 
 CURVATURE_NOTE = (
     "curvature: Gauss-Newton covariance of the peak residuals (central differences in the "
-    "log-parameters), scaled by the residual variance; peak residuals are correlated, so treat it "
-    "as a lower bound"
+    "log-parameters), scaled by the residual variance per independent residual (one per native "
+    "resolution cell, over which the peaks of a padded transform are correlated); it omits the "
+    "peaks' correlation beyond one cell, so treat it as a lower bound"
 )
+
+
+def independent_cells(obj: Objective) -> Tensor:
+    """Native resolution cells [B] spanned by each problem's matched peak bins (over its datasets)."""
+    n = torch.zeros(obj.n, dtype=torch.float64)
+    for term in obj.terms:
+        acq = term.sim.acquisition
+        nfx, nft = acq.fft_shape
+        cells = term.f_weight.sum(-1) * (acq.nt / nft) + term.k_weight.sum(-1) * (acq.nx / nfx)
+        n.index_add_(0, term.problem, cells.to(torch.float64))
+    return n
 
 
 @torch.no_grad()
@@ -35,8 +47,9 @@ def curvature_std(obj: Objective, u: Tensor, h: float = 1e-3) -> dict[str, Tenso
         cols.append((rp - rm) / (2 * h))
     jac = torch.stack(cols, -1)  # [B, N, P]
     r = obj.residuals(u)
-    n_res = r.shape[-1]
-    s2 = (r * r).sum(-1) / max(1, n_res - p)
+    # the peaks of a padded transform repeat each native cell's information over several bins, so
+    # the residual variance is the sum of squares per independent residual, not per bin
+    s2 = (r * r).sum(-1) / (independent_cells(obj) - p).clamp_min(1.0)
     jtj = jac.transpose(1, 2) @ jac
     try:
         lam, vec = torch.linalg.eigh(jtj)  # [B, P], [B, P, P]
