@@ -57,7 +57,7 @@ def _sigma_z(text: str):
     return _positive_float(text)
 
 
-def _add_push(p: argparse.ArgumentParser) -> None:
+def _add_push(p: argparse.ArgumentParser, unknown: bool = False) -> None:
     g = p.add_argument_group("push and model geometry (SI units)")
     g.add_argument(
         "--push-duration",
@@ -73,13 +73,23 @@ def _add_push(p: argparse.ArgumentParser) -> None:
         metavar="M",
         help="lateral push std, m",
     )
-    g.add_argument(
-        "--push-sigma-z",
-        type=_positive_float,
-        default=None,
-        metavar="M",
-        help="axial push std, m (needed for --dims 3)",
-    )
+    if unknown:
+        g.add_argument(
+            "--push-sigma-z",
+            type=_sigma_z,
+            default=None,
+            metavar="M|line|unknown",
+            help="axial push std, m (needed for --dims 3); 'line' for an infinitely long push; 'unknown': "
+            "estimated with a 3D fit",
+        )
+    else:
+        g.add_argument(
+            "--push-sigma-z",
+            type=_positive_float,
+            default=None,
+            metavar="M",
+            help="axial push std, m (needed for --dims 3)",
+        )
     g.add_argument("--density", type=_positive_float, default=1000.0, metavar="KG_M3")
     g.add_argument("--dims", type=int, choices=(2, 3), default=2, help="2D line push or 3D finite push")
 
@@ -205,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("files", nargs="+", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
     p.add_argument("--model", default="kv", help="rheology model, or a comma-separated list to select one (lowest BIC)")
     _add_ranges(p)
-    _add_push(p)
+    _add_push(p, unknown=True)
     _add_data(p)
     p.add_argument("--init", default="auto", choices=("auto", "grid", "learned"))
     _add_processing(p)
@@ -554,6 +564,8 @@ def _summary(r) -> dict:
     }
     if r.candidates:
         out["candidates"] = r.candidates
+    if r.push:
+        out["push"] = {k: v for k, v in r.push.items() if k != "grid"}
     if r.bootstrap:
         from .fitting.result import json_safe
 
@@ -590,6 +602,12 @@ def _table(r, label: str) -> str:
         lines.append(f"  ranges f {f_lo:.0f}-{f_hi:.0f} Hz, k {k_lo:.0f}-{k_hi:.0f} rad/m ({r.ranges['how']})")
     for c in r.candidates:
         lines.append(f"  candidate {c['model']}: objective {c['objective']:.4g}, BIC {c['criterion']:.1f}")
+    if r.push:
+        lo, hi = r.push["sigma_z_interval68"]
+        lines.append(
+            f"  push_sigma_z = {r.push['sigma_z'] * 1e3:.3g} mm, 68 % interval {lo * 1e3:.3g} to {hi * 1e3:.3g} mm "
+            "(estimated)"
+        )
     return "\n".join(lines)
 
 

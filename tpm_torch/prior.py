@@ -369,14 +369,17 @@ class LearnedPrior:
             warnings.warn(f"learned prior {self.model!r}: estimate not valid ({'; '.join(first)})", stacklevel=2)
         return out
 
-    def predict_data(self, datasets, push: Mapping[str, Any], push_sigma_z_known: bool = True) -> PriorEstimate:
+    def predict_data(
+        self, datasets, push: Mapping[str, Any] | Sequence[Mapping[str, Any]], push_sigma_z_known: bool = True
+    ) -> PriorEstimate:
         """Estimates for a list of SWEData with the push ``push`` (push_duration, push_sigma,
-        push_sigma_z, density, SI): one :class:`PriorEstimate` for all of them, in order."""
+        push_sigma_z, density, SI; or a list, one per dataset): one :class:`PriorEstimate` for all
+        of them, in order."""
         # one batch per acquisition (a pipeline's datasets mostly share one grid), of at most
         # _PREDICT_BATCH acquisitions (bounds the memory of the spectra)
         groups: dict[Any, tuple[Acquisition, list[int]]] = {}
         for i, d in enumerate(datasets):
-            acq = d.acquisition(**push)
+            acq = d.acquisition(**(push if isinstance(push, Mapping) else push[i]))
             groups.setdefault(acq.key(), (acq, []))[1].append(i)
         parts, order = [], []
         for acq, members in groups.values():

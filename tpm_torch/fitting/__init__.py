@@ -23,6 +23,7 @@ from ..rheology import RheologyModel
 from .landscape import _ranges, landscape
 from .options import DEFAULT_PROCESSING, PAPER_RANGES, RAW_PROCESSING, SPECTRUM_FIELDS, FitOptions
 from .problem import as_datasets, split_batch
+from .push import fit_unknown_push
 from .refine import run
 from .result import SUCCESS_DEFINITION, FitResult
 from .select import independent_residuals, select
@@ -121,17 +122,24 @@ def _model_list(model) -> list:
     return [model]
 
 
+def _run(problems: list[list[SWEData]], model, opts: FitOptions) -> list[FitResult]:
+    """The fit driver, with the push length estimated where it is unknown."""
+    if opts.push_sigma_z == "unknown":
+        return fit_unknown_push(problems, model, opts, run)
+    return run(problems, model, opts)
+
+
 def _fit_models(problems: list[list[SWEData]], model, opts: FitOptions) -> list[FitResult]:
     """One model: its fits. Several: each one's fits, and per problem the one of lowest BIC."""
     models = _model_list(model)
     if len(models) == 1:
-        return run(problems, models[0], opts)
+        return _run(problems, models[0], opts)
     per_model, heard = [], []
     for m in models:
         # a candidate that does not fit is expected; only the selected fits' warnings reach the user
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            per_model.append(run(problems, m, opts))
+            per_model.append(_run(problems, m, opts))
         heard.append(caught)
     out = []
     for i, datasets in enumerate(problems):

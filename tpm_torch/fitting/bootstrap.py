@@ -85,12 +85,12 @@ def bootstrap(
     gen = torch.Generator().manual_seed(int(seed))
     replicas: list[list[SWEData]] = []
     reports = []
-    for result, problem in zip(results, problems):
+    for index, (result, problem) in enumerate(zip(results, problems)):
         params = {k: torch.tensor([v], dtype=DTYPE) for k, v in result.params.items()}
         mine: list[list[SWEData]] = [[] for _ in range(n_boot)]
         noise = []
         for d in problem:
-            sim = get_simulator(options.acquisition(d, c_max), model, options.dims, "auto", DTYPE)
+            sim = get_simulator(options.acquisition(d, c_max, index), model, options.dims, "auto", DTYPE)
             with torch.no_grad():
                 vfit = sim(params)[0].numpy()
             _, m, am, aa = noise_levels(d.v, vfit)
@@ -104,7 +104,11 @@ def bootstrap(
         replicas.extend(mine)
         reports.append(noise)
     # every replica starts at its fit's estimate and keeps its fit's ranges: one batch for all
+    per_problem = {}
+    if isinstance(options.push_sigma_z, list):
+        per_problem["push_sigma_z"] = [s for s in options.push_sigma_z for _ in range(n_boot)]
     opts = options.replace(
+        **per_problem,
         init=[dict(r.params) for r in results for _ in range(n_boot)],
         f_range=[tuple(r.f_range) for r in results for _ in range(n_boot)],
         k_range=[tuple(r.k_range) for r in results for _ in range(n_boot)],

@@ -90,8 +90,10 @@ class FitOptions:
         Push duration T, s.
     push_sigma : float
         Lateral Gaussian std of the push, m.
-    push_sigma_z : float or None
-        Axial Gaussian std of the push, m (``None``: infinitely long push; needed for ``dims=3``).
+    push_sigma_z : float, None, "line", "unknown", or a list of floats
+        Axial Gaussian std of the push, m (``None`` or ``"line"``: an infinitely long push, 2D
+        only); ``"unknown"``: estimated with the fit, a 3D fit (:mod:`tpm_torch.fitting.push`); a
+        list gives one length per problem of :func:`tpm_torch.fit_batch`.
     dims : {2, 3}
         Forward model: 2D line push or 3D finite push.
     density : float
@@ -129,7 +131,7 @@ class FitOptions:
     k_range: Any = "auto"
     push_duration: float = 400e-6
     push_sigma: float = 0.3e-3
-    push_sigma_z: float | None = None
+    push_sigma_z: float | str | list | None = None
     dims: int = 2
     density: float = 1000.0
     init: Any = "auto"
@@ -162,7 +164,21 @@ class FitOptions:
                 set_(self, name, _pair(value, name, unit))
         positive(self.push_duration, "push_duration", "s", upper=0.1)
         positive(self.push_sigma, "push_sigma", "m", upper=0.05)
-        if self.push_sigma_z is not None:
+        if self.push_sigma_z == "line":
+            set_(self, "push_sigma_z", None)
+        if self.push_sigma_z == "unknown":
+            set_(self, "dims", 3)  # only a 3D model has a push length to estimate
+        elif isinstance(self.push_sigma_z, (list, tuple)):
+            if not self.push_sigma_z:
+                raise ValueError("push_sigma_z: an empty list (one length per problem, m)")
+            for i, v in enumerate(self.push_sigma_z):
+                positive(v, f"push_sigma_z[{i}]", "m", upper=1.0)
+            set_(self, "push_sigma_z", [float(v) for v in self.push_sigma_z])
+        elif self.push_sigma_z is not None:
+            if isinstance(self.push_sigma_z, str):
+                raise ValueError(
+                    f"push_sigma_z must be a length in m, None / 'line' or 'unknown'; got {self.push_sigma_z!r}"
+                )
             positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)
         positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
         if self.dims not in (2, 3):
@@ -234,13 +250,19 @@ class FitOptions:
         s_f, s_k = auto_smoothing(acq, f_range, k_range, self.dims)
         return acq.replace(peak_smoothing=s_f, peak_smoothing_k=s_k)
 
-    def acquisition(self, data: SWEData, max_wave_speed: float) -> Acquisition:
-        """The acquisition of ``data`` with this push, density and processing (an automatic
-        smoothing not yet resolved; see :meth:`processed`)."""
+    def push_length(self, index: int = 0) -> float | None:
+        """The axial push std of problem ``index``, m (None: a line push, or a length still unknown)."""
+        if isinstance(self.push_sigma_z, list):
+            return self.push_sigma_z[index]
+        return None if self.push_sigma_z == "unknown" else self.push_sigma_z
+
+    def acquisition(self, data: SWEData, max_wave_speed: float, index: int = 0) -> Acquisition:
+        """The acquisition of ``data`` (of problem ``index``) with this push, density and processing
+        (an automatic smoothing not yet resolved; see :meth:`processed`)."""
         return data.acquisition(
             push_duration=self.push_duration,
             push_sigma=self.push_sigma,
-            push_sigma_z=self.push_sigma_z,
+            push_sigma_z=self.push_length(index),
             density=self.density,
             max_wave_speed=max_wave_speed,
             **self.spectrum(),

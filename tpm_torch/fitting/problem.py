@@ -193,7 +193,7 @@ def build_objective(
     objective with the ranges of every problem (chosen automatically where the options say so)."""
     bnd = model.bounds(options.bounds)
     c_max = wave_speed_needed(model, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
-    acqs = [[options.acquisition(d, c_max) for d in datasets] for datasets in problems]
+    acqs = [[options.acquisition(d, c_max, i) for d in datasets] for i, datasets in enumerate(problems)]
     choices = [problem_ranges(datasets, a, options, i) for i, (datasets, a) in enumerate(zip(problems, acqs))]
     acqs = [[options.processed(a, c.f_range, c.k_range) for a in row] for row, c in zip(acqs, choices)]
     groups: dict[tuple, dict] = {}

@@ -22,7 +22,7 @@ from ..rheology import RheologyModel, get_model
 from .options import SPECTRUM_FIELDS, FitOptions
 from .problem import DTYPE, Objective, build_objective
 from .quality import assess_quality
-from .result import FitResult
+from .result import FitResult, normal_interval
 from .starts import starts, theta_of_u, u_of_theta
 from .uncertainty import CURVATURE_NOTE, curvature_std
 
@@ -421,7 +421,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
             )
         )
     for r in out:
-        r.interval95 = _normal_interval(mdl, r.params, r.std)
+        r.interval95 = normal_interval(mdl, r.params, r.std)
     if options.uncertainty == "bootstrap":
         from .bootstrap import BOOTSTRAP_NOTE, bootstrap
 
@@ -442,19 +442,3 @@ def _processing(acq) -> dict:
     out = {k: getattr(acq, k) for k in SPECTRUM_FIELDS}
     out["peak_smoothing_k"] = acq.smoothing[1]
     return out
-
-
-def _normal_interval(mdl: RheologyModel, params: dict, std: dict) -> dict:
-    """estimate * exp(+-1.96 sigma / estimate) for log-scaled parameters, estimate +- 1.96 sigma otherwise."""
-    out = {}
-    for q in mdl.parameters:
-        if q.name not in std:
-            continue
-        v, s = params[q.name], std[q.name]
-        out[q.name] = [v * _exp(-1.96 * s / v), v * _exp(1.96 * s / v)] if q.log else [v - 1.96 * s, v + 1.96 * s]
-    return out
-
-
-def _exp(z: float) -> float:
-    """exp(z), inf beyond the float range (a std many times its estimate gives an unbounded interval)."""
-    return math.inf if z > 709.0 else math.exp(z)

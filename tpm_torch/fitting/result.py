@@ -8,7 +8,7 @@ from typing import Any
 
 from ..peaks import TwinPeaks
 
-__all__ = ["FitResult", "SUCCESS_DEFINITION", "json_safe"]
+__all__ = ["FitResult", "SUCCESS_DEFINITION", "json_safe", "normal_interval"]
 
 SUCCESS_DEFINITION = """\
 ``success`` is True only for a verified local minimum inside the bounds: after the refinement, the
@@ -94,6 +94,10 @@ class FitResult:
     candidates : list of dict
         With several models: each one's ``model``, ``params``, ``objective`` and ``criterion``
         (BIC, :mod:`tpm_torch.fitting.select`); this result is the selected one.
+    push : dict
+        With ``push_sigma_z="unknown"``: the estimated axial push std ``sigma_z`` (m), its spread
+        (``sigma_z_log_std``, ``sigma_z_interval68`` in m), ``how``, and the profile over the
+        ``grid`` of lengths (:mod:`tpm_torch.fitting.push`); empty otherwise.
     """
 
     model: str
@@ -123,6 +127,7 @@ class FitResult:
     std_curvature: dict[str, float] = field(default_factory=dict)
     bootstrap: dict[str, Any] = field(default_factory=dict)
     candidates: list[dict[str, Any]] = field(default_factory=list)
+    push: dict[str, Any] = field(default_factory=dict)
 
     def __getitem__(self, key: str) -> Any:
         return getattr(self, key)
@@ -161,6 +166,8 @@ class FitResult:
             out["bootstrap"] = self.bootstrap
         if self.candidates:
             out["candidates"] = self.candidates
+        if self.push:
+            out["push"] = self.push
         if peaks:
 
             def conv(p):
@@ -169,3 +176,19 @@ class FitResult:
             out["measured_peaks"] = conv(self.measured)
             out["fitted_peaks"] = conv(self.fitted)
         return out
+
+
+def normal_interval(model, params: dict, std: dict) -> dict:
+    """estimate * exp(+-1.96 sigma / estimate) for log-scaled parameters, estimate +- 1.96 sigma otherwise."""
+    out = {}
+    for q in model.parameters:
+        if q.name not in std:
+            continue
+        v, s = params[q.name], std[q.name]
+        out[q.name] = [v * _exp(-1.96 * s / v), v * _exp(1.96 * s / v)] if q.log else [v - 1.96 * s, v + 1.96 * s]
+    return out
+
+
+def _exp(z: float) -> float:
+    """exp(z), inf beyond the float range (a std many times its estimate gives an unbounded interval)."""
+    return math.inf if z > 709.0 else math.exp(z)

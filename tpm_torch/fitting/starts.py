@@ -150,12 +150,16 @@ def _learned_starts(
     prior = LearnedPrior.load(mdl.name)
     flat = [d for ds in problems for d in ds]
     owner = torch.tensor([i for i, ds in enumerate(problems) for _ in ds])
-    push = {
-        "push_duration": options.push_duration,
-        "push_sigma": options.push_sigma,
-        "push_sigma_z": options.push_sigma_z,
-        "density": options.density,
-    }
+    push = [
+        {
+            "push_duration": options.push_duration,
+            "push_sigma": options.push_sigma,
+            "push_sigma_z": options.push_length(i),
+            "density": options.density,
+        }
+        for i, ds in enumerate(problems)
+        for _ in ds
+    ]
     # the fit's own push model is told to the prior (a 2D fit: a line push), so the start aims at the
     # minimum of the objective being solved, also where a 2D model is fitted to finite-push data
     out = prior.predict_data(flat, push, push_sigma_z_known=True)
