@@ -133,6 +133,11 @@ def cell(err: np.ndarray) -> str:
     return text + (f" (crash {crash})" if crash else "")
 
 
+def _mean_abs(err: np.ndarray) -> np.ndarray:
+    ok = err[~np.isnan(err).any(1)]
+    return np.abs(ok).mean(0) if len(ok) else np.full(err.shape[1], np.inf)
+
+
 def verdict(default: np.ndarray, raw: np.ndarray) -> tuple[bool, str]:
     both = ~(np.isnan(default).any(1) | np.isnan(raw).any(1))
     if np.isnan(default).any():
@@ -145,15 +150,123 @@ def verdict(default: np.ndarray, raw: np.ndarray) -> tuple[bool, str]:
     return held, " / ".join(f"{m:+.1f}" for m in diff.mean(0))
 
 
+def _pct(value: float, truth: float) -> float:
+    return 100 * (value / truth - 1)
+
+
+def section_push(draws: int, seed: int) -> None:
+    """The axial push length unknown: the 2D fit, the prior alone and push_sigma_z="unknown"."""
+    from tpm_torch.prior import LearnedPrior
+
+    prior = LearnedPrior.load("kv")
+    line = {"push_duration": 400e-6, "push_sigma": 0.3e-3, "push_sigma_z": None, "density": 1000.0}
+    print("## Push length unknown\n")
+    print(
+        "Paper grid, 3D data (Kelvin-Voigt, G0 2 kPa), the axial push std not told to the fit; errors "
+        "G0 / tau in %. 2D fit: the default fit (a line push). Prior: the learned prior's estimate with "
+        "the length unknown. Unknown: `push_sigma_z=\"unknown\"`, with the fitted sigma_z. Known: the 3D "
+        "fit told the true length (the reference). Automatic ranges and the default processing "
+        "throughout.\n"
+    )
+    print("### Noise-free\n")
+    print("| sigma_z (mm) | tau (ms) | 2D fit | prior | unknown | fitted sigma_z (mm) | known | unknown time (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    worst = np.zeros(2)
+    for sz in (2e-3, 5e-3, 10e-3):
+        acq = Acquisition.paper(push_sigma_z=sz, max_wave_speed=10.0)
+        for tau in (0.1e-3, 0.3e-3, 0.5e-3, 0.7e-3, 1.0e-3):
+            p = {"G0": torch.tensor([2000.0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
+            d = SWEData(simulate("kv", p, acq, dims=3)[0].numpy(), acq.x_array(), acq.t_array())
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                r2 = tpm.fit(d, "kv", uncertainty="none")
+                est = prior.predict_data([d], line, push_sigma_z_known=False)
+                t0 = time.perf_counter()
+                ru = tpm.fit(d, "kv", push_sigma_z="unknown")
+                t_u = time.perf_counter() - t0
+                rk = tpm.fit(d, "kv", dims=3, push_sigma_z=sz, uncertainty="none")
+
+            def pair(g0, t):
+                return f"{_pct(g0, 2000.0):+.1f} / {_pct(t, tau):+.1f}"
+
+            e_u = np.abs([_pct(ru.params["G0"], 2000.0), _pct(ru.params["tau"], tau)])
+            worst = np.maximum(worst, e_u)
+            print(
+                f"| {sz * 1e3:g} | {tau * 1e3:g} | {pair(r2.params['G0'], r2.params['tau'])} | "
+                f"{pair(float(est.params['G0'][0]), float(est.params['tau'][0]))} | "
+                f"{pair(ru.params['G0'], ru.params['tau'])} | {ru.push['sigma_z'] * 1e3:.2f} | "
+                f"{pair(rk.params['G0'], rk.params['tau'])} | {t_u:.1f} |",
+                flush=True,
+            )
+    print(f"\nUnknown length, noise-free, worst over these 15 cases: G0 {worst[0]:.1f} %, tau {worst[1]:.1f} %.\n")
+    print(f"### Noise 0.30 / 0.007, {draws} draws per case\n")
+    print(
+        "Mean absolute error G0 / tau in %. Coverage: share of the draws whose reported 95 % interval "
+        "(interval95) holds the truth, G0 / tau; sigma_z: the median fitted length and the median of "
+        "its reported 68 % interval's half-width factor.\n"
+    )
+    print(
+        "| sigma_z (mm) | tau (ms) | 2D fit | prior | unknown | unknown 95 % coverage | fitted sigma_z (mm) | "
+        "known | known 95 % coverage |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    means = []
+    for k, (sz, tau) in enumerate(((2e-3, 0.3e-3), (2e-3, 1.0e-3), (5e-3, 0.5e-3), (10e-3, 0.3e-3), (10e-3, 0.7e-3))):
+        acq = Acquisition.paper(push_sigma_z=sz, max_wave_speed=10.0)
+        p = {"G0": torch.full((draws,), 2000.0, dtype=torch.float64), "tau": torch.full((draws,), tau, dtype=torch.float64)}
+        v = add_noise(simulate("kv", p, acq, dims=3), 0.30, 0.007, generator=torch.Generator().manual_seed(seed + 77 + k))
+        ds = [SWEData(v[i].numpy(), acq.x_array(), acq.t_array()) for i in range(draws)]
+        truth = {"G0": 2000.0, "tau": tau}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r2 = tpm.fit_batch(ds, "kv", uncertainty="none")
+            est = prior.predict_data(ds, line, push_sigma_z_known=False)
+            ru = tpm.fit_batch(ds, "kv", push_sigma_z="unknown")
+            rk = tpm.fit_batch(ds, "kv", dims=3, push_sigma_z=sz)
+
+        def mean_abs(rs) -> np.ndarray:
+            return np.mean([[abs(_pct(r.params[n], truth[n])) for n in truth] for r in rs], 0)
+
+        def coverage(rs) -> str:
+            return " / ".join(
+                f"{100 * np.mean([r.interval95[n][0] <= truth[n] <= r.interval95[n][1] for r in rs]):.0f}" for n in truth
+            )
+
+        e_p = np.mean([[abs(_pct(float(est.params[n][i]), truth[n])) for n in truth] for i in range(draws)], 0)
+        e_u = mean_abs(ru)
+        means.append(e_u)
+        sz_fit = np.median([r.push["sigma_z"] for r in ru]) * 1e3
+        sz_x = np.median([math.exp(r.push["sigma_z_log_std"]) for r in ru])
+        print(
+            f"| {sz * 1e3:g} | {tau * 1e3:g} | " + " | ".join(
+                " / ".join(f"{x:.1f}" for x in e) for e in (mean_abs(r2), e_p, e_u)
+            ) + f" | {coverage(ru)} % | {sz_fit:.1f} (x/ {sz_x:.2f}) | "
+            + " / ".join(f"{x:.1f}" for x in mean_abs(rk)) + f" | {coverage(rk)} % |",
+            flush=True,
+        )
+    m = np.max(means, 0)
+    print(f"\nUnknown length, noisy, worst case mean: G0 {m[0]:.1f} %, tau {m[1]:.1f} %.\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--draws", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", nargs="*", help="rows whose name contains one of these words")
+    ap.add_argument("--sections", nargs="+", choices=("processing", "push"), default=("processing", "push"))
     args = ap.parse_args()
     torch.set_num_threads(2)
     print("# Defaults against the raw processing, every protocol class\n")
     print(machine_line() + "\n")
+    t_all = time.perf_counter()
+    if "processing" in args.sections:
+        section_processing(args)
+    if "push" in args.sections:
+        section_push(args.draws, args.seed)
+    print(f"_(total {time.perf_counter() - t_all:.0f} s)_")
+
+
+def section_processing(args) -> None:
     print(
         f"Each cell: mean absolute error in % over {args.draws} noise draws ± its standard error, one "
         "value per parameter in the model's order (kv: G0 / tau; spring-pot: G0 / alpha; Zener: G0 / "
@@ -163,8 +276,7 @@ def main() -> None:
     )
     table = rows()
     names = [n for n in table if not args.only or any(w.lower() in n.lower() for w in args.only)]
-    held_rows = []
-    t_all = time.perf_counter()
+    held_rows, gains = [], []
     for ranges in ("hand", "auto"):
         title = "the paper's hand-picked ranges" if ranges == "hand" else "automatic ranges"
         print(f"## With {title}\n")
@@ -180,6 +292,7 @@ def main() -> None:
                     over = unflagged
             held, diff = verdict(errs["default"], errs["raw"])
             held_rows.append(held)
+            gains.append((name, ranges, _mean_abs(errs["raw"]) - _mean_abs(errs["default"])))
             hand = f"{row['hand'][0]} Hz, {row['hand'][1]} rad/m" if ranges == "hand" else "auto"
             print(
                 f"| {name} | {hand} | {cell(errs['raw'])} | {cell(errs['default'])} | {cell(errs['previous'])} | "
@@ -187,7 +300,15 @@ def main() -> None:
                 flush=True,
             )
         print()
-    print(f"Held in {sum(held_rows)} of {len(held_rows)} rows; {time.perf_counter() - t_all:.0f} s in all.")
+    print("## Summary\n")
+    better = [g for g in gains if (g[2] > 0.5).any()]
+    best = max(gains, key=lambda g: g[2].max())
+    print(
+        f"The default held against the raw processing in {sum(held_rows)} of {len(held_rows)} rows (hand and "
+        f"automatic ranges). It was lower by more than 0.5 point in at least one parameter in {len(better)} rows, "
+        f"by up to {best[2].max():.1f} points ({best[0]}, {best[1]} ranges); in the others it equals raw within "
+        "the margin (a 2D fit's default is the raw processing).\n"
+    )
 
 
 if __name__ == "__main__":

@@ -16,10 +16,13 @@ weighs the prior's estimate as one more observation of the parameters, with the 
 reports; without a checkpoint, or outside the prior's domain, J is the likelihood alone.
 
 The estimate of s is the vertex of a parabola through the lowest J and its two neighbours (in log
-s), refitted there (from the neighbouring fit); its spread comes from the weights exp(-J / 2)
-over the grid, and so does the parameters' share of the length's uncertainty: the weighted spread
-of theta(s), added to the curvature variance at the estimate (the reported std and interval95 thus
-include the unknown length).
+s), refitted there from the neighbouring fit (the grid point itself where that scores lower). The
+grid's fits only score the lengths (no polish, at most :data:`GRID_MAX_ITER` iterations); the
+final fit is a full one. exp(-J / 2) is the length's posterior: the parabola's curvature gives the
+std of log s, and the parameters' share of it is their slope along log s (between the
+neighbouring grid fits) times that std, added in quadrature to the final fit's own std; at an end
+of the grid, the weighted spreads over the grid instead. The reported std and interval95 thus
+include the unknown length.
 """
 
 from __future__ import annotations
@@ -41,6 +44,8 @@ __all__ = ["SIGMA_Z_GRID", "fit_unknown_push"]
 
 #: axial push stds tried, m (log-spaced, 1.5 to 30 mm)
 SIGMA_Z_GRID = tuple(float(s) for s in np.geomspace(1.5e-3, 30e-3, 9))
+#: L-BFGS iterations of each grid fit (the learned start converges in about 8)
+GRID_MAX_ITER = 20
 
 
 def _prior_penalty(problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions):
@@ -151,9 +156,12 @@ def fit_unknown_push(
         for k in ("f_range", "k_range", "init")
         if isinstance(getattr(known, k), list)
     }
+    # the grid only scores the lengths: no polish, no std (the final fit at the estimate has both)
     grid_opts = known.replace(
         push_sigma_z=[s for s in SIGMA_Z_GRID for _ in problems],
-        uncertainty="none" if options.uncertainty == "none" else "curvature",
+        uncertainty="none",
+        polish=False,
+        max_iter=min(options.max_iter, GRID_MAX_ITER),
         **per_problem,
     )
     with warnings.catch_warnings():
@@ -177,27 +185,36 @@ def fit_unknown_push(
         j = int(np.argmin(score))
         plans.append((fits, score, theta, j, n, penalty is not None and np.isfinite(penalty[1][i]).all()))
         starts.append(math.exp(_vertex(logs, score, j)))
+    def score_of(i: int, r: FitResult) -> float:
+        fits, score, theta, j, n, with_prior = plans[i]
+        out = n * math.log(max(r.fun, 1e-300) ** 2)
+        if with_prior:
+            out += float((((_theta(mdl, r.params) - penalty[0][i]) / penalty[1][i]) ** 2).sum())
+        return out
+
     # the refit at each problem's estimated length, from its nearest grid fit, with the options' own
     # ranges ("auto" chooses the same bins again; given ones are checked again): one batch
-    final = run(
-        problems, mdl, options.replace(push_sigma_z=starts, dims=3, init=[dict(p[0][p[3]].params) for p in plans])
-    )
+    def refit(lengths: list[float], rows: list[int]) -> list[FitResult]:
+        init = [dict(plans[i][0][plans[i][3]].params) for i in rows]
+        return run([problems[i] for i in rows], mdl, options.replace(push_sigma_z=lengths, dims=3, init=init))
+
+    final = refit(starts, list(range(n_p)))
+    # where the vertex scores worse than its grid point (a rough profile), the grid point's length
+    worse = [i for i, r in enumerate(final) if score_of(i, r) > plans[i][1][plans[i][3]]]
+    if worse:
+        for i in worse:
+            starts[i] = SIGMA_Z_GRID[plans[i][3]]
+        for i, r in zip(worse, refit([starts[i] for i in worse], worse)):
+            final[i] = r
     out = []
     for i, r in enumerate(final):
         fits, score, theta, j, n, with_prior = plans[i]
-        f2_s = max(r.fun, 1e-300) ** 2
         th_s = _theta(mdl, r.params)
-        score_s = n * math.log(f2_s)
-        if with_prior:
-            score_s += float((((th_s - penalty[0][i]) / penalty[1][i]) ** 2).sum())
-        if score_s > score[j]:  # the vertex did not improve on the grid: keep the grid's fit
-            r, th_s = fits[j], theta[j]
-            starts[i] = SIGMA_Z_GRID[j]
         w = np.exp(-(score - score.min()) / 2)
         w /= w.sum()
         log_s = math.log(starts[i])
         log_sd, spread = _length_spread(logs, score, theta, j, w, log_s, th_s)
-        std, iv = {}, {}
+        std = {}
         for k, q in enumerate(mdl.parameters):
             if q.name not in r.std:  # uncertainty="none"
                 continue
@@ -207,7 +224,7 @@ def fit_unknown_push(
         if std:
             r.std = std
             r.interval95 = normal_interval(mdl, r.params, std)
-            r.uncertainty += "; with the unknown push length's share (weighted spread over the sigma_z grid)"
+            r.uncertainty += "; plus the unknown push length's share (the parameters' change along log sigma_z)"
         r.push = {
             "sigma_z": starts[i],
             "sigma_z_log_std": log_sd,
