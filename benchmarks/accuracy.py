@@ -112,7 +112,7 @@ def section_noise(draws: int = 10, processing: str = "raw"):
     what = (
         "the paper's raw peaks and ranges"
         if processing == "raw"
-        else "the fit's defaults (automatic ranges, Tukey window, 1 cell of peak smoothing)"
+        else "the fit's defaults (automatic ranges; for a 2D fit the raw peaks)"
     )
     print(f"## Noise (eq. 24, 0.30 / 0.007), {draws} draws per tau, G0 2 kPa, paper grid, 2D model, {what}\n")
     print("| data / model | tau (ms) | mean abs G0 err | sd G0 err | mean abs tau err | sd tau err | converged |")

@@ -13,7 +13,7 @@ Sections (all with eq. 24 noise 0.30 / 0.007, seeded):
 * ``select``: data made with kv, springpot and zener (2D), fitted with all three; which one BIC picks.
 * ``boot``: coverage of the 95 % bootstrap interval and of the curvature interval (+-1.96 std) on
   random Kelvin-Voigt media (2D data and fit).
-* ``defaults``: the fit's default processing (Tukey window, one cell of peak smoothing, automatic
+* ``defaults``: the fit's default processing (no window, automatic smoothing, automatic
   ranges) against the paper's raw processing with its default ranges, on the Table 1 cases.
 """
 
@@ -27,7 +27,7 @@ import torch
 from machine import machine_line
 
 from tpm_torch import Acquisition, SWEData, add_noise, fit, fit_batch, simulate
-from tpm_torch.fitting import PAPER_RANGES, RAW_PROCESSING
+from tpm_torch.fitting import DEFAULT_PROCESSING, PAPER_RANGES, RAW_PROCESSING
 from tpm_torch.fitting.ranges import auto_ranges
 
 NOISE = (0.30, 0.007)
@@ -189,7 +189,8 @@ def section_defaults(draws: int):
         f"true sigma_z, {draws} draws per tau\n"
     )
     print(
-        "Defaults: Tukey window, peak smoothing 1 cell, automatic ranges. Raw: the paper's processing "
+        f"Defaults: `{DEFAULT_PROCESSING}` (for a 3D fit, smoothing of half the ranges' lower end in native "
+        "cells, at most one), automatic ranges. Raw: the paper's processing "
         f"(`{RAW_PROCESSING}`) with its default ranges f {PAPER_RANGES[0]} Hz, k {PAPER_RANGES[1]} rad/m.\n"
     )
     print("| tau (ms) | processing | mean abs G0 err | mean abs tau err | G0 bias | tau bias |")

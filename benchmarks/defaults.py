@@ -68,9 +68,14 @@ def rows() -> dict[str, dict]:
             hand=((60.0, 170.0), (300.0, 800.0)),
         )
     out["spring-pot (alpha 0.4), 2D fit"] = dict(acq=_paper(), model="springpot", params={"G0": 2000.0, "alpha": 0.4}, dims=2, hand=WIDE)
+    out["spring-pot (alpha 0.4), 3D fit"] = dict(acq=_paper(), model="springpot", params={"G0": 2000.0, "alpha": 0.4}, dims=3, hand=WIDE)
     zener = {"G0": 3000.0, "Ginf": 2000.0, "beta": 2000.0}
     out["Zener, 2D fit"] = dict(acq=_paper(), model="zener", params=zener, dims=2, hand=WIDE)
     out["Zener, 3D fit"] = dict(acq=_paper(), model="zener", params=zener, dims=3, hand=WIDE)
+    out["Maxwell (tau 3 ms), 3D fit"] = dict(acq=_paper(), model="maxwell", params={"G0": 2000.0, "tau": 3e-3}, dims=3, hand=WIDE)
+    out["fractional KV (tau 0.4 ms, alpha 0.6), 3D fit"] = dict(
+        acq=_paper(), model="fkv", params={"G0": 2000.0, "tau": 4e-4, "alpha": 0.6}, dims=3, hand=WIDE
+    )
     out["stiff, G0 10 kPa, tau 0.3 ms, 3D fit"] = dict(acq=_paper(), model=KV, params={"G0": 10000.0, "tau": 0.3e-3}, dims=3, hand=WIDE)
     out["tracker-like white noise (4.2 % of the peak), 3D fit"] = dict(
         acq=_paper(), model=KV, params={"G0": 2000.0, "tau": 0.5e-3}, dims=3, noise=(0.0, 0.042), hand=WIDE
@@ -250,7 +255,7 @@ def section_push(draws: int, seed: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--draws", type=int, default=10)
+    ap.add_argument("--draws", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", nargs="*", help="rows whose name contains one of these words")
     ap.add_argument("--sections", nargs="+", choices=("processing", "push"), default=("processing", "push"))
@@ -269,8 +274,8 @@ def main() -> None:
 def section_processing(args) -> None:
     print(
         f"Each cell: mean absolute error in % over {args.draws} noise draws ± its standard error, one "
-        "value per parameter in the model's order (kv: G0 / tau; spring-pot: G0 / alpha; Zener: G0 / "
-        "Ginf / beta). Data: 3D model, axial push std 5 mm, noise 0.30 / 0.007 unless the row says "
+        "value per parameter in the model's order (kv, Maxwell: G0 / tau; spring-pot: G0 / alpha; Zener: G0 / "
+        "Ginf / beta; fractional KV: G0 / tau / alpha). Data: 3D model, axial push std 5 mm, noise 0.30 / 0.007 unless the row says "
         "otherwise. default - raw: the mean difference of absolute errors (points) on the same draws; "
         "holds: at most +0.5 point or one standard error of that difference.\n"
     )

@@ -162,7 +162,7 @@ def main() -> None:
         "The 3D TPM fit was not run (--no-fits)."
         if args.no_fits
         else f"Beside it, the 3D TPM fit of the first {n_fit} of these cases with the true axial push length "
-        "and the fit's defaults (automatic ranges, Tukey window, one cell of peak smoothing; grid start)."
+        "and the fit's defaults (automatic ranges, no window, automatic smoothing; grid start)."
     )
     print(
         f"{args.cases} cases per protocol (a 68 % coverage is measured to +-{half:.1f} points, one binomial "

@@ -34,6 +34,24 @@ def test_near_field_bias_and_3d_fix():
     assert 0.08 < r2.params["G0"] / 2000 - 1 < 0.25  # the 2D model is biased by about 15 %
     assert abs(r3.params["G0"] / 2000 - 1) < 0.01 and abs(r3.params["tau"] / 5e-4 - 1) < 0.03
     assert r3.time_s < 10
+    # and once with the defaults (automatic ranges and processing): the 3D fit stays exact, the
+    # 2D fit keeps its bias (its default processing is the raw one)
+    d3 = fit(d, "kv", dims=3, push_sigma_z=5e-3, init="grid")
+    assert abs(d3.params["G0"] / 2000 - 1) < 0.01 and abs(d3.params["tau"] / 5e-4 - 1) < 0.03
+    d2 = fit(d, "kv", dims=2, init="grid")
+    assert d2.processing["peak_smoothing"] == 0.0 and d2.params["G0"] / 2000 - 1 > 0.05
+
+
+def test_noise_draws_3d_with_the_defaults():
+    """The 3D-with-push row of benchmarks/defaults.py: 10 noisy paper-grid draws, 3D data and fit."""
+    acq = Acquisition.paper(push_sigma_z=5e-3)
+    for tau in (0.3e-3, 0.7e-3):
+        data = _data(acq, n=10, dims=3, noise=(0.30, 0.007), seed=int(tau * 1e6) + 5, G0=2000.0, tau=tau)
+        rs = fit_batch(data, "kv", dims=3, push_sigma_z=5e-3, uncertainty=False)
+        eg = np.mean([abs(r.params["G0"] / 2000 - 1) for r in rs])
+        et = np.mean([abs(r.params["tau"] / tau - 1) for r in rs])
+        assert eg <= 0.03, f"tau {tau}: mean |G0 error| {eg:.3f}"
+        assert et <= 0.07, f"tau {tau}: mean |tau error| {et:.3f}"
 
 
 @pytest.mark.parametrize("tau", [0.3e-3, 0.5e-3, 1.0e-3])

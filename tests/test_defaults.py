@@ -161,3 +161,14 @@ def test_unknown_push_length_is_estimated_from_noise_free_3d_data():
     assert r.std["G0"] > known.std["G0"] and r.std["tau"] > known.std["tau"]
     # the 2D fit of the same data is biased (the reason to estimate the length)
     assert abs(fit(d, "kv").params["G0"] / 2000.0 - 1) > 0.05
+
+
+def test_models_of_three_parameters_stop_at_half_a_cell():
+    paper = Acquisition.paper()
+    assert auto_smoothing(paper, *WIDE, dims=3, n_params=3) == (0.5, 0.5)
+    assert auto_smoothing(paper, (30.0, 500.0), WIDE[1], dims=3, n_params=3) == (0.0, 0.5)
+    acq = Acquisition.paper(push_sigma_z=5e-3)
+    p = {"G0": torch.tensor([3000.0]), "Ginf": torch.tensor([2000.0]), "beta": torch.tensor([2000.0])}
+    v = simulate("zener", p, acq, dims=3)[0].double().numpy()
+    r = fit(SWEData(v, acq.x_array(), acq.t_array()), "zener", *WIDE, dims=3, push_sigma_z=5e-3, uncertainty="none")
+    assert (r.processing["peak_smoothing"], r.processing["peak_smoothing_k"]) == (0.5, 0.5)

@@ -487,13 +487,18 @@ def _load_all(args) -> list:
 
 def _acquisition(data, args, f_range=None, k_range=None):
     """The acquisition of ``data`` with the command's push settings and f-k processing (an automatic
-    peak smoothing resolved for the ranges ``f_range``, ``k_range`` as a fit resolves it)."""
+    peak smoothing resolved for the ranges ``f_range``, ``k_range`` as a fit of the command's first
+    model resolves it)."""
     from .fitting import FitOptions
+    from .rheology import get_model
 
     proc = _processing(args) if hasattr(args, "raw") else {"taper": None, "peak_smoothing": 0.0}
     opts = FitOptions(**_push_kwargs(args), **proc)
     acq = opts.acquisition(data, 6.0)
-    return opts.processed(acq, f_range, k_range) if f_range is not None else acq
+    if f_range is None:
+        return acq
+    first = str(getattr(args, "model", "kv")).split(",")[0].strip()
+    return opts.processed(acq, f_range, k_range, len(get_model(first).parameters))
 
 
 def _push_kwargs(args) -> dict:
@@ -542,7 +547,7 @@ def cmd_fit(args) -> int:
         from .plots import fit_report
 
         r = results[0]
-        fit_report(r, datasets[0], _acquisition(datasets[0], args, r.f_range, r.k_range), args.plot)
+        fit_report(r, datasets[0], _acquisition(datasets[0], args).replace(**r.processing), args.plot)
     if args.json:
         print(json.dumps(summaries if args.batch else summaries[0]))
     else:

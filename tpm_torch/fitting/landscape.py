@@ -74,7 +74,7 @@ def landscape(
     items = as_datasets(data)
     acqs = [opts.acquisition(d, c_max) for d in items]
     choice = problem_ranges(items, acqs, opts)
-    acqs = [opts.processed(a, choice.f_range, choice.k_range) for a in acqs]
+    acqs = [opts.processed(a, choice.f_range, choice.k_range, len(mdl.parameters)) for a in acqs]
     total = torch.zeros(ga.numel(), dtype=DTYPE)
     for d, acq in zip(items, acqs):
         meas = twin_peaks(torch.as_tensor(d.v, dtype=DTYPE), acq, choice.f_range, choice.k_range)

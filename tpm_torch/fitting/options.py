@@ -10,7 +10,7 @@ from typing import Any
 from ..acquisition import Acquisition, positive
 from ..io import SWEData
 
-__all__ = ["FitOptions", "SPECTRUM_FIELDS", "UNCERTAINTY_METHODS", "auto_smoothing", "MAX_AUTO_SMOOTHING"]
+__all__ = ["FitOptions", "SPECTRUM_FIELDS", "UNCERTAINTY_METHODS", "auto_smoothing"]
 
 #: Acquisition fields that set the f-k processing; measured and simulated peaks share them.
 SPECTRUM_FIELDS = ("pad_factor", "nfft_x", "nfft_t", "df", "dk", "taper", "peak_smoothing", "peak_smoothing_k")
@@ -27,13 +27,19 @@ UNCERTAINTY_METHODS = ("curvature", "bootstrap", "none")
 _INITS = ("auto", "grid", "learned")
 
 
-#: the largest smoothing the automatic rule chooses, in native resolution cells
+#: the largest smoothing the automatic rule chooses, in native resolution cells (models of two
+#: parameters; models of more stop at :data:`MAX_AUTO_SMOOTHING_MANY`)
 MAX_AUTO_SMOOTHING = 1.0
+MAX_AUTO_SMOOTHING_MANY = 0.5
 #: the automatic smoothing is a multiple of this many cells
 AUTO_SMOOTHING_STEP = 0.25
+#: the automatic smoothing's std as a share of the lower end of the range, in cells
+AUTO_SMOOTHING_FRACTION = 0.5
 
 
-def auto_smoothing(acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float], dims: int):
+def auto_smoothing(
+    acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float], dims: int, n_params: int = 2
+) -> tuple[float, float]:
     """The peak smoothing of ``peak_smoothing="auto"``: (along f for f(k), along k for k(f)), in cells.
 
     * A 2D fit gets none. Its model cannot represent a finite push, so the simulated and measured
@@ -44,6 +50,9 @@ def auto_smoothing(acq: Acquisition, f_range: tuple[float, float], k_range: tupl
       reaches about two of its std from the peak; the peaks of a line lie at about the lower end of
       its range or above, so the smoothing never folds a peak onto its reflection at zero, where
       the lines of a short window (fewer than a few cells below the range) are set by the window.
+    * A model of more than two parameters (``n_params``) stops at :data:`MAX_AUTO_SMOOTHING_MANY`:
+      its third parameter (the Zener model's relaxed modulus, the fractional order) rests on the
+      band's low end, which more smoothing along both axes blurs (``docs/benchmarks/defaults.md``).
 
     Both are rounded down to a multiple of :data:`AUTO_SMOOTHING_STEP`, so that problems on one
     grid with nearby ranges share one processing (and one batched simulation).
@@ -52,9 +61,10 @@ def auto_smoothing(acq: Acquisition, f_range: tuple[float, float], k_range: tupl
         return 0.0, 0.0
     f_cell = 1.0 / (acq.nt * acq.dt)
     k_cell = 2 * math.pi / (acq.nx * acq.dx)
+    top = MAX_AUTO_SMOOTHING if n_params <= 2 else MAX_AUTO_SMOOTHING_MANY
 
     def rule(lo_cells: float) -> float:
-        s = min(MAX_AUTO_SMOOTHING, 0.5 * lo_cells)
+        s = min(top, AUTO_SMOOTHING_FRACTION * lo_cells)
         return AUTO_SMOOTHING_STEP * math.floor(s / AUTO_SMOOTHING_STEP + 1e-9)
 
     return rule(f_range[0] / f_cell), rule(k_range[0] / k_cell)
@@ -243,11 +253,14 @@ class FitOptions:
             out["peak_smoothing"], out["peak_smoothing_k"] = 0.0, None
         return out
 
-    def processed(self, acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float]) -> Acquisition:
-        """``acq`` with the peak smoothing of these ranges (see :func:`auto_smoothing`)."""
+    def processed(
+        self, acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float], n_params: int = 2
+    ) -> Acquisition:
+        """``acq`` with the peak smoothing of these ranges for a model of ``n_params`` parameters
+        (see :func:`auto_smoothing`)."""
         if self.peak_smoothing != "auto":
             return acq
-        s_f, s_k = auto_smoothing(acq, f_range, k_range, self.dims)
+        s_f, s_k = auto_smoothing(acq, f_range, k_range, self.dims, n_params)
         return acq.replace(peak_smoothing=s_f, peak_smoothing_k=s_k)
 
     def push_length(self, index: int = 0) -> float | None:

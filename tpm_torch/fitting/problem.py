@@ -195,7 +195,8 @@ def build_objective(
     c_max = wave_speed_needed(model, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
     acqs = [[options.acquisition(d, c_max, i) for d in datasets] for i, datasets in enumerate(problems)]
     choices = [problem_ranges(datasets, a, options, i) for i, (datasets, a) in enumerate(zip(problems, acqs))]
-    acqs = [[options.processed(a, c.f_range, c.k_range) for a in row] for row, c in zip(acqs, choices)]
+    n_p = len(model.parameters)
+    acqs = [[options.processed(a, c.f_range, c.k_range, n_p) for a in row] for row, c in zip(acqs, choices)]
     groups: dict[tuple, dict] = {}
     for pi, datasets in enumerate(problems):
         for slot, d in enumerate(datasets):
