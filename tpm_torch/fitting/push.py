@@ -39,6 +39,7 @@ from ..io import SWEData
 from ..rheology import RheologyModel, get_model
 from .options import FitOptions
 from .result import FitResult, normal_interval
+from .starts import per_problem_estimate
 
 __all__ = ["SIGMA_Z_GRID", "fit_unknown_push"]
 
@@ -65,32 +66,15 @@ def _prior_penalty(problems: list[list[SWEData]], mdl: RheologyModel, options: F
         "density": options.density,
     }
     flat = [d for ds in problems for d in ds]
+    owner = torch.tensor([i for i, ds in enumerate(problems) for _ in ds])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # an invalid estimate only drops the penalty
         out = prior.predict_data(flat, push, push_sigma_z_known=False)
-    theta = np.stack(
-        [np.log(out.params[q.name].numpy()) if q.log else out.params[q.name].numpy() for q in mdl.parameters], -1
-    )
-    sd = np.stack(
-        [
-            (out.std[q.name] / out.params[q.name]).numpy() if q.log else out.std[q.name].numpy()
-            for q in mdl.parameters
-        ],
-        -1,
-    ).clip(1e-6)
-    valid = out.valid.numpy()
-    mu, sigma, i = [], [], 0
-    for ds in problems:
-        rows = slice(i, i + len(ds))
-        i += len(ds)
-        if not valid[rows].all():
-            mu.append(np.zeros(len(mdl.parameters)))
-            sigma.append(np.full(len(mdl.parameters), np.inf))
-            continue
-        w = 1.0 / sd[rows] ** 2
-        mu.append((w * theta[rows]).sum(0) / w.sum(0))
-        sigma.append(w.sum(0) ** -0.5)
-    return np.array(mu), np.array(sigma)
+    mu, sigma, ok = per_problem_estimate(out, mdl, owner, len(problems))
+    # outside the prior's domain: no penalty (a zero mean with an infinite sigma)
+    mu = torch.where(ok[:, None], mu, torch.zeros_like(mu))
+    sigma = torch.where(ok[:, None], sigma, torch.full_like(sigma, math.inf))
+    return mu.numpy(), sigma.numpy()
 
 
 def _theta(mdl: RheologyModel, params: dict) -> np.ndarray:

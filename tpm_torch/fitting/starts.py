@@ -14,7 +14,16 @@ from ..rheology import RheologyModel
 from .options import FitOptions
 from .problem import DTYPE, Objective
 
-__all__ = ["grid_u", "grid_losses", "distinct_starts", "starts", "resolve_init", "theta_of_u", "u_of_theta"]
+__all__ = [
+    "grid_u",
+    "grid_losses",
+    "distinct_starts",
+    "starts",
+    "resolve_init",
+    "theta_of_u",
+    "u_of_theta",
+    "per_problem_estimate",
+]
 
 _GRID_POINTS = {1: 24, 2: 12, 3: 6, 4: 4}
 
@@ -163,18 +172,8 @@ def _learned_starts(
     # the fit's own push model is told to the prior (a 2D fit: a line push), so the start aims at the
     # minimum of the objective being solved, also where a 2D model is fitted to finite-push data
     out = prior.predict_data(flat, push, push_sigma_z_known=True)
-    est, spread, valid = out.params, out.std, out.valid
-    # per dataset: search coordinates theta and their sigmas (delta method for log parameters)
-    theta = torch.stack([torch.log(est[q.name]) if q.log else est[q.name] for q in mdl.parameters], -1)
-    sd = torch.stack([spread[q.name] / est[q.name] if q.log else spread[q.name] for q in mdl.parameters], -1).clamp_min(
-        1e-6
-    )
-    w = 1.0 / sd**2
     b, p = obj.n, len(mdl.parameters)
-    num = torch.zeros(b, p, dtype=DTYPE).index_add_(0, owner, w * theta)
-    den = torch.zeros(b, p, dtype=DTYPE).index_add_(0, owner, w)
-    theta_b, sd_b = num / den, den.rsqrt()
-    ok = torch.ones(b, dtype=torch.bool).index_put_((owner[~valid],), torch.tensor(False))
+    theta_b, sd_b, ok = per_problem_estimate(out, mdl, owner, b)
     n_s = options.n_starts or 1
     offsets = _offsets(p, n_s)  # [S, P]
     u0 = torch.stack([u_of_theta(mdl, bnd, theta_b + o * sd_b) for o in offsets], 1)  # [B, S, P]
@@ -190,6 +189,22 @@ def _learned_starts(
         slot = torch.arange(size)[None, :]
         used = torch.where(ok[:, None], slot < n_s, slot < n_g)
     return u0, ["learned" if bool(v) else "grid" for v in ok], used
+
+
+def per_problem_estimate(out, mdl: RheologyModel, owner: Tensor, n_problems: int) -> tuple[Tensor, Tensor, Tensor]:
+    """A prior's estimates of datasets (a :class:`tpm_torch.prior.PriorEstimate`) as each problem's
+    search coordinates theta [B, P] and their sigmas [B, P] (delta method for log parameters;
+    inverse-variance means over the problem's datasets, ``owner`` [n] the problem of each), and
+    whether every dataset of the problem was valid [B]."""
+    est, spread = out.params, out.std
+    theta = torch.stack([torch.log(est[q.name]) if q.log else est[q.name] for q in mdl.parameters], -1)
+    sd = torch.stack([spread[q.name] / est[q.name] if q.log else spread[q.name] for q in mdl.parameters], -1)
+    w = 1.0 / sd.clamp_min(1e-6) ** 2
+    p = len(mdl.parameters)
+    num = torch.zeros(n_problems, p, dtype=DTYPE).index_add_(0, owner, w * theta.to(DTYPE))
+    den = torch.zeros(n_problems, p, dtype=DTYPE).index_add_(0, owner, w.to(DTYPE))
+    ok = torch.ones(n_problems, dtype=torch.bool).index_put_((owner[~out.valid],), torch.tensor(False))
+    return num / den, den.rsqrt(), ok
 
 
 def _pad(u0: Tensor, size: int) -> Tensor:
