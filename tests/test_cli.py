@@ -237,10 +237,10 @@ def test_processing_flags_reach_the_fit(phantom, tmp_path, capsys):
     assert proc["raw"] == proc["default"] == proc["auto"]
     assert proc["taper"]["taper"] == "tukey" and proc["taper"]["peak_smoothing"] == 1.0
     # a 3D fit: half the lower end of each range in native cells (paper grid: 66.7 Hz, 209.4 rad/m),
-    # at most one cell, in quarter cells
+    # at most one cell, in eighths of a cell
     f_lo, k_lo = out["default_3d"]["ranges"]["f"][0], out["default_3d"]["ranges"]["k"][0]
-    want_f = math.floor(4 * min(1.0, 0.5 * f_lo * 150 * 1e-4) + 1e-9) / 4
-    want_k = math.floor(4 * min(1.0, 0.5 * k_lo * 120 * 0.25e-3 / (2 * math.pi)) + 1e-9) / 4
+    want_f = math.floor(8 * min(1.0, 0.5 * f_lo * 150 * 1e-4) + 1e-9) / 8
+    want_k = math.floor(8 * min(1.0, 0.5 * k_lo * 120 * 0.25e-3 / (2 * math.pi)) + 1e-9) / 8
     assert proc["default_3d"]["peak_smoothing"] == want_f and proc["default_3d"]["peak_smoothing_k"] == want_k
     assert want_f > 0 or want_k > 0
     assert out["default"]["ranges"]["how"].startswith("one acquisition")

@@ -29,9 +29,9 @@ def _data(acq, dims=2, noise=None, seed=0, **params):
 
 def test_auto_smoothing_rule_on_three_windows():
     paper = Acquisition.paper()  # cells 66.67 Hz and 209.4 rad/m
-    # half the lower end in cells (1.5 and 2.39), at most one cell, in quarter cells
+    # half the lower end in cells (1.5 and 2.39; 1.5 and 1.43), at most one cell, in eighths of a cell
     assert auto_smoothing(paper, *WIDE, dims=3) == (0.75, 1.0)
-    assert auto_smoothing(paper, *NARROW, dims=3) == (0.75, 0.5)
+    assert auto_smoothing(paper, *NARROW, dims=3) == (0.75, 0.625)
     # ex vivo window: cells 104.2 Hz and 997 rad/m; ranges from 20 Hz and 100 rad/m: no smoothing
     ex_vivo = Acquisition.from_grid(4e-3, 0.3e-3, 21, 0.535e-3, 0.24e-3, 40)
     assert auto_smoothing(ex_vivo, (20.0, 200.0), (100.0, 1200.0), dims=3) == (0.0, 0.0)
@@ -166,7 +166,7 @@ def test_unknown_push_length_is_estimated_from_noise_free_3d_data():
 def test_models_of_three_parameters_stop_at_half_a_cell():
     paper = Acquisition.paper()
     assert auto_smoothing(paper, *WIDE, dims=3, n_params=3) == (0.5, 0.5)
-    assert auto_smoothing(paper, (30.0, 500.0), WIDE[1], dims=3, n_params=3) == (0.0, 0.5)
+    assert auto_smoothing(paper, (30.0, 500.0), WIDE[1], dims=3, n_params=3) == (0.125, 0.5)
     acq = Acquisition.paper(push_sigma_z=5e-3)
     p = {"G0": torch.tensor([3000.0]), "Ginf": torch.tensor([2000.0]), "beta": torch.tensor([2000.0])}
     v = simulate("zener", p, acq, dims=3)[0].double().numpy()

@@ -32,7 +32,7 @@ _INITS = ("auto", "grid", "learned")
 MAX_AUTO_SMOOTHING = 1.0
 MAX_AUTO_SMOOTHING_MANY = 0.5
 #: the automatic smoothing is a multiple of this many cells
-AUTO_SMOOTHING_STEP = 0.25
+AUTO_SMOOTHING_STEP = 0.125
 #: the automatic smoothing's std as a share of the lower end of the range, in cells
 AUTO_SMOOTHING_FRACTION = 0.5
 
