@@ -52,31 +52,55 @@ def rows() -> dict[str, dict]:
     out = {}
     for tau in (0.1, 0.3, 0.5, 0.7, 1.0):
         out[f"paper grid, tau {tau:g} ms, 2D fit"] = dict(
-            acq=_paper(), model=KV, params={"G0": 2000.0, "tau": tau * 1e-3}, dims=2, hand=WIDE if tau <= 0.5 else NARROW
+            acq=_paper(),
+            model=KV,
+            params={"G0": 2000.0, "tau": tau * 1e-3},
+            dims=2,
+            hand=WIDE if tau <= 0.5 else NARROW,
         )
     for tau in (0.3, 0.7):
         out[f"paper grid, tau {tau:g} ms, 3D fit"] = dict(
-            acq=_paper(), model=KV, params={"G0": 2000.0, "tau": tau * 1e-3}, dims=3, hand=WIDE if tau <= 0.5 else NARROW
+            acq=_paper(),
+            model=KV,
+            params={"G0": 2000.0, "tau": tau * 1e-3},
+            dims=3,
+            hand=WIDE if tau <= 0.5 else NARROW,
         )
     out["ex vivo 21 x 40, 3 replicates, joint 3D fit"] = dict(
-        acq=_grid(EX_VIVO), model=KV, params={"G0": 2000.0, "tau": 0.5e-3}, dims=3, replicates=3,
+        acq=_grid(EX_VIVO),
+        model=KV,
+        params={"G0": 2000.0, "tau": 0.5e-3},
+        dims=3,
+        replicates=3,
         hand=((20.0, 200.0), (100.0, 1200.0)),
     )
     for name, g in (("in vivo 21 x 60", IN_VIVO_SMALL), ("in vivo 51 x 201", IN_VIVO)):
         out[f"{name}, noise 0.30 / 0.02, 3D fit"] = dict(
-            acq=_grid(g), model=KV, params={"G0": 2000.0, "tau": 0.5e-3}, dims=3, noise=(0.30, 0.02),
+            acq=_grid(g),
+            model=KV,
+            params={"G0": 2000.0, "tau": 0.5e-3},
+            dims=3,
+            noise=(0.30, 0.02),
             hand=((60.0, 170.0), (300.0, 800.0)),
         )
-    out["spring-pot (alpha 0.4), 2D fit"] = dict(acq=_paper(), model="springpot", params={"G0": 2000.0, "alpha": 0.4}, dims=2, hand=WIDE)
-    out["spring-pot (alpha 0.4), 3D fit"] = dict(acq=_paper(), model="springpot", params={"G0": 2000.0, "alpha": 0.4}, dims=3, hand=WIDE)
+    out["spring-pot (alpha 0.4), 2D fit"] = dict(
+        acq=_paper(), model="springpot", params={"G0": 2000.0, "alpha": 0.4}, dims=2, hand=WIDE
+    )
+    out["spring-pot (alpha 0.4), 3D fit"] = dict(
+        acq=_paper(), model="springpot", params={"G0": 2000.0, "alpha": 0.4}, dims=3, hand=WIDE
+    )
     zener = {"G0": 3000.0, "Ginf": 2000.0, "beta": 2000.0}
     out["Zener, 2D fit"] = dict(acq=_paper(), model="zener", params=zener, dims=2, hand=WIDE)
     out["Zener, 3D fit"] = dict(acq=_paper(), model="zener", params=zener, dims=3, hand=WIDE)
-    out["Maxwell (tau 3 ms), 3D fit"] = dict(acq=_paper(), model="maxwell", params={"G0": 2000.0, "tau": 3e-3}, dims=3, hand=WIDE)
+    out["Maxwell (tau 3 ms), 3D fit"] = dict(
+        acq=_paper(), model="maxwell", params={"G0": 2000.0, "tau": 3e-3}, dims=3, hand=WIDE
+    )
     out["fractional KV (tau 0.4 ms, alpha 0.6), 3D fit"] = dict(
         acq=_paper(), model="fkv", params={"G0": 2000.0, "tau": 4e-4, "alpha": 0.6}, dims=3, hand=WIDE
     )
-    out["stiff, G0 10 kPa, tau 0.3 ms, 3D fit"] = dict(acq=_paper(), model=KV, params={"G0": 10000.0, "tau": 0.3e-3}, dims=3, hand=WIDE)
+    out["stiff, G0 10 kPa, tau 0.3 ms, 3D fit"] = dict(
+        acq=_paper(), model=KV, params={"G0": 10000.0, "tau": 0.3e-3}, dims=3, hand=WIDE
+    )
     out["tracker-like white noise (4.2 % of the peak), 3D fit"] = dict(
         acq=_paper(), model=KV, params={"G0": 2000.0, "tau": 0.5e-3}, dims=3, noise=(0.0, 0.042), hand=WIDE
     )
@@ -169,7 +193,7 @@ def section_push(draws: int, seed: int) -> None:
     print(
         "Paper grid, 3D data (Kelvin-Voigt, G0 2 kPa), the axial push std not told to the fit; errors "
         "G0 / tau in %. 2D fit: the default fit (a line push). Prior: the learned prior's estimate with "
-        "the length unknown. Unknown: `push_sigma_z=\"unknown\"`, with the fitted sigma_z. Known: the 3D "
+        'the length unknown. Unknown: `push_sigma_z="unknown"`, with the fitted sigma_z. Known: the 3D '
         "fit told the true length (the reference). Automatic ranges and the default processing "
         "throughout.\n"
     )
@@ -191,7 +215,7 @@ def section_push(draws: int, seed: int) -> None:
                 t_u = time.perf_counter() - t0
                 rk = tpm.fit(d, "kv", dims=3, push_sigma_z=sz, uncertainty="none")
 
-            def pair(g0, t):
+            def pair(g0, t, tau=tau):
                 return f"{_pct(g0, 2000.0):+.1f} / {_pct(t, tau):+.1f}"
 
             e_u = np.abs([_pct(ru.params["G0"], 2000.0), _pct(ru.params["tau"], tau)])
@@ -218,8 +242,13 @@ def section_push(draws: int, seed: int) -> None:
     means = []
     for k, (sz, tau) in enumerate(((2e-3, 0.3e-3), (2e-3, 1.0e-3), (5e-3, 0.5e-3), (10e-3, 0.3e-3), (10e-3, 0.7e-3))):
         acq = Acquisition.paper(push_sigma_z=sz, max_wave_speed=10.0)
-        p = {"G0": torch.full((draws,), 2000.0, dtype=torch.float64), "tau": torch.full((draws,), tau, dtype=torch.float64)}
-        v = add_noise(simulate("kv", p, acq, dims=3), 0.30, 0.007, generator=torch.Generator().manual_seed(seed + 77 + k))
+        p = {
+            "G0": torch.full((draws,), 2000.0, dtype=torch.float64),
+            "tau": torch.full((draws,), tau, dtype=torch.float64),
+        }
+        v = add_noise(
+            simulate("kv", p, acq, dims=3), 0.30, 0.007, generator=torch.Generator().manual_seed(seed + 77 + k)
+        )
         ds = [SWEData(v[i].numpy(), acq.x_array(), acq.t_array()) for i in range(draws)]
         truth = {"G0": 2000.0, "tau": tau}
         with warnings.catch_warnings():
@@ -229,12 +258,13 @@ def section_push(draws: int, seed: int) -> None:
             ru = tpm.fit_batch(ds, "kv", push_sigma_z="unknown")
             rk = tpm.fit_batch(ds, "kv", dims=3, push_sigma_z=sz)
 
-        def mean_abs(rs) -> np.ndarray:
+        def mean_abs(rs, truth=truth) -> np.ndarray:
             return np.mean([[abs(_pct(r.params[n], truth[n])) for n in truth] for r in rs], 0)
 
-        def coverage(rs) -> str:
+        def coverage(rs, truth=truth) -> str:
             return " / ".join(
-                f"{100 * np.mean([r.interval95[n][0] <= truth[n] <= r.interval95[n][1] for r in rs]):.0f}" for n in truth
+                f"{100 * np.mean([r.interval95[n][0] <= truth[n] <= r.interval95[n][1] for r in rs]):.0f}"
+                for n in truth
             )
 
         e_p = np.mean([[abs(_pct(float(est.params[n][i]), truth[n])) for n in truth] for i in range(draws)], 0)
@@ -243,10 +273,11 @@ def section_push(draws: int, seed: int) -> None:
         sz_fit = np.median([r.push["sigma_z"] for r in ru]) * 1e3
         sz_x = np.median([math.exp(r.push["sigma_z_log_std"]) for r in ru])
         print(
-            f"| {sz * 1e3:g} | {tau * 1e3:g} | " + " | ".join(
-                " / ".join(f"{x:.1f}" for x in e) for e in (mean_abs(r2), e_p, e_u)
-            ) + f" | {coverage(ru)} % | {sz_fit:.1f} (x/ {sz_x:.2f}) | "
-            + " / ".join(f"{x:.1f}" for x in mean_abs(rk)) + f" | {coverage(rk)} % |",
+            f"| {sz * 1e3:g} | {tau * 1e3:g} | "
+            + " | ".join(" / ".join(f"{x:.1f}" for x in e) for e in (mean_abs(r2), e_p, e_u))
+            + f" | {coverage(ru)} % | {sz_fit:.1f} (x/ {sz_x:.2f}) | "
+            + " / ".join(f"{x:.1f}" for x in mean_abs(rk))
+            + f" | {coverage(rk)} % |",
             flush=True,
         )
     m = np.max(means, 0)
@@ -275,9 +306,9 @@ def section_processing(args) -> None:
     print(
         f"Each cell: mean absolute error in % over {args.draws} noise draws ± its standard error, one "
         "value per parameter in the model's order (kv, Maxwell: G0 / tau; spring-pot: G0 / alpha; Zener: G0 / "
-        "Ginf / beta; fractional KV: G0 / tau / alpha). Data: 3D model, axial push std 5 mm, noise 0.30 / 0.007 unless the row says "
-        "otherwise. default - raw: the mean difference of absolute errors (points) on the same draws; "
-        "holds: at most +0.5 point or one standard error of that difference.\n"
+        "Ginf / beta; fractional KV: G0 / tau / alpha). Data: 3D model, axial push std 5 mm, noise 0.30 / 0.007 "
+        "unless the row says otherwise. default - raw: the mean difference of absolute errors (points) on the "
+        "same draws; holds: at most +0.5 point or one standard error of that difference.\n"
     )
     table = rows()
     names = [n for n in table if not args.only or any(w.lower() in n.lower() for w in args.only)]

@@ -80,6 +80,9 @@ class Acquisition:
     push_sigma_z : float or None
         Axial Gaussian standard deviation of the push, m; ``None`` is an infinitely long push
         (only the 2D model is possible then).
+    line_depth : float
+        Axial offset of the tracking line from the push's centre (its focus), m (3D model only;
+        the 2D model's field does not depend on depth). 0 (default): the line through the focus.
     density : float
         Mass density rho, kg/m^3.
     pad_factor : float
@@ -112,6 +115,7 @@ class Acquisition:
     push_duration: float = 400e-6
     push_sigma: float = 0.3e-3
     push_sigma_z: float | None = None
+    line_depth: float = 0.0
     density: float = 1000.0
     pad_factor: float = 4.0
     nfft_x: int | None = None
@@ -149,6 +153,10 @@ class Acquisition:
         positive(self.push_sigma, "push_sigma", "m", upper=0.05)
         if self.push_sigma_z is not None:
             positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)
+        if not (isinstance(self.line_depth, (int, float)) and math.isfinite(self.line_depth)):
+            raise ValueError(f"line_depth must be a finite offset in m; got {self.line_depth!r}")
+        if abs(self.line_depth) > 0.2:
+            raise ValueError(f"line_depth = {self.line_depth:.6g} m is implausibly large (> 0.2 m); check units")
         positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
         positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
         if not (self.pad_factor >= 1.0):

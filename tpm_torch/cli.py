@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .track_cli import add_track_parser, add_tracking_args, cmd_track, tracked
+
 __all__ = ["main", "build_parser"]
 
 
@@ -212,11 +214,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "fit", parents=[common], help="fit rheology parameters to x-t data (several files = one joint fit)"
     )
-    p.add_argument("files", nargs="+", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
+    p.add_argument("files", nargs="*", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
+    p.add_argument("--iq", metavar="IQFILE", help="track beamformed IQ first (see tpm track) and fit its velocity")
     p.add_argument("--model", default="kv", help="rheology model, or a comma-separated list to select one (lowest BIC)")
     _add_ranges(p)
     _add_push(p, unknown=True)
     _add_data(p)
+    add_tracking_args(p)
     p.add_argument("--init", default="auto", choices=("auto", "grid", "learned"))
     _add_processing(p)
     p.add_argument("--max-iter", type=int, default=60, help="L-BFGS iterations per run")
@@ -296,6 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_push(p)
     _add_data(p)
     p.add_argument("--json", action="store_true")
+
+    add_track_parser(sub, common)
 
     p = sub.add_parser("predict", parents=[common], help="learned-prior estimates (no fit), one per file")
     p.add_argument("files", nargs="+", help=".npz, .mat or .h5 files with v [nx, nt], x [nx], t [nt]")
@@ -381,9 +387,13 @@ def cmd_predict(args) -> int:
         est = prior.predict(data.v, acq, push_sigma_z_known=known)
         extra = {}
         if args.f_range or args.k_range:
+            from .fitting import FitOptions
             from .fitting.ranges import auto_ranges
 
-            taper = _processing(args)["taper"]
+            # the ranges of the fit this push implies: 3D for a finite (or unknown) push, else 2D
+            finite = args.push_sigma_z != "line"
+            like = FitOptions(dims=3 if finite else 2, push_sigma_z=sigma_z or 5e-3, **_processing(args))
+            taper = like.range_taper()
             choice = auto_ranges([data.v], acq.replace(taper=taper), bool(args.f_range), bool(args.k_range))
             extra["ranges"] = {
                 **({"f": list(choice.f_range)} if args.f_range else {}),
@@ -515,7 +525,15 @@ def cmd_fit(args) -> int:
     from .fitting import fit, fit_batch
     from .io import save_json
 
-    datasets = _load_all(args)
+    if args.iq:
+        if args.files:
+            raise CLIError("give either data files or --iq IQFILE, not both")
+        datasets = [tracked(args, args.iq, args.push_duration)[0]]
+        args.files = [args.iq]
+    elif not args.files:
+        raise CLIError("no data: give one or more x-t files, or --iq IQFILE")
+    else:
+        datasets = _load_all(args)
     if args.max_iter < 1:
         raise CLIError(f"--max-iter must be >= 1; got {args.max_iter}")
     if args.bootstrap and args.bootstrap < 2:
@@ -777,13 +795,27 @@ def cmd_plot(args) -> int:
         axes[4].axis("off")
     if result and result.get("candidates"):
         plot_candidate_moduli(result["candidates"], (max(1.0, f_range[0]), f_range[1]), result.get("model"), axes[5])
-    else:
+    elif not _plot_bmode(args.file, axes[5]):
         axes[5].axis("off")
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
     plt.close(fig)
     print(f"wrote {args.out}")
     return 0
+
+
+def _plot_bmode(path: str, ax) -> bool:
+    """The B-mode a tracked file (tpm track ... --out v.npz) keeps, with its depth strip; False without one."""
+    if not str(path).lower().endswith(".npz"):
+        return False
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+        if "bmode" not in z.files:
+            return False
+        bmode, bz, bx, strip = (np.asarray(z[k]) for k in ("bmode", "bmode_z", "bmode_x", "strip"))
+    from .plots import plot_bmode
+
+    plot_bmode(bmode, bz, bx, strip, ax=ax)
+    return True
 
 
 def cmd_demo(args) -> int:
@@ -872,6 +904,7 @@ COMMANDS = {
     "generate": cmd_generate,
     "predict": cmd_predict,
     "moduli": cmd_moduli,
+    "track": cmd_track,
 }
 
 

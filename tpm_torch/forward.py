@@ -134,7 +134,7 @@ def wavenumber_grid(acq: Acquisition, dims: int = 2, refine: float = 1.0) -> Qua
     reach = acq.x_max + c_t + 4 * acq.push_sigma
     k_max = _SPECTRUM_CUTOFF / acq.push_sigma
     if dims == 3:
-        reach += min(4 * acq.push_sigma_z, c_t)
+        reach += min(4 * acq.push_sigma_z, c_t) + abs(acq.line_depth)
         k_max = math.hypot(k_max, _SPECTRUM_CUTOFF / acq.push_sigma_z)
     dk = 2 * math.pi / (_IMAGE_SAFETY * reach) / refine
     n = int(math.ceil(k_max * math.sqrt(refine) / dk))
@@ -146,10 +146,11 @@ def gl_nodes(acq: Acquisition) -> int:
     """Gauss-Legendre nodes of the 3D kernel's kz integral for ``acq``.
 
     The integrand's fastest oscillation is J0(k_r x): over kz in [0, kz_max] its phase turns by
-    at most x_max kz_max, and the rule's nodes grow with that phase (16 to 160; agreement with 256
-    nodes to ~1e-14 from 1.5 to 20 mm axial stds, tested).
+    at most x_max kz_max (and the cos(kz z) of a line at depth z by z kz_max more), and the rule's
+    nodes grow with that phase (16 to 160; agreement with 256 nodes to ~1e-14 from 1.5 to 20 mm
+    axial stds, tested).
     """
-    phase = abs(acq.x_max) * _SPECTRUM_CUTOFF / acq.push_sigma_z
+    phase = (abs(acq.x_max) + abs(acq.line_depth)) * _SPECTRUM_CUTOFF / acq.push_sigma_z
     return int(min(160, max(16, math.ceil(0.5 * phase) + 12)))
 
 
@@ -171,7 +172,8 @@ def radial_kernel(acq: Acquisition, quad: Quadrature, n_nodes: int | None = None
     kz = 0.5 * (nodes[:, None] + 1.0) * upper[None, :]  # [ng, nk]
     wz = 0.5 * weights[:, None] * upper[None, :]
     kr = np.sqrt(np.clip(quad.kappa[None, :] ** 2 - kz**2, 0.0, None))
-    fz = math.sqrt(2 * math.pi) * sz * np.exp(-0.5 * (kz * sz) ** 2)
+    # the line at depth z off the push centre: the even kz integrand's e^{i kz z} is cos(kz z)
+    fz = math.sqrt(2 * math.pi) * sz * np.exp(-0.5 * (kz * sz) ** 2) * np.cos(kz * acq.line_depth)
     f2 = 2 * math.pi * s2 * np.exp(-0.5 * (kr**2) * s2)
     inner = wz * fz * f2  # [ng, nk]
     # rows of x a block at a time: the Bessel table [rows, nodes, nk] stays small

@@ -23,6 +23,7 @@ __all__ = [
     "plot_moduli",
     "plot_candidate_moduli",
     "fit_report",
+    "plot_bmode",
 ]
 
 
@@ -49,6 +50,23 @@ def plot_xt(v, acq: Acquisition, ax=None, title: str = "particle velocity"):
     ax.set_ylabel("x (mm)")
     ax.set_title(title)
     ax.figure.colorbar(im, ax=ax, label="v (m/s)")
+    return ax
+
+
+def plot_bmode(bmode, z, x, strip=None, ax=None, title: str = "B-mode (reference frame)"):
+    """B-mode [depth, lines] in dB (x, z in mm) with the tracked depth strip (m) drawn."""
+    ax = _axes(ax)
+    b = _np(bmode)
+    ext = [float(x[0]) * 1e3, float(x[-1]) * 1e3, float(z[-1]) * 1e3, float(z[0]) * 1e3]
+    im = ax.imshow(b, aspect="auto", extent=ext, cmap="gray", vmin=float(b.min()), vmax=0.0)
+    if strip is not None:
+        for edge in strip:
+            ax.axhline(float(edge) * 1e3, color="tab:orange", lw=1.2)
+        ax.text(ext[0], float(strip[0]) * 1e3, " tracked strip", color="tab:orange", va="bottom", fontsize=8)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("depth (mm)")
+    ax.set_title(title)
+    ax.figure.colorbar(im, ax=ax, label="dB")
     return ax
 
 

@@ -269,6 +269,15 @@ class FitOptions:
             return self.push_sigma_z[index]
         return None if self.push_sigma_z == "unknown" else self.push_sigma_z
 
+    def range_taper(self) -> str | None:
+        """The window under which automatic ranges judge the data's lines: Tukey for the default
+        processing of a 3D fit (its lower side lobes leave the ridge's reliable band clearer; the
+        fit itself runs unwindowed), else the fit's own taper (a 2D fit's default, the raw
+        processing, judges the raw spectrum)."""
+        if self.peak_smoothing == "auto" and self.dims == 3:
+            return "tukey"
+        return self.taper
+
     def acquisition(self, data: SWEData, max_wave_speed: float, index: int = 0) -> Acquisition:
         """The acquisition of ``data`` (of problem ``index``) with this push, density and processing
         (an automatic smoothing not yet resolved; see :meth:`processed`)."""

@@ -244,7 +244,11 @@ def problem_ranges(datasets: list[SWEData], acqs: list, options: FitOptions, ind
     by_grid: dict[tuple, list[int]] = {}
     for i, a in enumerate(acqs):
         by_grid.setdefault(a.key(), []).append(i)
-    picks = [auto_ranges([datasets[i].v for i in idx], acqs[idx[0]], need_f, need_k) for idx in by_grid.values()]
+    taper = options.range_taper()
+    picks = [
+        auto_ranges([datasets[i].v for i in idx], acqs[idx[0]].replace(taper=taper), need_f, need_k)
+        for idx in by_grid.values()
+    ]
 
     def merge(rngs):
         lo, hi = max(r[0] for r in rngs), min(r[1] for r in rngs)

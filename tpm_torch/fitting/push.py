@@ -169,6 +169,7 @@ def fit_unknown_push(
         j = int(np.argmin(score))
         plans.append((fits, score, theta, j, n, penalty is not None and np.isfinite(penalty[1][i]).all()))
         starts.append(math.exp(_vertex(logs, score, j)))
+
     def score_of(i: int, r: FitResult) -> float:
         fits, score, theta, j, n, with_prior = plans[i]
         out = n * math.log(max(r.fun, 1e-300) ** 2)
