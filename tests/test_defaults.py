@@ -172,3 +172,20 @@ def test_models_of_three_parameters_stop_at_half_a_cell():
     v = simulate("zener", p, acq, dims=3)[0].double().numpy()
     r = fit(SWEData(v, acq.x_array(), acq.t_array()), "zener", *WIDE, dims=3, push_sigma_z=5e-3, uncertainty="none")
     assert (r.processing["peak_smoothing"], r.processing["peak_smoothing_k"]) == (0.5, 0.5)
+
+
+def test_curves_that_miss_each_other_are_a_poor_match():
+    from tpm_torch.fitting.quality import POOR_RIDGE, assess_quality, ridge_mismatch
+    from tpm_torch.peaks import TwinPeaks
+
+    f = torch.linspace(90.0, 180.0, 10, dtype=torch.float64)
+    k = torch.linspace(400.0, 900.0, 12, dtype=torch.float64)
+    # one ridge at 1.4 m/s: k(f) = 2 pi f / c, f(k) = c k / 2 pi
+    one = TwinPeaks(k, 1.4 * k / (2 * math.pi), f, 2 * math.pi * f / 1.4)
+    assert ridge_mismatch(one) == 1.0
+    # a k range in the noise, 7x above the wavenumbers where the k(f) peaks are
+    far = TwinPeaks(k * 8, torch.rand(12, dtype=torch.float64) * 900 + 50, f, 2 * math.pi * f / 1.4)
+    assert ridge_mismatch(far) > POOR_RIDGE
+    q = assess_quality([far], [far], 0.01, [0.9])
+    assert q["poor"] and any("do not trace one wave's ridge" in n for n in q["notes"])
+    assert not assess_quality([one], [one], 0.01, [0.9])["poor"]

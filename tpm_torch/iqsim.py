@@ -234,38 +234,45 @@ def _interp2(u: np.ndarray, zf: np.ndarray, xf: np.ndarray, zq: np.ndarray, xq: 
     )
 
 
-def _image(us, xs, zs, amp, x, z, f0, fc, c, sigma_x, sigma_z, chunk: int = 2048, frames: int = 16) -> torch.Tensor:
+def _image(us, xs, zs, amp, x, z, f0, fc, c, sigma_x, sigma_z, chunk: int = 4096, frames: int = 16) -> torch.Tensor:
     """IQ [frames, depth, lines] of scatterers at (xs, zs + us[frame]) with amplitudes ``amp``.
 
     Each scatterer reaches the samples within 3.5 std of its pulse and beam (a displacement of
-    micrometres never moves that footprint); the carrier phase is taken in float64 (it is hundreds
-    of radians) and the sums in complex128.
+    micrometres never moves that footprint), summed on a canvas padded so that every footprint
+    lies on it; the carrier phase is taken in float64 (it is hundreds of radians), the sums in
+    complex64.
     """
     n_f, n_z, n_l = us.shape[0], z.size, x.size
     dz, dx = float(z[1] - z[0]), float(x[1] - x[0])
     reach_z = int(math.ceil(3.5 * sigma_z / dz)) + 1
     reach_x = int(math.ceil(3.5 * sigma_x / dx)) + 1
+    iz0 = torch.round((zs - z[0]) / dz).long()
+    ix0 = torch.round((xs - x[0]) / dx).long()
+    pz = max(0, -int(iz0.min()) + reach_z) if zs.numel() else reach_z
+    px = max(0, -int(ix0.min()) + reach_x) if xs.numel() else reach_x
+    h = max(n_z, int(iz0.max()) + reach_z + 1) + pz
+    w = max(n_l, int(ix0.max()) + reach_x + 1) + px
     oz = torch.arange(-reach_z, reach_z + 1)
     ox = torch.arange(-reach_x, reach_x + 1)
-    out = torch.zeros(n_f, n_z * n_l, dtype=torch.complex128)
+    out = torch.zeros(n_f, h * w, dtype=torch.complex64)
     k = 4 * math.pi * fc / c
     for a in range(0, xs.numel(), chunk):
         s = slice(a, a + chunk)
         xs_c, zs_c, amp_c, us_c = xs[s], zs[s], amp[s], us[:, s]
-        iz = torch.round((zs_c - z[0]) / dz).long()[:, None] + oz[None, :]  # [n, Z]
-        ix = torch.round((xs_c - x[0]) / dx).long()[:, None] + ox[None, :]  # [n, X]
+        iz = iz0[s, None] + oz[None, :]  # [n, Z]
+        ix = ix0[s, None] + ox[None, :]  # [n, X]
         zi = z[0] + iz.double() * dz
         beam = torch.exp(-0.5 * ((xs_c[:, None] - (x[0] + ix.double() * dx)) / sigma_x) ** 2)  # [n, X]
         carrier = torch.exp(4j * math.pi * (fc - f0) * zi / c)  # [n, Z]: the sample depth's demodulation
-        static = carrier[:, :, None] * beam[:, None, :]  # [n, Z, X]
-        inside = ((iz >= 0) & (iz < n_z))[:, :, None] & ((ix >= 0) & (ix < n_l))[:, None, :]
-        flat = (iz.clamp(0, n_z - 1)[:, :, None] * n_l + ix.clamp(0, n_l - 1)[:, None, :])[inside]
-        static = static[inside]
+        static = (carrier[:, :, None] * beam[:, None, :]).to(torch.complex64)  # [n, Z, X]
+        flat = ((iz + pz)[:, :, None] * w + (ix + px)[:, None, :]).reshape(-1)
         base = amp_c * torch.exp(-1j * k * zs_c)  # [n]
-        for f0_ in range(0, n_f, frames):
-            uf = us_c[f0_ : f0_ + frames]  # [F, n]
-            env = torch.exp(-0.5 * ((zi[None] - (zs_c + uf)[:, :, None]) / sigma_z) ** 2)  # [F, n, Z]
-            ph = base[None] * torch.exp(-1j * k * uf)  # [F, n]
-            val = (ph[:, :, None] * env)[:, :, :, None].expand(-1, -1, -1, ox.numel())  # [F, n, Z, X]
-            out[f0_ : f0_ + frames].index_add_(1, flat, val[:, inside] * static[None])
-    return out.view(n_f, n_z, n_l)
+        d0 = (zi - zs_c[:, None]) / sigma_z  # [n, Z]
+        for f_lo in range(0, n_f, frames):
+            uf = us_c[f_lo : f_lo + frames] / sigma_z  # [F, n]
+            env = torch.exp(-0.5 * (d0[None] - uf[:, :, None]) ** 2)  # [F, n, Z]
+            ph = (base[None] * torch.exp(-1j * k * us_c[f_lo : f_lo + frames])).to(torch.complex64)  # [F, n]
+            val = (ph[:, :, None] * env.to(torch.float32))[:, :, :, None] * static[None]  # [F, n, Z, X]
+            out[f_lo : f_lo + frames].index_add_(1, flat, val.reshape(val.shape[0], -1))
+    out = out.view(n_f, h, w)
+    return out[:, pz : pz + n_z, px : px + n_l].to(torch.complex128).contiguous()

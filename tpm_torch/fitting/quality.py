@@ -16,6 +16,8 @@ __all__ = [
     "POOR_JUMPS",
     "POOR_FROM_ZERO",
     "POOR_OUTWARD",
+    "POOR_RIDGE",
+    "ridge_mismatch",
 ]
 
 #: eq. 23 above this: the model does not reproduce the measured peaks.
@@ -28,6 +30,8 @@ POOR_JUMPS = 0.2
 POOR_FROM_ZERO = 0.5
 #: less than this share of the spectral energy travels away from the push: no dominant outward wave.
 POOR_OUTWARD = 0.6
+#: the two curves' bands miss each other by more than this factor: they do not trace one ridge.
+POOR_RIDGE = 3.0
 
 
 def peak_jump_fraction(measured: Tensor, fitted: Tensor, bin_width: float) -> float:
@@ -58,6 +62,27 @@ def from_zero_fraction(measured: Tensor, bin_width: float) -> float:
     return float(hit.double().mean())
 
 
+def ridge_mismatch(measured: TwinPeaks) -> float:
+    """Factor by which the two curves of one wave's ridge miss each other (1 where they overlap).
+
+    The k(f) peaks of the f range lie at the wavenumbers where the ridge crosses those frequencies,
+    and the f(k) peaks of the k range at its frequencies: on one ridge the k range overlaps the
+    k(f) peaks' span and the f range the f(k) peaks'. Ranges chosen in noise (a band of lines far
+    from the wave) miss them by a large factor.
+    """
+
+    def gap(axis: Tensor, peaks: Tensor) -> float:
+        if axis.numel() == 0 or peaks.numel() == 0:
+            return 1.0
+        lo, hi = float(axis.min()), float(axis.max())
+        p_lo, p_hi = float(peaks.quantile(0.1)), float(peaks.quantile(0.9))
+        if min(lo, hi, p_lo, p_hi) <= 0:
+            return 1.0
+        return max(1.0, lo / p_hi, p_lo / hi)
+
+    return max(gap(measured.k, measured.k_of_f.double()), gap(measured.f, measured.f_of_k.double()))
+
+
 def assess_quality(
     measured: list[TwinPeaks], fitted: list[TwinPeaks], fun: float, outward: list[float]
 ) -> dict[str, Any]:
@@ -67,6 +92,7 @@ def assess_quality(
     ef = max(from_zero_fraction(m.f_of_k, _step(m.f)) for m in measured)
     ek = max(from_zero_fraction(m.k_of_f, _step(m.k)) for m in measured)
     out_min = min(outward)
+    ridge = max(ridge_mismatch(m) for m in measured)
     notes = []
     if fun > POOR_OBJECTIVE:
         notes.append(f"eq. 23 objective {fun:.3g} > {POOR_OBJECTIVE}: the model does not reproduce the peaks")
@@ -80,6 +106,11 @@ def assess_quality(
             f"{100 * ef:.0f} % (f(k)) / {100 * ek:.0f} % (k(f)) of the measured peak lines fall from zero "
             "and have no peak (waves longer than the aperture or the window): most of each curve says nothing"
         )
+    if ridge > POOR_RIDGE:
+        notes.append(
+            f"the two peak curves miss each other by a factor {ridge:.3g} (the k range against the k(f) peaks, or "
+            "the f range against the f(k) peaks): they do not trace one wave's ridge (noise?)"
+        )
     if out_min < POOR_OUTWARD:
         notes.append(
             f"only {100 * out_min:.0f} % of the spectral energy travels away from the push: no dominant outward wave"
@@ -89,6 +120,7 @@ def assess_quality(
         "outward_fraction": out_min,
         "jumps": {"f_of_k": jf, "k_of_f": jk},
         "from_zero": {"f_of_k": ef, "k_of_f": ek},
+        "ridge_mismatch": ridge,
         "poor": bool(notes),
         "notes": notes,
     }
