@@ -854,6 +854,9 @@ def cmd_demo(args) -> int:
         r = fit(data, "kv", push_sigma_z=sigma_z if dims == 3 else None, dims=dims, init="auto")
         results[dims] = r
         rows.append((f"TPM {dims}D", r))
+    # the axial push length not told: estimated with the fit
+    r_unknown = fit(data, "kv", push_sigma_z="unknown", init="auto")
+    rows.append((f"TPM 3D, push length estimated ({r_unknown.push['sigma_z'] * 1e3:.2g} mm)", r_unknown))
     # the paper's raw processing and hand-picked ranges, for comparison
     r_raw = fit(data, "kv", *PAPER_RANGES, push_sigma_z=sigma_z, dims=3, init="auto", **RAW_PROCESSING)
     rows.append(("TPM 3D, paper's raw processing and ranges", r_raw))
@@ -873,6 +876,7 @@ def cmd_demo(args) -> int:
             "truth": truth,
             "fits": {
                 **{f"{d}D": r.to_dict(peaks=True) for d, r in results.items()},
+                "3D_push_unknown": r_unknown.to_dict(peaks=True),
                 "3D_raw": r_raw.to_dict(peaks=True),
             },
         },
