@@ -36,22 +36,30 @@ def paper() -> tpm.Acquisition:
     return tpm.Acquisition.paper(push_sigma_z=SIGMA_Z)
 
 
-def score(out, truth) -> tuple[float, float]:
-    """(correlation with the truth over the whole field, amplitude: the least-squares slope)."""
+def score(out, truth) -> tuple[float, float, float]:
+    """(correlation with the truth over the whole field, amplitude: the least-squares slope of the
+    tracked on the true velocity, the same over the lines from 2 mm)."""
     vt = truth.velocity(tuple(out.meta["tracking"]["strip"]), out.t)
     corr = float(np.corrcoef(out.v.ravel(), vt.ravel())[0, 1])
     amp = float((out.v * vt).sum() / (vt * vt).sum())
-    return corr, amp
+    far = out.x >= 2e-3
+    amp_far = float((out.v[far] * vt[far]).sum() / (vt[far] * vt[far]).sum())
+    return corr, amp, amp_far
 
 
 def section_velocity(draws: int) -> None:
     print("## Tracked velocity against the truth (paper grid, 120 lines)\n")
     print(
         "Correlation with the true velocity over the whole field (lines x samples) and the amplitude "
-        f"(least-squares slope of tracked on true), mean over {draws} draws of speckle and noise. "
-        "Raw: no low-pass; LP: the default zero-phase 1 kHz low-pass; drift removal on in both.\n"
+        "(least-squares slope of tracked on true: over all lines, and over the lines from 2 mm, away from "
+        f"the push, where the beam's width and the low-pass do not cut the push's fastest motion), mean over "
+        f"{draws} draws of speckle and noise. Raw: no low-pass; LP: the default zero-phase 1 kHz low-pass; drift "
+        "removal on in both.\n"
     )
-    print("| echo SNR | estimator | reference | correlation raw | amplitude raw | correlation LP | amplitude LP |")
+    print(
+        "| echo SNR | estimator | reference | correlation raw | amplitude raw (from 2 mm) | correlation LP | "
+        "amplitude LP (from 2 mm) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for snr in (None, 40.0, 20.0):
         rows: dict = {}
@@ -66,19 +74,29 @@ def section_velocity(draws: int) -> None:
             raw = np.mean(rows[(est, ref, None)], 0)
             lp = np.mean(rows[(est, ref, 1000.0)], 0)
             label = "noise-free" if snr is None else f"{snr:g} dB"
-            print(f"| {label} | {est} | {ref} | {raw[0]:.3f} | {raw[1]:.3f} | {lp[0]:.3f} | {lp[1]:.3f} |", flush=True)
+            print(
+                f"| {label} | {est} | {ref} | {raw[0]:.3f} | {raw[1]:.3f} ({raw[2]:.3f}) | {lp[0]:.3f} | "
+                f"{lp[1]:.3f} ({lp[2]:.3f}) |",
+                flush=True,
+            )
     print()
 
 
 def section_downshift() -> None:
     print("## Centre-frequency downshift (noise-free, 10 % below f0)\n")
-    print("| downshift | Kasai amplitude | Loupas amplitude |")
-    print("|---|---|---|")
+    print(
+        "Amplitude over the lines from 2 mm, no low-pass, the same speckle; the last column divides by the "
+        "estimator's own amplitude without the downshift (the bias the downshift adds).\n"
+    )
+    print("| downshift | Kasai amplitude | Loupas amplitude | Kasai / unshifted | Loupas / unshifted |")
+    print("|---|---|---|---|---|")
+    base = None
     for shift in (0.0, 0.10):
         data, truth = simulate_iq("kv", TRUTH, paper(), downshift=shift, seed=7)
-        k = score(track(data, estimator="kasai", lowpass=None), truth)[1]
-        lo = score(track(data, estimator="loupas", lowpass=None), truth)[1]
-        print(f"| {100 * shift:.0f} % | {k:.3f} | {lo:.3f} |", flush=True)
+        k = score(track(data, estimator="kasai", lowpass=None), truth)[2]
+        lo = score(track(data, estimator="loupas", lowpass=None), truth)[2]
+        base = base or (k, lo)
+        print(f"| {100 * shift:.0f} % | {k:.3f} | {lo:.3f} | {k / base[0]:.3f} | {lo / base[1]:.3f} |", flush=True)
     print()
 
 

@@ -44,7 +44,8 @@ def auto_smoothing(
 
     * A 2D fit gets none. Its model cannot represent a finite push, so the simulated and measured
       ridges differ in shape near the push; smoothing spreads each peak search over more of that
-      mismatch and, on every finite-push protocol measured, raised the fit's bias.
+      mismatch: on most finite-push rows of ``benchmarks/defaults.py`` a window and one cell of
+      smoothing lowered tau's scatter but raised G0's bias, so a 2D fit keeps the raw peaks.
     * A 3D fit gets, along each axis, half the lower end of the matching range in native cells
       (1 / (nt dt) Hz, 2 pi / (nx dx) rad/m), at most :data:`MAX_AUTO_SMOOTHING`. The Gaussian
       reaches about two of its std from the peak; the peaks of a line lie at about the lower end of

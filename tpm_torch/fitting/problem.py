@@ -191,6 +191,10 @@ def build_objective(
 ) -> tuple[Objective, list[RangeChoice]]:
     """Measure the peaks of every dataset once, group datasets by acquisition, and return the
     objective with the ranges of every problem (chosen automatically where the options say so)."""
+    for name in ("push_sigma_z", "f_range", "k_range"):
+        value = getattr(options, name)
+        if isinstance(value, list) and len(value) != len(problems):
+            raise ValueError(f"{name} gives {len(value)} values for {len(problems)} problems (one per problem)")
     bnd = model.bounds(options.bounds)
     c_max = wave_speed_needed(model, {n: torch.tensor([hi], dtype=DTYPE) for n, (_, hi) in bnd.items()}, options)
     acqs = [[options.acquisition(d, c_max, i) for d in datasets] for i, datasets in enumerate(problems)]
