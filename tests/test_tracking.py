@@ -12,7 +12,9 @@ import torch
 import tpm_torch as tpm
 from tpm_torch.iqio import load_iq, save_iq
 from tpm_torch.iqsim import _image, simulate_iq
-from tpm_torch.tracking import IQData, TrackOptions, _lowpass, displacement, track
+from tpm_torch.noise import add_tracking_noise
+from tpm_torch.noise import lowpass as _lowpass
+from tpm_torch.tracking import IQData, TrackOptions, displacement, track
 
 F0, C = 7.6e6, 1540.0
 DT = 1e-4
@@ -344,3 +346,45 @@ def test_line_depth_integrates_to_the_line_push():
     assert np.abs(off).max() < np.abs(vz[60]).max()
     with pytest.raises(ValueError, match="line_depth"):
         acq.replace(line_depth=0.5)
+
+
+def test_the_tracker_noise_model_is_what_the_tracker_leaves():
+    """The prior's training noise for tracked data (add_tracking_noise) claims that velocity noise
+    is the frame difference of white displacement noise: lag-one correlation -1/2 along t, none
+    across lines. The tracker on speckle at 30 dB, against its truth, must show the same."""
+    acq = tpm.Acquisition.from_grid(1e-3, 0.3e-3, 24, 0.0, DT, 60, push_sigma_z=5e-3)
+    data, truth = simulate_iq("kv", {"G0": 2000.0, "tau": 5e-4}, acq, depth=(19e-3, 21e-3), snr_db=30.0, seed=4)
+    out = track(data, lowpass=None)
+    r = out.v - truth.velocity(tuple(out.meta["tracking"]["strip"]), out.t)
+    lag_t = np.mean([np.corrcoef(line[:-1], line[1:])[0, 1] for line in r])
+    lag_x = np.mean([np.corrcoef(r[:-1, j], r[1:, j])[0, 1] for j in range(r.shape[1])])
+    assert lag_t == pytest.approx(-0.5, abs=0.1) and abs(lag_x) < 0.15
+    gen = torch.Generator().manual_seed(0)
+    v = torch.zeros(1, 200, 60, dtype=torch.float64)
+    v[0, 0, 0] = 1.0  # max|v| = 1
+    n = (add_tracking_noise(v, 0.1, DT, generator=gen) - v)[0].numpy()
+    assert n.std() == pytest.approx(0.1, rel=0.03)
+    assert np.mean([np.corrcoef(line[:-1], line[1:])[0, 1] for line in n]) == pytest.approx(-0.5, abs=0.02)
+
+
+def test_tracking_noise_levels_cutoffs_and_seeds():
+    v = torch.zeros(3, 50, 80, dtype=torch.float64)
+    v[:, 0, 0] = torch.tensor([1.0, 2.0, 4.0])
+    level = torch.tensor([0.05, 0.0, 0.05], dtype=torch.float64)
+    cutoff = torch.tensor([0.0, 0.0, 1000.0], dtype=torch.float64)
+    a = add_tracking_noise(v, level, DT, cutoff, generator=torch.Generator().manual_seed(3))
+    b = add_tracking_noise(v, level, DT, cutoff, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)
+    assert torch.equal(a[1], v[1])  # level 0: untouched
+    n0 = (a[0] - v[0]).std().item()
+    assert n0 == pytest.approx(0.05, rel=0.05)  # relative to max|v| = 1
+    # the third passed the low-pass (lines without the spike of v): almost nothing left above
+    # 3 kHz, where the unfiltered noise keeps most of its power (a spectrum rising as sin^2)
+    f = np.fft.rfftfreq(80, DT)
+    hi = f > 3000
+    hann = np.hanning(80)  # no leakage of the strong low band into the high one
+    p0 = np.abs(np.fft.rfft(a[0, 1:].numpy() * hann, axis=-1)) ** 2
+    p2 = np.abs(np.fft.rfft(a[2, 1:].numpy() * hann, axis=-1)) ** 2
+    assert p0[:, hi].sum() / p0.sum() > 0.6 and p2[:, hi].sum() / p2.sum() < 0.01
+    with pytest.raises(ValueError, match=">= 0"):
+        add_tracking_noise(v, -0.1, DT)

@@ -30,7 +30,7 @@ import torch
 
 from .acquisition import Acquisition
 from .forward import Simulator, wavenumber_grid
-from .noise import add_noise
+from .noise import add_noise, add_tracking_noise
 from .protocol import (
     DEFAULT_GRID,
     DEFAULT_PROTOCOL,
@@ -108,6 +108,14 @@ def draw_group(
         v = add_noise(
             v, torch.as_tensor(noise[:, 0], device=device), torch.as_tensor(noise[:, 1], device=device), generator=gen
         )
+        if noise.shape[1] > 2:
+            v = add_tracking_noise(
+                v,
+                torch.as_tensor(noise[:, 2], device=device),
+                acq.dt,
+                torch.as_tensor(noise[:, 3], device=device),
+                generator=gen,
+            )
         feats = prior_features(v, acq, grid)
     desc = np.repeat(descriptors(acq, True)[None], group_size, 0)
     xt = v.cpu().numpy() if keep_xt else None
@@ -411,7 +419,7 @@ class TwinPeakDataset(torch.utils.data.Dataset):
 
     Each item is a dict with ``features`` [F] (float32), ``descriptors`` [10] (SI,
     :data:`tpm_torch.protocol.DESCRIPTOR_NAMES`), ``params`` [P] (SI)
-    and ``noise`` [2]. HDF5 files are opened lazily in each process, so the dataset is
+    and ``noise`` [2] (eq. 24 levels; [4] with the tracker's level and cutoff). HDF5 files are opened lazily in each process, so the dataset is
     safe with DataLoader workers.
     """
 

@@ -1,11 +1,13 @@
-"""Measurement noise model (paper eq. 24)."""
+"""Measurement noise: the paper's eq. 24 and the noise of a speckle tracker."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
 
-__all__ = ["add_noise"]
+__all__ = ["add_noise", "add_tracking_noise", "lowpass"]
 
 
 def add_noise(
@@ -43,3 +45,60 @@ def add_noise(
         return v * (1 + am * e1) + aa * e2 * vmax
     # the same operations in the same order, written into the draws (no temporaries of v's size)
     return e1.mul_(am).add_(1).mul_(v).add_(e2.mul_(aa).mul_(vmax))
+
+
+def lowpass(v: Tensor, dt: float, cutoff: float, order: int = 4) -> Tensor:
+    """Zero-phase low-pass along the last axis: |H|^2 of a Butterworth filter of ``order`` and
+    ``cutoff`` (Hz) in the frequency domain (the response of ``filtfilt``), the line first extended
+    by its even reflection so that its ends meet without a step."""
+    n = v.shape[-1]
+    ext = torch.cat([v, v.flip(-1)], -1)
+    spec = torch.fft.rfft(ext, dim=-1)
+    f = torch.fft.rfftfreq(2 * n, d=dt).to(v.real.dtype)
+    gain = 1.0 / (1.0 + (f / cutoff) ** (2 * order))
+    return torch.fft.irfft(spec * gain.to(v.device), n=2 * n, dim=-1)[..., :n]
+
+
+def add_tracking_noise(
+    v: Tensor,
+    level: float | Tensor,
+    dt: float,
+    cutoff: float | Tensor = 0.0,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """The noise a phase-shift speckle tracker leaves, then its low-pass.
+
+    A tracker measures displacement with white noise per frame (the Cramer-Rao floor of its kernel
+    and strip); velocity is the frame difference over dt, so its noise is the first difference of
+    white noise (lag-one correlation -1/2, a spectrum rising as sin^2(pi f dt)), the same on every
+    line. ``v + level max|v| (e[t+1] - e[t]) / sqrt(2)`` with e standard normal per line and frame,
+    max|v| per acquisition; where ``cutoff`` > 0 the result passes :func:`lowpass` at that cutoff
+    (the tracker's own zero-phase filter), signal included.
+
+    Parameters
+    ----------
+    v : Tensor [..., nx, nt]
+        Velocity (after any eq. 24 noise).
+    level : float or Tensor broadcastable to v.shape[:-2]
+        Standard deviation of the unfiltered velocity noise relative to max|v| (>= 0).
+    dt : float
+        Time step (s).
+    cutoff : float or Tensor broadcastable to v.shape[:-2]
+        Low-pass cutoff per acquisition (Hz); 0 for none.
+    """
+    if v.ndim < 2:
+        raise ValueError(f"v must have shape [..., nx, nt]; got {tuple(v.shape)}")
+    lv = torch.as_tensor(level, dtype=v.dtype, device=v.device)
+    fc = torch.as_tensor(cutoff, dtype=v.dtype, device=v.device)
+    if torch.any(lv < 0) or torch.any(fc < 0):
+        raise ValueError(f"tracking noise level and cutoff must be >= 0; got level={level}, cutoff={cutoff}")
+    lv = lv.reshape(lv.shape + (1, 1))
+    e = torch.randn((*v.shape[:-1], v.shape[-1] + 1), generator=generator, dtype=v.dtype, device=v.device)
+    w = (e[..., 1:] - e[..., :-1]) * (1 / math.sqrt(2))
+    out = v + lv * v.abs().amax(dim=(-2, -1), keepdim=True) * w
+    fc = torch.broadcast_to(fc, out.shape[:-2])
+    if torch.any(fc > 0):
+        for c in torch.unique(fc[fc > 0]).tolist():
+            sel = (fc == c)[..., None, None]
+            out = torch.where(sel, lowpass(out, dt, c), out)
+    return out

@@ -78,7 +78,11 @@ class Protocol:
     ``dt``, first sample ``t0`` after the push start, length ``t_length`` with ``nt_min`` to
     ``nt_max`` samples. Push: lateral std ``push_sigma``, duration ``push_duration``, axial std
     ``push_sigma_z`` log-uniform, or an infinitely long push with probability ``p_line_push``.
-    Noise: eq. 24 with levels drawn per sample, none with probability ``p_noise_free``.
+    Noise: eq. 24 with levels drawn per sample, none with probability ``p_noise_free``; then, with
+    probability ``p_tracking``, a speckle tracker's noise
+    (:func:`tpm_torch.noise.add_tracking_noise`) of a level drawn log-uniform over
+    ``noise_tracking`` (relative to max|v|, before the filter), the whole line low-passed at
+    ``tracking_lowpass`` Hz with probability ``p_tracking_lowpass`` (the tracker's default filter).
     Windows at the push, where the near field shapes the peaks most, get extra weight: with
     probability ``p_x0_log`` the first position is drawn log-uniform over ``x0`` instead of
     uniform, and with probability ``p_t0_zero`` the window starts at the push (t0 = 0).
@@ -101,6 +105,10 @@ class Protocol:
     noise_multiplicative: tuple[float, float] = (0.0, 0.4)
     noise_additive: tuple[float, float] = (0.0, 0.012)
     p_noise_free: float = 0.2
+    noise_tracking: tuple[float, float] = (0.01, 0.6)
+    p_tracking: float = 0.35
+    tracking_lowpass: float = 1000.0
+    p_tracking_lowpass: float = 0.75
     p_x0_log: float = 0.4
     p_t0_zero: float = 0.3
     density: float = 1000.0
@@ -111,6 +119,8 @@ class Protocol:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Protocol:
         names = {f.name for f in fields(cls)}
+        if "p_tracking" not in d:  # recorded before the tracker's noise was part of the protocol
+            d = {**d, "p_tracking": 0.0}
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names})
 
     # ------------------------------------------------------------------ the domain
@@ -169,10 +179,17 @@ class Protocol:
         return acq, line
 
     def draw_noise(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """[n, 2] eq. 24 levels (multiplicative, additive); zero rows for noise-free samples."""
+        """Noise levels per sample: [n, 2] eq. 24 levels (multiplicative, additive; zero rows for
+        noise-free samples), and where ``p_tracking`` > 0 two more columns: the tracker's noise level
+        and its low-pass cutoff (Hz; 0 for none), both 0 for samples without it."""
         noise = np.stack([rng.uniform(*self.noise_multiplicative, n), rng.uniform(*self.noise_additive, n)], -1)
         noise[rng.uniform(size=n) < self.p_noise_free] = 0.0
-        return noise
+        if self.p_tracking <= 0:
+            return noise
+        level = np.exp(rng.uniform(*np.log(self.noise_tracking), n))
+        on = rng.uniform(size=n) < self.p_tracking
+        cutoff = np.where(rng.uniform(size=n) < self.p_tracking_lowpass, self.tracking_lowpass, 0.0)
+        return np.concatenate([noise, (level * on)[:, None], (cutoff * on)[:, None]], -1)
 
 
 DEFAULT_PROTOCOL = Protocol()

@@ -48,6 +48,7 @@ from torch import Tensor
 
 from .acquisition import uniform_grid
 from .io import SWEData
+from .noise import lowpass as _lowpass
 
 __all__ = [
     "IQData",
@@ -419,17 +420,6 @@ def strip_of(data: IQData, options: TrackOptions) -> tuple[slice, tuple[float, f
             f"({data.z[0] * 1e3:.4g}-{data.z[-1] * 1e3:.4g} mm)"
         )
     return slice(int(idx[0]), int(idx[-1]) + 1), (float(lo), float(hi))
-
-
-def _lowpass(v: Tensor, dt: float, cutoff: float, order: int) -> Tensor:
-    """Zero-phase low-pass along the last axis: |H|^2 of a Butterworth filter in the frequency
-    domain, the line first extended by its even reflection (no step at the ends)."""
-    n = v.shape[-1]
-    ext = torch.cat([v, v.flip(-1)], -1)
-    spec = torch.fft.rfft(ext, dim=-1)
-    f = torch.fft.rfftfreq(2 * n, d=dt).to(v.dtype)
-    gain = 1.0 / (1.0 + (f / cutoff) ** (2 * order))  # |H|^2: the response of filtfilt
-    return torch.fft.irfft(spec * gain.to(v.device), n=2 * n, dim=-1)[..., :n]
 
 
 def track(
