@@ -58,7 +58,8 @@ def test_fit_json_is_one_object(phantom, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     obj = json.loads(out)
-    assert set(obj) == {"model", "params", "objective", "converged", "n_iter", "time_s", "init", "ranges"}
+    assert set(obj) == {"model", "params", "objective", "converged", "n_iter", "time_s", "init", "ranges", "quality"}
+    assert obj["quality"] == {"poor": False, "notes": []}
     assert obj["ranges"]["f"] == [100.0, 500.0] and obj["ranges"]["how"] == "given"
     assert obj["params"]["G0"] == pytest.approx(2000.0, rel=5e-3)
     assert obj["params"]["tau"] == pytest.approx(5e-4, rel=5e-3)
@@ -205,7 +206,9 @@ def test_warnings_reach_stderr_once_and_quiet_silences_them(tmp_path):
     assert proc.returncode == 0, proc.stderr
     warn = [ln for ln in proc.stderr.splitlines() if ln.startswith("warning: ")]
     assert len(warn) == 1 and "max_wave_speed" in warn[0], proc.stderr
-    quiet = subprocess.run([sys.executable, "-m", "tpm_torch.cli", "--quiet", *argv], capture_output=True, text=True)
+    quiet = subprocess.run(
+        [sys.executable, "-m", "tpm_torch.cli", "--quiet", "--force", *argv], capture_output=True, text=True
+    )
     assert quiet.returncode == 0 and quiet.stderr == ""
 
 
@@ -264,3 +267,86 @@ def test_plot_draws_the_candidates_of_a_model_selection(phantom, tmp_path, capsy
     assert {c["model"] for c in saved["candidates"]} == {"kv", "springpot"}
     assert main(["plot", str(phantom), "--result", str(res), "--out", str(tmp_path / "sel.png")]) == 0
     assert (tmp_path / "sel.png").stat().st_size > 10_000
+
+
+def _tpm(*argv, cwd=None, umask=None):
+    pre = (lambda: __import__("os").umask(umask)) if umask is not None else None
+    return subprocess.run(
+        [sys.executable, "-m", "tpm_torch.cli", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        preexec_fn=pre,
+    )
+
+
+def test_no_command_overwrites_its_input_or_an_existing_output(phantom, tmp_path):
+    import hashlib
+    import shutil
+
+    src = tmp_path / "d.npz"
+    shutil.copy(phantom, src)
+    before = hashlib.sha256(src.read_bytes()).hexdigest()
+    for argv in (
+        ["fit", src, "--out", src],
+        ["fit", src, "--out", tmp_path / "." / "d.npz"],
+        ["landscape", src, "--grid", "G0=1000:3000:3", "--grid", "tau=1e-4:1e-3:3", "--out", src],
+        ["plot", src, "--out", src],
+        ["simulate", "--param", "G0=2000", "--param", "tau=5e-4", "--out", src],
+    ):
+        proc = _tpm(*argv)
+        assert proc.returncode == 2, (argv, proc.stderr)
+        assert proc.stderr.count("\n") == 1 and ("is the input" in proc.stderr or "exists" in proc.stderr), proc.stderr
+    assert hashlib.sha256(src.read_bytes()).hexdigest() == before
+    # an existing output needs --force; a link is written through, and the mode follows the umask
+    target = tmp_path / "target.npz"
+    target.write_bytes(b"old")
+    link = tmp_path / "link.npz"
+    link.symlink_to(target)
+    sim = ["simulate", "--param", "G0=2000", "--param", "tau=5e-4", "--nx", "8", "--nt", "16", "--out", link]
+    assert "pass --force" in _tpm(*sim).stderr and target.read_bytes() == b"old"
+    assert _tpm("--force", *sim, umask=0o022).returncode == 0
+    target.chmod(0o640)
+    assert _tpm("--force", *sim, umask=0o022).returncode == 0
+    assert link.is_symlink() and load(target).v.shape == (8, 16)
+    assert target.stat().st_mode & 0o777 == 0o640  # a replaced file keeps its mode
+    fresh = tmp_path / "fresh.npz"
+    assert _tpm(*sim[:-1], fresh, umask=0o022).returncode == 0
+    assert fresh.stat().st_mode & 0o777 == 0o644
+    demo = tmp_path / "demo"
+    demo.mkdir()
+    (demo / "results.json").write_text("{}")
+    proc = _tpm("demo", "--out", demo)
+    assert proc.returncode == 2 and "results.json exists" in proc.stderr
+    assert (demo / "results.json").read_text() == "{}"
+
+
+def test_batch_fits_the_good_files_and_names_each_bad_one(phantom, tmp_path, capsys):
+    from tpm_torch import SWEData, save
+
+    good = load(phantom)
+    files = [tmp_path / "a.npz", tmp_path / "b.npz"]
+    for f in files:
+        save(f, good)
+    v = good.v.copy()
+    v[3, 7] = np.nan
+    nan_file = tmp_path / "nan.npz"
+    np.savez(nan_file, v=v, x=good.x, t=good.t)
+    noise = tmp_path / "noise.npz"
+    save(noise, SWEData(np.random.default_rng(0).normal(size=good.v.shape), good.x, good.t))
+    missing = tmp_path / "missing.npz"
+    capsys.readouterr()
+    rc = main(["fit", "--batch", "--dims", "2", "--json", *map(str, [files[0], nan_file, noise, missing, files[1]])])
+    cap = capsys.readouterr()
+    assert rc == 4
+    out = json.loads(cap.out)
+    by_file = {o["file"]: o for o in out}
+    assert set(by_file) == {str(f) for f in (files[0], nan_file, noise, missing, files[1])}
+    assert "NaN" in by_file[str(nan_file)]["error"] and "no such file" in by_file[str(missing)]["error"]
+    for f in files:
+        assert by_file[str(f)]["params"]["G0"] == pytest.approx(2000, rel=0.1)
+        assert by_file[str(f)]["quality"]["poor"] is False
+    assert by_file[str(noise)]["quality"]["poor"] is True
+    err = cap.err.splitlines()
+    assert any(line.startswith(f"error: {nan_file}: ") for line in err)
+    assert any(line.startswith(f"warning: {noise}: poor fit") for line in err), cap.err

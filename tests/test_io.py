@@ -126,3 +126,40 @@ def test_a_mat_file_that_crashes_scipys_reader_is_an_error(tmp_path):
     bad.write_bytes(bytes(raw))
     with pytest.raises(ValueError, match="cannot read file"):
         load(bad)
+
+
+def test_only_v_x_t_are_read(tmp_path, data):
+    """An extra member whose data are cut short would fail to read: load must never touch it."""
+    import zipfile
+
+    p = tmp_path / "extra.npz"
+    np.savez(p, v=data.v, x=data.x, t=data.t, junk=np.zeros((1000, 1000)))
+    cut = tmp_path / "cut.npz"
+    with zipfile.ZipFile(p) as src, zipfile.ZipFile(cut, "w") as dst:
+        for info in src.infolist():
+            body = src.read(info)
+            dst.writestr(info, body[:200] if info.filename == "junk.npy" else body)
+    with pytest.raises(ValueError):
+        np.load(cut)["junk"]
+    np.testing.assert_allclose(load(cut).v, data.v)
+
+
+def test_sizes_are_checked_from_the_header_before_reading(tmp_path, data, monkeypatch):
+    import tpm_torch.io as tio
+
+    big = tmp_path / "big.h5"
+    with h5py.File(big, "w") as f:  # 12.8 GB declared, a few KB on disk (chunks never written)
+        f.create_dataset("v", shape=(40000, 40000), dtype="f8", chunks=(1000, 1000))
+        f["x"], f["t"] = np.arange(40000.0), np.arange(40000.0)
+    with pytest.raises(
+        ValueError, match=r"v \(variable 'v'\) of shape \(40000, 40000\) takes 12.8 GB.*TPM_MAX_INPUT_BYTES"
+    ):
+        load(big)
+    mat = tmp_path / "big.mat"
+    savemat(mat, {"v": np.zeros((2000, 2000)), "x": data.x, "t": data.t}, do_compression=True)
+    assert mat.stat().st_size < 200_000
+    with pytest.raises(ValueError, match="2000, 2000.*32 MB|2000, 2000.*0.032 GB"):
+        load(mat, max_bytes=10_000_000)
+    monkeypatch.setattr(tio, "MAX_INPUT_BYTES", 1000)
+    with pytest.raises(ValueError, match="above the limit of 1e-06 GB"):
+        load(save(tmp_path / "d.npz", data))

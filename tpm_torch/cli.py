@@ -29,7 +29,7 @@ class CLIError(Exception):
     """A user-facing error (printed as one line, exit status 2)."""
 
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
+EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_SOME_FAILED = 0, 2, 3, 4
 
 
 def _float(text: str) -> float:
@@ -205,10 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tpm", description="Twin-peak method for shear wave viscoelasticity.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     parser.add_argument("--quiet", action="store_true", help="do not print warnings")
+    parser.add_argument("--force", action="store_true", help="replace output files that exist")
     # the same two flags after the command name (SUPPRESS keeps the top-level value otherwise)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
     common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="do not print warnings")
+    common.add_argument("--force", action="store_true", default=argparse.SUPPRESS, help="replace outputs that exist")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser(
@@ -343,6 +345,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-xt", action="store_true", help="also store the x-t data")
     p.add_argument("--no-progress", action="store_true")
     return parser
+
+
+def _inputs(args) -> list[Path]:
+    """Every file the command reads."""
+    names = list(getattr(args, "files", None) or [])
+    for attr in ("file", "iqfile", "iq", "result"):
+        if getattr(args, attr, None):
+            names.append(getattr(args, attr))
+    return [Path(n) for n in names]
+
+
+def check_outputs(args, *outputs) -> None:
+    """Before any work: no output is one of the inputs, and none exists unless --force."""
+    ins = _inputs(args)
+    for out in outputs:
+        if out is None:
+            continue
+        out = Path(out)
+        for src in ins:
+            same = out.resolve() == src.resolve()
+            if not same and out.exists() and src.exists():
+                same = os.path.samefile(out, src)
+            if same:
+                raise CLIError(f"the output {out} is the input {src}; write the result to another file")
+        if out.exists() and not getattr(args, "force", False):
+            raise CLIError(f"{out} exists; pass --force to replace it, or choose another name")
 
 
 def cmd_moduli(args) -> int:
@@ -525,6 +553,8 @@ def cmd_fit(args) -> int:
     from .fitting import fit, fit_batch
     from .io import save_json
 
+    check_outputs(args, args.out, args.plot)
+    failed: list[tuple[str, str]] = []
     if args.iq:
         if args.files:
             raise CLIError("give either data files or --iq IQFILE, not both")
@@ -532,6 +562,8 @@ def cmd_fit(args) -> int:
         args.files = [args.iq]
     elif not args.files:
         raise CLIError("no data: give one or more x-t files, or --iq IQFILE")
+    elif args.batch:
+        datasets, failed = _load_each(args)
     else:
         datasets = _load_all(args)
     if args.max_iter < 1:
@@ -550,14 +582,23 @@ def cmd_fit(args) -> int:
         **_push_kwargs(args),
     )
     if args.batch:
-        results = fit_batch(datasets, **kw)
+        files, results, failed = _fit_each(args.files, datasets, failed, fit_batch, fit, kw)
+        args.files = files
     else:
         results = [fit(datasets if len(datasets) > 1 else datasets[0], **kw)]
     summaries = [_summary(r) for r in results]
+    if args.batch:
+        summaries = [dict(s, file=f) for f, s in zip(args.files, summaries)] + [
+            {"file": f, "error": msg} for f, msg in failed
+        ]
     if args.out:
         save_json(
             args.out,
-            {"results": [r.to_dict(peaks=True) for r in results], "files": args.files}
+            {
+                "results": [r.to_dict(peaks=True) for r in results],
+                "files": args.files,
+                "failed": [{"file": f, "error": msg} for f, msg in failed],
+            }
             if args.batch
             else dict(results[0].to_dict(peaks=True), files=args.files),
         )
@@ -571,7 +612,69 @@ def cmd_fit(args) -> int:
     else:
         for f, r in zip(args.files if args.batch else [", ".join(args.files)], results):
             print(_table(r, f))
+    if failed:
+        return EXIT_SOME_FAILED
     return EXIT_OK if all(r.success for r in results) else EXIT_NOT_CONVERGED
+
+
+def _load_each(args) -> tuple[list, list[tuple[str, str]]]:
+    """--batch: every file read on its own; (the good ones, [(file, reason)] of the bad ones), each bad
+    one reported on stderr by name (one line in all when none could be read)."""
+    good, names, failed = [], [], []
+    for f in args.files:
+        one = argparse.Namespace(**{**vars(args), "files": [f]})
+        try:
+            d = _load_all(one)[0]
+            d.check_signal()
+        except (ValueError, OSError) as exc:
+            failed.append((f, _named(f, exc)))
+            continue
+        good.append(d)
+        names.append(f)
+    if not good:
+        raise CLIError("; ".join(msg for _, msg in failed))
+    for _, msg in failed:
+        print(f"error: {msg}", file=sys.stderr)
+    args.files = names
+    return good, failed
+
+
+def _named(f: str, exc: BaseException) -> str:
+    """The error as one line that starts with the file's name."""
+    msg = _one_line(exc)
+    return msg if msg.startswith(str(f)) else f"{f}: {msg}"
+
+
+def _fit_each(files: list, datasets: list, failed: list, fit_batch, fit, kw: dict):
+    """--batch: one batched run; where it refuses, each file alone, so that one bad file costs only
+    itself. Poor-fit notes are reported per file; other warnings once. Returns (files, results, failed)."""
+    failed = list(failed)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            results = fit_batch(datasets, **kw)
+            pairs = list(zip(files, results))
+        except ValueError:
+            pairs = []
+            for f, d in zip(files, datasets):
+                try:
+                    pairs.append((f, fit(d, **kw)))
+                except ValueError as exc:
+                    failed.append((f, _named(f, exc)))
+                    print(f"error: {_named(f, exc)}", file=sys.stderr)
+    for w in caught:
+        if not str(w.message).startswith("poor fit"):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for f, r in pairs:
+        if r.quality.get("poor"):
+            warnings.warn(f"{f}: poor fit (objective {r.fun:.3g}): " + "; ".join(r.quality["notes"]), stacklevel=2)
+    if not pairs:
+        raise CLIError(f"--batch: none of the {len(files) + len(failed)} files could be fitted (reasons above)")
+    return [f for f, _ in pairs], [r for _, r in pairs], failed
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def _summary(r) -> dict:
@@ -584,6 +687,7 @@ def _summary(r) -> dict:
         "time_s": r.time_s,
         "init": r.init,
         "ranges": r.ranges,
+        "quality": {"poor": bool(r.quality.get("poor", False)), "notes": list(r.quality.get("notes", []))},
     }
     if r.candidates:
         out["candidates"] = r.candidates
@@ -643,6 +747,7 @@ def cmd_simulate(args) -> int:
     from .noise import add_noise
     from .rheology import get_model
 
+    check_outputs(args, args.out)
     mdl = get_model(args.model)
     params = _parse_params(args.param)
     mdl.check_params(params)
@@ -697,6 +802,7 @@ def cmd_landscape(args) -> int:
 
     if len(args.grid) != 2:
         raise CLIError("landscape needs exactly two --grid NAME=LO:HI:N axes")
+    check_outputs(args, args.out, args.plot)
     grid = dict(_parse_axis(g) for g in args.grid)
     datasets = _load_all(args)
     land = landscape(
@@ -759,6 +865,7 @@ def cmd_plot(args) -> int:
     from .peaks import TwinPeaks, twin_peaks
     from .plots import plot_candidate_moduli, plot_fk, plot_moduli, plot_twin_peaks, plot_xt
 
+    check_outputs(args, args.out)
     args.files = [args.file]
     data = _load_all(args)[0]
     f_range, k_range, _ = _resolve_ranges(args, [data])
@@ -818,6 +925,9 @@ def _plot_bmode(path: str, ax) -> bool:
     return True
 
 
+DEMO_FILES = ("phantom.npz", "results.json", "fit_2d.png", "fit_3d.png")
+
+
 def cmd_demo(args) -> int:
     import torch
 
@@ -829,6 +939,7 @@ def cmd_demo(args) -> int:
     from .plots import fit_report
 
     out = Path(args.out)
+    check_outputs(args, *(out / n for n in DEMO_FILES))
     out.mkdir(parents=True, exist_ok=True)
     truth = {"G0": 2000.0, "tau": 0.5e-3}
     sigma_z = 5e-3

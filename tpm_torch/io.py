@@ -22,7 +22,10 @@ import torch
 
 from .acquisition import Acquisition, check_units, uniform_grid
 
-__all__ = ["SWEData", "load", "save", "save_json", "mirror", "UNIT_SCALE"]
+__all__ = ["SWEData", "load", "save", "save_json", "mirror", "UNIT_SCALE", "MAX_INPUT_BYTES"]
+
+#: memory budget (bytes, as float64) of an input's v, checked from the file's header
+MAX_INPUT_BYTES = int(float(os.environ.get("TPM_MAX_INPUT_BYTES", 2e9)))
 
 UNIT_SCALE = {
     "m": 1.0,
@@ -150,29 +153,87 @@ def _pick(names: Sequence[str], store: Mapping[str, Any], role: str, path: Path)
     raise ValueError(f"{path}: no variable for {role!r}; looked for {list(_ALIASES[role])}, found {sorted(names)}")
 
 
-def _read_raw(path: Path) -> dict[str, np.ndarray]:
-    suffix = path.suffix.lower()
+def _is_hdf5(p: Path) -> bool:
+    import h5py
+
+    return bool(h5py.is_hdf5(p))
+
+
+def variable_shapes(path: str | os.PathLike) -> dict[str, tuple[int, ...]]:
+    """Shapes of a file's numeric variables, read from its headers only (the zip's ``.npy``
+    headers, HDF5 dataset shapes, MATLAB v5 variable headers): nothing is decompressed or read."""
+    p = Path(path)
+    suffix = p.suffix.lower()
     if suffix == ".npz":
-        # the file handle is ours: numpy leaves it open when a corrupt archive fails to open
-        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-            return {k: np.asarray(z[k]) for k in z.files}
-    if suffix == ".mat":
+        import zipfile
+
+        from numpy.lib import format as npformat
+
+        out = {}
+        with zipfile.ZipFile(p) as z:
+            for info in z.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                with z.open(info) as fh:
+                    version = npformat.read_magic(fh)
+                    read = npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
+                    shape, _, _ = read(fh)
+                out[info.filename[:-4]] = tuple(int(n) for n in shape)
+        return out
+    if suffix in (".h5", ".hdf5") or (suffix == ".mat" and _is_hdf5(p)):
         import h5py
 
-        if h5py.is_hdf5(path):  # MATLAB v7.3
-            return _read_h5(path, matlab=True)
-        return _loadmat_isolated(path)
-    if suffix in (".h5", ".hdf5"):
-        return _read_h5(path, matlab=False)
-    raise ValueError(f"{path}: unsupported file type {suffix!r}; use .npz, .mat, .h5 or .hdf5")
+        with h5py.File(p, "r") as f:
+            # MATLAB v7.3 stores arrays column-major: the shape as MATLAB (and the reader) sees it
+            flip = suffix == ".mat"
+            return {
+                k: tuple(ds.shape[::-1] if flip else ds.shape)
+                for k, ds in f.items()
+                if isinstance(ds, h5py.Dataset) and (ds.dtype.kind in "fiubc" or ds.dtype.names)
+            }
+    if suffix == ".mat":
+        return _loadmat_isolated(p, None)
+    raise ValueError(f"{p}: unsupported file type {suffix!r}; use .npz, .mat, .h5 or .hdf5")
 
 
-def _loadmat(path: str) -> tuple[bool, Any]:
-    """(True, arrays) or (False, reason) from scipy's MATLAB v5 reader."""
-    from scipy.io import loadmat
+def read_variables(path: str | os.PathLike, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """The named variables only (others are never read); HDF5 attributes under ``"__attrs__"``."""
+    p = Path(path)
+    names = list(names)
+    suffix = p.suffix.lower()
+    if suffix == ".npz":
+        # the file handle is ours: numpy leaves it open when a corrupt archive fails to open
+        with open(p, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+            return {k: np.asarray(z[k]) for k in names if k in z.files}
+    if suffix in (".h5", ".hdf5") or (suffix == ".mat" and _is_hdf5(p)):
+        import h5py
+
+        matlab = suffix == ".mat"
+        out: dict[str, Any] = {}
+        with h5py.File(p, "r") as f:
+            for k in names:
+                if k not in f:
+                    continue
+                a = np.asarray(f[k])
+                if a.dtype.names and {"real", "imag"} <= set(a.dtype.names):  # MATLAB's complex
+                    a = a["real"] + 1j * a["imag"]
+                out[k] = a.T if matlab else a
+            out["__attrs__"] = dict(f.attrs)
+        return out
+    if suffix == ".mat":
+        return _loadmat_isolated(p, names)
+    raise ValueError(f"{p}: unsupported file type {suffix!r}; use .npz, .mat, .h5 or .hdf5")
+
+
+def _loadmat(path: str, names: list[str] | None) -> tuple[bool, Any]:
+    """(True, arrays) or (False, reason) from scipy's MATLAB v5 reader; with ``names`` None, the
+    variables' shapes from their headers instead of their values."""
+    from scipy.io import loadmat, whosmat
 
     try:
-        raw = loadmat(path)
+        if names is None:
+            return True, {n: tuple(int(d) for d in shape) for n, shape, _ in whosmat(path)}
+        raw = loadmat(path, variable_names=names)
     except NotImplementedError:
         return False, "v7.3"
     except Exception as exc:  # corrupt file: the reason travels back as text
@@ -180,15 +241,15 @@ def _loadmat(path: str) -> tuple[bool, Any]:
     return True, {k: np.asarray(v) for k, v in raw.items() if not k.startswith("__")}
 
 
-def _loadmat_child(path: str, conn) -> None:
+def _loadmat_child(path: str, names: list[str] | None, conn) -> None:
     import faulthandler
 
     faulthandler.disable()  # a crash here is reported by the parent, in one line
-    conn.send(_loadmat(path))
+    conn.send(_loadmat(path, names))
     conn.close()
 
 
-def _loadmat_isolated(path: Path) -> dict[str, np.ndarray]:
+def _loadmat_isolated(path: Path, names: list[str] | None) -> dict[str, Any]:
     """scipy's MATLAB v5 reader in a forked child process.
 
     Some corrupt files (e.g. an invalid element type code) crash that reader with a segmentation
@@ -199,13 +260,13 @@ def _loadmat_isolated(path: Path) -> dict[str, np.ndarray]:
     import warnings
 
     if "fork" not in mp.get_all_start_methods():
-        ok, out = _loadmat(str(path))
+        ok, out = _loadmat(str(path), names)
     else:
         ctx = mp.get_context("fork")
         recv, send = ctx.Pipe(duplex=False)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # fork of a multi-threaded process
-            proc = ctx.Process(target=_loadmat_child, args=(str(path), send), daemon=True)
+            proc = ctx.Process(target=_loadmat_child, args=(str(path), names, send), daemon=True)
             proc.start()
         send.close()
         try:
@@ -218,28 +279,23 @@ def _loadmat_isolated(path: Path) -> dict[str, np.ndarray]:
         if ok is None:
             raise ValueError(
                 f"{path}: cannot read file (the MATLAB v5 reader crashed on it, exit code "
-                f"{proc.exitcode}; corrupt file?)"
+                f"{proc.exitcode}; corrupt file or out of memory?)"
             )
     if ok:
         return out
     if out == "v7.3":  # MATLAB v7.3 files are HDF5
-        return _read_h5(path, matlab=True)
+        return variable_shapes(path) if names is None else read_variables(path, names)
     raise ValueError(f"{path}: cannot read file ({out})")
 
 
-def _read_h5(path: Path, matlab: bool) -> dict[str, np.ndarray]:
-    import h5py
-
-    out = {}
-    with h5py.File(path, "r") as f:
-        for k, ds in f.items():
-            if isinstance(ds, h5py.Dataset) and ds.dtype.kind in "fiubc":
-                arr = np.asarray(ds)
-                # MATLAB v7.3 stores arrays column-major: transpose back to MATLAB's order
-                out[k] = arr.T if matlab else arr
-        if "attrs" not in out:
-            out["__attrs__"] = dict(f.attrs)  # type: ignore[assignment]
-    return out
+def check_size(path: Path, name: str, shape: tuple[int, ...], itemsize: int, budget: int, env: str) -> None:
+    """Refuse, before reading, a variable whose declared shape takes more than ``budget`` bytes."""
+    n = math.prod(int(d) for d in shape) * itemsize
+    if n > budget:
+        raise ValueError(
+            f"{path}: {name} of shape {tuple(shape)} takes {n / 1e9:.3g} GB in memory, above the limit of "
+            f"{budget / 1e9:.3g} GB (raise it with max_bytes= or ${env})"
+        )
 
 
 def load(
@@ -251,6 +307,7 @@ def load(
     t_window: Sequence[float] | None = None,
     mirror_negative: bool = False,
     transpose: bool = False,
+    max_bytes: int | None = None,
 ) -> SWEData:
     """Read one acquisition.
 
@@ -266,6 +323,9 @@ def load(
         Data recorded on the other side of the push (x < 0) are mirrored to x > 0.
     transpose : bool
         The file stores v as [nt, nx].
+    max_bytes : int, optional
+        Memory budget of v as float64, checked from the file's header before anything is read
+        (default :data:`MAX_INPUT_BYTES`, ``$TPM_MAX_INPUT_BYTES``, 2 GB). Only v, x and t are read.
     """
     p = Path(path)
     if not p.exists():
@@ -273,15 +333,23 @@ def load(
     for unit in (x_unit, t_unit, v_unit):
         if unit not in UNIT_SCALE:
             raise ValueError(f"unknown unit {unit!r}; known: {sorted(UNIT_SCALE)}")
+    budget = MAX_INPUT_BYTES if max_bytes is None else int(max_bytes)
     try:
-        raw = _read_raw(p)
+        shapes = variable_shapes(p)
+        names = [k for k in shapes if not k.startswith("__")]
+        kv, kx, kt = (_pick(names, shapes, r, p) for r in ("v", "x", "t"))
+        for role, key in (("v", kv), ("x", kx), ("t", kt)):
+            check_size(p, f"{role} (variable {key!r})", shapes[key], 8, budget, "TPM_MAX_INPUT_BYTES")
+        raw = read_variables(p, [kv, kx, kt])
     except ValueError:
         raise
+    except MemoryError as exc:
+        raise ValueError(f"{p}: out of memory reading the file ({exc}); lower $TPM_MAX_INPUT_BYTES") from exc
     except Exception as exc:  # corrupt or unreadable files
         raise ValueError(f"{p}: cannot read file ({type(exc).__name__}: {exc})") from exc
     attrs = raw.pop("__attrs__", {}) if isinstance(raw.get("__attrs__"), dict) else {}
-    names = [k for k in raw if not k.startswith("__")]
-    kv, kx, kt = (_pick(names, raw, r, p) for r in ("v", "x", "t"))
+    if any(k not in raw for k in (kv, kx, kt)):
+        raise ValueError(f"{p}: cannot read file (variables {kv!r}, {kx!r}, {kt!r} listed but not readable)")
     for role, key in (("v", kv), ("x", kx), ("t", kt)):
         _check_real(np.asarray(raw[key]), f"{p}: {role} (variable {key!r})")
     v = np.asarray(raw[kv], dtype=float)
@@ -300,9 +368,12 @@ def load(
             )
         order = np.argsort(-x)
         x, v = -x[order], v[..., order, :]
-    data = SWEData(v, x, t, meta)
-    if x_window is not None or t_window is not None:
-        data = data.window(x_window, t_window)
+    try:
+        data = SWEData(v, x, t, meta)
+        if x_window is not None or t_window is not None:
+            data = data.window(x_window, t_window)
+    except ValueError as exc:  # name the file: batch runs read many
+        raise ValueError(f"{p}: {exc}") from exc
     return data
 
 
@@ -316,12 +387,25 @@ def _jsonable(a: Any) -> Any:
     return a
 
 
+def _file_mode(path: Path) -> int:
+    """The mode a new file gets under the umask, or the mode of the file being replaced."""
+    try:
+        return path.stat().st_mode & 0o777
+    except OSError:
+        mask = os.umask(0)
+        os.umask(mask)
+        return 0o666 & ~mask
+
+
 def _atomic_write(path: Path, writer) -> None:
+    if path.is_symlink():  # write through the link, as a plain open() would
+        path = path.resolve()
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix + ".tmp")
     os.close(fd)
     try:
         writer(tmp)
+        os.chmod(tmp, _file_mode(path))  # mkstemp's 0600 would ignore the umask
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

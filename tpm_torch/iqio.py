@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from .io import _is_hdf5, read_variables, variable_shapes
 from .tracking import IQData
 
 __all__ = ["load_iq", "save_iq", "MAX_IQ_BYTES"]
@@ -95,66 +96,12 @@ def _scalar(store: dict, name: str, where: Path, unit: str, given: Any = None, d
 
 
 def _plain_header(p: Path) -> dict[str, tuple]:
-    """Shapes of the file's variables without reading them (npz: the zip's headers; h5: datasets)."""
-    suffix = p.suffix.lower()
-    if suffix == ".npz":
-        import zipfile
-
-        from numpy.lib import format as npformat
-
-        out = {}
-        with zipfile.ZipFile(p) as z:
-            for info in z.infolist():
-                if not info.filename.endswith(".npy"):
-                    continue
-                with z.open(info) as fh:
-                    version = npformat.read_magic(fh)
-                    read = npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
-                    shape, _, _ = read(fh)
-                out[info.filename[:-4]] = tuple(shape)
-        return out
-    if suffix in (".h5", ".hdf5") or (suffix == ".mat" and _is_hdf5(p)):
-        import h5py
-
-        with h5py.File(p, "r") as f:
-            return {k: tuple(ds.shape) for k, ds in f.items() if isinstance(ds, h5py.Dataset)}
-    if suffix == ".mat":
-        from scipy.io import whosmat
-
-        return {name: tuple(shape) for name, shape, _ in whosmat(str(p))}
-    raise ValueError(f"{p}: unsupported IQ file type {suffix!r}; use .npz, .h5, .mat, .uff or Verasonics .bin files")
-
-
-def _is_hdf5(p: Path) -> bool:
-    import h5py
-
-    return bool(h5py.is_hdf5(p))
-
-
-def _read_vars(p: Path, names: list[str]) -> dict[str, np.ndarray]:
-    """The named variables only (others are never read)."""
-    suffix = p.suffix.lower()
-    if suffix == ".npz":
-        with open(p, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-            return {k: np.asarray(z[k]) for k in names if k in z.files}
-    if suffix in (".h5", ".hdf5") or (suffix == ".mat" and _is_hdf5(p)):
-        import h5py
-
-        matlab = suffix == ".mat"
-        out = {}
-        with h5py.File(p, "r") as f:
-            for k in names:
-                if k not in f:
-                    continue
-                a = np.asarray(f[k])
-                if a.dtype.names and {"real", "imag"} <= set(a.dtype.names):  # MATLAB's complex
-                    a = a["real"] + 1j * a["imag"]
-                out[k] = a.T if matlab else a
-        return out
-    from scipy.io import loadmat
-
-    raw = loadmat(str(p), variable_names=names)
-    return {k: np.asarray(raw[k]) for k in names if k in raw}
+    """Shapes of the file's variables without reading them."""
+    if p.suffix.lower() not in (".npz", ".h5", ".hdf5", ".mat"):
+        raise ValueError(
+            f"{p}: unsupported IQ file type {p.suffix.lower()!r}; use .npz, .h5, .mat, .uff or Verasonics .bin files"
+        )
+    return variable_shapes(p)
 
 
 def _read_plain(p: Path, over: dict, budget: int) -> IQData:
@@ -177,7 +124,7 @@ def _read_plain(p: Path, over: dict, budget: int) -> IQData:
         for k in ("z", "x", "t", "prf", "n_references", "f0", "c", "focus", "push_duration", "push_x")
         if k in keys
     ]
-    raw = _read_vars(p, iq_names + meta_names)
+    raw = read_variables(p, iq_names + meta_names)
     low = {k.lower(): v for k, v in raw.items()}
     if len(iq_names) == 1:
         iq = np.asarray(low["iq"])

@@ -105,6 +105,9 @@ def write_tracked(out: str | Path, data, iq) -> Path:
 
 
 def cmd_track(args) -> int:
+    from .cli import check_outputs
+
+    check_outputs(args, args.out)
     data, iq = tracked(args, args.iqfile, args.push_duration)
     path = write_tracked(args.out, data, iq)
     info = data.meta["tracking"]
