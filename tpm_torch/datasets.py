@@ -419,8 +419,8 @@ class TwinPeakDataset(torch.utils.data.Dataset):
 
     Each item is a dict with ``features`` [F] (float32), ``descriptors`` [10] (SI,
     :data:`tpm_torch.protocol.DESCRIPTOR_NAMES`), ``params`` [P] (SI)
-    and ``noise`` [2] (eq. 24 levels; [4] with the tracker's level and cutoff). HDF5 files are opened lazily in each process, so the dataset is
-    safe with DataLoader workers.
+    and ``noise`` [2] (eq. 24 levels; [4] with the tracker's level and cutoff). HDF5 files are
+    opened lazily in each process, so the dataset is safe with DataLoader workers.
     """
 
     def __init__(self, root: str | os.PathLike) -> None:
