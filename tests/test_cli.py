@@ -350,3 +350,21 @@ def test_batch_fits_the_good_files_and_names_each_bad_one(phantom, tmp_path, cap
     err = cap.err.splitlines()
     assert any(line.startswith(f"error: {nan_file}: ") for line in err)
     assert any(line.startswith(f"warning: {noise}: poor fit") for line in err), cap.err
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["generate", "--samples", "1000000000000", "--out", "{d}/g"], "n must be at most 1000000000"),
+        (["generate", "--samples", "100", "--group-size", "100000", "--out", "{d}/g"], "group_size must be at most"),
+        (["fit", "{p}", "--bootstrap", "10000"], "n_boot must be an integer in 2-1000"),
+        (
+            ["simulate", "--param", "G0=2000", "--param", "tau=5e-4", "--push-sigma", "1e-6", "--out", "{d}/s.npz"],
+            "wavenumbers x 150 time samples",
+        ),
+    ],
+)
+def test_sizes_a_user_sets_have_upper_limits(phantom, tmp_path, argv, match):
+    proc = _tpm(*[a.replace("{p}", str(phantom)).replace("{d}", str(tmp_path)) for a in argv])
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and match in proc.stderr, proc.stderr
+    assert not (tmp_path / "g").exists() or not list((tmp_path / "g").glob("shard_*"))

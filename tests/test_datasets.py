@@ -47,6 +47,98 @@ def test_resume_after_interruption(tmp_path):
         generate_dataset(root, "kv", seed=2, workers=1, **SMALL)
 
 
+def test_resume_refuses_what_another_run_made_and_remakes_what_is_damaged(tmp_path):
+    import shutil
+
+    import h5py
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate_dataset(a, "kv", seed=0, workers=1, **SMALL)
+    generate_dataset(b, "kv", seed=1, workers=1, **SMALL)
+    clean = _hashes(a)
+    shutil.copy(b / "shard_00001.h5", a / "shard_00001.h5")  # a shard of seed 1 in the seed-0 dataset
+    with pytest.raises(ValueError, match=r"shard_00001.h5 belongs to another dataset \(seed 1 \(this run: 0\)\)"):
+        generate_dataset(a, "kv", seed=0, workers=1, **SMALL)
+    (a / "shard_00001.h5").unlink()
+    (a / "manifest.json").unlink()
+    with pytest.raises(ValueError, match="belongs to another dataset"):  # no manifest: the shards still say whose
+        generate_dataset(a, "kv", seed=1, workers=1, **SMALL)
+    with h5py.File(a / "shard_00002.h5", "r+") as f:  # complete, the right n, every row zero
+        f["params"][...] = 0.0
+    with pytest.warns(UserWarning, match="shard_00002.h5 was incomplete or damaged"):
+        again = generate_dataset(a, "kv", seed=0, workers=1, **SMALL)
+    assert _hashes(a) == clean and len(again["shards"]) == 3
+    m = json.loads((a / "manifest.json").read_text())
+    m["versions"]["tpm_torch"] = "0.0.1"
+    (a / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ValueError, match=r"other versions \(tpm_torch 0.0.1"):
+        generate_dataset(a, "kv", seed=0, workers=1, n=200, shard_size=32, group_size=16, progress=False)
+
+
+def test_a_second_generation_into_the_same_directory_is_refused(tmp_path):
+    import fcntl
+
+    root = tmp_path / "d"
+    root.mkdir()
+    with open(root / ".generate.lock", "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ValueError, match="another generation is writing into this directory"):
+            generate_dataset(root, "kv", seed=0, workers=1, **SMALL)
+    assert not list(root.glob("shard_*"))
+    generate_dataset(root, "kv", seed=0, workers=1, **SMALL)  # released: it runs
+
+
+def test_two_cli_generations_started_together_leave_one_clean_dataset(tmp_path):
+    import subprocess
+    import sys
+
+    ref = tmp_path / "ref"
+    generate_dataset(ref, "kv", seed=0, workers=1, **SMALL)
+    root = tmp_path / "d"
+    argv = [sys.executable, "-m", "tpm_torch.cli", "generate", "--samples", "96", "--shard-size", "32"]
+    argv += ["--group-size", "16", "--workers", "1", "--no-progress", "--out", str(root)]
+    procs = [subprocess.Popen(argv, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [(p.wait(), p.stderr.read()) for p in procs]
+    for rc, err in results:
+        assert rc == 0 or (rc == 2 and "another generation is writing" in err and err.count("\n") == 1), err
+    if any(rc == 2 for rc, _ in results):
+        subprocess.run(argv, check=True, capture_output=True)
+    assert _hashes(root) == _hashes(ref)
+    assert not list(root.glob("*.tmp"))
+
+
+def test_sigterm_stops_the_workers_in_one_line_and_the_run_resumes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ref = tmp_path / "ref"
+    small = dict(n=2048, shard_size=32, group_size=16, progress=False)
+    generate_dataset(ref, "kv", seed=0, workers=2, **small)
+    root = tmp_path / "d"
+    argv = [sys.executable, "-m", "tpm_torch.cli", "generate", "--samples", "2048", "--shard-size", "32"]
+    argv += ["--group-size", "16", "--workers", "2", "--no-progress", "--out", str(root)]
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not list(root.glob("shard_*.h5")) and time.time() < deadline:  # mid-run: the first shards are in
+        time.sleep(0.02)
+    try:
+        proc.send_signal(signal.SIGTERM)
+    except ProcessLookupError:  # already gone
+        pass
+    rc, err = proc.wait(timeout=30), proc.stderr.read()
+    if rc == 0:
+        pytest.skip("the run finished before the signal")
+    assert rc == 143 and err.strip() == "error: terminated (SIGTERM)", err
+    time.sleep(1.0)  # no worker left writing
+    done = set(_hashes(root))
+    time.sleep(1.0)
+    assert set(_hashes(root)) == done
+    subprocess.run(argv, check=True, capture_output=True)
+    assert _hashes(root) == _hashes(ref)
+
+
 def test_reader_and_contents(tmp_path):
     root = tmp_path / "d"
     m = generate_dataset(root, "kv", seed=3, workers=1, keep_xt=True, **SMALL)
@@ -228,7 +320,7 @@ def test_generation_survives_sigkill_and_resumes_byte_identical(tmp_path):
     def no_partial_shard_is_readable():
         with pytest.raises(ValueError, match="incomplete"):
             TwinPeakDataset(run)
-        for tmp in run.glob("*.tmp"):
+        for tmp in run.glob(".*.tmp"):
             try:
                 with h5py.File(tmp, "r") as f:
                     assert int(f.attrs.get("complete", 0)) != 1
@@ -242,12 +334,12 @@ def test_generation_survives_sigkill_and_resumes_byte_identical(tmp_path):
     assert start_and_kill(lambda: (run / "shard_00000.h5").exists())
     no_partial_shard_is_readable()
     # 2: killed while shard 1 is being written to its temporary file
-    assert start_and_kill(lambda: (run / "shard_00001.h5.tmp").exists())
-    assert (run / "shard_00001.h5.tmp").exists() and not (run / "shard_00001.h5").exists()
+    assert start_and_kill(lambda: bool(list(run.glob(".shard_00001.*.h5.tmp"))))
+    assert list(run.glob(".shard_00001.*.h5.tmp")) and not (run / "shard_00001.h5").exists()
     no_partial_shard_is_readable()
     # resume
     subprocess.run(cmd(run), check=True, capture_output=True)
-    assert not list(run.glob("*.tmp"))
+    assert not list(run.glob(".shard_*.tmp"))
     assert _hashes(ref) == _hashes(run) and len(_hashes(run)) == 3
     m_ref, m_run = (json.loads((d / "manifest.json").read_text()) for d in (ref, run))
     assert m_ref["shards"] == m_run["shards"]

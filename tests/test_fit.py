@@ -216,3 +216,21 @@ def test_constant_data_are_refused(paper_acq):
     d = SWEData(np.full((paper_acq.nx, paper_acq.nt), 0.01), paper_acq.x_array(), paper_acq.t_array())
     with pytest.raises(ValueError, match="constant"):
         fit(d)
+
+
+def test_fit_sizes_have_upper_limits_and_bootstrap_chunks_change_nothing(monkeypatch):
+    import tpm_torch.fitting.bootstrap as boot
+    from tpm_torch import add_noise
+    from tpm_torch.fitting import FitOptions
+
+    with pytest.raises(ValueError, match="n_starts must be None or an integer in 1-256"):
+        FitOptions(n_starts=10**6)
+    acq = Acquisition.from_grid(0.5e-3, 0.5e-3, 30, 0.0, 0.2e-3, 50)
+    v = add_noise(simulate("kv", {"G0": 3000.0, "tau": 4e-4}, acq), generator=torch.Generator().manual_seed(1))
+    data = SWEData(v[0].numpy(), acq.x_array(), acq.t_array())
+    kw = dict(dims=2, uncertainty="bootstrap", n_boot=5, f_range=(100, 500), k_range=(400, 2000))
+    whole = fit(data, **kw)
+    monkeypatch.setattr(boot, "BOOT_CHUNK", 2)
+    chunked = fit(data, **kw)
+    for n in ("G0", "tau"):
+        assert chunked.std[n] == pytest.approx(whole.std[n], rel=1e-9)

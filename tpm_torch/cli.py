@@ -1036,6 +1036,24 @@ def _warning_printer(seen: set[str]):
     return show
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, so that it stops as on Ctrl-C (workers stopped,
+    temporary files removed, a generation left resumable)."""
+
+
+def _terminate_as_interrupt() -> None:
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from .memory import retain_unless_disabled
 
@@ -1045,6 +1063,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # (TPM_TORCH_RETAIN_MEMORY=0 keeps the allocator's defaults; forked workers inherit it)
     retain_unless_disabled()
     handler = COMMANDS[args.command]
+    _terminate_as_interrupt()
     try:
         with warnings.catch_warnings():
             if args.quiet:
@@ -1060,6 +1079,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except Terminated:
+        print("error: terminated (SIGTERM)", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130

@@ -14,12 +14,15 @@ an interrupted run resumes by skipping complete shards.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import sys
+import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +50,12 @@ from .rheology import get_model
 __all__ = ["generate_dataset", "TwinPeakDataset", "draw_group", "Group", "SCHEMA_VERSION"]
 
 SCHEMA_VERSION = 2
+
+
+#: upper limits: a group is simulated in one batch, a shard is held in memory, the manifest lists every shard
+MAX_SAMPLES = 10**9
+MAX_SHARD = 2**20
+MAX_GROUP = 1024
 
 
 @dataclass
@@ -151,6 +160,94 @@ def _shard_cost(job: _Job) -> float:
     return sum(_group_cost(job.model, job.seed, g, job.group_size, job.protocol) for g in _shard_groups(job))
 
 
+def _shard_config(job: _Job) -> str:
+    """SHA-256 of all that decides a shard's content (the sample count aside: n may grow)."""
+    cfg = {
+        "schema": SCHEMA_VERSION,
+        "model": job.model,
+        "seed": int(job.seed),
+        "shard": int(job.shard),
+        "groups_per_shard": int(job.groups_per_shard),
+        "group_size": int(job.group_size),
+        "protocol": job.protocol.as_dict(),
+        "feature_grid": job.grid.as_dict(),
+        "keep_xt": bool(job.keep_xt),
+    }
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=list).encode()).hexdigest()
+
+
+def _adopt(path: Path, job: _Job, expected: int) -> tuple[dict[str, Any] | None, str]:
+    """An existing shard file: (its info, "") when it is this job's and whole; (None, why) when it is
+    this job's but unfinished or damaged (it is then made again). A file of another dataset (other
+    seed, model, protocol, ...) is refused: nothing is overwritten that this run did not make."""
+    import h5py
+
+    _check_owner(path, job)
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+            if int(attrs.get("complete", 0)) != 1:
+                return None, "unfinished"
+            why = _damage(f, job, expected)
+    except OSError as exc:
+        return None, f"unreadable ({exc})"
+    if why:
+        return None, why
+    return _shard_info(path), ""
+
+
+def _check_owner(path: Path, job: _Job) -> None:
+    """Refuse a readable shard file that another configuration wrote (unreadable and torn files
+    are this run's to remake)."""
+    import h5py
+
+    if not path.exists():
+        return
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+    except OSError:
+        return
+    if attrs.get("config") == _shard_config(job):
+        return
+    theirs = {k: _plain(attrs.get(k)) for k in ("model", "seed", "shard", "group_size")}
+    ours = {"model": job.model, "seed": job.seed, "shard": job.shard, "group_size": job.group_size}
+    diff = [f"{k} {theirs[k]} (this run: {ours[k]})" for k in ours if theirs[k] != ours[k]]
+    raise ValueError(
+        f"{path} belongs to another dataset ("
+        + (", ".join(diff) or "another protocol, feature grid or version")
+        + "); move it away or generate into another directory"
+    )
+
+
+def _plain(a: Any) -> Any:
+    return a.item() if isinstance(a, np.generic) else a
+
+
+def _damage(f, job: _Job, expected: int) -> str:
+    """Why a finished shard's content is not what its job writes ("" when it is)."""
+    names = get_model(job.model).names
+    if int(f.attrs.get("n", -1)) != expected:
+        return f"{int(f.attrs.get('n', -1))} samples, {expected} expected"
+    for key in ("params", "features", "descriptors", "noise", "group"):
+        if key not in f or f[key].shape[0] != expected:
+            return f"dataset {key!r} missing or not {expected} rows"
+    params = np.asarray(f["params"])
+    if params.shape[1:] != (len(names),) or not np.isfinite(params).all():
+        return "parameters not finite"
+    for i, n in enumerate(names):
+        lo, hi, _ = PRIORS[job.model][n]
+        if n != "Ginf" and not ((params[:, i] >= lo * (1 - 1e-6)) & (params[:, i] <= hi * (1 + 1e-6))).all():
+            return f"{n} outside its prior box"
+    groups = np.asarray(f["group"])
+    first = job.shard * job.groups_per_shard
+    if groups.size and (groups.min() < first or groups.max() >= first + job.groups_per_shard):
+        return "group indices of another shard"
+    if not np.isfinite(np.asarray(f["features"])).all():
+        return "features not finite"
+    return ""
+
+
 def _write_shard(job: _Job) -> dict[str, Any]:
     import h5py
 
@@ -158,9 +255,10 @@ def _write_shard(job: _Job) -> dict[str, Any]:
     expected = min(job.n_total, (job.shard + 1) * job.groups_per_shard * job.group_size) - (
         job.shard * job.groups_per_shard * job.group_size
     )
+    remade = ""
     if path.exists():
-        info = _shard_info(path)
-        if info is not None and info["n"] == expected:
+        info, remade = _adopt(path, job, expected)
+        if info is not None:
             return info
     if job.device == "cpu":
         torch.set_num_threads(1)  # identical arithmetic whatever the number of workers
@@ -171,7 +269,8 @@ def _write_shard(job: _Job) -> dict[str, Any]:
         take = min(job.group_size, job.n_total - start)
         groups.append((g, take, grp))
     names = get_model(job.model).names
-    tmp = path.with_suffix(".h5.tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".h5.tmp")  # unique per writer
+    os.close(fd)
     with h5py.File(tmp, "w") as f:
         f.attrs.update(
             schema=SCHEMA_VERSION,
@@ -180,6 +279,7 @@ def _write_shard(job: _Job) -> dict[str, Any]:
             shard=job.shard,
             group_size=job.group_size,
             parameter_names=json.dumps(names),
+            config=_shard_config(job),
         )
         cat = lambda key: np.concatenate([key(grp)[:take] for _, take, grp in groups])  # noqa: E731
         f.create_dataset("params", data=np.stack([cat(lambda gr, n=n: gr.params[n]) for n in names], -1))
@@ -195,7 +295,10 @@ def _write_shard(job: _Job) -> dict[str, Any]:
         f.attrs["n"] = int(sum(take for _, take, _ in groups))
         f.attrs["complete"] = 1
     os.replace(tmp, path)
-    return _shard_info(path)
+    info = _shard_info(path)
+    if remade and info is not None:
+        info["remade"] = remade
+    return info
 
 
 def _shard_info(path: Path) -> dict[str, Any] | None:
@@ -264,6 +367,13 @@ def generate_dataset(
         raise ValueError(f"no prior box for model {model!r}; available: {sorted(PRIORS)}")
     if n < 1 or group_size < 1 or shard_size < 1:
         raise ValueError(f"n, shard_size and group_size must be >= 1; got {n}, {shard_size}, {group_size}")
+    for name, value, top in (
+        ("n", n, MAX_SAMPLES),
+        ("shard_size", shard_size, MAX_SHARD),
+        ("group_size", group_size, MAX_GROUP),
+    ):
+        if value > top:
+            raise ValueError(f"{name} must be at most {top}; got {value} (memory and the manifest grow with it)")
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     gps = max(1, math.ceil(shard_size / group_size))
@@ -286,74 +396,105 @@ def generate_dataset(
         "versions": _versions(),
     }
     rank, world, dist, owned = _distributed()
-    if dist is not None and device.startswith("cuda") and ":" not in device:
-        device = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}"
-    mpath = root / "manifest.json"
-    if mpath.exists():
-        old = json.loads(mpath.read_text())
-        same = {
-            k: old.get(k)
-            # n may change: complete shards depend only on the seed and the group indices
-            for k in ("schema", "model", "seed", "shard_size", "group_size", "protocol", "feature_grid", "keep_xt")
-        }
-        if same["feature_grid"] is not None:
-            same["feature_grid"] = FeatureGrid.from_dict(same["feature_grid"]).as_dict()
-        new = json.loads(json.dumps({k: manifest[k] for k in same}))  # tuples compare as JSON lists
-        if same != new:
-            diff = [k for k in same if same[k] != new[k]]
-            raise ValueError(f"{root} holds a different dataset (differs in {diff}); use another directory")
-    if rank == 0:
-        _write_json(mpath, manifest)
-    # under torchrun every rank computes the shards s with s % world == rank (shards depend only on
-    # the seed and their index, so the files equal those of one process bit for bit)
-    jobs = [
-        _Job(model, seed, s, gps, group_size, n, str(root), protocol, grid, device, keep_xt)
-        for s in range(n_shards)
-        if s % world == rank
-    ]
-    workers = workers or (os.cpu_count() or 1) // world or 1
-    t0 = time.perf_counter()
-    bar = _progress(len(jobs), progress and rank == 0)
-    infos: list[dict | None] = [None] * n_shards
-    if device != "cpu" or workers == 1 or len(jobs) <= 1:
-        threads = torch.get_num_threads()
-        try:
-            for j in jobs:
-                infos[j.shard] = _write_shard(j)
-                bar(1)
-        finally:
-            torch.set_num_threads(threads)
-    else:
-        import multiprocessing as mp
+    with _lock(root, rank):
+        if dist is not None and device.startswith("cuda") and ":" not in device:
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}"
+        mpath = root / "manifest.json"
+        if mpath.exists():
+            old = json.loads(mpath.read_text())
+            same = {
+                k: old.get(k)
+                # n may change: complete shards depend only on the seed and the group indices
+                for k in ("schema", "model", "seed", "shard_size", "group_size", "protocol", "feature_grid", "keep_xt")
+            }
+            if same["feature_grid"] is not None:
+                same["feature_grid"] = FeatureGrid.from_dict(same["feature_grid"]).as_dict()
+            new = json.loads(json.dumps({k: manifest[k] for k in same}))  # tuples compare as JSON lists
+            if same != new:
+                diff = [k for k in same if same[k] != new[k]]
+                raise ValueError(f"{root} holds a different dataset (differs in {diff}); use another directory")
+            old_v, new_v = old.get("versions") or {}, manifest["versions"]
+            moved = [
+                f"{k} {old_v.get(k)} (this run: {new_v[k]})" for k in ("tpm_torch", "torch") if old_v.get(k) != new_v[k]
+            ]
+            if moved:
+                raise ValueError(
+                    f"{root} was generated with other versions ({', '.join(moved)}): new shards would not match its "
+                    "shards bit for bit; finish it with those versions or use another directory"
+                )
+        jobs = [
+            _Job(model, seed, s, gps, group_size, n, str(root), protocol, grid, device, keep_xt)
+            for s in range(n_shards)
+            if s % world == rank
+        ]
+        for j in jobs:  # before the manifest is written: a refused run leaves the directory as it was
+            _check_owner(Path(j.out) / f"shard_{j.shard:05d}.h5", j)
+        # temporary files that a killed run left behind (this process holds the lock: none is being written)
+        for tmp in root.glob(".shard_*.h5.tmp"):
+            if tmp.name[7:12].isdigit() and int(tmp.name[7:12]) % world == rank:
+                tmp.unlink(missing_ok=True)
+        if rank == 0:
+            for tmp in root.glob(".manifest.*.json.tmp"):
+                tmp.unlink(missing_ok=True)
+        if rank == 0:
+            _write_json(mpath, manifest)
+        # under torchrun every rank computes the shards s with s % world == rank (shards depend only on
+        # the seed and their index, so the files equal those of one process bit for bit)
+        workers = workers or (os.cpu_count() or 1) // world or 1
+        t0 = time.perf_counter()
+        bar = _progress(len(jobs), progress and rank == 0)
+        infos: list[dict | None] = [None] * n_shards
+        if device != "cpu" or workers == 1 or len(jobs) <= 1:
+            threads = torch.get_num_threads()
+            try:
+                for j in jobs:
+                    infos[j.shard] = _write_shard(j)
+                    bar(1)
+            finally:
+                torch.set_num_threads(threads)
+        else:
+            import multiprocessing as mp
 
-        # fork: no re-import of the caller's script; each worker computes with one thread
-        # (as DataLoader workers do), which keeps intra-op thread pools out of forked children
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
-        # the costliest shards first (shards differ several-fold in grid size): the last worker
-        # to finish then waits least for the others
-        jobs = sorted(jobs, key=lambda j: -_shard_cost(j))
-        with ctx.Pool(min(workers, len(jobs)), initializer=torch.set_num_threads, initargs=(1,)) as pool:
-            for info in pool.imap_unordered(_write_shard, jobs):
-                infos[int(info["file"][6:11])] = info
-                bar(1)
-    bar(0, close=True)
-    if dist is not None:
-        gathered: list = [None] * world
-        dist.all_gather_object(gathered, infos)
-        infos = [next((part[i] for part in gathered if part[i] is not None), None) for i in range(n_shards)]
-    manifest["shards"] = infos
-    manifest["generation_time_s"] = round(time.perf_counter() - t0, 2)
-    if rank == 0:
-        _write_json(mpath, manifest)
-    if dist is not None:
-        dist.barrier()
-        if owned:
-            # a group left to interpreter shutdown can abort the process there (gloo's worker
-            # threads still hold tensors when Python is torn down: SIGABRT, seen in 1 of 18 runs here)
-            dist.destroy_process_group()
-    if log:
-        log(f"wrote {n} samples in {n_shards} shards to {root} in {manifest['generation_time_s']} s")
-    return manifest
+            # fork: no re-import of the caller's script; each worker computes with one thread
+            # (as DataLoader workers do), which keeps intra-op thread pools out of forked children
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+            # the costliest shards first (shards differ several-fold in grid size): the last worker
+            # to finish then waits least for the others
+            jobs = sorted(jobs, key=lambda j: -_shard_cost(j))
+            with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init) as pool:
+                for info in pool.imap_unordered(_write_shard, jobs):
+                    infos[int(info["file"][6:11])] = info
+                    bar(1)
+        bar(0, close=True)
+        if dist is not None:
+            gathered: list = [None] * world
+            dist.all_gather_object(gathered, infos)
+            infos = [next((part[i] for part in gathered if part[i] is not None), None) for i in range(n_shards)]
+        for info in infos:
+            if info is not None and info.pop("remade", None):
+                warnings.warn(f"{root / info['file']} was incomplete or damaged; it was made again", stacklevel=3)
+        manifest["shards"] = infos
+        manifest["generation_time_s"] = round(time.perf_counter() - t0, 2)
+        if rank == 0:
+            _write_json(mpath, manifest)
+        if dist is not None:
+            dist.barrier()
+            if owned:
+                # a group left to interpreter shutdown can abort the process there (gloo's worker
+                # threads still hold tensors when Python is torn down: SIGABRT, seen in 1 of 18 runs here)
+                dist.destroy_process_group()
+        if log:
+            log(f"wrote {n} samples in {n_shards} shards to {root} in {manifest['generation_time_s']} s")
+        return manifest
+
+
+def _worker_init() -> None:
+    """A pool worker: one thread; SIGTERM ends it at once (the parent turns its own into an
+    interrupt and stops the pool)."""
+    import signal
+
+    torch.set_num_threads(1)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _distributed():
@@ -378,9 +519,36 @@ def _distributed():
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".json.tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(json.dumps(obj, indent=2))
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def _lock(root: Path, rank: int) -> Any:
+    """An exclusive lock on the dataset directory for this process (rank r > 0 of a torchrun group
+    locks its own file: the ranks of one run share the directory). Refuses when another process
+    holds it; the system drops the lock when the process ends, however it ends."""
+    try:
+        import fcntl
+    except ImportError:  # no POSIX locks (Windows): unique temporary files still keep shards whole
+        yield None
+        return
+    path = root / (".generate.lock" if rank == 0 else f".generate.rank{rank}.lock")
+    fh = open(path, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise ValueError(
+            f"{root}: another generation is writing into this directory (it holds {path.name}); wait for it to "
+            "finish or use another directory"
+        ) from None
+    try:
+        yield fh
+    finally:
+        fh.close()
 
 
 def _progress(total: int, enabled: bool):

@@ -94,6 +94,9 @@ __all__ = [
 
 _SPECTRUM_CUTOFF = math.sqrt(2 * math.log(1e4))  # exp(-(k sigma)^2 / 2) = 1e-4
 _IMAGE_SAFETY = 1.2
+#: wavenumbers x time samples of one acquisition's modal field: 70x the paper grid's at 20 m/s, so that
+#: batches of starts and problems stay within memory (a 0.15 mm push over 35 mm and 30 ms needs 2e6)
+MAX_MODAL_ELEMENTS = 1e7
 _CHUNK_ELEMENTS = 2**19
 _FREQ_CHUNK_ELEMENTS = 2**18
 #: batches up to this size form m and its gradient in one broadcast expression (fewest operations)
@@ -138,6 +141,13 @@ def wavenumber_grid(acq: Acquisition, dims: int = 2, refine: float = 1.0) -> Qua
         k_max = math.hypot(k_max, _SPECTRUM_CUTOFF / acq.push_sigma_z)
     dk = 2 * math.pi / (_IMAGE_SAFETY * reach) / refine
     n = int(math.ceil(k_max * math.sqrt(refine) / dk))
+    if n * acq.nt > MAX_MODAL_ELEMENTS * refine:
+        raise ValueError(
+            f"this acquisition needs {n} wavenumbers x {acq.nt} time samples in its simulation (at most "
+            f"{MAX_MODAL_ELEMENTS:.0e}): a push std of {acq.push_sigma * 1e3:.3g} mm resolved over a reach of "
+            f"{reach * 1e3:.4g} mm (x_max + wave speed x t_max); shorten the record (a t window) or check the "
+            "push width (0.1-1 mm is usual)"
+        )
     kappa = (np.arange(n) + 0.5) * dk
     return Quadrature(kappa=kappa, dkappa=dk, dims=dims)
 

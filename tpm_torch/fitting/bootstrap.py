@@ -69,6 +69,9 @@ def noise_levels(v: np.ndarray, model_v: np.ndarray) -> tuple[float, np.ndarray,
     return a, m, math.sqrt(coef[0]), math.sqrt(coef[1])
 
 
+BOOT_CHUNK = 256  # replicas refitted in one batch
+
+
 def bootstrap(
     results: list[FitResult],
     problems: list[list[SWEData]],
@@ -114,10 +117,15 @@ def bootstrap(
         k_range=[tuple(r.k_range) for r in results for _ in range(n_boot)],
         uncertainty="none",
     )
+    refits: list[FitResult] = []
     with warnings.catch_warnings():
         # refits of noisy replicas can be poor matches; their warnings are not the user's
         warnings.simplefilter("ignore", UserWarning)
-        refits = run(replicas, model, opts)
+        # in chunks (each refit is independent of the others in its batch): memory stays bounded
+        for lo in range(0, len(replicas), BOOT_CHUNK):
+            part = slice(lo, lo + BOOT_CHUNK)
+            lists = {k: getattr(opts, k)[part] for k in ("init", "f_range", "k_range", *per_problem)}
+            refits.extend(run(replicas[part], model, opts.replace(**lists)))
     return [
         _summary(model, r, refits[i * n_boot : (i + 1) * n_boot], noise)
         for i, (r, noise) in enumerate(zip(results, reports))

@@ -37,6 +37,12 @@ AUTO_SMOOTHING_STEP = 0.125
 AUTO_SMOOTHING_FRACTION = 0.5
 
 
+#: upper limits of the sizes a user sets: memory stays bounded (bootstrap refits run in chunks)
+MAX_STARTS = 256
+MAX_BOOT = 1000
+MAX_ITER = 10_000
+
+
 def auto_smoothing(
     acq: Acquisition, f_range: tuple[float, float], k_range: tuple[float, float], dims: int, n_params: int = 2
 ) -> tuple[float, float]:
@@ -211,14 +217,19 @@ class FitOptions:
             set_(self, "bounds", {str(k): tuple(v) for k, v in self.bounds.items()})
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ValueError(f"max_iter must be an integer >= 1; got {self.max_iter!r}")
-        if self.n_starts is not None and not (isinstance(self.n_starts, int) and self.n_starts >= 1):
-            raise ValueError(f"n_starts must be None or an integer >= 1; got {self.n_starts!r}")
+        if self.n_starts is not None and not (isinstance(self.n_starts, int) and 1 <= self.n_starts <= MAX_STARTS):
+            raise ValueError(f"n_starts must be None or an integer in 1-{MAX_STARTS}; got {self.n_starts!r}")
+        if not (isinstance(self.max_iter, int) and self.max_iter <= MAX_ITER):
+            raise ValueError(f"max_iter must be at most {MAX_ITER}; got {self.max_iter!r}")
         unc = {True: "curvature", False: "none", None: "none"}.get(self.uncertainty, self.uncertainty)
         if unc not in UNCERTAINTY_METHODS:
             raise ValueError(f"uncertainty must be one of {UNCERTAINTY_METHODS}; got {self.uncertainty!r}")
         set_(self, "uncertainty", unc)
-        if not (isinstance(self.n_boot, int) and self.n_boot >= 2):
-            raise ValueError(f"n_boot must be an integer >= 2; got {self.n_boot!r}")
+        if not (isinstance(self.n_boot, int) and 2 <= self.n_boot <= MAX_BOOT):
+            raise ValueError(
+                f"n_boot must be an integer in 2-{MAX_BOOT} (the std's own error is 1/sqrt(2 n): 2 % at "
+                f"{MAX_BOOT}); got {self.n_boot!r}"
+            )
         if self.max_wave_speed is not None:
             positive(self.max_wave_speed, "max_wave_speed", "m/s", upper=1e3)
         if isinstance(self.peak_smoothing, str) and self.peak_smoothing != "auto":
