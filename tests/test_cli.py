@@ -368,3 +368,17 @@ def test_sizes_a_user_sets_have_upper_limits(phantom, tmp_path, argv, match):
     proc = _tpm(*[a.replace("{p}", str(phantom)).replace("{d}", str(tmp_path)) for a in argv])
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and match in proc.stderr, proc.stderr
     assert not (tmp_path / "g").exists() or not list((tmp_path / "g").glob("shard_*"))
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["fit", "--model"], "argument --model: expected one argument (see tpm fit --help)"),
+        (["fitt"], "invalid choice: 'fitt'"),
+        (["fit", "{p}", "--bogus"], "unrecognized arguments: --bogus"),
+        (["fit", "{p}", "--push-duration", "0.1"], "push_duration 100 ms lasts past the record's end (14.9 ms)"),
+    ],
+)
+def test_usage_and_push_errors_are_one_line_that_names_the_cause(phantom, argv, match):
+    proc = _tpm(*[a.replace("{p}", str(phantom)) for a in argv])
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and match in proc.stderr, proc.stderr

@@ -201,13 +201,20 @@ def _add_grid(p: argparse.ArgumentParser) -> None:
     g.add_argument("--nt", type=int, default=150, help="number of time samples")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line (the command's --help gives the usage), exit 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tpm", description="Twin-peak method for shear wave viscoelasticity.")
+    parser = _Parser(prog="tpm", description="Twin-peak method for shear wave viscoelasticity.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     parser.add_argument("--quiet", action="store_true", help="do not print warnings")
     parser.add_argument("--force", action="store_true", help="replace output files that exist")
     # the same two flags after the command name (SUPPRESS keeps the top-level value otherwise)
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
     common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="do not print warnings")
     common.add_argument("--force", action="store_true", default=argparse.SUPPRESS, help="replace outputs that exist")
@@ -1073,6 +1080,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 warnings.simplefilter("always", RuntimeWarning)
                 warnings.showwarning = _warning_printer(set())
             return int(handler(args) or 0)
+    except MemoryError as exc:
+        if args.debug:
+            raise
+        print(f"error: out of memory ({_one_line(exc)}): the input or a size option is too large", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except (CLIError, ValueError, TypeError, KeyError, OSError, RuntimeError) as exc:
         if args.debug:
             raise
