@@ -406,6 +406,70 @@ def test_checkpoint_integrity(tmp_path, monkeypatch):
         LearnedPrior.load("springpot")
 
 
+def test_checkpoint_json_is_checked_before_anything_is_built_or_read(tmp_path, monkeypatch):
+    import os
+
+    import tpm_torch.prior as tp
+
+    stem = _copy_checkpoint(tmp_path)
+    meta = stem.with_suffix(".json")
+    cfg = json.loads(meta.read_text())
+    built = []
+    monkeypatch.setattr(tp, "build_net", lambda arch: built.append(arch))
+    for arch, what in (
+        (dict(cfg["architecture"], hidden=[60000] * 3), "outside what a prior can be"),
+        (dict(cfg["architecture"], members=100000), "outside what a prior can be"),
+    ):
+        meta.write_text(json.dumps(dict(cfg, architecture=arch)))
+        with pytest.raises(ValueError, match=what):
+            LearnedPrior.load(stem)
+    assert not built
+    meta.write_text(json.dumps(dict(cfg, calibration=dict(cfg["calibration"], sigma_scale=[float("nan"), 1.0]))))
+    with pytest.raises(ValueError, match="sigma_scale must be 2 finite positive factors"):
+        LearnedPrior.load(stem)
+    meta.write_text(json.dumps({k: v for k, v in cfg.items() if k != "protocol"}))
+    with pytest.raises(ValueError, match=r"missing protocol"):
+        LearnedPrior.load(stem)
+    monkeypatch.setattr(tp, "MAX_WEIGHTS_BYTES", 1000)
+    meta.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="above the 0 MiB a prior can take"):
+        LearnedPrior.load(stem)
+    # what stands under a checkpoint's name and cannot be one is an error, never the shipped file instead
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    (odd / "kv.json").write_text(json.dumps(cfg))
+    (odd / "kv.safetensors").mkdir()
+    loop = tmp_path / "loop"
+    loop.mkdir()
+    (loop / "kv.json").write_text(json.dumps(cfg))
+    os.symlink(loop / "kv.safetensors", loop / "kv.safetensors.b")
+    os.symlink(loop / "kv.safetensors.b", loop / "kv.safetensors")
+    fifo = tmp_path / "fifo"
+    fifo.mkdir()
+    (fifo / "kv.json").write_text(json.dumps(cfg))
+    os.mkfifo(fifo / "kv.safetensors")
+    for d in (odd, loop, fifo):
+        with pytest.raises(ValueError, match="not a re"):
+            LearnedPrior.load(d / "kv")
+        monkeypatch.setenv("TPM_CHECKPOINTS", str(d))
+        with pytest.raises(ValueError, match="not a re"):
+            LearnedPrior.load("kv")
+
+
+def test_a_broken_checkpoint_under_init_auto_warns_and_starts_from_the_grid(tmp_path, monkeypatch, paper_acq):
+    from tpm_torch import fit, simulate
+
+    stem = _copy_checkpoint(tmp_path)
+    stem.with_suffix(".json").rename(tmp_path / "kv.json")
+    (tmp_path / "kv.safetensors").write_bytes(b"broken")
+    monkeypatch.setenv("TPM_CHECKPOINTS", str(tmp_path))
+    v = simulate("kv", {"G0": 3000.0, "tau": 4e-4}, paper_acq)[0]
+    data = SWEData(v.numpy(), paper_acq.x_array(), paper_acq.t_array())
+    with pytest.warns(UserWarning, match="no usable learned prior checkpoint for model 'kv'.*SHA-256"):
+        r = fit(data, dims=2, init="auto")
+    assert r.init["method"] == "grid" and r.params["G0"] == pytest.approx(3000, rel=0.02)
+
+
 def test_predict_data_batches_by_grid_and_keeps_the_order(paper_acq):
     """Datasets on two grids, interleaved: one batch per grid, results back in the input order,
     equal to one prediction at a time."""

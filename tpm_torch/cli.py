@@ -450,7 +450,9 @@ def cmd_predict(args) -> int:
             }
         )
     if args.json:
-        print(json.dumps(out if len(out) > 1 else out[0]))
+        from .io import strict_json
+
+        print(strict_json(out if len(out) > 1 else out[0]))
     else:
         from .rheology import get_model
 

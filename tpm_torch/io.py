@@ -451,6 +451,11 @@ def save_json(path: str | os.PathLike, obj: Mapping[str, Any]) -> Path:
     return p
 
 
+def strict_json(obj: Any) -> str:
+    """JSON text with every NaN or inf written as null (strict JSON has neither)."""
+    return json.dumps(_clean(obj))
+
+
 def _clean(o: Any) -> Any:
     if isinstance(o, dict):
         return {str(k): _clean(v) for k, v in o.items()}

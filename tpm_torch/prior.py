@@ -269,7 +269,7 @@ class LearnedPrior:
     @staticmethod
     def find(model: str) -> Path | None:
         for d in checkpoint_dirs():
-            if (d / f"{model}.safetensors").is_file() and (d / f"{model}.json").is_file():
+            if _regular(d / f"{model}.safetensors") and _regular(d / f"{model}.json"):
                 return d / model
         return None
 
@@ -288,7 +288,7 @@ class LearnedPrior:
         """
         stem = Path(model_or_path)
         by_name = None
-        if not (stem.with_suffix(".json").is_file() and stem.with_suffix(".safetensors").is_file()):
+        if not (_regular(stem.with_suffix(".json")) and _regular(stem.with_suffix(".safetensors"))):
             found = cls.find(str(model_or_path))
             if found is None:
                 raise ValueError(
@@ -301,6 +301,9 @@ class LearnedPrior:
         if hit is not None:
             return hit
         config = read_checkpoint_config(stem)
+        missing = [k for k in ("protocol", "feature_grid") if k not in config]
+        if missing:  # a prior needs the domain it was trained on
+            raise ValueError(f"{stem}.json: unreadable prior checkpoint (missing {', '.join(missing)})")
         if by_name is not None and config.get("model") != by_name:
             raise ValueError(f"{stem}.json is a prior for model {config.get('model')!r}, not {by_name!r}")
         prior = cls(load_checkpoint_net(stem, config), config)
@@ -413,8 +416,70 @@ class LearnedPrior:
         return out
 
 
+#: limits a checkpoint's JSON must keep before anything is built or read
+MAX_WEIGHTS_BYTES = 512 * 2**20
+_ARCH_LIMITS = {"n_features": 100_000, "n_params": 16, "width": 8192, "layers": 16, "members": 64}
+
+
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(2**20), b""):  # in blocks: memory stays flat
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_architecture(stem: Path, arch: Any) -> None:
+    """The architecture record within limits (checked before the network is built)."""
+    if not isinstance(arch, dict):
+        raise ValueError(f"{stem}.json: architecture must be an object; got {arch!r}")
+    hidden = arch.get("hidden", [])
+    lim = _ARCH_LIMITS
+    ok = (
+        isinstance(hidden, list)
+        and len(hidden) <= lim["layers"]
+        and all(isinstance(h, int) and 1 <= h <= lim["width"] for h in hidden)
+        and isinstance(arch.get("n_features"), int)
+        and 1 <= arch["n_features"] <= lim["n_features"]
+        and isinstance(arch.get("n_params"), int)
+        and 1 <= arch["n_params"] <= lim["n_params"]
+        and isinstance(arch.get("members", 1), int)
+        and 1 <= arch.get("members", 1) <= lim["members"]
+    )
+    if not ok:
+        raise ValueError(
+            f"{stem}.json: architecture {arch!r} outside what a prior can be (hidden: at most {lim['layers']} "
+            f"layers of 1-{lim['width']}; n_features 1-{lim['n_features']}; n_params 1-{lim['n_params']}; members "
+            f"1-{lim['members']})"
+        )
+
+
+def _check_calibration(stem: Path, config: dict) -> None:
+    n = len(config["parameter_names"])
+    cal = config.get("calibration", {})
+    if not isinstance(cal, dict):
+        raise ValueError(f"{stem}.json: calibration must be an object")
+    for key in ("sigma_scale", "sigma_scale_unknown_push"):
+        if key not in cal:
+            continue
+        val = cal[key]
+        good = isinstance(val, list) and len(val) == n
+        good = good and all(isinstance(v, (int, float)) and math.isfinite(v) and 0 < v < 1e3 for v in val)
+        if not good:
+            raise ValueError(f"{stem}.json: calibration {key} must be {n} finite positive factors; got {val!r}")
+
+
+def _regular(path: Path) -> bool:
+    """True for a regular file; False where nothing is; ValueError for what is there but cannot be
+    a checkpoint file (a directory, a FIFO, a broken or looping link)."""
+    if not os.path.lexists(path):
+        return False
+    try:
+        if path.is_file():
+            return True
+    except OSError as exc:  # a symlink loop
+        raise ValueError(f"{path}: not a readable checkpoint file ({exc.strerror or exc})") from exc
+    raise ValueError(f"{path}: not a regular file (a directory, device, FIFO or broken link); expected a checkpoint")
 
 
 def read_checkpoint_config(stem: str | os.PathLike) -> dict[str, Any]:
@@ -432,9 +497,14 @@ def read_checkpoint_config(stem: str | os.PathLike) -> dict[str, Any]:
             f"{stem}.json: checkpoint format {fmt!r}, this tpm-torch reads format {CHECKPOINT_FORMAT} "
             "(retrain it, or use the tpm-torch version that wrote it)"
         )
-    missing = [k for k in ("model", "parameter_names", "prior", "architecture", "weights_sha256") if k not in config]
+    needed = ("model", "parameter_names", "prior", "architecture", "weights_sha256")
+    missing = [k for k in needed if k not in config]
     if missing:
-        raise ValueError(f"{stem}.json: unreadable prior checkpoint (missing {missing})")
+        raise ValueError(f"{stem}.json: unreadable prior checkpoint (missing {', '.join(missing)})")
+    if not (isinstance(config["parameter_names"], list) and 1 <= len(config["parameter_names"]) <= 16):
+        raise ValueError(f"{stem}.json: parameter_names must be a list of 1-16 names")
+    _check_architecture(stem, config["architecture"])
+    _check_calibration(stem, config)
     return config
 
 
@@ -445,6 +515,13 @@ def load_checkpoint_net(stem: str | os.PathLike, config: dict[str, Any]) -> Prio
 
     stem = Path(stem)
     weights = stem.with_suffix(".safetensors")
+    _check_architecture(stem, config["architecture"])
+    try:
+        size = weights.stat().st_size
+    except OSError as exc:
+        raise ValueError(f"{weights}: unreadable prior weights ({exc})") from exc
+    if size > MAX_WEIGHTS_BYTES:
+        raise ValueError(f"{weights}: {size / 2**20:.0f} MiB, above the {MAX_WEIGHTS_BYTES >> 20} MiB a prior can take")
     try:
         digest = _sha256(weights)
     except OSError as exc:

@@ -104,21 +104,24 @@ def resolve_init(init, model: RheologyModel) -> str | dict:
         return init
     from ..prior import LearnedPrior
 
-    if LearnedPrior.available(model.name):
-        return "learned"
-    _warn_no_checkpoint(model.name)
-    return "grid"
+    try:
+        LearnedPrior.load(model.name)  # cached: the learned start loads it again at no cost
+    except ValueError as exc:
+        _warn_no_checkpoint(model.name, str(exc))
+        return "grid"
+    return "learned"
 
 
-_WARNED: set[str] = set()
+_WARNED: set[tuple[str, str]] = set()
 
 
-def _warn_no_checkpoint(name: str) -> None:
-    if name in _WARNED:
+def _warn_no_checkpoint(name: str, why: str = "") -> None:
+    if (name, why) in _WARNED:
         return
-    _WARNED.add(name)
+    _WARNED.add((name, why))
+    reason = f" ({why})" if why and not why.startswith("no learned prior checkpoint") else ""
     warnings.warn(
-        f"init='auto': no learned prior checkpoint for model {name!r}; starting from the grid",
+        f"init='auto': no usable learned prior checkpoint for model {name!r}{reason}; starting from the grid",
         stacklevel=4,
     )
 
