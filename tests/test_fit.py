@@ -234,3 +234,10 @@ def test_fit_sizes_have_upper_limits_and_bootstrap_chunks_change_nothing(monkeyp
     chunked = fit(data, **kw)
     for n in ("G0", "tau"):
         assert chunked.std[n] == pytest.approx(whole.std[n], rel=1e-9)
+
+
+def test_an_acquisition_too_large_to_transform_is_refused_before_memory_runs_out():
+    n = 1100
+    data = SWEData(np.random.default_rng(0).normal(size=(n, n)), 1e-4 + 1e-5 * np.arange(n), 5e-6 * np.arange(n))
+    with pytest.raises(ValueError, match=r"f-k transform of this acquisition \(1100 x 1100 samples\)"):
+        fit(data, dims=2, init="grid")

@@ -63,6 +63,10 @@ def uniform_grid(values: Any, name: str, unit: str, min_points: int = 2) -> tupl
     return float(arr[0]), float(step), int(arr.size)
 
 
+#: bins of one acquisition's f-k transform (2^24: 270 MB as complex128; the paper grid takes 1e5)
+MAX_FFT_ELEMENTS = 2**24
+
+
 @dataclass(frozen=True)
 class Acquisition:
     """Sampling grid of a shear wave elastography acquisition and the push that produced it.
@@ -234,6 +238,11 @@ class Acquisition:
             nft = next_fast_len(max(self.nt, math.ceil(1.0 / (self.df * self.dt))))
         else:
             nft = next_fast_len(math.ceil(self.pad_factor * self.nt))
+        if nfx * nft > MAX_FFT_ELEMENTS:
+            raise ValueError(
+                f"the f-k transform of this acquisition ({self.nx} x {self.nt} samples) takes {nfx} x {nft} bins, "
+                f"above {MAX_FFT_ELEMENTS} (memory): window x or t, or lower the zero-padding"
+            )
         return nfx, nft
 
     @property
