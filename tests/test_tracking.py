@@ -120,7 +120,8 @@ def test_a_drift_is_removed_where_no_wave_is_present():
     kept = track(d, drift=False, lowpass=None)
     removed = track(d, drift=True, lowpass=None)
     np.testing.assert_allclose(kept.v, 2e-3, rtol=2e-2)
-    assert np.abs(removed.v).max() < 2e-5
+    # one drift line for all lines: what is left is the lines' own 2 % scatter in this speckle
+    assert np.abs(removed.v).max() < 4e-5 and np.abs(removed.v).mean() < 2e-5
     assert "pre-push frame pairs" in removed.meta["tracking"]["drift_removed"]
 
 
@@ -359,6 +360,10 @@ def test_the_tracker_noise_model_is_what_the_tracker_leaves():
     lag_t = np.mean([np.corrcoef(line[:-1], line[1:])[0, 1] for line in r])
     lag_x = np.mean([np.corrcoef(r[:-1, j], r[1:, j])[0, 1] for j in range(r.shape[1])])
     assert lag_t == pytest.approx(-0.5, abs=0.1) and abs(lag_x) < 0.15
+    # the drift removal adds no per-line offset of its own: one line's few quiet samples would leave
+    # one of several % of the peak at this SNR; pooled over the lines, it stays below 1.5 %
+    peak = np.abs(truth.velocity(tuple(out.meta["tracking"]["strip"]), out.t)).max()
+    assert r.mean(axis=1).std() < 0.015 * peak
     gen = torch.Generator().manual_seed(0)
     v = torch.zeros(1, 200, 60, dtype=torch.float64)
     v[0, 0, 0] = 1.0  # max|v| = 1

@@ -29,9 +29,10 @@ pairs (a moving mean in slow time; 1: none).
 
 Then: the mean over a depth strip (given, or ``strip_width`` centred on the push focus); frames inside
 the push and the ``reverberation_frames`` after it dropped; velocity as the displacement's change
-between consecutive frames divided by the frame interval, at the midpoints; a drift (a constant
-velocity per line) removed, estimated where no wave is present: the reference frames before the push
-and the frames before the fastest wave (``max_wave_speed``) can reach the line; an optional zero-phase
+between consecutive frames divided by the frame interval, at the midpoints; a drift (a velocity
+constant in time and linear across the lines) removed, estimated by least squares where no wave is
+present: the reference frames before the push and the frames before the fastest wave
+(``max_wave_speed``) can reach each line, pooled over the lines; an optional zero-phase
 low-pass (the squared magnitude of a Butterworth filter applied in the frequency domain).
 """
 
@@ -422,6 +423,26 @@ def strip_of(data: IQData, options: TrackOptions) -> tuple[slice, tuple[float, f
     return slice(int(idx[0]), int(idx[-1]) + 1), (float(lo), float(hi))
 
 
+def _drift_line(num: Tensor, den: Tensor, x: Tensor) -> Tensor:
+    """The drift a + b x at every line: least squares over all quiet samples of all lines, from
+    the per-line sums ``num`` [..., lines] over ``den`` [lines] samples. Pooled over the lines, the
+    drift's own noise stays far below one line's mean of its few quiet samples (at 30 dB echo SNR
+    that mean is off by 4 % of the peak velocity, a per-line offset that biases the f(k) peaks);
+    motion of the probe or the tissue is smooth across the lines."""
+    w = den.to(num.dtype)
+    if int((w > 0).sum()) == 0:
+        return torch.zeros_like(num)
+    xc = x - (w * x).sum() / w.sum()
+    s0, s1, s2 = w.sum(), (w * xc).sum(), (w * xc * xc).sum()
+    t0, t1 = num.sum(-1), (num * xc).sum(-1)
+    det = s0 * s2 - s1 * s1
+    if int((w > 0).sum()) < 2 or float(det) <= 1e-12 * float(s0 * s2):
+        return (t0 / s0)[..., None].expand_as(num).clone()
+    a = (s2 * t0 - s1 * t1) / det
+    b = (s0 * t1 - s1 * t0) / det
+    return a[..., None] + b[..., None] * xc
+
+
 def track(
     data: IQData, options: TrackOptions | None = None, dtype: torch.dtype = torch.float32, **settings: Any
 ) -> SWEData:
@@ -471,14 +492,14 @@ def track(
         pre = pairs[data.t[pairs + 1] < 0]
         v_pre = (u[..., pre + 1, :] - u[..., pre, :])[..., keep].transpose(-1, -2) / dt  # [..., lines, n_pre]
         quiet = torch.as_tensor(t_v[None, :] < x_v[:, None] / opts.max_wave_speed)  # [lines, samples]
-        num = v_pre.sum(-1) + (v * quiet.to(v.dtype)).sum(-1)
-        den = float(pre.size) + quiet.sum(-1).to(v.dtype)
+        num = v_pre.sum(-1) + (v * quiet.to(v.dtype)).sum(-1)  # [..., lines]
+        den = float(pre.size) + quiet.sum(-1).to(v.dtype)  # [lines]
         ok = den > 0
-        drift = torch.where(ok, num / den.clamp_min(1.0), torch.zeros_like(num))
-        v = v - drift[..., None]
+        v = v - _drift_line(num, den, torch.as_tensor(x_v, dtype=v.dtype))[..., None]
         drift_how = (
-            f"a constant velocity per line from {pre.size} pre-push frame pairs and the samples before "
-            f"x / {opts.max_wave_speed:g} m/s ({int(ok.sum())} of {ok.numel()} lines)"
+            f"a velocity constant in time and linear across the lines, least squares over {pre.size} pre-push "
+            f"frame pairs and the samples before x / {opts.max_wave_speed:g} m/s ({int(ok.sum())} of "
+            f"{ok.numel()} lines)"
         )
     if opts.lowpass is not None and opts.lowpass < 0.5 / dt:
         v = _lowpass(v, dt, opts.lowpass, opts.lowpass_order)
