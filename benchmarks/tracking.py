@@ -139,7 +139,7 @@ def section_prior(draws: int) -> None:
     print("## The learned prior on tracked data\n")
     rng = np.random.default_rng(3)
     prior = LearnedPrior.load("kv")
-    inside, valid = [], 0
+    rows: dict[float, dict] = {}
     for d in range(draws):
         g0 = float(np.exp(rng.uniform(np.log(1000.0), np.log(8000.0))))
         tau = float(np.exp(rng.uniform(np.log(1e-4), np.log(1e-3))))
@@ -149,17 +149,32 @@ def section_prior(draws: int) -> None:
         v = track(data)
         a = v.acquisition(push_sigma_z=SIGMA_Z)
         est = prior.predict(v.v, a, warn=False)
+        row = rows.setdefault(snr, {"n": 0, "valid": 0, "inside": [], "err": []})
+        row["n"] += 1
         if bool(est.valid[0]):
-            valid += 1
+            row["valid"] += 1
             for n, truth in (("G0", g0), ("tau", tau)):
                 lo, hi = float(est.params[n][0] - est.std[n][0]), float(est.params[n][0] + est.std[n][0])
-                inside.append(lo <= truth <= hi)
-    cover = 100 * np.mean(inside) if inside else float("nan")
+                row["inside"].append(lo <= truth <= hi)
+                row["err"].append(abs(float(est.params[n][0]) / truth - 1))
     print(
         f"{draws} draws of media (G0 1-8 kPa, tau 0.1-1 ms, log-uniform) and echo SNR (40, 30, 20 dB), 60 lines of "
-        f"0.5 mm, 15 ms: flagged valid {valid}/{draws}; the one-sigma interval (estimate +- std) holds the truth in "
-        f"{cover:.0f} % of the valid estimates' parameters (a calibrated sigma: 68 %).\n"
+        "0.5 mm, 15 ms, default tracking; coverage: the share of the valid estimates' parameters whose one-sigma "
+        "interval (estimate +- std) holds the truth (a calibrated sigma: 68 %).\n"
     )
+    print("| echo SNR | draws | flagged valid | one-sigma coverage | median abs error (both parameters) |")
+    print("|---|---|---|---|---|")
+    total = {"n": 0, "valid": 0, "inside": [], "err": []}
+    for snr in sorted(rows, reverse=True):
+        r = rows[snr]
+        for k in total:
+            total[k] = total[k] + r[k]
+        cover = 100 * np.mean(r["inside"]) if r["inside"] else float("nan")
+        med = 100 * np.median(r["err"]) if r["err"] else float("nan")
+        print(f"| {snr:g} dB | {r['n']} | {r['valid']} | {cover:.0f} % | {med:.1f} % |")
+    cover = 100 * np.mean(total["inside"]) if total["inside"] else float("nan")
+    med = 100 * np.median(total["err"]) if total["err"] else float("nan")
+    print(f"| all | {total['n']} | {total['valid']} | {cover:.0f} % | {med:.1f} % |\n")
 
 
 def section_speed() -> None:

@@ -229,18 +229,22 @@ def test_feature_grid_from_older_records():
     assert FeatureGrid.from_dict(DEFAULT_GRID.as_dict()) == DEFAULT_GRID
 
 
-def test_protocols_recorded_before_the_tracker_noise_draw_as_they_did():
-    """A protocol of an older record has no tracker noise, and its draws keep their stream: the
-    eq. 24 levels of the same seed are the same with and without the tracker's columns."""
-    old = Protocol.from_dict({k: v for k, v in Protocol().as_dict().items() if "tracking" not in k})
-    assert old.p_tracking == 0.0
-    a = old.draw_noise(np.random.default_rng(5), 64)
-    b = Protocol().draw_noise(np.random.default_rng(5), 64)
+def test_the_tracker_noise_is_drawn_after_the_eq24_levels_and_only_where_asked():
+    """Without tracker noise (the default, and every protocol recorded before it) the draws keep
+    their stream: the eq. 24 levels of a seed are the same with and without the tracker's columns."""
+    from dataclasses import replace
+
+    assert Protocol().p_tracking == 0.0
+    assert Protocol.from_dict({k: v for k, v in Protocol().as_dict().items() if "tracking" not in k}) == Protocol()
+    a = Protocol().draw_noise(np.random.default_rng(5), 64)
+    b = replace(Protocol(), p_tracking=0.35).draw_noise(np.random.default_rng(5), 64)
     assert a.shape == (64, 2) and b.shape == (64, 4)
     np.testing.assert_array_equal(a, b[:, :2])
     on = b[:, 2] > 0
     assert 0.15 < on.mean() < 0.6 and (b[~on, 3] == 0).all()
     assert ((b[on, 2] >= 0.01) & (b[on, 2] <= 0.6)).all() and set(b[on, 3]) <= {0.0, 1000.0}
+    group = draw_group("kv", 0, 1, 16, replace(Protocol(), p_tracking=1.0))
+    assert group.noise.shape == (16, 4) and np.isfinite(group.features).all()
 
 
 def test_feature_grid_refuses_bad_values():

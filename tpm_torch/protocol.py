@@ -106,7 +106,7 @@ class Protocol:
     noise_additive: tuple[float, float] = (0.0, 0.012)
     p_noise_free: float = 0.2
     noise_tracking: tuple[float, float] = (0.01, 0.6)
-    p_tracking: float = 0.35
+    p_tracking: float = 0.0
     tracking_lowpass: float = 1000.0
     p_tracking_lowpass: float = 0.75
     p_x0_log: float = 0.4
@@ -119,8 +119,6 @@ class Protocol:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Protocol:
         names = {f.name for f in fields(cls)}
-        if "p_tracking" not in d:  # recorded before the tracker's noise was part of the protocol
-            d = {**d, "p_tracking": 0.0}
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names})
 
     # ------------------------------------------------------------------ the domain
