@@ -420,6 +420,12 @@ def cmd_predict(args) -> int:
             push_duration=args.push_duration, push_sigma=args.push_sigma, push_sigma_z=sigma_z, density=args.density
         )
         est = prior.predict(data.v, acq, push_sigma_z_known=known)
+        if isinstance(data.meta.get("tracking"), dict):
+            warnings.warn(
+                f"{path}: tracked velocity: the prior was trained on eq. 24 noise, and its std is too narrow on a "
+                "tracker's (docs/benchmarks/tracking.md); use the estimate as a fit's start, not with its std",
+                stacklevel=2,
+            )
         extra = {}
         if args.f_range or args.k_range:
             from .fitting import FitOptions

@@ -340,7 +340,8 @@ def load(
         kv, kx, kt = (_pick(names, shapes, r, p) for r in ("v", "x", "t"))
         for role, key in (("v", kv), ("x", kx), ("t", kt)):
             check_size(p, f"{role} (variable {key!r})", shapes[key], 8, budget, "TPM_MAX_INPUT_BYTES")
-        raw = read_variables(p, [kv, kx, kt])
+        extra = [k for k in ("meta_json",) if k in shapes and math.prod(shapes[k]) <= 1]
+        raw = read_variables(p, [kv, kx, kt, *extra])
     except ValueError:
         raise
     except MemoryError as exc:
@@ -360,6 +361,17 @@ def load(
         v = np.swapaxes(v, -1, -2)
     meta = {"path": str(p), "variables": {"v": kv, "x": kx, "t": kt}}
     meta.update({k: _jsonable(a) for k, a in attrs.items()})
+    if "meta_json" in raw:  # what tpm_torch.save recorded beside an .npz's arrays
+        try:
+            meta.update(json.loads(str(raw["meta_json"])))
+        except (json.JSONDecodeError, TypeError):
+            pass
+    for k, val in list(meta.items()):  # records saved as JSON text (the tracking settings) come back as dicts
+        if isinstance(val, str) and val[:1] in "{[":
+            try:
+                meta[k] = json.loads(val)
+            except json.JSONDecodeError:
+                pass
     if np.all(x < 0):
         if not mirror_negative:
             raise ValueError(
