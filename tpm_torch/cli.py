@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._args import finite_float
 from .track_cli import add_track_parser, add_tracking_args, cmd_track, tracked
 
 __all__ = ["main", "build_parser"]
@@ -32,14 +32,7 @@ class CLIError(Exception):
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_SOME_FAILED = 0, 2, 3, 4
 
 
-def _float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from exc
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
+_float = finite_float
 
 
 def _smoothing(text: str) -> float | str:

@@ -8,17 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ._args import finite_float
+
 __all__ = ["add_track_parser", "add_tracking_args", "tracked", "cmd_track"]
 
 
-def _float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from exc
-    if not np.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
+_float = finite_float
 
 
 def _cutoff(text: str) -> float | None:
