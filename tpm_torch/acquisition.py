@@ -154,12 +154,6 @@ class Acquisition:
         for name, val in (("x0", x0), ("dx", dx), ("nx", nx), ("t0", t0), ("dt", dt), ("nt", nt)):
             object.__setattr__(self, name, val)
         positive(self.push_duration, "push_duration", "s", upper=0.1)
-        t_end = t0 + (nt - 1) * dt
-        if self.push_duration >= t_end:
-            raise ValueError(
-                f"push_duration {self.push_duration * 1e3:.4g} ms lasts past the record's end ({t_end * 1e3:.4g} ms): "
-                "no wave is free of the push (pushes last 0.05-1 ms; push_duration is in s)"
-            )
         positive(self.push_sigma, "push_sigma", "m", upper=0.05)
         if self.push_sigma_z is not None:
             positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)

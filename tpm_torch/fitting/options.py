@@ -293,7 +293,7 @@ class FitOptions:
     def acquisition(self, data: SWEData, max_wave_speed: float, index: int = 0) -> Acquisition:
         """The acquisition of ``data`` (of problem ``index``) with this push, density and processing
         (an automatic smoothing not yet resolved; see :meth:`processed`)."""
-        return data.acquisition(
+        acq = data.acquisition(
             push_duration=self.push_duration,
             push_sigma=self.push_sigma,
             push_sigma_z=self.push_length(index),
@@ -301,3 +301,9 @@ class FitOptions:
             max_wave_speed=max_wave_speed,
             **self.spectrum(),
         )
+        if self.push_duration >= acq.t_max:
+            raise ValueError(
+                f"push_duration {self.push_duration * 1e3:.4g} ms lasts past the record's end "
+                f"({acq.t_max * 1e3:.4g} ms): no wave is free of the push (pushes last 0.05-1 ms; in s)"
+            )
+        return acq
