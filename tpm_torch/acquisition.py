@@ -181,6 +181,7 @@ class Acquisition:
             val = getattr(self, name)
             if val is not None:
                 positive(val, name, "Hz" if name == "df" else "rad/m")
+        _ = self.fft_shape  # an f-k transform too large for memory is refused here, in one line
 
     # ------------------------------------------------------------------ grids
     @classmethod
