@@ -558,7 +558,7 @@ def _push_kwargs(args) -> dict:
 
 
 def cmd_fit(args) -> int:
-    from .fitting import fit, fit_batch
+    from .fitting import fit
     from .io import save_json
 
     check_outputs(args, args.out, args.plot)
@@ -590,7 +590,7 @@ def cmd_fit(args) -> int:
         **_push_kwargs(args),
     )
     if args.batch:
-        files, results, failed = _fit_each(args.files, datasets, failed, fit_batch, fit, kw)
+        files, results, failed = _fit_each(args.files, datasets, failed, kw)
         args.files = files
     else:
         results = [fit(datasets if len(datasets) > 1 else datasets[0], **kw)]
@@ -653,9 +653,11 @@ def _named(f: str, exc: BaseException) -> str:
     return msg if msg.startswith(str(f)) else f"{f}: {msg}"
 
 
-def _fit_each(files: list, datasets: list, failed: list, fit_batch, fit, kw: dict):
+def _fit_each(files: list, datasets: list, failed: list, kw: dict):
     """--batch: one batched run; where it refuses, each file alone, so that one bad file costs only
     itself. Poor-fit notes are reported per file; other warnings once. Returns (files, results, failed)."""
+    from .fitting import fit, fit_batch
+
     failed = list(failed)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -1089,8 +1091,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CLIError, ValueError, TypeError, KeyError, OSError, RuntimeError) as exc:
         if args.debug:
             raise
-        msg = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"error: {msg}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except Terminated:
         print("error: terminated (SIGTERM)", file=sys.stderr)

@@ -177,12 +177,11 @@ def _shard_config(job: _Job) -> str:
 
 
 def _adopt(path: Path, job: _Job, expected: int) -> tuple[dict[str, Any] | None, str]:
-    """An existing shard file: (its info, "") when it is this job's and whole; (None, why) when it is
-    this job's but unfinished or damaged (it is then made again). A file of another dataset (other
-    seed, model, protocol, ...) is refused: nothing is overwritten that this run did not make."""
+    """An existing shard file of this job (its owner was checked, :func:`_check_owner`, before the
+    run began, under the directory's lock): (its info, "") when it is whole; (None, why) when it is
+    unfinished or damaged (it is then made again)."""
     import h5py
 
-    _check_owner(path, job)
     try:
         with h5py.File(path, "r") as f:
             attrs = dict(f.attrs)

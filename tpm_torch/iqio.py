@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from .io import _is_hdf5, read_variables, variable_shapes
+from .io import _is_hdf5, check_size, read_variables, variable_shapes
 from .tracking import IQData
 
 __all__ = ["load_iq", "save_iq", "MAX_IQ_BYTES"]
@@ -73,12 +73,7 @@ def load_iq(
 
 
 def _check_budget(shape: tuple[int, ...], budget: int, where: Path) -> None:
-    n = int(np.prod(shape, dtype=np.float64)) * 8
-    if n > budget:
-        raise ValueError(
-            f"{where}: the IQ of shape {tuple(shape)} takes {n / 1e9:.3g} GB as complex64, above the limit "
-            f"of {budget / 1e9:.3g} GB (raise it with max_bytes= or $TPM_MAX_IQ_BYTES)"
-        )
+    check_size(where, "the IQ (complex64)", shape, 8, budget, "TPM_MAX_IQ_BYTES")
 
 
 def _scalar(store: dict, name: str, where: Path, unit: str, given: Any = None, default: Any = None) -> Any:

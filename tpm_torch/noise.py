@@ -10,6 +10,18 @@ from torch import Tensor
 __all__ = ["add_noise", "add_tracking_noise", "lowpass"]
 
 
+def _levels(v: Tensor, what: str, **values: float | Tensor) -> list[Tensor]:
+    """The named levels as tensors on v's dtype and device, after checking v's layout and that
+    every level is >= 0."""
+    if v.ndim < 2:
+        raise ValueError(f"v must have shape [..., nx, nt]; got {tuple(v.shape)}")
+    out = [torch.as_tensor(val, dtype=v.dtype, device=v.device) for val in values.values()]
+    if any(torch.any(t < 0) for t in out):
+        given = ", ".join(f"{k}={val}" for k, val in values.items())
+        raise ValueError(f"{what} must be >= 0; got {given}")
+    return out
+
+
 def add_noise(
     v: Tensor,
     multiplicative: float | Tensor = 0.30,
@@ -30,12 +42,7 @@ def add_noise(
     generator : torch.Generator, optional
         Seeded generator for reproducible draws.
     """
-    if v.ndim < 2:
-        raise ValueError(f"v must have shape [..., nx, nt]; got {tuple(v.shape)}")
-    am = torch.as_tensor(multiplicative, dtype=v.dtype, device=v.device)
-    aa = torch.as_tensor(additive, dtype=v.dtype, device=v.device)
-    if torch.any(am < 0) or torch.any(aa < 0):
-        raise ValueError(f"noise levels must be >= 0; got multiplicative={multiplicative}, additive={additive}")
+    am, aa = _levels(v, "noise levels", multiplicative=multiplicative, additive=additive)
     am = am.reshape(am.shape + (1, 1))
     aa = aa.reshape(aa.shape + (1, 1))
     e1 = torch.randn(v.shape, generator=generator, dtype=v.dtype, device=v.device)
@@ -86,12 +93,7 @@ def add_tracking_noise(
     cutoff : float or Tensor broadcastable to v.shape[:-2]
         Low-pass cutoff per acquisition (Hz); 0 for none.
     """
-    if v.ndim < 2:
-        raise ValueError(f"v must have shape [..., nx, nt]; got {tuple(v.shape)}")
-    lv = torch.as_tensor(level, dtype=v.dtype, device=v.device)
-    fc = torch.as_tensor(cutoff, dtype=v.dtype, device=v.device)
-    if torch.any(lv < 0) or torch.any(fc < 0):
-        raise ValueError(f"tracking noise level and cutoff must be >= 0; got level={level}, cutoff={cutoff}")
+    lv, fc = _levels(v, "tracking noise level and cutoff", level=level, cutoff=cutoff)
     lv = lv.reshape(lv.shape + (1, 1))
     e = torch.randn((*v.shape[:-1], v.shape[-1] + 1), generator=generator, dtype=v.dtype, device=v.device)
     w = (e[..., 1:] - e[..., :-1]) * (1 / math.sqrt(2))
