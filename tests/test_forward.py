@@ -9,6 +9,7 @@ from conftest import kv
 from tpm_torch import Acquisition, Simulator, objective, simulate, twin_peaks
 from tpm_torch.forward import (
     endpoint_correction,
+    get_simulator,
     kv_impulse_response,
     kv_moments,
     push_integrals,
@@ -360,6 +361,33 @@ def test_buffers_and_device_moves(paper_acq):
     assert v.dtype == torch.float64
     pk = sim64.twin_peaks(kv(2000.0, 5e-4), (100, 500), (500, 1500))
     assert pk.f_of_k.dtype == torch.float64
+
+
+@pytest.mark.parametrize(
+    "model,params", [("kv", {"G0": 2000.0, "tau": 5e-4}), ("springpot", {"G0": 2000.0, "alpha": 0.3})]
+)
+def test_a_float32_simulator_moved_to_float64_equals_a_native_one(paper_acq, model, params):
+    native = Simulator(paper_acq, model, 2, "frequency", torch.float64)
+    moved = Simulator(paper_acq, model, 2, "frequency", torch.float32).double()
+    for name, buf in native.named_buffers():
+        assert dict(moved.named_buffers())[name].dtype == buf.dtype, name  # the complex buffers too
+    p = {n: torch.tensor([v], dtype=torch.float64) for n, v in params.items()}
+    ref = native(p)
+    # the plan is rebuilt in float64, not upcast from float32 (4.6e-6 for the spring-pot before)
+    assert float((moved(p) - ref).norm() / ref.norm()) < 1e-12
+    back = moved.float()
+    assert back.push_integrals.dtype == torch.float64 and back.omega_c.dtype == torch.complex64
+
+
+def test_a_cached_simulator_is_not_changed_by_one_caller(paper_acq):
+    shared = get_simulator(paper_acq, "kv", 2, "auto", torch.float32)
+    mine = shared.double()
+    assert mine is not shared and mine.kernel_t.dtype == torch.float64
+    assert shared.kernel_t.dtype == torch.float32
+    v = simulate("kv", kv(2000.0, 5e-4, torch.float32), paper_acq)
+    assert v.dtype == torch.float32  # before: float64 once a caller had moved the shared simulator
+    with pytest.raises(ValueError, match="shared"):
+        shared.set_quadrature(wavenumber_grid(paper_acq, 2, refine=2.0))
 
 
 def test_unaligned_push_and_late_window():

@@ -179,3 +179,93 @@ def test_fit_of_pure_noise_says_how_poor_it_is(paper_acq):
     assert q["poor"] and q["objective"] > 0.3 and max(q["jumps"].values()) > 0.2 and q["outward_fraction"] < 0.6
     assert "poor match" in r.message and len(q["notes"]) == 3
     assert r.to_dict()["quality"]["poor"] is True
+
+
+# ------------------------------------------------------- standard problems (More, Garbow, Hillstrom)
+
+
+def _autograd(fn):
+    def closure(x, rows):
+        x = x.detach().requires_grad_(True)
+        f = fn(x)
+        (g,) = torch.autograd.grad(f.sum(), x)
+        return f.detach(), g
+
+    return closure
+
+
+def _rosenbrock(x):
+    return 100 * (x[:, 1] - x[:, 0] ** 2) ** 2 + (1 - x[:, 0]) ** 2
+
+
+def _wood(x):
+    a, b, c, d = x.unbind(-1)
+    return (
+        100 * (b - a**2) ** 2
+        + (1 - a) ** 2
+        + 90 * (d - c**2) ** 2
+        + (1 - c) ** 2
+        + 10.1 * ((b - 1) ** 2 + (d - 1) ** 2)
+        + 19.8 * (b - 1) * (d - 1)
+    )
+
+
+def _beale(x):
+    a, b = x.unbind(-1)
+    return (1.5 - a + a * b) ** 2 + (2.25 - a + a * b**2) ** 2 + (2.625 - a + a * b**3) ** 2
+
+
+def _ill_quadratic(cond):
+    scales = torch.logspace(0, math.log10(cond), 6, dtype=D)
+    return lambda x: 0.5 * (scales * (x - 1) ** 2).sum(-1)
+
+
+CASES = [
+    ("rosenbrock", _rosenbrock, [-1.2, 1.0], [1.0, 1.0]),
+    ("rosenbrock + 1e8", lambda x: _rosenbrock(x) + 1e8, [-1.2, 1.0], [1.0, 1.0]),
+    ("wood", _wood, [-3.0, -1.0, -3.0, -1.0], [1.0] * 4),
+    ("beale", _beale, [1.0, 1.0], [3.0, 0.5]),
+    ("quadratic, condition 1e6", _ill_quadratic(1e6), [0.0] * 6, [1.0] * 6),
+    ("quadratic, condition 1e8", _ill_quadratic(1e8), [0.0] * 6, [1.0] * 6),
+]
+
+
+@pytest.mark.parametrize("line_search", ["armijo", "wolfe"])
+@pytest.mark.parametrize("name,fn,x0,xstar", CASES, ids=[c[0] for c in CASES])
+def test_standard_problems_end_converged_at_the_minimiser(name, fn, x0, xstar, line_search):
+    """Each run says converged only at the minimiser: not at Wood's saddle (f 7.88, one negative
+    Hessian eigenvalue), not after a few iterations of an offset objective, and a run that reaches
+    the minimiser is not called a failed line search."""
+    res = batched_lbfgs(_autograd(fn), torch.tensor([x0], dtype=D), max_iter=2000, line_search=line_search)
+    assert bool(res.converged[0]), res.messages[0]
+    torch.testing.assert_close(res.x[0], torch.tensor(xstar, dtype=D), atol=1e-4, rtol=0)
+
+
+def test_armijo_evaluates_no_point_twice():
+    seen = []
+
+    def closure(x, rows):
+        seen.extend(tuple(r) for r in x.tolist())
+        return _autograd(_rosenbrock)(x, rows)
+
+    res = batched_lbfgs(closure, torch.tensor([[-1.2, 1.0]], dtype=D), max_iter=500)
+    assert bool(res.converged[0])
+    assert len(seen) == len(set(seen)) == int(res.nfev[0])
+
+
+def test_a_step_cut_by_max_step_is_extended():
+    # the minimiser is 40 away; the first trial of every search is cut to 0.5
+    shift = lambda x: ((x - 40.0) ** 2).sum(-1)  # noqa: E731
+    res = batched_lbfgs(
+        _autograd(shift), torch.zeros(1, 2, dtype=D), max_step=0.5, h0=0.5 * torch.eye(2, dtype=D)[None]
+    )
+    assert bool(res.converged[0])
+    torch.testing.assert_close(res.x[0], torch.full((2,), 40.0, dtype=D))
+    assert int(res.nit[0]) <= 3  # without the extension: 80 steps of 0.5
+
+
+def test_step_floor_options_are_checked():
+    with pytest.raises(ValueError, match="xtol"):
+        batched_lbfgs(_quadratic, torch.ones(1, 2, dtype=D), xtol=-1.0)
+    with pytest.raises(ValueError, match="ftol_iters"):
+        batched_lbfgs(_quadratic, torch.ones(1, 2, dtype=D), ftol_iters=0)

@@ -861,8 +861,46 @@ class Simulator(nn.Module):
             self._build_frequency_plan(dtype, device)
             self._build_moment_plan(device)
 
+    #: buffers kept in float64 / complex128 whatever the working dtype
+    _FIXED_PRECISION = ("push_integrals", "moment_omega", "moment_lead", "moment_undo")
+    #: set on the instances :func:`get_simulator` caches: those are never changed in place
+    _shared = False
+
+    def _apply(self, fn, recurse=True):
+        """Device and dtype moves (``.to``, ``.double()``, ``.cuda()``...) that keep the plan whole.
+
+        A change of the working dtype rebuilds the kernels and the frequency plan in that dtype
+        (its complex buffers included), so the result equals a simulator built in it; the float64
+        buffers stay float64. A simulator shared through :func:`get_simulator` is not changed:
+        the move returns a new simulator.
+        """
+        if self._shared:
+            new = self.__new__(type(self))
+            new.__dict__.update(self.__dict__)
+            for slot in ("_buffers", "_parameters", "_modules"):
+                setattr(new, slot, dict(getattr(self, slot)))
+            new._cross_cache = {}
+            new._shared = False
+            return new._apply(fn, recurse)
+        before = self.kernel_t.dtype
+        fixed = {n: b for n, b in self._buffers.items() if n in self._FIXED_PRECISION and b is not None}
+        super()._apply(fn, recurse)
+        device, dtype = self.kernel_t.device, self.kernel_t.dtype
+        for n, b in fixed.items():
+            self._buffers[n] = b.to(device)
+        if dtype != before:
+            if dtype not in (torch.float32, torch.float64):
+                raise ValueError(f"a Simulator works in torch.float32 or torch.float64; got {dtype}")
+            self.set_quadrature(self.quadrature, dtype, device)
+            if self.method == "frequency":
+                self._build_frequency_plan(dtype, device)
+        self._cross_cache.clear()
+        return self
+
     def set_quadrature(self, quad: Quadrature, dtype=None, device=None) -> None:
         """Use the kappa quadrature ``quad``: nodes, radial kernel and endpoint series (refinement checks)."""
+        if self._shared:
+            raise ValueError("this Simulator is shared through get_simulator; build a Simulator(...) to change it")
         if dtype is None:
             dtype, device = self.kernel_t.dtype, self.kernel_t.device
         self.quadrature = quad
@@ -1353,7 +1391,11 @@ def get_simulator(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> Simulator:
-    """A cached :class:`Simulator` (kernels depend only on the acquisition)."""
+    """A cached :class:`Simulator` (kernels depend only on the acquisition).
+
+    The instance is shared by every caller with the same key: ``.to(...)``, ``.double()`` and the
+    like return a new simulator and leave the cached one as it is.
+    """
     mdl = get_model(model)
     meth = _resolve_method(mdl, method)
     dev = torch.device(device) if device is not None else torch.device("cpu")
@@ -1365,6 +1407,7 @@ def get_simulator(
         # cached buffers must stay usable by autograd even when first built under inference_mode
         with torch.inference_mode(False):
             sim = Simulator(acquisition, mdl, dims, meth, dtype, dev)
+        sim._shared = True
         _SIMULATORS[key] = sim
     return sim
 

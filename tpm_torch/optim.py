@@ -41,7 +41,7 @@ class BatchedLBFGSResult:
 #: that needs a verified minimum must check the end point itself (``tpm_torch.fit`` does).
 STATUS = {
     0: "converged: gradient norm below gtol",
-    1: "converged: relative objective change below ftol",
+    1: "converged: relative objective change below ftol, with short steps",
     2: "stopped: maximum number of iterations reached",
     4: "failed: objective or gradient is not finite",
     5: "stopped: the line search found no lower objective along the search direction",
@@ -89,8 +89,10 @@ def batched_lbfgs(
     max_step: float = 2.0,
     value: Callable[[Tensor, Tensor], Tensor] | None = None,
     line_search: str = "armijo",
-    xtol: float = 1e-6,
+    xtol: float = 1e-10,
     h0: Tensor | None = None,
+    xtol_abs: float = 0.0,
+    ftol_iters: int = 2,
 ) -> BatchedLBFGSResult:
     """Minimise B independent problems.
 
@@ -108,27 +110,37 @@ def batched_lbfgs(
     gtol : float
         Convergence when the largest gradient component is <= gtol (status 0).
     ftol : float
-        Convergence when an accepted step changes the objective by <= ftol relative (status 1).
+        Convergence when ``ftol_iters`` accepted steps in a row each change the objective by
+        <= ftol relative and move x by <= sqrt(ftol) (1 + |x|) (inf-norms; status 1).
+    ftol_iters : int
+        Consecutive small changes the ftol test needs (default 2: a single one also happens
+        where the iteration crawls past a saddle or on an objective with a large offset).
     c1, c2 : float
         Sufficient-decrease (Armijo) constant; curvature constant of the strong Wolfe search.
     max_ls : int
         Objective evaluations per line search.
     max_step : float
-        Largest step (inf-norm, in x units) of the first trial of each line search.
+        Largest step (inf-norm, in x units) of the first trial of each line search; the Armijo
+        search extends an accepted trial that this cut short (doubling, up to the uncut step)
+        while the objective keeps falling.
     value : callable, optional
-        ``value(x, rows) -> f`` without the gradient (cheaper); defaults to the closure's f.
+        ``value(x, rows) -> f`` without the gradient, for the Armijo search's later trials (then
+        the accepted point gets one gradient evaluation); without it every trial is a closure
+        call and its gradient is kept.
     line_search : {"armijo", "wolfe"}
         ``"armijo"`` (default): the first trial with its gradient, then backtracking by safeguarded
-        quadratic interpolation on values only, and one gradient at the accepted point; suited to
+        quadratic interpolation (on values only where ``value`` is given); suited to
         objectives with kinks, where curvature conditions often cannot be met. ``"wolfe"``: a
         strong Wolfe search (Nocedal & Wright, alg. 3.5/3.6), every trial with its gradient.
     h0 : Tensor [B, P, P], optional
         Initial inverse Hessian of each row (symmetric positive definite), e.g. the inverse of a
         Gauss-Newton matrix: the first step is then a Gauss-Newton step, and curvature pairs refine it.
-    xtol : float
-        The Armijo search gives up (a failed search) once its trial step is below xtol (inf-norm,
-        x units): at a kink of a piecewise-smooth objective, descent continues only in ever
-        smaller steps that no longer move the point.
+    xtol, xtol_abs : float
+        The Armijo search gives up (a failed search) once its trial step (inf-norm) is below
+        ``xtol`` times its first trial step or below ``xtol_abs`` in x units, whichever is larger:
+        at a kink of a piecewise-smooth objective, descent continues only in ever smaller steps
+        that no longer move the point. The relative floor scales with the problem; an absolute
+        one suits coordinates whose units say what step is negligible.
 
     Returns
     -------
@@ -139,11 +151,10 @@ def batched_lbfgs(
     """
     if line_search not in ("armijo", "wolfe"):
         raise ValueError(f"line_search must be 'armijo' or 'wolfe'; got {line_search!r}")
-    if value is None:
-
-        def value(xv: Tensor, rows: Tensor) -> Tensor:
-            return closure(xv, rows)[0]
-
+    if xtol < 0 or xtol_abs < 0:
+        raise ValueError(f"xtol and xtol_abs must be >= 0; got {xtol}, {xtol_abs}")
+    if ftol_iters < 1:
+        raise ValueError(f"ftol_iters must be >= 1; got {ftol_iters}")
     x = x0.clone()
     bsz, p = x.shape
     dev, dt = x.device, x.dtype
@@ -158,6 +169,7 @@ def batched_lbfgs(
     s_hist = torch.zeros(bsz, history, p, dtype=dt, device=dev)
     y_hist = torch.zeros_like(s_hist)
     count = torch.zeros(bsz, dtype=torch.long, device=dev)
+    small = torch.zeros(bsz, dtype=torch.long, device=dev)
 
     for _ in range(max_iter):
         act = status < 0
@@ -175,10 +187,11 @@ def batched_lbfgs(
         first = (count[idx] == 0) & (h0 is None)
         dn = d.abs().amax(-1)
         a0 = torch.where(first, torch.clamp(1.0 / dn, max=1.0), torch.ones_like(dn))
+        a_max = a0
         a0 = torch.minimum(a0, max_step / dn.clamp_min(1e-300))
         if line_search == "armijo":
             step, f_new, g_new, ok, evals, all_nonfinite = _armijo(
-                closure, value, idx, x[idx], f[idx], gd, d, a0, c1, max_ls, xtol
+                closure, value, idx, x[idx], f[idx], gd, d, a0, a_max, c1, max_ls, xtol, xtol_abs
             )
         else:
             step, f_new, g_new, ok, evals, all_nonfinite = _strong_wolfe(
@@ -202,8 +215,14 @@ def batched_lbfgs(
         s_hist[idx], y_hist[idx] = sh, yh
         count[idx] = torch.where(upd, (count[idx] + 1).clamp(max=history), count[idx])
         x[idx], f[idx], g[idx] = xi, fi, gi
+        # the relative change must stay below ftol over ftol_iters accepted steps in a row: one
+        # small change also happens where the search crawls (near a saddle, or on an objective
+        # with a large offset) and the next step moves on; and the step must be small too,
+        # sqrt(ftol) (1 + |x|) in the inf-norm (Gill, Murray & Wright's test U2)
+        short = s.abs().amax(-1) <= math.sqrt(ftol) * (1 + xi.abs().amax(-1))
+        small[idx] = torch.where(accept & (rel <= ftol) & short, small[idx] + 1, torch.zeros_like(small[idx]))
         st = torch.full_like(idx, -1)
-        st = torch.where(accept & (rel <= ftol), torch.full_like(st, 1), st)
+        st = torch.where(small[idx] >= ftol_iters, torch.full_like(st, 1), st)
         st = torch.where(accept & (gi.abs().amax(-1) <= gtol), torch.full_like(st, 0), st)
         st = torch.where(~torch.isfinite(fi) | ~torch.all(torch.isfinite(gi), -1), torch.full_like(st, 4), st)
         # a failed search is retried once from steepest descent with the memory cleared
@@ -217,15 +236,19 @@ def batched_lbfgs(
     return BatchedLBFGSResult(x=x, fun=f, grad=g, nit=nit, nfev=nfev, status=status, messages=msgs)
 
 
-def _armijo(closure, value, idx, x, f0, gd0, d, a0, c1, max_ls, xtol):
-    """Backtracking search for sufficient decrease, per row.
+def _armijo(closure, value, idx, x, f0, gd0, d, a0, a_max, c1, max_ls, xtol, xtol_abs):
+    """Backtracking search for sufficient decrease, per row; a first trial cut by ``max_step``
+    that is accepted is extended (doubling, up to the uncut step ``a_max``) while it keeps lowering f.
 
+    With ``value=None`` every trial carries its gradient and the accepted point is not evaluated
+    again; with a value-only function the accepted point gets one gradient evaluation.
     Returns (step, f, g, accepted, evaluations, every trial non-finite) for the rows ``idx``.
     """
     n = idx.shape[0]
+    dev = x.device
     a = a0.clone()
     f1, g1 = closure(x + a[:, None] * d, idx)
-    evals = torch.ones(n, dtype=torch.long, device=x.device)
+    evals = torch.ones(n, dtype=torch.long, device=dev)
     finite = torch.isfinite(f1) & torch.all(torch.isfinite(g1), -1)
     n_finite = finite.long()
     ok = finite & (f1 <= f0 + c1 * a * gd0)
@@ -234,8 +257,37 @@ def _armijo(closure, value, idx, x, f0, gd0, d, a0, c1, max_ls, xtol):
     best_g = torch.where(ok[:, None], g1, torch.zeros_like(g1))
     fa = torch.where(finite, f1, torch.full_like(f1, math.inf))
     pending = ~ok
-    need_grad = torch.zeros(n, dtype=torch.bool, device=x.device)
+    need_grad = torch.zeros(n, dtype=torch.bool, device=dev)
     dn = d.abs().amax(-1)
+    # the step floor: xtol of the first trial, and xtol_abs in x units
+    floor = torch.maximum(xtol * a0 * dn, torch.full_like(a0, xtol_abs))
+
+    def trial(li, a_try):
+        xs = x[li] + a_try[:, None] * d[li]
+        if value is None:
+            ft, gt = closure(xs, idx[li])
+            return ft, gt, torch.isfinite(ft) & torch.all(torch.isfinite(gt), -1)
+        ft = value(xs, idx[li])
+        return ft, None, torch.isfinite(ft)
+
+    # extension of an accepted first trial that max_step cut short
+    grow = ok & (a < a_max * (1 - 1e-12))
+    for _ in range(max_ls - 1):
+        if not grow.any():
+            break
+        li = torch.nonzero(grow).squeeze(-1)
+        a_try = torch.minimum(2.0 * best_a[li], a_max[li])
+        ft, gt, fin = trial(li, a_try)
+        evals[li] += 1
+        better = fin & (ft <= f0[li] + c1 * a_try * gd0[li]) & (ft < best_f[li])
+        hit = li[better]
+        best_a[hit], best_f[hit] = a_try[better], ft[better]
+        if gt is None:
+            need_grad[hit] = True
+        else:
+            best_g[hit] = gt[better]
+        grow[li] = better & (a_try < a_max[li] * (1 - 1e-12))
+    # backtracking
     for _ in range(max_ls - 1):
         if not pending.any():
             break
@@ -245,17 +297,16 @@ def _armijo(closure, value, idx, x, f0, gd0, d, a0, c1, max_ls, xtol):
         denom = 2.0 * (fl - f0l - gdl * al)
         quad = torch.where(torch.isfinite(denom) & (denom > 0), -gdl * al * al / denom.clamp_min(1e-300), 0.5 * al)
         a_new = torch.minimum(torch.maximum(quad, 0.1 * al), 0.5 * al)
-        # steps below xtol would not move the point: the search has failed there
-        too_small = a_new * dn[li] < xtol
+        # steps below the floor would not move the point: the search has failed there
+        too_small = a_new * dn[li] < floor[li]
         if bool(too_small.any()):
             pending[li[too_small]] = False
             keep = ~too_small
             li, a_new, f0l, gdl = li[keep], a_new[keep], f0l[keep], gdl[keep]
             if li.numel() == 0:
                 break
-        ft = value(x[li] + a_new[:, None] * d[li], idx[li])
+        ft, gt, fin = trial(li, a_new)
         evals[li] += 1
-        fin = torch.isfinite(ft)
         n_finite[li] += fin.long()
         acc = fin & (ft <= f0l + c1 * a_new * gdl)
         a[li] = a_new
@@ -263,7 +314,10 @@ def _armijo(closure, value, idx, x, f0, gd0, d, a0, c1, max_ls, xtol):
         hit = li[acc]
         best_a[hit], best_f[hit] = a_new[acc], ft[acc]
         pending[hit] = False
-        need_grad[hit] = True
+        if gt is None:
+            need_grad[hit] = True
+        else:
+            best_g[hit] = gt[acc]
     gi = torch.nonzero(need_grad).squeeze(-1)
     if gi.numel():
         fg, gg = closure(x[gi] + best_a[gi, None] * d[gi], idx[gi])

@@ -40,6 +40,8 @@ _LOWER = 1e-9
 #: L-BFGS iterations before the polish; trials per line search
 _FIRST_STAGE = 12
 _MAX_LS = 10
+#: the line search's step floor in the box coordinates: a parameter change of about 1e-6 relative
+_XTOL_BOX = 1e-6
 
 
 @dataclass
@@ -223,6 +225,7 @@ def refine(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, max_iter: int):
         max_iter=max_iter,
         value=lambda x, r: obj.value(x, idx[r]),
         max_ls=_MAX_LS,
+        xtol_abs=_XTOL_BOX,
         h0=gauss_newton_inverse(_RowView(obj, idx), sub_u),
     )
     u, f = u.clone(), f.clone()
@@ -320,6 +323,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
         max_iter=first,
         value=lambda x, r: expanded.value(x, live[r]),
         max_ls=_MAX_LS,
+        xtol_abs=_XTOL_BOX,
         h0=gauss_newton_inverse(_RowView(expanded, live), x0[live]),
     )
     fun = torch.full((n_prob * n_s,), math.inf, dtype=res.fun.dtype)
