@@ -41,7 +41,7 @@ class BatchedLBFGSResult:
 #: that needs a verified minimum must check the end point itself (``tpm_torch.fit`` does).
 STATUS = {
     0: "converged: gradient norm below gtol",
-    1: "converged: relative objective change below ftol, with short steps",
+    1: "converged: relative objective change below ftol, with short steps and a small gradient",
     2: "stopped: maximum number of iterations reached",
     4: "failed: objective or gradient is not finite",
     5: "stopped: the line search found no lower objective along the search direction",
@@ -111,7 +111,8 @@ def batched_lbfgs(
         Convergence when the largest gradient component is <= gtol (status 0).
     ftol : float
         Convergence when ``ftol_iters`` accepted steps in a row each change the objective by
-        <= ftol relative and move x by <= sqrt(ftol) (1 + |x|) (inf-norms; status 1).
+        <= ftol relative, move x by <= sqrt(ftol) (1 + |x|) and end where the gradient is
+        <= ftol^(1/3) (1 + |f|) (inf-norms; status 1).
     ftol_iters : int
         Consecutive small changes the ftol test needs (default 2: a single one also happens
         where the iteration crawls past a saddle or on an objective with a large offset).
@@ -217,10 +218,12 @@ def batched_lbfgs(
         x[idx], f[idx], g[idx] = xi, fi, gi
         # the relative change must stay below ftol over ftol_iters accepted steps in a row: one
         # small change also happens where the search crawls (near a saddle, or on an objective
-        # with a large offset) and the next step moves on; and the step must be small too,
-        # sqrt(ftol) (1 + |x|) in the inf-norm (Gill, Murray & Wright's test U2)
+        # with a large offset) and the next step moves on; the step and the gradient must be
+        # small too: sqrt(ftol) (1 + |x|) and ftol^(1/3) (1 + |f|), inf-norms (Gill, Murray &
+        # Wright's tests U2 and U3)
         short = s.abs().amax(-1) <= math.sqrt(ftol) * (1 + xi.abs().amax(-1))
-        small[idx] = torch.where(accept & (rel <= ftol) & short, small[idx] + 1, torch.zeros_like(small[idx]))
+        flat = gi.abs().amax(-1) <= ftol ** (1 / 3) * (1 + fi.abs())
+        small[idx] = torch.where(accept & (rel <= ftol) & short & flat, small[idx] + 1, torch.zeros_like(small[idx]))
         st = torch.full_like(idx, -1)
         st = torch.where(small[idx] >= ftol_iters, torch.full_like(st, 1), st)
         st = torch.where(accept & (gi.abs().amax(-1) <= gtol), torch.full_like(st, 0), st)
