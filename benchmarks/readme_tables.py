@@ -1,4 +1,4 @@
-"""Paste benchmark output into the README: ``python benchmarks/readme_tables.py``.
+"""Paste benchmark output into the README and the guides in docs/: ``python benchmarks/readme_tables.py``.
 
 Each benchmark's printed markdown is saved under ``docs/benchmarks/`` (for example
 ``python benchmarks/beyond.py > docs/benchmarks/beyond.md``). In the README a block
@@ -7,7 +7,7 @@ Each benchmark's printed markdown is saved under ``docs/benchmarks/`` (for examp
     ...
     <!-- /bench -->
 
-is replaced by the section of ``docs/benchmarks/beyond.md`` whose ``## `` heading contains the
+(in README.md or a page docs/*.md) is replaced by the section of ``docs/benchmarks/beyond.md`` whose ``## `` heading contains the
 quoted text (its body, up to the next ``## `` heading; the heading itself is dropped), by the
 file's machine line with ``"Machine"``, or by the whole file with ``"*"``. ``--check`` exits 1
 when the README is not up to date.
@@ -52,17 +52,29 @@ def render(readme: str) -> str:
     return BLOCK.sub(paste, readme)
 
 
+def pages() -> list[Path]:
+    """The README and the guides under docs/ (not the benchmark pages themselves)."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--check", action="store_true", help="only report whether the README is up to date")
+    ap.add_argument("--check", action="store_true", help="only report whether the pages are up to date")
     args = ap.parse_args()
-    path = ROOT / "README.md"
-    old = path.read_text()
-    new = render(old)
+    stale = []
+    for path in pages():
+        old = path.read_text()
+        new = render(old)
+        if new == old:
+            continue
+        stale.append(path.relative_to(ROOT))
+        if not args.check:
+            path.write_text(new)
+            print(f"{path.relative_to(ROOT)}: {len(BLOCK.findall(old))} blocks pasted")
     if args.check:
-        sys.exit(0 if new == old else 1)
-    path.write_text(new)
-    print(f"README.md: {len(BLOCK.findall(old))} blocks pasted")
+        if stale:
+            print("out of date: " + ", ".join(map(str, stale)))
+        sys.exit(1 if stale else 0)
 
 
 if __name__ == "__main__":
