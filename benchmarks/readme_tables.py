@@ -7,10 +7,11 @@ Each benchmark's printed markdown is saved under ``docs/benchmarks/`` (for examp
     ...
     <!-- /bench -->
 
-(in README.md or a page docs/*.md) is replaced by the section of ``docs/benchmarks/beyond.md`` whose ``## `` heading contains the
-quoted text (its body, up to the next ``## `` heading; the heading itself is dropped), by the
-file's machine line with ``"Machine"``, or by the whole file with ``"*"``. ``--check`` exits 1
-when the README is not up to date.
+(in README.md or a page docs/*.md) is replaced by the section of
+``docs/benchmarks/beyond.md`` whose ``## `` heading contains the quoted text (its body, up to
+the next ``## `` heading; the heading itself is dropped), by the file's machine line with
+``"Machine"``, or by the whole file with ``"*"``. ``--check`` exits 1 when a page is not up to
+date.
 """
 
 from __future__ import annotations

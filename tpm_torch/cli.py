@@ -412,11 +412,12 @@ def cmd_predict(args) -> int:
         acq = data.acquisition(
             push_duration=args.push_duration, push_sigma=args.push_sigma, push_sigma_z=sigma_z, density=args.density
         )
-        est = prior.predict(data.v, acq, push_sigma_z_known=known)
-        if isinstance(data.meta.get("tracking"), dict):
+        tracked = isinstance(data.meta.get("tracking"), dict)
+        est = prior.predict(data.v, acq, push_sigma_z_known=known, tracked=prior.is_tracked(data))
+        if tracked and not prior.is_tracked(data):
             warnings.warn(
-                f"{path}: tracked velocity: the prior was trained on eq. 24 noise, and its std is too narrow on a "
-                "tracker's (docs/benchmarks/tracking.md); use the estimate as a fit's start, not with its std",
+                f"{path}: tracked velocity: the {prior.model!r} prior has no calibration on tracked data, and its "
+                "std is too narrow on a tracker's velocity; use the estimate as a fit's start, not with its std",
                 stacklevel=2,
             )
         extra = {}
@@ -445,6 +446,7 @@ def cmd_predict(args) -> int:
                 },
                 "valid": bool(est.valid[0]),
                 "reason": "; ".join(est.reasons[0]),
+                "calibration": "tracked" if prior.is_tracked(data) else "eq24",
                 **extra,
             }
         )

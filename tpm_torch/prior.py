@@ -264,6 +264,16 @@ class LearnedPrior:
         scale = cal.get("sigma_scale", [1.0] * len(self.names))
         self.sigma_scale = torch.tensor(scale, dtype=torch.float64)
         self.sigma_scale_unknown = torch.tensor(cal.get("sigma_scale_unknown_push", scale), dtype=torch.float64)
+        tracked = cal.get("tracked")
+        #: (floor, scale) of the sigma on tracked velocity, box space; None: not calibrated on tracked data
+        self.tracked_calibration = (
+            None
+            if tracked is None
+            else (
+                torch.tensor(tracked["sigma_floor"], dtype=torch.float64),
+                torch.tensor(tracked["sigma_scale"], dtype=torch.float64),
+            )
+        )
 
     # -------------------------------------------------------------- files
     @staticmethod
@@ -315,15 +325,29 @@ class LearnedPrior:
 
     # -------------------------------------------------------------- inference
     @torch.no_grad()
-    def predict_features(self, features: Tensor, desc: Tensor) -> PriorEstimate:
-        """The estimate from features [B, F] and descriptors [B, 10] (no domain check of the grid)."""
+    def predict_features(self, features: Tensor, desc: Tensor, tracked: bool = False) -> PriorEstimate:
+        """The estimate from features [B, F] and descriptors [B, 10] (no domain check of the grid).
+
+        ``tracked=True`` applies the calibration on tracked velocity (``calibration.tracked``:
+        sigma = sqrt((scale sigma_net)^2 + floor^2) in the box space); ``ValueError`` where the
+        checkpoint has none.
+        """
         desc = torch.as_tensor(desc)
         mean, logvar = self.net(features, desc)
         mean = mean.to(torch.float64)
-        # the calibration of rows whose axial push length is unknown (descriptor 9 is 0) is their own
-        told = desc[:, 9:10].to(torch.float64) > 0.5
-        scale = torch.where(told, self.sigma_scale, self.sigma_scale_unknown)
-        sigma = torch.exp(0.5 * logvar.to(torch.float64)) * scale
+        sigma_net = torch.exp(0.5 * logvar.to(torch.float64))
+        if tracked:
+            if self.tracked_calibration is None:
+                raise ValueError(
+                    f"learned prior {self.model!r} has no calibration on tracked velocity (calibration.tracked "
+                    "in its JSON; training/calibrate_tracked.py makes one)"
+                )
+            floor, tscale = self.tracked_calibration
+            sigma = torch.sqrt((sigma_net * tscale) ** 2 + floor**2)
+        else:
+            # the calibration of rows whose axial push length is unknown (descriptor 9 is 0) is their own
+            told = desc[:, 9:10].to(torch.float64) > 0.5
+            sigma = sigma_net * torch.where(told, self.sigma_scale, self.sigma_scale_unknown)
         est = from_box(mean, self.prior, self.names)
         lo, hi = from_box(mean - sigma, self.prior, self.names), from_box(mean + sigma, self.prior, self.names)
         std = {}
@@ -348,6 +372,7 @@ class LearnedPrior:
         acquisition: Acquisition,
         push_sigma_z_known: bool = True,
         warn: bool = True,
+        tracked: bool = False,
     ) -> PriorEstimate:
         """Estimates for x-t data v [..., nx, nt] on ``acquisition`` (a batch on one grid).
 
@@ -356,13 +381,15 @@ class LearnedPrior:
         estimate is marginal over the lengths of the training protocol. The features use the
         prior's own fixed processing whatever the fit uses. An acquisition outside the training
         domain gives ``valid = False`` with the reasons (and a warning unless ``warn=False``).
+        ``tracked=True`` marks velocity from a tracker (:func:`tpm_torch.tracking.track`): the std
+        then uses the checkpoint's calibration on tracked data (see :meth:`predict_features`).
         """
         acq = acquisition
         v = torch.as_tensor(np.asarray(v) if not isinstance(v, Tensor) else v, dtype=torch.float32)
         v = v.reshape(-1, acq.nx, acq.nt)
         feats = prior_features(v, acq, self.grid)
         desc = torch.as_tensor(descriptors(acq, push_sigma_z_known), dtype=torch.float64)[None].expand(v.shape[0], -1)
-        out = self.predict_features(feats, desc)
+        out = self.predict_features(feats, desc, tracked=tracked)
         domain = self.protocol.check(acq, push_sigma_z_known)
         if domain:
             out.valid = torch.zeros_like(out.valid)
@@ -372,24 +399,31 @@ class LearnedPrior:
             warnings.warn(f"learned prior {self.model!r}: estimate not valid ({'; '.join(first)})", stacklevel=2)
         return out
 
+    def is_tracked(self, data) -> bool:
+        """Whether ``data`` (SWEData) is a tracker's output and this checkpoint is calibrated on such data."""
+        meta = getattr(data, "meta", None) or {}
+        return isinstance(meta.get("tracking"), dict) and self.tracked_calibration is not None
+
     def predict_data(
         self, datasets, push: Mapping[str, Any] | Sequence[Mapping[str, Any]], push_sigma_z_known: bool = True
     ) -> PriorEstimate:
         """Estimates for a list of SWEData with the push ``push`` (push_duration, push_sigma,
         push_sigma_z, density, SI; or a list, one per dataset): one :class:`PriorEstimate` for all
-        of them, in order."""
+        of them, in order. A dataset whose ``meta`` holds ``"tracking"`` (a tracker's output) gets
+        the calibration on tracked data where the checkpoint has one."""
         # one batch per acquisition (a pipeline's datasets mostly share one grid), of at most
         # _PREDICT_BATCH acquisitions (bounds the memory of the spectra)
         groups: dict[Any, tuple[Acquisition, list[int]]] = {}
         for i, d in enumerate(datasets):
             acq = d.acquisition(**(push if isinstance(push, Mapping) else push[i]))
-            groups.setdefault(acq.key(), (acq, []))[1].append(i)
+            tracked = self.is_tracked(d)
+            groups.setdefault((acq.key(), tracked), (acq, tracked, []))[2].append(i)
         parts, order = [], []
-        for acq, members in groups.values():
+        for acq, tracked, members in groups.values():
             for lo in range(0, len(members), _PREDICT_BATCH):
                 idx = members[lo : lo + _PREDICT_BATCH]
                 v = np.stack([np.asarray(datasets[i].v) for i in idx])
-                parts.append(self.predict(v, acq, push_sigma_z_known=push_sigma_z_known, warn=False))
+                parts.append(self.predict(v, acq, push_sigma_z_known=push_sigma_z_known, warn=False, tracked=tracked))
                 order += idx
         back = torch.argsort(torch.tensor(order))
 
@@ -459,14 +493,26 @@ def _check_calibration(stem: Path, config: dict) -> None:
     cal = config.get("calibration", {})
     if not isinstance(cal, dict):
         raise ValueError(f"{stem}.json: calibration must be an object")
-    for key in ("sigma_scale", "sigma_scale_unknown_push"):
-        if key not in cal:
+    tracked = cal.get("tracked")
+    if tracked is not None and not (isinstance(tracked, dict) and {"sigma_floor", "sigma_scale"} <= tracked.keys()):
+        raise ValueError(f"{stem}.json: calibration tracked must be an object with sigma_floor and sigma_scale")
+    checks = [(key, cal.get(key), 0.0) for key in ("sigma_scale", "sigma_scale_unknown_push")]
+    if tracked is not None:
+        checks += [
+            ("tracked sigma_scale", tracked["sigma_scale"], 0.0),
+            ("tracked sigma_floor", tracked["sigma_floor"], -1.0),
+        ]
+    for key, val, low in checks:
+        if val is None:
             continue
-        val = cal[key]
         good = isinstance(val, list) and len(val) == n
-        good = good and all(isinstance(v, (int, float)) and math.isfinite(v) and 0 < v < 1e3 for v in val)
+        good = good and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and low < v < 1e3 and v >= 0
+            for v in val
+        )
         if not good:
-            raise ValueError(f"{stem}.json: calibration {key} must be {n} finite positive factors; got {val!r}")
+            kind = "finite non-negative floors" if low < 0 else "finite positive factors"
+            raise ValueError(f"{stem}.json: calibration {key} must be {n} {kind}; got {val!r}")
 
 
 def _regular(path: Path) -> bool:
