@@ -148,33 +148,46 @@ def section_prior(draws: int) -> None:
         data, _ = simulate_iq("kv", {"G0": g0, "tau": tau}, acq, snr_db=snr, seed=300 + d)
         v = track(data)
         a = v.acquisition(push_sigma_z=SIGMA_Z)
-        est = prior.predict(v.v, a, warn=False)
-        row = rows.setdefault(snr, {"n": 0, "valid": 0, "inside": [], "err": []})
+        row = rows.setdefault(snr, {"n": 0, "valid": 0, "inside": [], "err": [], "inside0": [], "err0": []})
         row["n"] += 1
+        plain = prior.predict(v.v, a, warn=False)
+        est = prior.predict(v.v, a, warn=False, tracked=True)
         if bool(est.valid[0]):
             row["valid"] += 1
             for n, truth in (("G0", g0), ("tau", tau)):
-                lo, hi = float(est.params[n][0] - est.std[n][0]), float(est.params[n][0] + est.std[n][0])
-                row["inside"].append(lo <= truth <= hi)
-                row["err"].append(abs(float(est.params[n][0]) / truth - 1))
+                for e, inside, err in ((est, "inside", "err"), (plain, "inside0", "err0")):
+                    lo, hi = float(e.params[n][0] - e.std[n][0]), float(e.params[n][0] + e.std[n][0])
+                    row[inside].append(lo <= truth <= hi)
+                    row[err].append(abs(float(e.params[n][0]) / truth - 1))
     print(
         f"{draws} draws of media (G0 1-8 kPa, tau 0.1-1 ms, log-uniform) and echo SNR (40, 30, 20 dB), 60 lines of "
         "0.5 mm, 15 ms, default tracking; coverage: the share of the valid estimates' parameters whose one-sigma "
-        "interval (estimate +- std) holds the truth (a calibrated sigma: 68 %).\n"
+        "interval (estimate +- std) holds the truth (a calibrated sigma: 68 %). Tracked calibration: "
+        "`predict(..., tracked=True)` (what `tpm predict` and the fit's start use on a tracked file), calibrated "
+        "on other draws (training/calibrate_tracked.py: other seeds, grids, centre frequencies, amplitudes, push "
+        "lengths and echo SNR 15-45 dB); eq. 24 calibration: the same network as for untracked data.\n"
     )
-    print("| echo SNR | draws | flagged valid | one-sigma coverage | median abs error (both parameters) |")
-    print("|---|---|---|---|---|")
-    total = {"n": 0, "valid": 0, "inside": [], "err": []}
-    for snr in sorted(rows, reverse=True):
-        r = rows[snr]
-        for k in total:
-            total[k] = total[k] + r[k]
-        cover = 100 * np.mean(r["inside"]) if r["inside"] else float("nan")
-        med = 100 * np.median(r["err"]) if r["err"] else float("nan")
-        print(f"| {snr:g} dB | {r['n']} | {r['valid']} | {cover:.0f} % | {med:.1f} % |")
-    cover = 100 * np.mean(total["inside"]) if total["inside"] else float("nan")
-    med = 100 * np.median(total["err"]) if total["err"] else float("nan")
-    print(f"| all | {total['n']} | {total['valid']} | {cover:.0f} % | {med:.1f} % |\n")
+    print(
+        "| echo SNR | draws | flagged valid | coverage, tracked calibration | coverage, eq. 24 calibration | "
+        "median abs error, tracked | median abs error, eq. 24 |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    total = {"n": 0, "valid": 0, "inside": [], "err": [], "inside0": [], "err0": []}
+
+    def pct(x, f):
+        return f"{100 * f(x):.{0 if f is np.mean else 1}f} %" if x else "-"
+
+    for snr in sorted(rows, reverse=True) + ["all"]:
+        r = total if snr == "all" else rows[snr]
+        if snr != "all":
+            for k in total:
+                total[k] = total[k] + r[k]
+        label = snr if snr == "all" else f"{snr:g} dB"
+        print(
+            f"| {label} | {r['n']} | {r['valid']} | {pct(r['inside'], np.mean)} | {pct(r['inside0'], np.mean)} | "
+            f"{pct(r['err'], np.median)} | {pct(r['err0'], np.median)} |"
+        )
+    print()
 
 
 def section_speed() -> None:

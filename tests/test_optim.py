@@ -107,26 +107,34 @@ def test_verification_flags_a_flat_objective_and_assess_refuses_it():
     u = torch.zeros(2, 2, dtype=D)
     ver = verify(obj, u, torch.full((2,), 0.25, dtype=D))
     assert ver.flat.all() and not ver.passed.any() and ver.moves.sum() == 0
-    ok, word, msg = assess(1, 60, False, True, True, 0.5, [], 0, 0.01)
+    ok, word, msg = assess(**_end(1, passed=False, flat=True, fun=0.5))
     assert (ok, word) == (False, "flat") and "flat" in msg
 
 
+def _end(lbfgs_status, **kw):
+    """An end point's checks: verified, finite, inside the bounds, unless told otherwise."""
+    base = dict(max_iter=60, passed=True, flat=False, finite=True, fun=0.01, on_bound=[], moves=0, step=0.01)
+    return dict(base, lbfgs_status=lbfgs_status, **kw)
+
+
 @pytest.mark.parametrize(
-    "args, word",
+    "end, word",
     [
-        ((1, 60, True, False, True, 0.01, [], 0, 0.01), "converged"),
-        ((5, 60, True, False, True, 0.01, [], 1, 0.01), "converged"),  # stalled at a kink, verified
-        ((5, 60, False, False, True, 0.01, [], 4, 0.01), "not_verified"),  # stalled off a minimum
-        ((2, 60, True, False, True, 0.01, [], 0, 0.01), "max_iter"),
-        ((4, 60, False, False, False, 0.01, [], 0, 0.01), "non_finite"),
-        ((1, 60, True, False, True, math.nan, [], 0, 0.01), "non_finite"),
-        ((1, 60, True, False, False, 0.01, [], 0, 0.01), "non_finite"),
-        ((0, 60, True, False, True, 0.01, ["G0"], 0, 0.01), "on_bound"),
+        (_end(1), "converged"),
+        (_end(5, moves=1), "converged"),  # stalled at a kink, verified
+        (_end(5, passed=False, moves=4), "not_verified"),  # stalled off a minimum
+        (_end(2), "max_iter"),
+        (_end(4, passed=False, finite=False), "non_finite"),
+        (_end(1, fun=math.nan), "non_finite"),
+        (_end(1, finite=False), "non_finite"),
+        (_end(0, on_bound=["G0"]), "on_bound"),
     ],
 )
-def test_assess_every_outcome(args, word):
-    ok, got, msg = assess(*args)
-    assert got == word and ok == (word == "converged"), msg
+def test_assess_every_outcome(end, word):
+    verdict = assess(**end)
+    assert verdict.status == word and verdict.success == (word == "converged"), verdict.message
+    with pytest.raises(TypeError):
+        assess(*end.values())  # keyword-only: nine flags by position were unreadable
 
 
 @pytest.fixture(scope="module")

@@ -41,4 +41,4 @@ def test_wheel_carries_the_checkpoints(tmp_path):
             weights = z.read(f"tpm_torch/checkpoints/{stem}.safetensors")
             assert hashlib.sha256(weights).hexdigest() == cfg["weights_sha256"]
         assert "training/configs/kv.yaml" in names
-        assert {"tpm_torch/fitting/__init__.py", "tpm_torch/cli.py", "tpm_torch/py.typed"} <= names
+        assert {"tpm_torch/fitting/__init__.py", "tpm_torch/cli/__init__.py", "tpm_torch/py.typed"} <= names

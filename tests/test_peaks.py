@@ -216,7 +216,7 @@ def test_peak_smoothing_matches_a_convolution_and_its_gradient_is_exact(n, width
     """The shifted-sum smoothing equals a reflect-padded Gaussian conv1d; its written-out adjoint passes gradcheck."""
     import math
 
-    from tpm_torch.peaks import _smooth
+    from tpm_torch.peaks import smooth_lines
 
     x = torch.rand(3, 2, n, dtype=torch.float64, generator=torch.Generator().manual_seed(n), requires_grad=True)
     half = int(math.ceil(3 * width))
@@ -226,21 +226,21 @@ def test_peak_smoothing_matches_a_convolution_and_its_gradient_is_exact(n, width
     w = (w / w.sum()).view(1, 1, -1)
     flat = torch.nn.functional.pad(x.detach().reshape(-1, 1, n), (pad, pad), mode="reflect")
     ref = torch.nn.functional.conv1d(flat, w).reshape(x.shape)
-    torch.testing.assert_close(_smooth(x.detach(), width), ref, rtol=0, atol=1e-14)
-    assert torch.autograd.gradcheck(lambda t: _smooth(t, width), (x,))
+    torch.testing.assert_close(smooth_lines(x.detach(), width), ref, rtol=0, atol=1e-14)
+    assert torch.autograd.gradcheck(lambda t: smooth_lines(t, width), (x,))
 
 
 def test_peak_smoothing_is_the_same_for_few_and_many_rows():
     """The smoothing picks conv1d for a few rows and shifted sums for many: same values, exact gradients."""
-    from tpm_torch.peaks import _smooth
+    from tpm_torch.peaks import smooth_lines
 
     x = torch.rand(400, 301, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-    many = _smooth(x, 4.0)
-    few = torch.cat([_smooth(x[i : i + 4], 4.0) for i in range(0, 400, 4)])
+    many = smooth_lines(x, 4.0)
+    few = torch.cat([smooth_lines(x[i : i + 4], 4.0) for i in range(0, 400, 4)])
     torch.testing.assert_close(many, few, rtol=0, atol=1e-15)
     for rows in (3, 140):  # both sides of the switch
         xs = x[:rows, :9].clone().requires_grad_(True)
-        assert torch.autograd.gradcheck(lambda t: _smooth(t, 1.0), (xs,))
+        assert torch.autograd.gradcheck(lambda t: smooth_lines(t, 1.0), (xs,))
 
 
 @pytest.mark.parametrize("smoothing", [0.0, 1.0])

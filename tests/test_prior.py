@@ -1,4 +1,5 @@
 import json
+import math
 
 import numpy as np
 import pytest
@@ -274,7 +275,8 @@ def test_cli_predict_json(tmp_path, capsys):
     capsys.readouterr()
     assert main(["predict", str(f), "--json", "--push-sigma-z", "line"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"file", "model", "params", "std", "interval_1sigma", "valid", "reason"}
+    assert set(out) == {"file", "model", "params", "std", "interval_1sigma", "valid", "reason", "calibration"}
+    assert out["calibration"] == "eq24"  # a simulated file: the calibration on eq. 24 noise
     assert out["valid"] is True and out["reason"] == ""
     assert out["params"]["G0"] == pytest.approx(3000.0, rel=0.25)
     lo, hi = out["interval_1sigma"]["G0"]
@@ -489,3 +491,78 @@ def test_predict_data_batches_by_grid_and_keeps_the_order(paper_acq):
             assert float(got.params[n][j]) == pytest.approx(float(one.params[n][0]), rel=1e-5)
             assert float(got.std[n][j]) == pytest.approx(float(one.std[n][0]), rel=1e-5)
         assert bool(got.valid[j]) == bool(one.valid[0]) and got.reasons[j] == one.reasons[0]
+
+
+# ------------------------------------------------------------------ calibration on tracked velocity
+
+
+def test_tracked_covariates_are_the_documented_ones():
+    from tpm_torch.prior import TRACKED_COVARIATES, tracked_covariates
+    from tpm_torch.protocol import descriptors
+
+    acq = Acquisition.from_grid(0.5e-3, 0.5e-3, 61, 0.0, 2e-4, 76, push_sigma_z=10e-3)
+    u = torch.tensor([[0.3, -1.2]], dtype=torch.float64)
+    cov = tracked_covariates(torch.as_tensor(descriptors(acq))[None], u)
+    assert cov.shape == (1, 2, len(TRACKED_COVARIATES))
+    # 1, ln(0.2 / 0.1), ln(30 / 25), ln(15 / 15), ln(10 / 5), the estimate
+    want = [1.0, math.log(2.0), math.log(1.2), 0.0, math.log(2.0)]
+    torch.testing.assert_close(cov[0, 0], torch.tensor(want + [0.3], dtype=torch.float64))
+    torch.testing.assert_close(cov[0, 1], torch.tensor(want + [-1.2], dtype=torch.float64))
+    line = tracked_covariates(torch.as_tensor(descriptors(acq.replace(push_sigma_z=None)))[None], u)
+    assert float(line[0, 0, 4]) == 0.0  # a line push (or an unknown length): the reference length
+
+
+def test_tracked_sigma_follows_the_calibration_and_only_for_tracked_data(tmp_path, paper_acq):
+    from tpm_torch.prior import TRACKED_COVARIATES, tracked_covariates
+    from tpm_torch.protocol import descriptors
+
+    stem = _copy_checkpoint(tmp_path)
+    meta = stem.with_suffix(".json")
+    cfg = json.loads(meta.read_text())
+    coef = [[0.5, -1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.2]]
+    bias = [[0.01, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.1]]
+    cal = dict(cfg["calibration"], tracked={"covariates": list(TRACKED_COVARIATES), "mean_coef": bias, "coef": coef})
+    meta.write_text(json.dumps(dict(cfg, calibration=cal)))
+    prior = LearnedPrior.load(stem)
+    acq = paper_acq.replace(push_sigma_z=5e-3)
+    v = simulate("kv", kv(2000.0, 4e-4), acq, dims=3)
+    plain = prior.predict(v, acq, warn=False)
+    tracked = prior.predict(v, acq, warn=False, tracked=True)
+    net = plain.u_sigma / prior.sigma_scale
+    cov = tracked_covariates(torch.as_tensor(descriptors(acq))[None], plain.u_mean)
+    # the tracker's bias comes off the network's estimate: 0.01 on G0, 0.1 x the estimate on tau
+    shift = torch.stack([torch.full_like(plain.u_mean[:, 0], 0.01), 0.1 * plain.u_mean[:, 1]], -1)
+    torch.testing.assert_close(tracked.u_mean, plain.u_mean - shift)
+    want = net * torch.exp((cov * torch.tensor(coef, dtype=torch.float64)).sum(-1))
+    torch.testing.assert_close(tracked.u_sigma, want)
+    # the paper grid's dt is 0.1 ms: G0's factor is exp(0.5)
+    assert float(tracked.u_sigma[0, 0] / net[0, 0]) == pytest.approx(math.exp(0.5), rel=1e-9)
+    data = SWEData(v[0].numpy(), acq.x_array(), acq.t_array())
+    assert not prior.is_tracked(data)
+    data.meta["tracking"] = {"estimator": "loupas"}
+    assert prior.is_tracked(data)
+    # a checkpoint without the calibration refuses tracked=True and says so
+    untracked = {k: v for k, v in cfg["calibration"].items() if k != "tracked"}
+    meta.write_text(json.dumps(dict(cfg, calibration=untracked)))
+    bare = LearnedPrior.load(stem)
+    assert not bare.is_tracked(data)
+    with pytest.raises(ValueError, match="no calibration on tracked velocity"):
+        bare.predict(v, acq, tracked=True)
+    for bad, what in (
+        ({"covariates": ["1"], "mean_coef": bias, "coef": coef}, "must name the covariates"),
+        ({"covariates": list(TRACKED_COVARIATES), "mean_coef": bias, "coef": [[math.nan] * 6] * 2}, "coef must be"),
+        ({"covariates": list(TRACKED_COVARIATES), "mean_coef": bias[:1], "coef": coef}, "mean_coef must be 2 rows"),
+        ({"covariates": list(TRACKED_COVARIATES), "coef": coef}, "mean_coef must be"),
+    ):
+        meta.write_text(json.dumps(dict(cfg, calibration=dict(cfg["calibration"], tracked=bad))))
+        with pytest.raises(ValueError, match=what):
+            LearnedPrior.load(stem)
+
+
+def test_the_shipped_kv_prior_is_calibrated_on_tracked_velocity():
+    from tpm_torch.prior import TRACKED_COVARIATES
+
+    prior = LearnedPrior.load("kv")
+    cal = prior.config["calibration"]["tracked"]
+    assert cal["covariates"] == list(TRACKED_COVARIATES) and cal["draws"] >= 300
+    assert [c.shape for c in prior.tracked_calibration] == [(2, len(TRACKED_COVARIATES))] * 2

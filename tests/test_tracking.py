@@ -167,7 +167,8 @@ def test_the_tracked_file_fits_and_plots(wave, tmp_path, capsys):
     assert v.meta["tracking"]["estimator"] == "loupas"  # the settings come back with the data
     assert main(["predict", str(out), "--push-sigma-z", "5e-3", "--json"]) == 0
     cap = capsys.readouterr()
-    assert "tracked velocity: the prior was trained on eq. 24 noise" in cap.err
+    assert json.loads(cap.out)["calibration"] == "tracked"  # the kv prior's std calibrated on tracked data
+    assert "no calibration on tracked data" not in cap.err
     assert main(["fit", str(out), "--dims", "3", "--push-sigma-z", "5e-3", "--json", "--quiet"]) in (0, 3)
     fit_out = json.loads(capsys.readouterr().out)
     rc = main(["fit", "--iq", str(iq_file), "--dims", "3", "--push-sigma-z", "5e-3", "--json", "--quiet"])

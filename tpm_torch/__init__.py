@@ -4,6 +4,7 @@ Conventions: SI units (m, s, Pa, kg/m^3, Hz), wavenumber k in rad/m, time conven
 t = 0 at the push start, data layout v[..., nx, nt].
 """
 
+from ._version import __version__ as __version__
 from .acquisition import Acquisition
 from .fitting import FitOptions, FitResult, fit, fit_batch, landscape
 from .forward import Simulator, simulate
@@ -13,8 +14,6 @@ from .noise import add_noise
 from .objective import objective
 from .peaks import TwinPeaks, fk_spectrum, twin_peaks
 from .rheology import RheologyModel, available_models, get_model, register
-
-__version__ = "0.1.0"
 
 __all__ = [
     "Acquisition",

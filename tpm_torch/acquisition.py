@@ -67,6 +67,10 @@ def uniform_grid(values: Any, name: str, unit: str, min_points: int = 2) -> tupl
 MAX_FFT_ELEMENTS = 2**24
 
 
+#: the fastest shear wave (m/s) a simulator resolves unless told otherwise: 36 kPa at 1000 kg/m^3
+DEFAULT_MAX_WAVE_SPEED = 6.0
+
+
 @dataclass(frozen=True)
 class Acquisition:
     """Sampling grid of a shear wave elastography acquisition and the push that produced it.
@@ -129,7 +133,7 @@ class Acquisition:
     taper: str | None = None
     peak_smoothing: float = 0.0
     peak_smoothing_k: float | None = None
-    max_wave_speed: float = 6.0
+    max_wave_speed: float = DEFAULT_MAX_WAVE_SPEED
     # derived grid descriptors, filled in __post_init__
     x0: float = field(init=False, repr=False, compare=False)
     dx: float = field(init=False, repr=False, compare=False)

@@ -316,7 +316,7 @@ def _shard_info(path: Path) -> dict[str, Any] | None:
 def _versions() -> dict[str, str]:
     import h5py
 
-    from . import __version__
+    from ._version import __version__
 
     return {
         "tpm_torch": __version__,

@@ -210,7 +210,7 @@ def _smooth_taps(width_bins: float, n: int) -> tuple[tuple[float, ...], int]:
     return tuple((w / w.sum()).tolist()), pad
 
 
-def _smooth(mag: Tensor, width_bins: float) -> Tensor:
+def smooth_lines(mag: Tensor, width_bins: float) -> Tensor:
     """Gaussian smoothing (std ``width_bins``) along the last axis, edges reflected."""
     if width_bins <= 0:
         return mag
@@ -427,7 +427,7 @@ def _line_values(re: Tensor, im: Tensor, smoothing_bins: float) -> tuple[Tensor,
     are squares: the smoothed magnitude, or without smoothing the squared magnitude (same maximum;
     only the three values the parabola needs are square-rooted)."""
     if smoothing_bins > 0:
-        return _smooth(_magnitude(re, im), smoothing_bins), False
+        return smooth_lines(_magnitude(re, im), smoothing_bins), False
     return torch.addcmul(re * re, im, im), True
 
 
@@ -471,7 +471,7 @@ def _local_peak(
     mag = _magnitude(zr, zi)
     taps = _around(idx, nb)[..., None] + torch.arange(-pad, pad + 1, device=re.device)  # [b, L, 3, taps]
     taps = torch.where(taps < 0, -taps, taps)
-    taps = torch.where(taps > nb - 1, 2 * (nb - 1) - taps, taps)  # the reflection of _smooth
+    taps = torch.where(taps > nb - 1, 2 * (nb - 1) - taps, taps)  # the reflection of smooth_lines
     rel = (taps - start[..., None, None]).flatten(-2)
     w = torch.tensor(weights, dtype=re.dtype, device=re.device)
     vals = (torch.gather(mag, -1, rel).unflatten(-1, (3, -1)) * w).sum(-1)

@@ -242,6 +242,37 @@ class PriorEstimate:
     u_sigma: Tensor | None = None
 
 
+#: the covariates of the sigma on tracked velocity (``calibration.tracked.covariates``)
+TRACKED_COVARIATES = (
+    "1",
+    "ln(dt / 0.1 ms)",
+    "ln(x length / 25 mm)",
+    "ln(t length / 15 ms)",
+    "ln(push_sigma_z / 5 mm), 0 for a line push or an unknown length",
+    "box-space estimate of the parameter",
+)
+
+
+def tracked_covariates(desc: Tensor, u_mean: Tensor) -> Tensor:
+    """[B, P, C] covariates (:data:`TRACKED_COVARIATES`) from descriptors [B, 10] and the
+    box-space estimate [B, P]: the log-sigma on tracked data is linear in them."""
+    desc = torch.as_tensor(desc, dtype=torch.float64)
+    inv = desc[:, 8]
+    sz = torch.where(inv > 0, -torch.log(inv.clamp_min(1e-300) * 5e-3), torch.zeros_like(inv))
+    shared = torch.stack(
+        [
+            torch.ones_like(inv),
+            torch.log(desc[:, 3] / 1e-4),
+            torch.log(desc[:, 2] / 25e-3),
+            torch.log(desc[:, 5] / 15e-3),
+            sz,
+        ],
+        -1,
+    )  # [B, 5]
+    p = u_mean.shape[1]
+    return torch.cat([shared[:, None, :].expand(-1, p, -1), u_mean.to(torch.float64)[:, :, None]], -1)
+
+
 class LearnedPrior:
     """A trained :class:`PriorNet` with its domain and calibration.
 
@@ -265,13 +296,14 @@ class LearnedPrior:
         self.sigma_scale = torch.tensor(scale, dtype=torch.float64)
         self.sigma_scale_unknown = torch.tensor(cal.get("sigma_scale_unknown_push", scale), dtype=torch.float64)
         tracked = cal.get("tracked")
-        #: (floor, scale) of the sigma on tracked velocity, box space; None: not calibrated on tracked data
+        #: ([P, C] coefficients of the box-space bias, [P, C] of the log-sigma) on tracked velocity;
+        #: None: not calibrated on such data
         self.tracked_calibration = (
             None
             if tracked is None
             else (
-                torch.tensor(tracked["sigma_floor"], dtype=torch.float64),
-                torch.tensor(tracked["sigma_scale"], dtype=torch.float64),
+                torch.tensor(tracked["mean_coef"], dtype=torch.float64),
+                torch.tensor(tracked["coef"], dtype=torch.float64),
             )
         )
 
@@ -328,9 +360,10 @@ class LearnedPrior:
     def predict_features(self, features: Tensor, desc: Tensor, tracked: bool = False) -> PriorEstimate:
         """The estimate from features [B, F] and descriptors [B, 10] (no domain check of the grid).
 
-        ``tracked=True`` applies the calibration on tracked velocity (``calibration.tracked``:
-        sigma = sqrt((scale sigma_net)^2 + floor^2) in the box space); ``ValueError`` where the
-        checkpoint has none.
+        ``tracked=True`` applies the calibration on tracked velocity (``calibration.tracked``, in
+        the box space, with the covariates of :func:`tracked_covariates`): the estimate less the
+        tracker's bias ``mean_coef . covariates``, and sigma = sigma_net exp(coef . covariates);
+        ``ValueError`` where the checkpoint has none.
         """
         desc = torch.as_tensor(desc)
         mean, logvar = self.net(features, desc)
@@ -342,8 +375,10 @@ class LearnedPrior:
                     f"learned prior {self.model!r} has no calibration on tracked velocity (calibration.tracked "
                     "in its JSON; training/calibrate_tracked.py makes one)"
                 )
-            floor, tscale = self.tracked_calibration
-            sigma = torch.sqrt((sigma_net * tscale) ** 2 + floor**2)
+            bias, coef = self.tracked_calibration
+            cov = tracked_covariates(desc, mean)  # [B, P, C], of the network's own estimate
+            mean = mean - (cov * bias).sum(-1)
+            sigma = sigma_net * torch.exp((cov * coef).sum(-1))
         else:
             # the calibration of rows whose axial push length is unknown (descriptor 9 is 0) is their own
             told = desc[:, 9:10].to(torch.float64) > 0.5
@@ -494,25 +529,37 @@ def _check_calibration(stem: Path, config: dict) -> None:
     if not isinstance(cal, dict):
         raise ValueError(f"{stem}.json: calibration must be an object")
     tracked = cal.get("tracked")
-    if tracked is not None and not (isinstance(tracked, dict) and {"sigma_floor", "sigma_scale"} <= tracked.keys()):
-        raise ValueError(f"{stem}.json: calibration tracked must be an object with sigma_floor and sigma_scale")
-    checks = [(key, cal.get(key), 0.0) for key in ("sigma_scale", "sigma_scale_unknown_push")]
     if tracked is not None:
-        checks += [
-            ("tracked sigma_scale", tracked["sigma_scale"], 0.0),
-            ("tracked sigma_floor", tracked["sigma_floor"], -1.0),
-        ]
-    for key, val, low in checks:
-        if val is None:
+        if not (isinstance(tracked, dict) and tracked.get("covariates") == list(TRACKED_COVARIATES)):
+            raise ValueError(
+                f"{stem}.json: calibration tracked must name the covariates {list(TRACKED_COVARIATES)}; "
+                f"got {tracked.get('covariates') if isinstance(tracked, dict) else tracked!r}"
+            )
+        for key in ("mean_coef", "coef"):
+            coef = tracked.get(key)
+            good = isinstance(coef, list) and len(coef) == n
+            good = good and all(
+                isinstance(row, list)
+                and len(row) == len(TRACKED_COVARIATES)
+                and all(
+                    isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and abs(c) < 50
+                    for c in row
+                )
+                for row in coef
+            )
+            if not good:
+                raise ValueError(
+                    f"{stem}.json: calibration tracked {key} must be {n} rows of {len(TRACKED_COVARIATES)} "
+                    "finite numbers"
+                )
+    for key in ("sigma_scale", "sigma_scale_unknown_push"):
+        if key not in cal:
             continue
+        val = cal[key]
         good = isinstance(val, list) and len(val) == n
-        good = good and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and low < v < 1e3 and v >= 0
-            for v in val
-        )
+        good = good and all(isinstance(v, (int, float)) and math.isfinite(v) and 0 < v < 1e3 for v in val)
         if not good:
-            kind = "finite non-negative floors" if low < 0 else "finite positive factors"
-            raise ValueError(f"{stem}.json: calibration {key} must be {n} {kind}; got {val!r}")
+            raise ValueError(f"{stem}.json: calibration {key} must be {n} finite positive factors; got {val!r}")
 
 
 def _regular(path: Path) -> bool:

@@ -144,7 +144,7 @@ def _fit_models(problems: list[list[SWEData]], model, opts: FitOptions) -> list[
     out = []
     for i, datasets in enumerate(problems):
         cands = [fits[i] for fits in per_model]
-        acqs = [opts.acquisition(d, 6.0) for d in datasets]
+        acqs = [opts.acquisition(d) for d in datasets]
         n_ind = independent_residuals(cands[0].measured, [(*a.fft_shape, a.nx, a.nt) for a in acqs])
         best, rows = select(cands, n_ind)
         chosen = cands[best]

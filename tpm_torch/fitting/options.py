@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from ..acquisition import Acquisition, positive
+from ..acquisition import DEFAULT_MAX_WAVE_SPEED, Acquisition, positive
 from ..io import SWEData
 
 __all__ = ["FitOptions", "SPECTRUM_FIELDS", "UNCERTAINTY_METHODS", "auto_smoothing"]
@@ -290,7 +290,7 @@ class FitOptions:
             return "tukey"
         return self.taper
 
-    def acquisition(self, data: SWEData, max_wave_speed: float, index: int = 0) -> Acquisition:
+    def acquisition(self, data: SWEData, max_wave_speed: float = DEFAULT_MAX_WAVE_SPEED, index: int = 0) -> Acquisition:
         """The acquisition of ``data`` (of problem ``index``) with this push, density and processing
         (an automatic smoothing not yet resolved; see :meth:`processed`)."""
         acq = data.acquisition(

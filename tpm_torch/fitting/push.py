@@ -85,7 +85,7 @@ def _cells(result: FitResult, options: FitOptions, problem: list[SWEData]) -> fl
     """Independent residuals of a fit: the native cells its matched bins span."""
     from .select import independent_residuals
 
-    acqs = [options.acquisition(d, 6.0) for d in problem]
+    acqs = [options.acquisition(d) for d in problem]
     return independent_residuals(result.measured, [(*a.fft_shape, a.nx, a.nt) for a in acqs])
 
 
@@ -131,9 +131,7 @@ def fit_unknown_push(
     if options.f_range == "auto" or options.k_range == "auto":
         from .problem import problem_ranges
 
-        choices = [
-            problem_ranges(ds, [known.acquisition(d, 6.0) for d in ds], known, i) for i, ds in enumerate(problems)
-        ]
+        choices = [problem_ranges(ds, [known.acquisition(d) for d in ds], known, i) for i, ds in enumerate(problems)]
         known = known.replace(f_range=[c.f_range for c in choices], k_range=[c.k_range for c in choices])
     per_problem = {
         k: [v for _ in SIGMA_Z_GRID for v in getattr(known, k)]

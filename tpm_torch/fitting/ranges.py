@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from ..acquisition import Acquisition
-from ..peaks import _smooth, fk_transform, refined_argmax
+from ..peaks import fk_transform, refined_argmax, smooth_lines
 
 __all__ = [
     "RangeChoice",
@@ -238,10 +238,10 @@ def auto_ranges(
         spec = fk_transform(torch.as_tensor(np.asarray(x), dtype=torch.float64), acq, f_major=True)[2]  # [nf, nk]
         if judge_f:  # k(f): for each frequency a line over every wavenumber
             lines = spec[f_sel[0] : f_sel[-1] + 1].abs()
-            qual_f.append(_line_quality(_smooth(lines, ASSESS_SMOOTHING * nfx / acq.nx).numpy(), k))
+            qual_f.append(_line_quality(smooth_lines(lines, ASSESS_SMOOTHING * nfx / acq.nx).numpy(), k))
         if judge_k:  # f(k): for each wavenumber a line over every frequency
             lines = spec[:, k_sel[0] : k_sel[-1] + 1].abs().T
-            qual_k.append(_line_quality(_smooth(lines, ASSESS_SMOOTHING * nft / acq.nt).numpy(), f))
+            qual_k.append(_line_quality(smooth_lines(lines, ASSESS_SMOOTHING * nft / acq.nt).numpy(), f))
     narrow = "{}: fewer than " + str(MIN_BINS) + " bins in the admissible band; the whole band"
     parts = []
     f_range, k_range = (f_lo, f_hi), (k_lo, k_hi)

@@ -12,6 +12,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -253,53 +254,57 @@ class _RowView:
         return self.obj.residuals(full, rows=self.idx, coarse=coarse)
 
 
+class Assessment(NamedTuple):
+    """The verdict on one end point: ``success``, the status word and the message."""
+
+    success: bool
+    status: str
+    message: str
+
+
 def assess(
+    *,
     lbfgs_status: int,
     max_iter: int,
-    ver_passed: bool,
-    ver_flat: bool,
-    ver_finite: bool,
-    f_final: float,
+    passed: bool,
+    flat: bool,
+    finite: bool,
+    fun: float,
     on_bound: Sequence[str],
-    ver_moves: int,
-    h: float,
-) -> tuple[bool, str, str]:
-    """(success, status word, message) from the checks of one end point (see SUCCESS_DEFINITION)."""
-    step = f"+-{100 * h:.3g} %"
-    if not math.isfinite(f_final):
-        return False, "non_finite", "failed: the objective is not finite at the end point"
+    moves: int,
+    step: float,
+) -> Assessment:
+    """The verdict from the checks of one end point (see SUCCESS_DEFINITION): the L-BFGS status,
+    the compass check (``passed``, ``flat``, ``finite``, ``moves``, at a relative ``step``), the
+    objective ``fun`` there and the parameters ``on_bound``."""
+    h = f"+-{100 * step:.3g} %"
+    if not math.isfinite(fun):
+        return Assessment(False, "non_finite", "failed: the objective is not finite at the end point")
     if lbfgs_status == 4:
-        return False, "non_finite", "failed: objective or gradient not finite along the search direction"
+        return Assessment(False, "non_finite", "failed: objective or gradient not finite along the search direction")
     if on_bound:
         # before max_iter: near a bound the unconstrained coordinate runs off to infinity, so the
         # iteration limit there is a symptom and the bound is the diagnosis
         extra = f"; L-BFGS reached max_iter={max_iter} approaching it" if lbfgs_status == 2 else ""
-        return (
-            False,
-            "on_bound",
-            (f"not converged: ended on the bound of {', '.join(on_bound)} (widen bounds or check the ranges){extra}"),
-        )
+        names = ", ".join(on_bound)
+        why = f"not converged: ended on the bound of {names} (widen bounds or check the ranges){extra}"
+        return Assessment(False, "on_bound", why)
     if lbfgs_status == 2:
-        extra = " (the end point passed the compass check)" if ver_passed else ""
-        return False, "max_iter", f"not converged: L-BFGS reached max_iter={max_iter}{extra}"
-    if not ver_finite:
-        return False, "non_finite", f"not converged: the objective is not finite at a compass neighbour ({step})"
-    if ver_flat:
-        return (
-            False,
-            "flat",
-            (
-                "not converged: the objective is flat around the end point (equal at every compass "
-                f"neighbour, {step}): the peaks do not determine the parameters"
-            ),
+        extra = " (the end point passed the compass check)" if passed else ""
+        return Assessment(False, "max_iter", f"not converged: L-BFGS reached max_iter={max_iter}{extra}")
+    if not finite:
+        why = f"not converged: the objective is not finite at a compass neighbour ({h})"
+        return Assessment(False, "non_finite", why)
+    if flat:
+        why = (
+            "not converged: the objective is flat around the end point (equal at every compass "
+            f"neighbour, {h}): the peaks do not determine the parameters"
         )
-    if not ver_passed:
-        return (
-            False,
-            "not_verified",
-            (f"not converged: a compass neighbour ({step}) is still lower after {ver_moves} moves"),
-        )
-    return True, "converged", f"converged: verified local minimum (no compass neighbour at {step} is lower)"
+        return Assessment(False, "flat", why)
+    if not passed:
+        why = f"not converged: a compass neighbour ({h}) is still lower after {moves} moves"
+        return Assessment(False, "not_verified", why)
+    return Assessment(True, "converged", f"converged: verified local minimum (no compass neighbour at {h} is lower)")
 
 
 def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitOptions) -> list[FitResult]:
@@ -365,15 +370,15 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
         on_bound = [mdl.names[j] for j in range(p) if sig[j] < _BOUND_TOL or sig[j] > 1 - _BOUND_TOL]
         fun_i = float(torch.sqrt(f[i]))
         success, word, msg = assess(
-            int(status[i]),
-            options.max_iter,
-            bool(ver.passed[i]),
-            bool(ver.flat[i]),
-            bool(ver.finite[i]),
-            fun_i,
-            on_bound,
-            int(ver.moves[i]),
-            VERIFY_STEP,
+            lbfgs_status=int(status[i]),
+            max_iter=options.max_iter,
+            passed=bool(ver.passed[i]),
+            flat=bool(ver.flat[i]),
+            finite=bool(ver.finite[i]),
+            fun=fun_i,
+            on_bound=on_bound,
+            moves=int(ver.moves[i]),
+            step=VERIFY_STEP,
         )
         msg += f"; L-BFGS: {STATUS[int(status[i])]}"
         entries = obj.entries(i)

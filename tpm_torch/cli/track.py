@@ -1,4 +1,4 @@
-"""The ``tpm track`` command and the tracking options ``tpm fit --iq`` shares with it."""
+"""``tpm track``, and the tracking options ``tpm fit --iq`` shares with it."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._args import finite_float
+from .common import finite_float
 
-__all__ = ["add_track_parser", "add_tracking_args", "tracked", "cmd_track"]
+__all__ = ["register", "add_tracking_args", "tracked", "cmd_track"]
 
 
 _float = finite_float
@@ -41,19 +41,21 @@ def add_tracking_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--references", type=int, help="frames before the push (files without frame times)")
 
 
-def add_track_parser(sub, common: argparse.ArgumentParser) -> None:
+def register(sub, common: argparse.ArgumentParser) -> None:
+    """Add the ``tpm track`` parser to ``sub`` (its handler: :func:`cmd_track`)."""
     p = sub.add_parser("track", parents=[common], help="particle velocity from beamformed IQ (Loupas / Kasai)")
     p.add_argument("iqfile", help="IQ: .npz / .h5 / .mat (iq, z, x, t, f0, c), Verasonics *_IQreal.bin, or .uff")
     add_tracking_args(p)
     p.add_argument("--push-duration", type=_float, metavar="S", help="push duration, s (frames inside it are dropped)")
     p.add_argument("--out", default="v.npz", help="velocity file (.npz keeps the B-mode for tpm plot; .h5, .mat)")
     p.add_argument("--json", action="store_true", help="print the tracking settings and the output's grid")
+    p.set_defaults(handler=cmd_track)
 
 
 def tracked(args, iqfile: str, push_duration: float | None):
     """(SWEData of the tracked velocity, the IQData it came from) for the command's flags."""
-    from .iqio import load_iq
-    from .tracking import track
+    from ..iqio import load_iq
+    from ..tracking import track
 
     iq = load_iq(
         iqfile, f0=args.f0, c=args.c, focus=args.focus, n_references=args.references, push_duration=push_duration
@@ -76,7 +78,7 @@ def tracked(args, iqfile: str, push_duration: float | None):
 
 def write_tracked(out: str | Path, data, iq) -> Path:
     """v [lines, samples] (m/s), x and t (SI) in a file ``tpm fit`` reads; .npz also keeps the B-mode."""
-    from .io import save
+    from ..io import save
 
     out = Path(out)
     meta = {"tracking": data.meta["tracking"], "source": str(iq.meta.get("path", ""))}
@@ -100,7 +102,7 @@ def write_tracked(out: str | Path, data, iq) -> Path:
 
 
 def cmd_track(args) -> int:
-    from .cli import check_outputs
+    from ..cli import check_outputs
 
     check_outputs(args, args.out)
     data, iq = tracked(args, args.iqfile, args.push_duration)
