@@ -566,3 +566,17 @@ def test_the_shipped_kv_prior_is_calibrated_on_tracked_velocity():
     cal = prior.config["calibration"]["tracked"]
     assert cal["covariates"] == list(TRACKED_COVARIATES) and cal["draws"] >= 300
     assert [c.shape for c in prior.tracked_calibration] == [(2, len(TRACKED_COVARIATES))] * 2
+
+
+def test_a_file_tracked_with_other_settings_is_warned_about(paper_acq):
+    prior = LearnedPrior.load("kv")
+    acq = paper_acq.replace(push_sigma_z=5e-3)
+    v = simulate("kv", kv(2000.0, 4e-4), acq, dims=3)
+    data = SWEData(v[0].numpy(), acq.x_array(), acq.t_array())
+    data.meta["tracking"] = {"estimator": "loupas", "lowpass": 1000.0}
+    assert prior.tracking_mismatch(data) == []
+    data.meta["tracking"] = {"estimator": "kasai", "lowpass": None}
+    assert [m.split()[0] for m in prior.tracking_mismatch(data)] == ["estimator", "lowpass"]
+    with pytest.warns(UserWarning, match="other settings than its calibration"):
+        est = prior.predict_data([data], {"push_duration": 4e-4, "push_sigma": 3e-4, "push_sigma_z": 5e-3})
+    assert bool(est.valid[0])

@@ -434,6 +434,13 @@ class LearnedPrior:
             warnings.warn(f"learned prior {self.model!r}: estimate not valid ({'; '.join(first)})", stacklevel=2)
         return out
 
+    def tracking_mismatch(self, data) -> list[str]:
+        """The tracking settings of ``data`` (``meta["tracking"]``) that differ from those the
+        calibration on tracked data was made with (``calibration.tracked.tracking``), as text."""
+        made = (self.config.get("calibration", {}).get("tracked") or {}).get("tracking") or {}
+        used = (getattr(data, "meta", None) or {}).get("tracking") or {}
+        return [f"{k} {used.get(k)!r} (calibrated with {v!r})" for k, v in made.items() if k in used and used[k] != v]
+
     def is_tracked(self, data) -> bool:
         """Whether ``data`` (SWEData) is a tracker's output and this checkpoint is calibrated on such data."""
         meta = getattr(data, "meta", None) or {}
@@ -475,6 +482,13 @@ class LearnedPrior:
             u_mean=cat([p.u_mean for p in parts]),
             u_sigma=cat([p.u_sigma for p in parts]),
         )
+        odd = next((m for d in datasets if self.is_tracked(d) and (m := self.tracking_mismatch(d))), None)
+        if odd:
+            warnings.warn(
+                f"learned prior {self.model!r}: tracked with other settings than its calibration on tracked data "
+                f"({'; '.join(odd)}): its std may not hold",
+                stacklevel=2,
+            )
         bad = [r for r in out.reasons if r]
         if bad:
             warnings.warn(

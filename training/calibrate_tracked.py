@@ -42,7 +42,7 @@ import tpm_torch as tpm
 from tpm_torch.iqsim import simulate_iq
 from tpm_torch.prior import TRACKED_COVARIATES, LearnedPrior, to_box, tracked_covariates
 from tpm_torch.protocol import descriptors
-from tpm_torch.tracking import track
+from tpm_torch.tracking import TrackOptions, track
 
 #: the draws' domain (SI); seeds start at SEED0, away from the benchmarks' seeds
 MEDIA = {"G0": (800.0, 10000.0), "tau": (8e-5, 1.2e-3)}
@@ -51,6 +51,8 @@ SEED0 = 50_000
 #: the echo-SNR bands whose coverage the fit balances
 BANDS = ((15.0, 25.0), (25.0, 35.0), (35.0, 45.0))
 TARGET = 0.683
+#: the tracker's settings the calibration holds for (the defaults; a file tracked otherwise is warned about)
+TRACKING_KEYS = ("estimator", "reference", "kernel_wavelengths", "strip_width", "drift", "lowpass", "lowpass_order")
 
 
 def design(i: int) -> dict:
@@ -195,6 +197,7 @@ def main(argv: list[str] | None = None) -> None:
                 "68.3 %), on synthetic tracked IQ with the default tracking"
             ),
             "covariates": list(TRACKED_COVARIATES),
+            "tracking": {k: getattr(TrackOptions(), k) for k in TRACKING_KEYS},
             "mean_coef": biases,
             "coef": coefs,
             "draws": int(len(keep)),

@@ -41,6 +41,12 @@ def cmd_predict(args) -> int:
         )
         tracked = isinstance(data.meta.get("tracking"), dict)
         est = prior.predict(data.v, acq, push_sigma_z_known=known, tracked=prior.is_tracked(data))
+        if prior.is_tracked(data) and prior.tracking_mismatch(data):
+            warnings.warn(
+                f"{path}: tracked with other settings than the {prior.model!r} prior's calibration on tracked data "
+                f"({'; '.join(prior.tracking_mismatch(data))}): its std may not hold",
+                stacklevel=2,
+            )
         if tracked and not prior.is_tracked(data):
             warnings.warn(
                 f"{path}: tracked velocity: the {prior.model!r} prior has no calibration on tracked data, and its "
