@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -16,6 +17,34 @@ _SMALL_BATCH = 4
 
 
 _TINY_ROOT = {dt: math.sqrt(torch.finfo(dt).tiny) for dt in (torch.float32, torch.float64)}
+
+
+class _Damping(NamedTuple):
+    """A mode's damping, every regime finite: rate a = wn^2 tau / 2, b = wn^2 - a^2, ``under`` where b > 0,
+    q = sqrt(b) there (1 elsewhere), s = sqrt(-b) where overdamped (1 elsewhere), ``s_pos`` where s > 0,
+    ``s_safe`` (s, 1 where s = 0) and the slow overdamped rate lam_s = wn^2 / (a + s)."""
+
+    a: Tensor
+    b: Tensor
+    under: Tensor
+    q: Tensor
+    s: Tensor
+    s_pos: Tensor
+    s_safe: Tensor
+    lam_s: Tensor
+
+
+def _damping(wn2: Tensor, tau: Tensor) -> _Damping:
+    a = 0.5 * wn2 * tau
+    b = wn2 - a * a  # > 0 underdamped, < 0 overdamped
+    under = b > 0
+    one = torch.ones_like(b)
+    q = torch.sqrt(torch.where(under, b, one))
+    s = torch.sqrt(torch.where(under, one, -b))
+    s_pos = s > 0
+    s_safe = torch.where(s_pos, s, one)
+    lam_s = wn2 / (a + s)  # slow overdamped rate, cancellation-free form of a - s
+    return _Damping(a, b, under, q, s, s_pos, s_safe, lam_s)
 
 
 def kv_impulse_response(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> Tensor:
@@ -39,15 +68,7 @@ def kv_impulse_response(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -
     """
     k2 = kappa * kappa  # [nk]
     wn2 = c2[:, None] * k2[None, :]  # [B, nk]
-    a = 0.5 * wn2 * tau[:, None]
-    b = wn2 - a * a  # > 0 underdamped, < 0 overdamped
-    under = b > 0
-    one = torch.ones_like(b)
-    q = torch.sqrt(torch.where(under, b, one))
-    s = torch.sqrt(torch.where(under, one, -b))
-    s_pos = s > 0
-    s_safe = torch.where(s_pos, s, one)
-    lam_s = wn2 / (a + s)  # slow overdamped rate, cancellation-free form of a - s
+    a, b, under, q, s, s_pos, s_safe, lam_s = _damping(wn2, tau[:, None])
     rate = torch.where(under, a, lam_s)
     t = times[None, :, None]
     # exponents below -40 are clamped: the factor is then < 5e-18 (negligible) instead of a
@@ -88,15 +109,7 @@ def damped_pair(kappa: Tensor, c2: Tensor, tau: Tensor, times: Tensor) -> tuple[
     """
     k2 = kappa * kappa
     wn2 = c2[:, None, None] * k2[None, None, :]  # [B, 1, nk]
-    a = 0.5 * wn2 * tau[:, None, None]
-    b = wn2 - a * a
-    under = b > 0
-    one = torch.ones_like(b)
-    q = torch.sqrt(torch.where(under, b, one))
-    s = torch.sqrt(torch.where(under, one, -b))
-    s_pos = s > 0
-    s_safe = torch.where(s_pos, s, one)
-    lam_s = wn2 / (a + s)  # slow overdamped rate, cancellation-free form of a - s
+    a, b, under, q, s, s_pos, s_safe, lam_s = _damping(wn2, tau[:, None, None])
     t = times[None, :, None]
     # exponents below -40 are clamped: the factor is then < 5e-18 (negligible) instead of a
     # subnormal float, whose arithmetic is orders of magnitude slower on CPUs
