@@ -20,11 +20,12 @@ from torch import Tensor
 from ..io import SWEData
 from ..optim import STATUS, batched_lbfgs
 from ..rheology import RheologyModel, get_model
+from .coordinates import theta_of_u, u_of_theta
 from .options import SPECTRUM_FIELDS, FitOptions
 from .problem import DTYPE, Objective, build_objective
 from .quality import assess_quality
 from .result import FitResult, normal_interval
-from .starts import starts, theta_of_u, u_of_theta
+from .starts import starts
 from .uncertainty import CURVATURE_NOTE, curvature_std
 
 __all__ = ["run", "compass", "verify", "assess", "VERIFY_STEP", "POLISH_STEPS"]

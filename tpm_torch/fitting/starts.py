@@ -11,6 +11,7 @@ from ..io import SWEData
 from ..objective import objective
 from ..peaks import TwinPeaks
 from ..rheology import RheologyModel
+from .coordinates import u_of_theta
 from .options import FitOptions
 from .problem import DTYPE, Objective
 
@@ -20,24 +21,10 @@ __all__ = [
     "distinct_starts",
     "starts",
     "resolve_init",
-    "theta_of_u",
-    "u_of_theta",
     "per_problem_estimate",
 ]
 
 _GRID_POINTS = {1: 24, 2: 12, 3: 6, 4: 4}
-
-
-def theta_of_u(model: RheologyModel, bounds: dict, u: Tensor) -> Tensor:
-    """Unconstrained u [B, P] -> search coordinates theta (log of log-scaled parameters, else the value)."""
-    vals = model.from_unconstrained(u, bounds)
-    return torch.stack([torch.log(vals[p.name]) if p.log else vals[p.name] for p in model.parameters], -1)
-
-
-def u_of_theta(model: RheologyModel, bounds: dict, theta: Tensor) -> Tensor:
-    """Inverse of :func:`theta_of_u` (clamped inside the bounds)."""
-    vals = {p.name: (torch.exp(theta[:, j]) if p.log else theta[:, j]) for j, p in enumerate(model.parameters)}
-    return model.to_unconstrained(vals, bounds)
 
 
 def grid_u(model: RheologyModel, n_per: int | None = None) -> tuple[Tensor, int]:

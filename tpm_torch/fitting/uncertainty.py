@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .coordinates import theta_of_u, u_of_theta
 from .problem import Objective
-from .starts import theta_of_u, u_of_theta
 
 __all__ = ["curvature_std", "independent_cells", "CURVATURE_NOTE"]
 
