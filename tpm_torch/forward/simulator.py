@@ -6,6 +6,7 @@ import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -44,6 +45,33 @@ _REFERENCE_PERIOD, _PLAIN_PERIOD = (2.5, 1e4), (3.0, 1e5)
 _MOMENT_PERIOD = (3.0, 1e10)
 
 
+class CrossOperators(NamedTuple):
+    """The kernels of the fused twin peaks (:meth:`Simulator.twin_peaks`) for one cross plan:
+    ``h_rows`` K^T diag(wx) Ax on the block axis' right side, ``k_cols`` K^T diag(wx), the temporal
+    DFT at the f bins ``e_rows`` (block axis) and ``e_samples`` (sample axis), the taper along t
+    ``w_t`` and ``n2k`` = 2 Nk."""
+
+    h_rows: Tensor
+    k_cols: Tensor
+    e_rows: Tensor
+    e_samples: Tensor
+    w_t: Tensor
+    n2k: int
+
+
+class AdjointOperators(NamedTuple):
+    """The operators of the fused peaks' backward pass (:meth:`Simulator._kv_lines_grad`): the
+    block rows of the samples at t > 0 ``full``, ``h_t`` [2 Nk, nk], ``e_t`` [n_full, 2 Nf] (zero
+    past a range's last sample), ``k_t`` [nx, nk], the taper at t > 0 ``w_pos`` and ``n2k``."""
+
+    full: Tensor
+    h_t: Tensor
+    e_t: Tensor
+    k_t: Tensor
+    w_pos: Tensor
+    n2k: int
+
+
 class _FrequencyCorrection(torch.autograd.Function):
     """m [b, nk, nt] of the frequency route (its Fourier correction plus the reference ``ref``) as a
     function of g = G*/rho at the frequencies [b, nf]; the backward pass is analytic
@@ -75,7 +103,7 @@ class _KVLines(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, sim: Simulator, ops: tuple):
+    def forward(ctx, u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, sim: Simulator, ops: CrossOperators):
         ctx.save_for_backward(u, w, c_in, s_in)
         ctx.sim, ctx.ops = sim, ops
         return sim._time_parts((u, w, c_in, s_in), lambda m: sim._lines(m, ops))
@@ -505,7 +533,7 @@ class Simulator(nn.Module):
         p = self.model.check_params(params, dtype=self.kernel_t.dtype, device=self.kernel_t.device)
         self._check_speed(p)
         plan = cross_plan(self.acquisition, f_range, k_range)
-        ops = (*self._cross_operators(plan), 2 * plan.n_k)
+        ops = CrossOperators(*self._cross_operators(plan), 2 * plan.n_k)
         if self.method == "time" and _needs_grad(p["G0"], p["tau"]):
             factors = kv_modal_factors(self.kappa, p["G0"] / self.acquisition.density, p["tau"], self.blocks)
             rows, cols = _KVLines.apply(*factors, self, ops)
@@ -541,10 +569,16 @@ class Simulator(nn.Module):
         self._cross_cache[key] = (owner, value)
         return value
 
-    def _lines(self, m: ModalParts, ops: tuple) -> tuple[Tensor, Tensor]:
-        """The f(k) lines [b, 2 Nk, nt] and the k(f) lines [b, 2 Nf, nx] of :meth:`twin_peaks` from m,
-        with ``ops`` the kernels of :meth:`_cross_operators` and 2 Nk."""
-        h_rows, k_cols, e_rows, e_samples, w_t, n2k = ops
+    def _lines(self, m: ModalParts, ops: CrossOperators) -> tuple[Tensor, Tensor]:
+        """The f(k) lines [b, 2 Nk, nt] and the k(f) lines [b, 2 Nf, nx] of :meth:`twin_peaks` from m."""
+        h_rows, k_cols, e_rows, e_samples, w_t, n2k = (
+            ops.h_rows,
+            ops.k_cols,
+            ops.e_rows,
+            ops.e_samples,
+            ops.w_t,
+            ops.n2k,
+        )
         # f(k) lines: the spatial DFT at the k bins is folded into the radial kernel
         rows = m.right(h_rows)[..., :n2k] * w_t[None, :, None]
         # k(f) lines: the temporal DFT of every mode at the f bins, then the radial sum
@@ -568,23 +602,22 @@ class Simulator(nn.Module):
 
         return in_chunks(chunk, n, self._time_chunk(), torch.arange(n))
 
-    def _adjoint_operators(self, ops: tuple, n_full: int) -> tuple:
-        """The operators of :meth:`_kv_lines_grad` for the kernels ``ops`` (cached with them): the
-        block rows of the samples at t > 0, K^T diag(wx) Ax transposed [2 Nk, nk], the temporal DFT
-        on the full block axis [n_full, 2 Nf] (zero past a range's last sample), K^T diag(wx)
-        transposed [nx, nk], the taper at t > 0 and 2 Nk."""
-        h_rows, k_cols, e_rows, _, w_t, n2k = ops
+    def _adjoint_operators(self, ops: CrossOperators, n_full: int) -> AdjointOperators:
+        """The operators of :meth:`_kv_lines_grad` for the kernels ``ops`` (cached with them)."""
+        h_rows, k_cols, e_rows, w_t, n2k = ops.h_rows, ops.k_cols, ops.e_rows, ops.w_t, ops.n2k
 
         def build():
             full = torch.as_tensor(self.blocks.full_rows, device=h_rows.device)
             e_t = e_rows.new_zeros(n_full, e_rows.shape[0])
             e_t[full] = e_rows.T
-            return (full, h_rows[:, :n2k].T.contiguous(), e_t, k_cols.T.contiguous(), w_t[self.n_zero :], n2k)
+            return AdjointOperators(
+                full, h_rows[:, :n2k].T.contiguous(), e_t, k_cols.T.contiguous(), w_t[self.n_zero :], n2k
+            )
 
         return self._cached(("adjoint", id(h_rows), n_full), h_rows, build)
 
     def _kv_lines_grad(
-        self, factors: tuple[Tensor, ...], ops: tuple, g_rows: Tensor, g_cols: Tensor
+        self, factors: tuple[Tensor, ...], ops: CrossOperators, g_rows: Tensor, g_cols: Tensor
     ) -> tuple[Tensor, ...]:
         """Gradients of sum(g_rows * rows) + sum(g_cols * cols) of :meth:`_lines` with respect
         to the factors (U, W, C_in, S_in), each in its factor's layout.
@@ -598,7 +631,8 @@ class Simulator(nn.Module):
         na, n, nk = u.shape
         ln = c_in.shape[0]
         n_zero = self.n_zero
-        full, h_t, e_t, k_t, w_pos, n2k = self._adjoint_operators(ops, na * ln)
+        adj = self._adjoint_operators(ops, na * ln)
+        full, h_t, e_t, k_t, w_pos, n2k = adj.full, adj.h_t, adj.e_t, adj.k_t, adj.w_pos, adj.n2k
         out = [torch.empty_like(f) for f in factors]
         per = max(1, self._time_chunk())
         for lo in range(0, n, per):
