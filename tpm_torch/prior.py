@@ -34,6 +34,7 @@ from torch import Tensor, nn
 
 from .acquisition import Acquisition
 from .protocol import (
+    DESCRIPTOR_NAMES,
     N_DESCRIPTOR_INPUTS,
     FeatureGrid,
     Protocol,
@@ -257,14 +258,18 @@ def tracked_covariates(desc: Tensor, u_mean: Tensor) -> Tensor:
     """[B, P, C] covariates (:data:`TRACKED_COVARIATES`) from descriptors [B, 10] and the
     box-space estimate [B, P]: the log-sigma on tracked data is linear in them."""
     desc = torch.as_tensor(desc, dtype=torch.float64)
-    inv = desc[:, 8]
+
+    def col(name: str) -> Tensor:
+        return desc[:, DESCRIPTOR_NAMES.index(name)]
+
+    inv = col("inv_push_sigma_z")
     sz = torch.where(inv > 0, -torch.log(inv.clamp_min(1e-300) * 5e-3), torch.zeros_like(inv))
     shared = torch.stack(
         [
             torch.ones_like(inv),
-            torch.log(desc[:, 3] / 1e-4),
-            torch.log(desc[:, 2] / 25e-3),
-            torch.log(desc[:, 5] / 15e-3),
+            torch.log(col("dt") / 1e-4),
+            torch.log(col("x_length") / 25e-3),
+            torch.log(col("t_length") / 15e-3),
             sz,
         ],
         -1,
@@ -441,6 +446,17 @@ class LearnedPrior:
         used = (getattr(data, "meta", None) or {}).get("tracking") or {}
         return [f"{k} {used.get(k)!r} (calibrated with {v!r})" for k, v in made.items() if k in used and used[k] != v]
 
+    def tracking_warning(self, data) -> str | None:
+        """The warning for ``data`` tracked with other settings than this checkpoint's
+        calibration on tracked data was made with; None where it was not."""
+        odd = self.tracking_mismatch(data) if self.is_tracked(data) else []
+        if not odd:
+            return None
+        return (
+            f"learned prior {self.model!r}: tracked with other settings than its calibration on tracked data "
+            f"({'; '.join(odd)}): its std may not hold"
+        )
+
     def is_tracked(self, data) -> bool:
         """Whether ``data`` (SWEData) is a tracker's output and this checkpoint is calibrated on such data."""
         meta = getattr(data, "meta", None) or {}
@@ -482,13 +498,9 @@ class LearnedPrior:
             u_mean=cat([p.u_mean for p in parts]),
             u_sigma=cat([p.u_sigma for p in parts]),
         )
-        odd = next((m for d in datasets if self.is_tracked(d) and (m := self.tracking_mismatch(d))), None)
+        odd = next((w for d in datasets if (w := self.tracking_warning(d))), None)
         if odd:
-            warnings.warn(
-                f"learned prior {self.model!r}: tracked with other settings than its calibration on tracked data "
-                f"({'; '.join(odd)}): its std may not hold",
-                stacklevel=2,
-            )
+            warnings.warn(odd, stacklevel=2)
         bad = [r for r in out.reasons if r]
         if bad:
             warnings.warn(

@@ -22,9 +22,6 @@ def finite_float(text: str) -> float:
     return v
 
 
-_float = finite_float
-
-
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_SOME_FAILED = 0, 2, 3, 4
 
 
@@ -40,11 +37,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _smoothing(text: str) -> float | str:
-    return "auto" if text.strip().lower() == "auto" else _float(text)
+    return "auto" if text.strip().lower() == "auto" else finite_float(text)
 
 
 def _positive_float(text: str) -> float:
-    v = _float(text)
+    v = finite_float(text)
     if v <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return v
@@ -95,7 +92,7 @@ class _RangeAction(argparse.Action):
         if len(values) != 2:
             parser.error(f"{option_string} expects two numbers (MIN MAX) or 'auto'; got {' '.join(values)!r}")
         try:
-            setattr(namespace, self.dest, tuple(_float(v) for v in values))
+            setattr(namespace, self.dest, tuple(finite_float(v) for v in values))
         except argparse.ArgumentTypeError as exc:
             parser.error(f"{option_string}: {exc}")
 
@@ -171,8 +168,8 @@ def _resolve_ranges(args, datasets: list) -> tuple:
 
 def _add_data(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("data")
-    g.add_argument("--x-window", nargs=2, type=_float, metavar=("A", "B"), help="keep A <= x <= B, m")
-    g.add_argument("--t-window", nargs=2, type=_float, metavar=("A", "B"), help="keep A <= t <= B, s")
+    g.add_argument("--x-window", nargs=2, type=finite_float, metavar=("A", "B"), help="keep A <= x <= B, m")
+    g.add_argument("--t-window", nargs=2, type=finite_float, metavar=("A", "B"), help="keep A <= t <= B, s")
     g.add_argument("--x-unit", default="m", help="unit of x in the file (m, mm, ...)")
     g.add_argument("--t-unit", default="s", help="unit of t in the file (s, ms, ...)")
     g.add_argument("--v-unit", default="m/s", help="unit of v in the file (m/s, mm/s, ...)")
@@ -185,7 +182,7 @@ def _add_grid(p: argparse.ArgumentParser) -> None:
     g.add_argument("--x0", type=_positive_float, default=0.25e-3, help="first lateral position, m")
     g.add_argument("--dx", type=_positive_float, default=0.25e-3, help="lateral step, m")
     g.add_argument("--nx", type=int, default=120, help="number of lateral positions")
-    g.add_argument("--t0", type=_float, default=0.0, help="first sample time, s")
+    g.add_argument("--t0", type=finite_float, default=0.0, help="first sample time, s")
     g.add_argument("--dt", type=_positive_float, default=0.1e-3, help="time step, s")
     g.add_argument("--nt", type=int, default=150, help="number of time samples")
 

@@ -39,15 +39,12 @@ def cmd_predict(args) -> int:
         acq = data.acquisition(
             push_duration=args.push_duration, push_sigma=args.push_sigma, push_sigma_z=sigma_z, density=args.density
         )
-        tracked = isinstance(data.meta.get("tracking"), dict)
-        est = prior.predict(data.v, acq, push_sigma_z_known=known, tracked=prior.is_tracked(data))
-        if prior.is_tracked(data) and prior.tracking_mismatch(data):
-            warnings.warn(
-                f"{path}: tracked with other settings than the {prior.model!r} prior's calibration on tracked data "
-                f"({'; '.join(prior.tracking_mismatch(data))}): its std may not hold",
-                stacklevel=2,
-            )
-        if tracked and not prior.is_tracked(data):
+        calibrated = prior.is_tracked(data)
+        est = prior.predict(data.v, acq, push_sigma_z_known=known, tracked=calibrated)
+        odd = prior.tracking_warning(data)
+        if odd:
+            warnings.warn(f"{path}: {odd}", stacklevel=2)
+        if isinstance(data.meta.get("tracking"), dict) and not calibrated:
             warnings.warn(
                 f"{path}: tracked velocity: the {prior.model!r} prior has no calibration on tracked data, and its "
                 "std is too narrow on a tracker's velocity; use the estimate as a fit's start, not with its std",
@@ -79,7 +76,7 @@ def cmd_predict(args) -> int:
                 },
                 "valid": bool(est.valid[0]),
                 "reason": "; ".join(est.reasons[0]),
-                "calibration": "tracked" if prior.is_tracked(data) else "eq24",
+                "calibration": "tracked" if calibrated else "eq24",
                 **extra,
             }
         )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from .common import CLIError, _add_grid, _add_push, _float, _parse_params, check_outputs
+from .common import CLIError, _add_grid, _add_push, _parse_params, check_outputs, finite_float
 
 
 def register(sub, common) -> None:
@@ -23,7 +23,7 @@ def register(sub, common) -> None:
     p.add_argument(
         "--noise",
         nargs=2,
-        type=_float,
+        type=finite_float,
         metavar=("MULT", "ADD"),
         help="eq. 24 noise levels, e.g. 0.30 0.007",
     )

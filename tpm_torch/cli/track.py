@@ -13,31 +13,32 @@ from .common import finite_float
 __all__ = ["register", "add_tracking_args", "tracked", "cmd_track"]
 
 
-_float = finite_float
-
-
 def _cutoff(text: str) -> float | None:
-    return None if text.strip().lower() == "none" else _float(text)
+    return None if text.strip().lower() == "none" else finite_float(text)
 
 
 def add_tracking_args(p: argparse.ArgumentParser) -> None:
     """The tracking flags (SI units: m, Hz, s, m/s)."""
     g = p.add_argument_group("tracking (beamformed IQ to particle velocity; SI units)")
     g.add_argument(
-        "--depth", nargs=2, type=_float, metavar=("A", "B"), help="depth strip, m (default: the push focus +- 0.8 mm)"
+        "--depth",
+        nargs=2,
+        type=finite_float,
+        metavar=("A", "B"),
+        help="depth strip, m (default: the push focus +- 0.8 mm)",
     )
     g.add_argument("--estimator", choices=("loupas", "kasai"), default="loupas")
     g.add_argument("--reference", choices=("fixed", "progressive"), default="fixed")
     g.add_argument("--lag", type=int, default=1, help="frames between a progressive estimate's two frames")
-    g.add_argument("--kernel", type=_float, default=3.0, metavar="WAVELENGTHS", help="axial gate, wavelengths")
+    g.add_argument("--kernel", type=finite_float, default=3.0, metavar="WAVELENGTHS", help="axial gate, wavelengths")
     g.add_argument("--lowpass", type=_cutoff, default=1000.0, metavar="HZ|none", help="zero-phase low-pass, Hz")
     g.add_argument("--no-drift", action="store_true", help="keep the drift (a constant velocity per line)")
     g.add_argument(
         "--side", choices=("positive", "negative"), default="positive", help="lines beyond or before the push axis"
     )
-    g.add_argument("--f0", type=_float, help="demodulation frequency, Hz (replaces the file's)")
-    g.add_argument("--c", type=_float, help="speed of sound, m/s (replaces the file's)")
-    g.add_argument("--focus", type=_float, help="push focus depth, m (replaces the file's)")
+    g.add_argument("--f0", type=finite_float, help="demodulation frequency, Hz (replaces the file's)")
+    g.add_argument("--c", type=finite_float, help="speed of sound, m/s (replaces the file's)")
+    g.add_argument("--focus", type=finite_float, help="push focus depth, m (replaces the file's)")
     g.add_argument("--references", type=int, help="frames before the push (files without frame times)")
 
 
@@ -46,7 +47,9 @@ def register(sub, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("track", parents=[common], help="particle velocity from beamformed IQ (Loupas / Kasai)")
     p.add_argument("iqfile", help="IQ: .npz / .h5 / .mat (iq, z, x, t, f0, c), Verasonics *_IQreal.bin, or .uff")
     add_tracking_args(p)
-    p.add_argument("--push-duration", type=_float, metavar="S", help="push duration, s (frames inside it are dropped)")
+    p.add_argument(
+        "--push-duration", type=finite_float, metavar="S", help="push duration, s (frames inside it are dropped)"
+    )
     p.add_argument("--out", default="v.npz", help="velocity file (.npz keeps the B-mode for tpm plot; .h5, .mat)")
     p.add_argument("--json", action="store_true", help="print the tracking settings and the output's grid")
     p.set_defaults(handler=cmd_track)
