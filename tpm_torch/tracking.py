@@ -426,17 +426,17 @@ def strip_of(data: IQData, options: TrackOptions) -> tuple[slice, tuple[float, f
 def _drift_line(num: Tensor, den: Tensor, x: Tensor) -> Tensor:
     """The drift a + b x at every line: least squares over all quiet samples of all lines, from
     the per-line sums ``num`` [..., lines] over ``den`` [lines] samples. Pooled over the lines, the
-    drift's own noise stays far below one line's mean of its few quiet samples (at 30 dB echo SNR
-    that mean is off by 4 % of the peak velocity, a per-line offset that biases the f(k) peaks);
-    motion of the probe or the tissue is smooth across the lines."""
+    drift's own noise stays far below that of one line's mean of its few quiet samples, whose
+    per-line offsets bias the f(k) peaks; motion of the probe or the tissue is smooth across the lines."""
     w = den.to(num.dtype)
-    if int((w > 0).sum()) == 0:
+    n_quiet = int((w > 0).sum())
+    if n_quiet == 0:
         return torch.zeros_like(num)
     xc = x - (w * x).sum() / w.sum()
     s0, s1, s2 = w.sum(), (w * xc).sum(), (w * xc * xc).sum()
     t0, t1 = num.sum(-1), (num * xc).sum(-1)
     det = s0 * s2 - s1 * s1
-    if int((w > 0).sum()) < 2 or float(det) <= 1e-12 * float(s0 * s2):
+    if n_quiet < 2 or float(det) <= 1e-12 * float(s0 * s2):
         return (t0 / s0)[..., None].expand_as(num).clone()
     a = (s2 * t0 - s1 * t1) / det
     b = (s0 * t1 - s1 * t0) / det
