@@ -1,0 +1,114 @@
+"""The heterogeneous antiplane solver against the closed forms it must reproduce."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from tpm_torch import Acquisition, simulate, twin_peaks
+from tpm_torch.heterogeneous import Medium, Region, _solve, default_step, simulate_medium, solver_grid
+
+PAPER_F, PAPER_K = (100.0, 500.0), (500.0, 1500.0)
+
+
+@pytest.fixture(scope="module")
+def uniform_pair():
+    acq = Acquisition.paper()
+    v = simulate_medium(Medium.uniform(2000.0, 0.5e-3), acq)[0]
+    ref = simulate(
+        "kv",
+        {"G0": torch.tensor([2000.0], dtype=torch.float64), "tau": torch.tensor([0.5e-3], dtype=torch.float64)},
+        acq,
+    )[0]
+    return acq, v, ref
+
+
+def test_uniform_medium_matches_the_closed_form_model(uniform_pair):
+    acq, v, ref = uniform_pair
+    sel = np.asarray(acq.x) >= 1e-3
+    err = float((v - ref)[sel].norm() / ref[sel].norm())
+    assert err <= 2e-3
+
+
+def test_uniform_medium_twin_peaks_within_half_a_percent(uniform_pair):
+    acq, v, ref = uniform_pair
+    a, b = twin_peaks(v, acq, PAPER_F, PAPER_K), twin_peaks(ref, acq, PAPER_F, PAPER_K)
+    assert float(((a.f_of_k - b.f_of_k).abs() / b.f_of_k).max()) <= 5e-3
+    assert float(((a.k_of_f - b.k_of_f).abs() / b.k_of_f).max()) <= 5e-3
+
+
+def test_a_stiffer_medium_is_told_apart():
+    # the solver's field moves with the medium: 10 % stiffer is ~5 % faster, far beyond its error
+    acq = Acquisition.from_grid(1e-3, 0.5e-3, 16, 0.0, 0.2e-3, 40)
+    a, b = simulate_medium([Medium.uniform(2000.0, 0.5e-3), Medium.uniform(2200.0, 0.5e-3)], acq)
+    assert float((a - b).norm() / a.norm()) > 0.05
+
+
+def test_plane_wave_reflection_and_transmission_at_a_flat_interface():
+    # a plane wave (a push uniform in y) normally incident on 2 -> 6 kPa at x = 12 mm; at one
+    # frequency R = (Z1 - Z2) / (Z1 + Z2) and T = 2 Z1 / (Z1 + Z2), Z = sqrt(rho G*)
+    xi, d = 12e-3, 2e-3
+    acq = Acquisition.from_grid(xi - d, d, 4, 0.0, 0.05e-3, 800, push_sigma=0.5e-3)
+    near, far = (2000.0, 0.5e-3), (6000.0, 0.3e-3)
+    hom, het = Medium.uniform(*near), Medium.two_regions(xi, near, far)
+    g = dataclasses.replace(solver_grid(acq, [hom, het], h=0.25e-3, behind=60e-3, margin=100e-3), ny=4)
+    v = _solve([hom, het], acq, g, torch.float64, None, plane=True).numpy()
+    assert np.abs(v[:, :, -50:]).max() < 1e-6 * np.abs(v).max()  # the record holds the whole pulse
+    w = 2 * np.pi * 200.0
+    V = (v * np.exp(-1j * w * np.asarray(acq.t))).sum(-1)
+    z1, z2 = (np.sqrt(1000 * g0 * (1 + 1j * w * tau)) for g0, tau in (near, far))
+    k1, k2 = (w * np.sqrt(1000 / (g0 * (1 + 1j * w * tau))) for g0, tau in (near, far))
+    r_closed, t_closed = (z1 - z2) / (z1 + z2), 2 * z1 / (z1 + z2)
+    r = (V[1, 0] - V[0, 0]) / V[0, 0] * np.exp(2j * k1 * d)
+    t = V[1, 2] / V[0, 0] * np.exp(1j * (k1 + k2) * d)
+    assert abs(r - r_closed) / abs(r_closed) < 1e-2
+    assert abs(t - t_closed) / abs(t_closed) < 2e-3
+
+
+def test_a_batch_of_media_equals_single_runs():
+    acq = Acquisition.from_grid(1e-3, 0.5e-3, 12, 0.0, 0.2e-3, 30)
+    media = [Medium.uniform(3000.0, 0.4e-3), Medium.inclusion(4e-3, 1.5e-3, (9000.0, 0.2e-3), (3000.0, 0.4e-3))]
+    g = solver_grid(acq, media)
+    both = simulate_medium(media, acq, grid=g)
+    for i, m in enumerate(media):
+        assert torch.allclose(both[i], simulate_medium(m, acq, grid=g)[0], rtol=0, atol=1e-20)
+
+
+def test_medium_sampling_and_profile():
+    m = Medium(
+        2000.0, 0.5e-3, (Region("halfplane", 6000.0, 0.3e-3, 12e-3), Region("disc", 500.0, 1e-3, 15e-3, 0.0, 1e-3))
+    )
+    p = m.profile([5e-3, 12e-3, 15e-3, 20e-3])
+    assert p["G0"].tolist() == [2000.0, 6000.0, 500.0, 6000.0]
+    assert p["tau"].tolist() == [0.5e-3, 0.3e-3, 1e-3, 0.3e-3]
+    g, _ = m.sample(np.array([15e-3]), np.array([-0.9e-3]))  # the disc is mirrored about y = 0
+    assert g.tolist() == [500.0]
+
+
+def test_default_step_resolves_the_shortest_wave():
+    acq = Acquisition.paper()
+    assert default_step(acq, [Medium.uniform(2000.0, 0.5e-3)]) == pytest.approx(0.25e-3)
+    # a soft, barely viscous medium carries 1.6 kHz at 1 m/s: a quarter wavelength is < 0.16 mm
+    h = default_step(acq, [Medium.uniform(1000.0, 0.1e-3)])
+    assert h <= 0.16e-3 and abs(acq.dx / h - round(acq.dx / h)) < 1e-9
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda acq: simulate_medium(Medium.uniform(2000.0, 0.5e-3, density=1100.0), acq), "density"),
+        (lambda acq: simulate_medium([], acq), "non-empty"),
+        (lambda acq: simulate_medium(Medium.uniform(2000.0, 0.5e-3), "paper"), "Acquisition"),
+        (lambda acq: simulate_medium(Medium.uniform(2000.0, 0.5e-3), acq, h=1e-3), "resolve the push"),
+        (lambda acq: Medium.uniform(-5.0, 0.5e-3), "G0"),
+        (lambda acq: Region("square", 1000.0, 1e-3, 0.01), "shape"),
+        (lambda acq: Medium.inclusion(15.0, 3e-3, (6000.0, 0.3e-3), (2000.0, 0.5e-3)), "x0"),
+    ],
+)
+def test_bad_input_is_refused_with_a_clear_error(call, match):
+    acq = Acquisition.from_grid(1e-3, 0.5e-3, 8, 0.0, 0.2e-3, 20)
+    with pytest.raises((ValueError, TypeError), match=match):
+        call(acq)

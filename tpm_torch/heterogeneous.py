@@ -1,0 +1,409 @@
+r"""A heterogeneous forward model for validating local maps: the 2D antiplane Kelvin-Voigt wave equation.
+
+A line push along the depth axis z drives a displacement u_z(x, y, t) that obeys, in the plane
+normal to the push,
+
+.. math:: \rho u_{tt} = \nabla \cdot (G \nabla u + G \tau \nabla u_t) + f(x, y, t),
+
+with G(x, y) and tau(x, y) maps of the medium and f the push of the analytic models (a Gaussian
+of std ``push_sigma`` in x and y, unit peak force density, lasting ``push_duration``). For a uniform
+medium this is the field of ``simulate(..., dims=2)``; the medium here may vary in x and y (a medium
+that is uniform in z: layers parallel to the push, cylinders along it).
+
+Discretisation (:func:`simulate_medium`):
+
+* space: a staggered grid of step h, nodes at x = i h (the push axis on a node) and y = j h >= 0,
+  fourth-order differences (9/8, -1/24); G and G tau on the faces as the harmonic mean of the
+  medium across each face's cell (the flux-continuous average at an interface);
+* y >= 0 only, with a mirror at y = 0 (the line y = 0 holds the tracking line): the medium is
+  taken symmetric about the imaging plane;
+* absorbing sponges (a damping -gamma v with a quadratic profile) on the two x sides and at the
+  largest y, zero displacement beyond them;
+* time: classical Runge-Kutta 4 on (u, v), a step that divides the acquisition's sample interval
+  and is split where the push ends, so v is sampled at the acquisition's times exactly;
+  the step obeys the stability bound of both the wave and the viscous term;
+* output: v on y = 0 at the acquisition's x (4-point Lagrange interpolation between nodes).
+
+Its cost is O(n_x n_y n_t): nodes times steps, with steps ~ 1 / h^2 once viscosity sets the
+step (the usual case for soft tissue), so halving h costs 16x; the figures are in
+``docs/benchmarks/maps.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .acquisition import Acquisition, positive
+
+__all__ = ["Region", "Medium", "SolverGrid", "default_step", "solver_grid", "simulate_medium"]
+
+_C1, _C2 = 9.0 / 8.0, -1.0 / 24.0  # fourth-order staggered first difference
+_PAD = 3  # ghost nodes each side (the long stencil reaches 3 nodes from a node through 2 faces)
+_RK4_REAL = 2.78  # RK4's stability limit on the negative real axis
+_SUBSAMPLES = 8  # sub-samples across a face's cell for the harmonic mean
+
+
+@dataclass(frozen=True)
+class Region:
+    """A part of the medium with its own Kelvin-Voigt parameters (SI units).
+
+    Parameters
+    ----------
+    shape : {"halfplane", "disc"}
+        ``"halfplane"``: every point with x >= ``x0`` (m); ``"disc"``: a circle of radius ``radius``
+        (m) centred at (``x0``, ``y0``) in the plane normal to the push (a cylinder along it).
+    G0 : float
+        Shear modulus, Pa.
+    tau : float
+        Viscous time G1 / G0, s.
+    """
+
+    shape: str
+    G0: float
+    tau: float
+    x0: float
+    y0: float = 0.0
+    radius: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.shape not in ("halfplane", "disc"):
+            raise ValueError(f"Region shape must be 'halfplane' or 'disc'; got {self.shape!r}")
+        positive(self.G0, "G0", "Pa", lower=1.0, upper=1e7)
+        positive(self.tau, "tau", "s", upper=0.1)
+        for name in ("x0", "y0"):
+            val = getattr(self, name)
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and abs(val) <= 0.5):
+                raise ValueError(f"Region {name} must be a finite position in m (|{name}| <= 0.5); got {val!r}")
+        if self.shape == "disc":
+            positive(self.radius, "radius", "m", upper=0.5)
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        if self.shape == "halfplane":
+            return x >= self.x0
+        return (x - self.x0) ** 2 + (np.abs(y) - abs(self.y0)) ** 2 <= self.radius**2
+
+
+@dataclass(frozen=True)
+class Medium:
+    """A Kelvin-Voigt medium that varies in the plane normal to a line push.
+
+    The background (``G0`` Pa, ``tau`` s) holds wherever no region does; later regions win where
+    regions overlap. Media are symmetric about the imaging plane y = 0 (a disc centred at y0 is
+    mirrored to -y0).
+    """
+
+    G0: float
+    tau: float
+    regions: tuple[Region, ...] = ()
+    density: float = 1000.0
+
+    def __post_init__(self) -> None:
+        positive(self.G0, "G0", "Pa", lower=1.0, upper=1e7)
+        positive(self.tau, "tau", "s", upper=0.1)
+        positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
+        object.__setattr__(self, "regions", tuple(self.regions))
+        for r in self.regions:
+            if not isinstance(r, Region):
+                raise TypeError(f"regions must be Region objects; got {type(r).__name__}")
+
+    # ------------------------------------------------------------------ common media
+    @classmethod
+    def uniform(cls, G0: float, tau: float, density: float = 1000.0) -> Medium:
+        return cls(G0, tau, (), density)
+
+    @classmethod
+    def two_regions(
+        cls, interface: float, near: tuple[float, float], far: tuple[float, float], density: float = 1000.0
+    ) -> Medium:
+        """(G0, tau) ``near`` for x < ``interface`` (m) and ``far`` beyond it: a flat interface
+        parallel to the push."""
+        return cls(near[0], near[1], (Region("halfplane", far[0], far[1], interface),), density)
+
+    @classmethod
+    def inclusion(
+        cls,
+        centre: float,
+        radius: float,
+        inside: tuple[float, float],
+        background: tuple[float, float],
+        density: float = 1000.0,
+    ) -> Medium:
+        """A cylindrical inclusion of ``radius`` (m) centred ``centre`` (m) from the push on the
+        imaging plane, with (G0, tau) ``inside``, in a ``background`` (G0, tau)."""
+        return cls(background[0], background[1], (Region("disc", inside[0], inside[1], centre, 0.0, radius),), density)
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(G0, tau) at the points (x, y), m (arrays broadcast together)."""
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        g = np.full(x.shape, float(self.G0))
+        tau = np.full(x.shape, float(self.tau))
+        for r in self.regions:
+            m = r.inside(x, y)
+            g[m], tau[m] = r.G0, r.tau
+        return g, tau
+
+    def profile(self, x: Sequence[float] | np.ndarray) -> dict[str, np.ndarray]:
+        """The true G0 and tau along the imaging line y = 0 at ``x`` (m)."""
+        g, tau = self.sample(np.asarray(x, dtype=float), np.zeros(len(x)))
+        return {"G0": g, "tau": tau}
+
+    @property
+    def max_speed(self) -> float:
+        return math.sqrt(max([self.G0] + [r.G0 for r in self.regions]) / self.density)
+
+    @property
+    def max_diffusivity(self) -> float:
+        """max(G0 tau) / rho, m^2/s: the viscous term's diffusivity, which bounds the time step."""
+        return max([self.G0 * self.tau] + [r.G0 * r.tau for r in self.regions]) / self.density
+
+
+@dataclass(frozen=True)
+class SolverGrid:
+    """The solver's grid: node step ``h`` (m), node counts, the first node's x (m), the sponge
+    width in nodes and the time step (s)."""
+
+    h: float
+    nx: int
+    ny: int
+    x_first: float
+    sponge: int
+    dt: float
+
+    @property
+    def nodes(self) -> int:
+        return self.nx * self.ny
+
+
+def default_step(acq: Acquisition, media: Sequence[Medium]) -> float:
+    """The node step, m: a quarter of the shortest wavelength the media carry to the line (the
+    slowest speed at the highest frequency that survives, min(1 / push_duration, 1 / (2 pi tau))),
+    at most 0.25 mm, and a divisor of the line spacing where that is coarser (lines on nodes)."""
+    c_min = min(math.sqrt(min([m.G0] + [r.G0 for r in m.regions]) / m.density) for m in media)
+    tau_min = min(min([m.tau] + [r.tau for r in m.regions]) for m in media)
+    f_hi = min(1.0 / acq.push_duration, 1.0 / (2 * math.pi * tau_min))
+    h = min(0.25e-3, c_min / (4 * f_hi))
+    if acq.dx >= h:
+        h = acq.dx / math.ceil(acq.dx / h - 1e-9)
+    return h
+
+
+def solver_grid(
+    acq: Acquisition,
+    media: Sequence[Medium],
+    h: float | None = None,
+    sponge: float = 10e-3,
+    margin: float | None = None,
+    behind: float | None = None,
+    lateral: float | None = None,
+) -> SolverGrid:
+    """The grid :func:`simulate_medium` uses: nodes from ``behind`` (m) on the far side of the push
+    to ``margin`` past the last line, and up to ``lateral`` in y, each side then closed by a sponge
+    of ``sponge`` (m). By default each side is far enough that nothing the fastest wave sends into a
+    sponge returns to the line before the record ends (c_max t_max / 2 from the push, 2 mm more).
+    The time step is the largest that keeps RK4 stable for the stiffest and most viscous point of
+    the media (each sample interval is then cut into equal steps no longer than it)."""
+    h = default_step(acq, media) if h is None else h
+    positive(h, "h", "m", upper=5e-3)
+    c = max(m.max_speed for m in media)
+    # 2D fields keep a slowly decaying near-push tail that zero walls distort; 3/4 of the fastest
+    # wave's reach keeps the line clear of both the sponges' echoes and that distortion
+    reach = 0.75 * c * acq.t_max + 2e-3
+    behind = max(reach, 6e-3) if behind is None else behind
+    lateral = max(reach, 6e-3) if lateral is None else lateral
+    margin = max(reach - 0.5 * acq.x_max, 4e-3) if margin is None else margin
+    if acq.push_sigma < 0.5 * h:
+        raise ValueError(
+            f"h = {h * 1e3:.3g} mm does not resolve the push (push_sigma {acq.push_sigma * 1e3:.3g} mm); "
+            "use h <= 2 push_sigma"
+        )
+    ns = int(math.ceil(sponge / h))
+    lo = -int(math.ceil(behind / h)) - ns
+    hi = int(math.ceil((acq.x_max + margin) / h)) + ns
+    ny = int(math.ceil(lateral / h)) + ns + 1
+    # the largest eigenvalue of the discrete -Laplacian: (2/h)^2 (c1 - c2)^2 per axis
+    mu = 2 * (2 / h) ** 2 * (_C1 - _C2) ** 2
+    nu = max(m.max_diffusivity for m in media)
+    gamma = _sponge_strength(c, ns * h)
+    dt_max = 0.8 * _RK4_REAL / (nu * mu + c * math.sqrt(mu) + gamma)
+    return SolverGrid(h, hi - lo + 1, ny, lo * h, ns, dt_max)
+
+
+def _sponge_strength(c: float, width: float) -> float:
+    """Peak damping rate of the sponge, 1/s: a wave that crosses it and back at ``c`` keeps 1e-4
+    of its amplitude (the quadratic profile integrates to gamma width / 3 each way)."""
+    return 3 * c * math.log(1e4) / width
+
+
+def _face_values(medium: Medium, xs: np.ndarray, ys: np.ndarray, axis: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """G and G tau on the faces between nodes along ``axis`` (0: x, 1: y): the harmonic mean over
+    the face's cell. ``xs``, ``ys`` are the node coordinates of the padded grid."""
+    s = (np.arange(_SUBSAMPLES) + 0.5) / _SUBSAMPLES * h
+    if axis == 0:
+        X, Y = xs[:, None, None] + s[None, None, :], ys[None, :, None]
+    else:
+        X, Y = xs[:, None, None], ys[None, :, None] + s[None, None, :]
+    g, tau = medium.sample(X, Y)
+    eta = g * tau
+    return 1.0 / np.mean(1.0 / g, -1), 1.0 / np.mean(1.0 / eta, -1)
+
+
+def _lagrange_weights(x_out: np.ndarray, x_first: float, h: float, n: int) -> np.ndarray:
+    """[len(x_out), n] weights of 4-point Lagrange interpolation on nodes x_first + i h (exact on nodes)."""
+    w = np.zeros((len(x_out), n))
+    for r, x in enumerate(x_out):
+        s = (x - x_first) / h
+        i = int(round(s))
+        if abs(s - i) < 1e-9:
+            w[r, i] = 1.0
+            continue
+        base = int(math.floor(s)) - 1
+        nodes = np.arange(base, base + 4)
+        for a, ia in enumerate(nodes):
+            w[r, ia] = np.prod([(s - ib) / (ia - ib) for b, ib in enumerate(nodes) if b != a])
+    return w
+
+
+def _pad(u: Tensor, plane: bool = False) -> Tensor:
+    """Ghost nodes: a mirror at y = 0 (even in y), zero beyond the sponges; with ``plane`` a mirror
+    at the last y node too (a field uniform in y: the 1D problem of a plane wave)."""
+    p = _PAD
+    top = u[..., -p - 1 : -1].flip(-1) if plane else torch.zeros_like(u[..., :p])
+    u = torch.cat([u[..., 1 : p + 1].flip(-1), u, top], -1)
+    return torch.nn.functional.pad(u, (0, 0, p, p))
+
+
+def _diff(u: Tensor, dim: int) -> Tensor:
+    """Fourth-order staggered difference along ``dim`` (times h): entry a is the face a + 1/2."""
+    n = u.shape[dim]
+    a = u.narrow(dim, 2, n - 3) - u.narrow(dim, 1, n - 3)
+    b = u.narrow(dim, 3, n - 3) - u.narrow(dim, 0, n - 3)
+    return _C1 * a + _C2 * b
+
+
+def simulate_medium(
+    media: Medium | Sequence[Medium],
+    acquisition: Acquisition,
+    *,
+    h: float | None = None,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    grid: SolverGrid | None = None,
+) -> Tensor:
+    """Particle velocity v [B, nx, nt] on the acquisition's line for each medium (m/s for a unit
+    peak push force density, N/m^3): the field :func:`tpm_torch.simulate` gives with ``dims=2``
+    for a uniform medium, here for media that vary in the plane normal to the push.
+
+    Parameters
+    ----------
+    media : Medium or list of Medium
+        Simulated together (one batch; they share the grid and the time step).
+    acquisition : Acquisition
+        Lines (x > 0, m), sample times (s) and the push (``push_duration``, ``push_sigma``); the
+        media's density must match ``acquisition.density``.
+    h : float, optional
+        Node step, m; default :func:`default_step` (``docs/benchmarks/maps.md`` has the grid
+        convergence).
+    dtype, device
+        The solver's precision and device.
+    grid : SolverGrid, optional
+        An explicit grid (:func:`solver_grid`).
+    """
+    media = [media] if isinstance(media, Medium) else list(media)
+    if not media or not all(isinstance(m, Medium) for m in media):
+        raise TypeError("media must be a Medium or a non-empty list of Medium")
+    if not isinstance(acquisition, Acquisition):
+        raise TypeError(f"acquisition must be a tpm_torch.Acquisition; got {type(acquisition).__name__}")
+    acq = acquisition
+    for m in media:
+        if abs(m.density - acq.density) > 1e-9 * acq.density:
+            raise ValueError(f"medium density {m.density:g} kg/m^3 differs from the acquisition's {acq.density:g}")
+    return _solve(media, acq, grid or solver_grid(acq, media, h=h), dtype, device)
+
+
+def _solve(
+    media: list[Medium], acq: Acquisition, g: SolverGrid, dtype: torch.dtype, device, plane: bool = False
+) -> Tensor:
+    """The time stepping of :func:`simulate_medium` on grid ``g``; ``plane`` drives a plane wave
+    (a push uniform in y on a grid of ``g.ny`` >= 4 rows mirrored at both ends, no sponge in y)."""
+    if plane and g.ny < _PAD + 1:
+        raise ValueError(f"a plane-wave run needs at least {_PAD + 1} rows in y; got {g.ny}")
+    hh, p = g.h, _PAD
+    xs = g.x_first + hh * np.arange(-p, g.nx + p)
+    ys = hh * np.arange(-p, g.ny + p)
+    kw = {"dtype": dtype, "device": device}
+    faces = [[_face_values(m, xs, ys, a, hh) for m in media] for a in (0, 1)]
+    # face a along x sits between padded nodes a and a + 1; keep those the divergence reads
+    gx = torch.tensor(np.stack([f[0] for f in faces[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
+    ex = torch.tensor(np.stack([f[1] for f in faces[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
+    gy = torch.tensor(np.stack([f[0] for f in faces[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
+    ey = torch.tensor(np.stack([f[1] for f in faces[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
+    rho = acq.density
+    X, Y = np.meshgrid(xs[p:-p], ys[p:-p], indexing="ij")
+    r2 = X**2 if plane else X**2 + Y**2
+    push = torch.tensor(np.exp(-r2 / (2 * acq.push_sigma**2)) / rho, **kw)
+    # sponge damping: quadratic in the depth into each absorbing layer
+    width = g.sponge * hh
+    dx_lo = np.clip((g.x_first + g.sponge * hh - X) / width, 0, None)
+    dx_hi = np.clip((X - (g.x_first + (g.nx - 1 - g.sponge) * hh)) / width, 0, None)
+    dy_hi = 0.0 if plane else np.clip((Y - (g.ny - 1 - g.sponge) * hh) / width, 0, None)
+    gamma0 = _sponge_strength(max(m.max_speed for m in media), width)
+    gamma = torch.tensor(gamma0 * (dx_lo**2 + dx_hi**2 + dy_hi**2), **kw)
+
+    def rate(u: Tensor, v: Tensor, on: bool) -> tuple[Tensor, Tensor]:
+        uv = _pad(torch.stack([u, v]), plane)
+        # x faces: along dim -2 of the padded [2, B, NX, NY], rows restricted to the real y nodes
+        dxs = _diff(uv[..., p : p + g.ny], -2)  # [2, B, nx + 3, ny]
+        dys = _diff(uv[..., p : p + g.nx, :], -1)  # [2, B, nx, ny + 3]
+        qx = gx * dxs[0] + ex * dxs[1]
+        qy = gy * dys[0] + ey * dys[1]
+        div = (_C1 * (qx[:, 2:-1] - qx[:, 1:-2]) + _C2 * (qx[:, 3:] - qx[:, :-3])) + (
+            _C1 * (qy[..., 2:-1] - qy[..., 1:-2]) + _C2 * (qy[..., 3:] - qy[..., :-3])
+        )
+        a = div / (rho * hh * hh) - gamma * v
+        if on:
+            a = a + push
+        return v, a
+
+    def step(u: Tensor, v: Tensor, dt: float, on: bool) -> tuple[Tensor, Tensor]:
+        k1u, k1v = rate(u, v, on)
+        k2u, k2v = rate(u + 0.5 * dt * k1u, v + 0.5 * dt * k1v, on)
+        k3u, k3v = rate(u + 0.5 * dt * k2u, v + 0.5 * dt * k2v, on)
+        k4u, k4v = rate(u + dt * k3u, v + dt * k3v, on)
+        return (
+            u + dt / 6 * (k1u + 2 * k2u + 2 * k3u + k4u),
+            v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v),
+        )
+
+    T = acq.push_duration
+
+    def advance(u: Tensor, v: Tensor, ta: float, tb: float) -> tuple[Tensor, Tensor]:
+        # split where the push ends, so the forcing is smooth within every step
+        cuts = [ta] + ([T] if ta < T < tb else []) + [tb]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            n = max(1, math.ceil((b - a) / g.dt - 1e-9))
+            d = (b - a) / n
+            on = a < T
+            for _ in range(n):
+                u, v = step(u, v, d, on)
+        return u, v
+
+    weights = torch.tensor(_lagrange_weights(np.asarray(acq.x), g.x_first, hh, g.nx), **kw)
+    B = len(media)
+    u = torch.zeros(B, g.nx, g.ny, **kw)
+    v = torch.zeros_like(u)
+    out = torch.zeros(B, acq.nx, acq.nt, **kw)
+    t_now = 0.0
+    for k, tk in enumerate(acq.t):
+        if tk <= 0:
+            continue
+        u, v = advance(u, v, t_now, tk)
+        t_now = tk
+        out[:, :, k] = v[:, :, 0] @ weights.T
+    return out
