@@ -9,16 +9,22 @@ from .acquisition import Acquisition
 from .fitting import FitOptions, FitResult, fit, fit_batch, landscape
 from .forward import Simulator, simulate
 from .io import SWEData, load, save
+from .maps import MapOptions, MapResult, local_map
 from .memory import retain_freed_memory
 from .noise import add_noise
 from .objective import objective
 from .peaks import TwinPeaks, fk_spectrum, twin_peaks
 from .rheology import RheologyModel, available_models, get_model, register
 
+#: ``tpm_torch.map(data, ...)``: local maps (:func:`tpm_torch.maps.local_map`)
+map = local_map  # noqa: A001
+
 __all__ = [
     "Acquisition",
     "FitOptions",
     "FitResult",
+    "MapOptions",
+    "MapResult",
     "RheologyModel",
     "SWEData",
     "Simulator",
@@ -31,6 +37,8 @@ __all__ = [
     "get_model",
     "landscape",
     "load",
+    "local_map",
+    "map",
     "objective",
     "register",
     "retain_freed_memory",

@@ -24,6 +24,7 @@ __all__ = [
     "plot_candidate_moduli",
     "fit_report",
     "plot_bmode",
+    "plot_map",
 ]
 
 
@@ -292,3 +293,83 @@ def fit_report(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+_MAP_UNITS = {"G0": (1e-3, "kPa"), "tau": (1e3, "ms")}
+
+
+def _map_scale(name: str) -> tuple[float, str]:
+    return _MAP_UNITS.get(name, (1.0, ""))
+
+
+def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = None, truth: Mapping | None = None):
+    """The figure of a local map (:class:`tpm_torch.maps.MapResult`).
+
+    One line: each parameter along x with one-sigma error bars; valid windows filled, invalid ones
+    hollow and grey (their reasons are in the result). A volume: one image per parameter with a
+    colour bar, invalid windows masked (hatched), beside the B-mode when ``bmode`` (``{"image":
+    dB [depth, lines], "z": m, "x": m}``) is given. ``truth``: ``{name: values at result.x}`` drawn
+    as a line on a profile. Returns the figure (written to ``out`` when given).
+    """
+    import matplotlib
+
+    if out is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    names = list(result.params)
+    x_mm = np.asarray(result.x) * 1e3
+    valid = np.asarray(result.valid)
+    if result.z is None:
+        fig, axes = plt.subplots(len(names), 1, figsize=(6.5, 2.6 * len(names)), sharex=True, squeeze=False)
+        for ax, n in zip(axes[:, 0], names):
+            scale, unit = _map_scale(n)
+            y, e = np.asarray(result.params[n]) * scale, np.asarray(result.std[n]) * scale
+            if truth is not None and n in truth:
+                ax.plot(x_mm, np.asarray(truth[n]) * scale, "k-", lw=1, label="truth")
+            ax.errorbar(x_mm[valid], y[valid], yerr=e[valid], fmt="o", color="C0", ms=4, capsize=2, label="valid")
+            if (~valid).any():
+                ax.errorbar(
+                    x_mm[~valid],
+                    y[~valid],
+                    yerr=e[~valid],
+                    fmt="o",
+                    mfc="none",
+                    color="0.6",
+                    ms=4,
+                    capsize=2,
+                    label="not valid",
+                )
+            ax.set_ylabel(f"{n} ({unit})" if unit else n)
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(fontsize=8, loc="best")
+        axes[0, 0].set_title(f"local {result.model} map, window {result.window * 1e3:.3g} mm ({result.method})")
+        axes[-1, 0].set_xlabel("window centre x (mm from the push)")
+    else:
+        z_mm = np.asarray(result.z) * 1e3
+        cols = len(names) + (1 if bmode is not None else 0)
+        fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 3.8), squeeze=False)
+        axes = list(axes[0])
+        if bmode is not None:
+            plot_bmode(bmode["image"], bmode["z"], bmode["x"], ax=axes.pop(0))
+        dx = (x_mm[1] - x_mm[0]) if x_mm.size > 1 else result.window * 1e3
+        dz = (z_mm[1] - z_mm[0]) if z_mm.size > 1 else 1.0
+        extent = (x_mm[0] - dx / 2, x_mm[-1] + dx / 2, z_mm[-1] + dz / 2, z_mm[0] - dz / 2)
+        for ax, n in zip(axes, names):
+            scale, unit = _map_scale(n)
+            img = np.ma.masked_where(~valid, np.asarray(result.params[n]) * scale)
+            ax.set_facecolor("0.85")
+            im = ax.imshow(img, extent=extent, aspect="auto", cmap="viridis", interpolation="nearest")
+            for iz, iw in zip(*np.nonzero(~valid)):
+                x_lo, z_lo = x_mm[iw] - dx / 2, z_mm[iz] - dz / 2
+                ax.add_patch(Rectangle((x_lo, z_lo), dx, dz, fill=False, hatch="//", lw=0, ec="0.4"))
+            fig.colorbar(im, ax=ax, label=f"{n} ({unit})" if unit else n)
+            ax.set_xlabel("x (mm from the push)")
+            ax.set_ylabel("depth (mm)")
+            ax.set_title(f"{n}, window {result.window * 1e3:.3g} mm (hatched: not valid)", fontsize=9)
+    fig.tight_layout()
+    if out is not None:
+        fig.savefig(out, dpi=120)
+        plt.close(fig)
+    return fig

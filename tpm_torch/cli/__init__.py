@@ -15,12 +15,13 @@ import warnings
 from collections.abc import Sequence
 
 from . import demo, fit, generate, landscape, moduli, plot, predict, simulate, track
+from . import map as map_cmd
 from .common import EXIT_BAD_INPUT, CLIError, _one_line, _Parser, check_outputs
 
 __all__ = ["main", "build_parser", "check_outputs", "CLIError"]
 
 #: the commands in the order of ``tpm --help``
-COMMAND_MODULES = (fit, simulate, landscape, plot, demo, moduli, track, predict, generate)
+COMMAND_MODULES = (fit, simulate, landscape, plot, demo, moduli, track, predict, generate, map_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:

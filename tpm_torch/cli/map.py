@@ -1,0 +1,137 @@
+"""``tpm map``: local G0 and tau (any model's parameters) across the image."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from .common import EXIT_OK, CLIError, _add_data, _add_push, _load_all, _positive_float, _push_kwargs, check_outputs
+from .track import add_tracking_args, tracked
+
+
+def register(sub, common) -> None:
+    """Add the ``tpm map`` parser to ``sub`` (its handler: :func:`cmd_map`)."""
+    p = sub.add_parser("map", parents=[common], help="local TPM in windows across the image (G0, tau maps)")
+    p.add_argument(
+        "file", help="x-t velocity (.npz / .mat / .h5; v [nx, nt] or [nz, nx, nt]), or beamformed IQ with --iq"
+    )
+    p.add_argument("--iq", action="store_true", help="FILE is beamformed IQ: track it first (per strip with --depths)")
+    p.add_argument("--model", default="kv", help="rheology model of every window")
+    p.add_argument("--window", type=_positive_float, default=None, metavar="M", help="window width W, m (6 mm)")
+    p.add_argument("--step", type=_positive_float, default=None, metavar="M", help="step between windows, m (W/4)")
+    p.add_argument(
+        "--depths",
+        nargs=3,
+        metavar=("A", "B", "N"),
+        help="with --iq: N depth strips tiling A-B (m), one map row each",
+    )
+    p.add_argument("--prior-only", action="store_true", help="the learned prior's estimates only (instant, no fit)")
+    _add_push(p, unknown=True)
+    _add_data(p)
+    add_tracking_args(p)
+    p.add_argument("--out", metavar="MAP.npz", help="write the map (x, z, params, std, valid, reason) as .npz")
+    p.add_argument("--plot", metavar="MAP.png", help="write the figure: profiles for a line, images for a volume")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    p.set_defaults(handler=cmd_map)
+
+
+def _depth_strips(text: list[str]) -> list[tuple[float, float]]:
+    try:
+        a, b, n = float(text[0]), float(text[1]), int(text[2])
+    except ValueError as exc:
+        raise CLIError(f"--depths expects A B N (m, m, a count); got {' '.join(text)!r}") from exc
+    if not (0 <= a < b <= 0.5) or n < 1 or n > 200:
+        raise CLIError(f"--depths needs 0 <= A < B <= 0.5 m and 1 <= N <= 200; got {a:g} {b:g} {n}")
+    edges = np.linspace(a, b, n + 1)
+    return [(float(edges[i]), float(edges[i + 1])) for i in range(n)]
+
+
+def _volume(args):
+    """(SWEData of the velocity line or volume, B-mode dict or None)."""
+    from ..io import SWEData
+
+    if not args.iq:
+        if args.depths:
+            raise CLIError("--depths tracks depth strips of beamformed IQ: give it with --iq")
+        data = _load_all(argparse_ns(args, files=[args.file]))[0]
+        return data, None
+    strips = _depth_strips(args.depths) if args.depths else [None]
+    lines, iq = [], None
+    for s in strips:
+        one = argparse_ns(args, depth=s if s is not None else args.depth)
+        d, iq = tracked(one, args.file, args.push_duration)
+        lines.append(d)
+    bmode = {"image": iq.bmode(), "z": np.asarray(iq.z), "x": np.asarray(iq.x)}
+    if len(lines) == 1:
+        return lines[0], bmode
+    z = [0.5 * (a + b) for a, b in strips]
+    meta = dict(lines[0].meta, z=z)
+    return SWEData(np.stack([d.v for d in lines]), lines[0].x, lines[0].t, meta), bmode
+
+
+def argparse_ns(args, **changes):
+    import argparse
+
+    return argparse.Namespace(**{**vars(args), **changes})
+
+
+def cmd_map(args) -> int:
+    from ..maps import MapOptions, local_map
+
+    check_outputs(args, args.out, args.plot)
+    data, bmode = _volume(args)
+    if data.v.ndim == 3 and "z" not in data.meta:
+        raise CLIError(
+            f"{args.file}: v {data.v.shape} is a volume [nz, nx, nt] without its depths (meta 'z', m); "
+            "track beamformed IQ with --iq --depths A B N, or store z in the file's meta"
+        )
+    if data.v.ndim > 3:
+        raise CLIError(f"{args.file}: v must be [nx, nt] or [nz, nx, nt]; got {data.v.shape}")
+    mo = MapOptions(**{k: v for k, v in (("window", args.window), ("step", args.step)) if v is not None})
+    result = local_map(data, args.model, map_options=mo, prior_only=args.prior_only, **_push_kwargs(args))
+    if args.out:
+        _save_map(args.out, result)
+    if args.plot:
+        from ..plots import plot_map
+
+        plot_map(result, args.plot, bmode=bmode if data.v.ndim == 3 else None)
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    else:
+        print(_table(result))
+    return EXIT_OK
+
+
+def _save_map(path: str, result) -> None:
+    arrays = {"x": result.x, "valid": result.valid, "window": np.array(result.window), "step": np.array(result.step)}
+    if result.z is not None:
+        arrays["z"] = result.z
+    for n in result.params:
+        arrays[n], arrays[f"{n}_std"] = result.params[n], result.std[n]
+    reasons = result.reason if result.z is not None else [result.reason]
+    arrays["reason"] = np.array([[r or "" for r in row] for row in reasons], dtype=str)
+    if not str(path).endswith(".npz"):
+        raise CLIError(f"--out writes .npz; got {path}")
+    np.savez(path, **arrays)
+
+
+def _table(result) -> str:
+    names = list(result.params)
+    w, s = result.window * 1e3, result.step * 1e3
+    rows = [f"local {result.model} map ({result.method}), window {w:.3g} mm, step {s:.3g} mm"]
+    if result.z is not None:
+        v = np.asarray(result.valid)
+        rows.append(f"{v.shape[0]} depth strips x {v.shape[1]} windows; {int(v.sum())} valid")
+        for n in names:
+            a = np.asarray(result.params[n])[v]
+            if a.size:
+                rows.append(f"  {n}: median {np.median(a):.4g}, range {a.min():.4g}-{a.max():.4g} (valid windows)")
+        return "\n".join(rows)
+    rows.append("  x (mm)  " + "  ".join(f"{n:>18s}" for n in names) + "  valid")
+    for i, x in enumerate(result.x):
+        cells = [f"{result.params[n][i]:10.4g} +- {result.std[n][i]:<6.2g}" for n in names]
+        rows.append(
+            f"  {x * 1e3:6.2f}  " + "  ".join(cells) + ("  yes" if result.valid[i] else f"  no: {result.reason[i]}")
+        )
+    return "\n".join(rows)

@@ -1,0 +1,398 @@
+"""Local viscoelastic maps: the twin-peak method on windows stepped across the image.
+
+Each window of ``window`` (W, m) of consecutive lines, stepped by ``step`` along x (and, for a
+velocity volume v[nz, nx, nt], at every depth strip), is an acquisition of its own: it starts at its
+own distance from the push, keeps the whole record in time, and is processed like any acquisition
+(the measured and the simulated window alike). The model of each window is a uniform medium: the
+estimate is the medium that, uniform, would give that window's twin peaks.
+
+* **Spectrum.** Short windows are zero-padded along x to a wavenumber step of ``dk`` (rad/m)
+  before the f-k transform, so their peaks are read on a fine grid whatever W is.
+* **Ranges.** From the window's own outward-wave spectrum: ``f_range`` is the band where the ridge
+  (the largest |V| over k at each f) stays above ``level`` of its peak, and ``k_range`` the
+  wavenumbers the window's k(f) line reads across that band. Incoming waves (reflections from
+  interfaces beyond the window, travelling towards the push) sit in the other quadrant of the f-k
+  plane and are not read.
+* **Estimates.** The learned prior (instant) for every window; then, unless ``prior_only``, a
+  batched TPM refinement of all windows together (:func:`tpm_torch.fit_batch`), each started from
+  the prior where it is valid and otherwise from the nearest window whose prior is.
+* **Validity.** A window is valid only if each of its checks passes; otherwise ``reason`` says
+  which failed: no usable band, a prior outside its domain (prior-only maps), a fit that is not a
+  verified minimum or fits poorly, or a relative std above ``max_rel_std``.
+
+Defaults: W = 6 mm and a step of W / 4 (1.5 mm); the resolution is set by W, the 10-90 % width of
+a step in G0 is about W (``docs/benchmarks/maps.md`` has the measured figures).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from .acquisition import Acquisition, positive
+from .fitting import FitOptions, fit_batch
+from .io import SWEData
+from .peaks import fk_spectrum
+from .rheology import get_model
+
+__all__ = ["MapOptions", "MapResult", "local_map", "window_starts", "window_ranges"]
+
+DEFAULT_WINDOW = 6e-3
+MIN_LINES = 8
+
+
+@dataclass(frozen=True)
+class MapOptions:
+    """Settings of a local map (SI units).
+
+    Attributes
+    ----------
+    window : float
+        Window width W, m (default 6 mm).
+    step : float or None
+        Step between window starts, m; ``None``: W / 4.
+    prior_only : bool
+        The learned prior's estimates only (no refinement).
+    dk : float
+        Wavenumber step of each window's zero-padded f-k transform, rad/m.
+    level : float
+        The ranges' threshold: the share of the ridge's peak |V| that bounds ``f_range``.
+    max_rel_std : float
+        A window whose std exceeds this share of its estimate (any parameter) is not valid.
+    """
+
+    window: float = DEFAULT_WINDOW
+    step: float | None = None
+    prior_only: bool = False
+    dk: float = 50.0
+    level: float = 0.5
+    max_rel_std: float = 0.5
+
+    def __post_init__(self) -> None:
+        positive(self.window, "window", "m", upper=0.2)
+        if self.step is not None:
+            positive(self.step, "step", "m", upper=0.2)
+        positive(self.dk, "dk", "rad/m", upper=1e5)
+        if not (0 < self.level < 1):
+            raise ValueError(f"level must be a share in (0, 1) of the ridge's peak; got {self.level!r}")
+        positive(self.max_rel_std, "max_rel_std", "(a share of the estimate)", upper=100.0)
+
+
+@dataclass
+class MapResult:
+    """A local map: one estimate per window (and per depth strip for a volume).
+
+    Attributes
+    ----------
+    x : ndarray [nw]
+        Window centres, m from the push axis.
+    z : ndarray [nz] or None
+        Depths of the strips, m (None for one line).
+    params, std : dict of ndarray [nw] or [nz, nw]
+        Estimates and one-sigma std per window, SI (NaN where no estimate exists).
+    valid : ndarray of bool, like params
+        Whether each window passed every check.
+    reason : list (of lists) of str or None
+        Why a window is not valid; None where it is.
+    window, step : float
+        W and the step, m.
+    method : str
+        ``"prior"`` or ``"refined"``.
+    quality : dict of ndarray
+        Per window: ``f_lo``, ``f_hi`` (Hz), ``k_lo``, ``k_hi`` (rad/m), ``objective`` (eq. 23 of the
+        refined fit, NaN prior-only), ``n_lines``.
+    prior : dict
+        The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
+    time_s : float
+        Wall time, s.
+    """
+
+    x: np.ndarray
+    z: np.ndarray | None
+    params: dict[str, np.ndarray]
+    std: dict[str, np.ndarray]
+    valid: np.ndarray
+    reason: list
+    window: float
+    step: float
+    method: str
+    model: str
+    quality: dict[str, np.ndarray] = field(default_factory=dict)
+    prior: dict[str, Any] = field(default_factory=dict)
+    time_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``x``, ``z`` (volumes), ``params``, ``std``, ``valid``, ``reason``, ``window``,
+        ``step``, ``method``, ``model``, ``quality`` (non-finite numbers as null)."""
+
+        def clean(a: np.ndarray) -> Any:
+            return [clean(r) for r in a] if np.ndim(a) > 1 else [float(v) if np.isfinite(v) else None for v in a]
+
+        out: dict[str, Any] = {"model": self.model, "method": self.method, "window": self.window, "step": self.step}
+        out["x"] = clean(self.x)
+        if self.z is not None:
+            out["z"] = clean(self.z)
+        out["params"] = {n: clean(a) for n, a in self.params.items()}
+        out["std"] = {n: clean(a) for n, a in self.std.items()}
+        out["valid"] = self.valid.tolist()
+        out["reason"] = self.reason
+        out["quality"] = {n: clean(a) for n, a in self.quality.items()}
+        out["time_s"] = self.time_s
+        return out
+
+
+# ---------------------------------------------------------------------------------------- windows
+def window_starts(nx: int, dx: float, window: float, step: float) -> tuple[int, list[int]]:
+    """(lines per window, first line of each window) for nx lines dx apart."""
+    n = int(round(window / dx)) + 1
+    if n < MIN_LINES:
+        raise ValueError(
+            f"window {window * 1e3:.3g} mm holds {n} lines at dx {dx * 1e3:.3g} mm; a window needs at least "
+            f"{MIN_LINES} (widen it)"
+        )
+    if n > nx:
+        raise ValueError(
+            f"window {window * 1e3:.3g} mm ({n} lines) is wider than the data ({nx} lines, "
+            f"{(nx - 1) * dx * 1e3:.3g} mm)"
+        )
+    s = max(1, int(round(step / dx)))
+    return n, list(range(0, nx - n + 1, s))
+
+
+def window_ranges(
+    v: torch.Tensor, acq: Acquisition, level: float = 0.5
+) -> tuple[tuple[float, float] | None, tuple[float, float] | None, str | None]:
+    """(f_range Hz, k_range rad/m, None) of one window's x-t data v [nx, nt] on ``acq`` (its padded
+    processing), or (None, None, reason) where the window has no usable band."""
+    f, k, mag = fk_spectrum(torch.as_tensor(v, dtype=torch.float64), acq)
+    mag = mag.numpy()
+    f, k = f.numpy(), k.numpy()
+    ridge = mag[1:, 1:].max(0)  # the largest |V| over k > 0 at each f > 0
+    if not np.any(ridge > 0):
+        return None, None, "no signal in the window"
+    top = int(np.argmax(ridge))
+    above = ridge >= level * ridge[top]
+    lo = top
+    while lo > 0 and above[lo - 1]:
+        lo -= 1
+    hi = top
+    while hi + 1 < above.size and above[hi + 1]:
+        hi += 1
+    f_lo, f_hi = float(f[1 + lo]), float(f[1 + hi])
+    k_line = k[1 + np.argmax(mag[1:, 1 + lo : 2 + hi], axis=0)]
+    k_lo, k_hi = float(k_line.min()), float(k_line.max())
+    # the fit reads peaks between bins, so a band narrower than a native cell still serves;
+    # it needs a few bins of the padded transform along each line
+    if hi - lo < 2:
+        return None, None, f"band {f_lo:.0f}-{f_hi:.0f} Hz holds {hi - lo + 1} frequency bins (< 3)"
+    dk = float(k[1] - k[0])
+    if k_hi - k_lo < 2 * dk:
+        return None, None, f"k(f) line flat across {f_lo:.0f}-{f_hi:.0f} Hz ({k_lo:.0f}-{k_hi:.0f} rad/m)"
+    return (f_lo, f_hi), (k_lo, k_hi), None
+
+
+# ---------------------------------------------------------------------------------------- the map
+def local_map(
+    data: SWEData,
+    model: str = "kv",
+    *,
+    window: float | None = None,
+    step: float | None = None,
+    prior_only: bool | None = None,
+    map_options: MapOptions | None = None,
+    options: FitOptions | None = None,
+    z: Sequence[float] | None = None,
+    **settings: Any,
+) -> MapResult:
+    """G0 and tau (or any model's parameters) per window across the image.
+
+    Parameters
+    ----------
+    data : SWEData
+        v [nx, nt] (one line) or v [nz, nx, nt] (depth strips; their depths in ``z`` or in
+        ``data.meta["z"]``, m).
+    model : str
+        Rheology model of every window (``"kv"``: G0 Pa, tau s).
+    window, step, prior_only
+        Override the fields of ``map_options`` (:class:`MapOptions`).
+    options : FitOptions, optional
+        The push and the fit's settings (``push_duration``, ``push_sigma``, ``push_sigma_z``,
+        ``dims``, ...); keyword arguments override single fields. The ranges, the start and the
+        padding are chosen per window.
+    """
+    t_start = time.perf_counter()
+    mo = map_options or MapOptions()
+    over = {k: v for k, v in (("window", window), ("step", step), ("prior_only", prior_only)) if v is not None}
+    if over:
+        mo = MapOptions(**{**mo.__dict__, **over})
+    if not isinstance(data, SWEData):
+        raise TypeError(f"data must be a tpm_torch.SWEData; got {type(data).__name__}")
+    data.check_signal()
+    fixed = sorted({"f_range", "k_range", "init", "dk", "nfft_x"} & set(settings))
+    if fixed:
+        raise TypeError(f"{fixed} are chosen per window by the map; set MapOptions (dk, level) instead")
+    opts = FitOptions.build(options, **settings).replace(dk=mo.dk, n_starts=1)
+    rheo = get_model(model)
+    names = rheo.names
+    v_all = np.asarray(data.v)
+    if v_all.ndim == 2:
+        v_all, depths = v_all[None], None
+    elif v_all.ndim == 3:
+        depths = np.asarray(z if z is not None else data.meta.get("z", np.arange(v_all.shape[0])), dtype=float)
+        if depths.shape != (v_all.shape[0],):
+            raise ValueError(f"z must hold one depth (m) per strip: {v_all.shape[0]}; got shape {depths.shape}")
+    else:
+        raise ValueError(f"v must be [nx, nt] (a line) or [nz, nx, nt] (depth strips); got {v_all.shape}")
+    dx = float(data.x[1] - data.x[0])
+    step_m = mo.step if mo.step is not None else mo.window / 4
+    n_lines, starts = window_starts(data.x.size, dx, mo.window, step_m)
+    nz, nw = v_all.shape[0], len(starts)
+    centres = np.array([data.x[s : s + n_lines].mean() for s in starts])
+
+    # every (depth, window) is one problem
+    items: list[SWEData] = []
+    acqs: list[Acquisition] = []
+    ranges: list[tuple | None] = []
+    reasons: list[list[str]] = []
+    for iz in range(nz):
+        for s in starts:
+            d = SWEData(v_all[iz, s : s + n_lines], data.x[s : s + n_lines], data.t, dict(data.meta))
+            acq = opts.acquisition(d, index=0)
+            fr, kr, why = window_ranges(torch.from_numpy(d.v), acq, mo.level)
+            items.append(d)
+            acqs.append(acq)
+            ranges.append((fr, kr) if why is None else None)
+            reasons.append([] if why is None else [why])
+
+    prior = _prior_estimates(rheo.name, items, opts)
+    B = len(items)
+    est = {n: np.full(B, np.nan) for n in names}
+    std = {n: np.full(B, np.nan) for n in names}
+    objective = np.full(B, np.nan)
+    if mo.prior_only or prior is None:
+        if prior is None and mo.prior_only:
+            raise ValueError(f"no learned prior for model {rheo.name!r}: a prior-only map needs one")
+        for n in names:
+            est[n], std[n] = prior["params"][n].copy(), prior["std"][n].copy()
+        for i in range(B):
+            if not prior["valid"][i]:
+                reasons[i].append("prior: " + "; ".join(prior["reasons"][i] or ["not valid"]))
+        method = "prior"
+    else:
+        method = "refined"
+        todo = [i for i in range(B) if ranges[i] is not None]
+        starts_ = _starts(prior, names, nz, nw)
+        if todo:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # per-window verdicts go into reason
+                results = fit_batch(
+                    [items[i] for i in todo],
+                    rheo.name,
+                    options=opts.replace(
+                        f_range=[ranges[i][0] for i in todo],
+                        k_range=[ranges[i][1] for i in todo],
+                        init=[starts_[i] for i in todo] if starts_ is not None else "grid",
+                    ),
+                )
+            for i, r in zip(todo, results):
+                for n in names:
+                    est[n][i], std[n][i] = r.params[n], r.std.get(n, math.nan)
+                objective[i] = r.fun
+                if not r.success:
+                    reasons[i].append(f"fit {r.status}")
+                elif r.quality.get("poor"):
+                    reasons[i].append("poor fit: " + "; ".join(r.quality.get("notes", [])))
+    for i in range(B):
+        for n in names:
+            e, s = est[n][i], std[n][i]
+            if np.isfinite(e) and not (np.isfinite(s) and s <= mo.max_rel_std * abs(e)):
+                reasons[i].append(f"std of {n} {s / abs(e) * 100:.0f} % of the estimate (> {mo.max_rel_std:.0%})")
+    valid = np.array([not r for r in reasons])
+    shape = (nw,) if depths is None else (nz, nw)
+
+    def grid(a: np.ndarray) -> np.ndarray:
+        return a.reshape(shape)
+
+    reason_flat = ["; ".join(r) if r else None for r in reasons]
+    reason = reason_flat if depths is None else [reason_flat[i * nw : (i + 1) * nw] for i in range(nz)]
+    quality = {
+        "f_lo": np.array([r[0][0] if r else np.nan for r in ranges]),
+        "f_hi": np.array([r[0][1] if r else np.nan for r in ranges]),
+        "k_lo": np.array([r[1][0] if r else np.nan for r in ranges]),
+        "k_hi": np.array([r[1][1] if r else np.nan for r in ranges]),
+        "objective": objective,
+        "n_lines": np.full(B, float(n_lines)),
+    }
+    prior_out = {}
+    if prior is not None:
+        prior_out = {
+            "params": {n: grid(prior["params"][n]) for n in names},
+            "std": {n: grid(prior["std"][n]) for n in names},
+            "valid": grid(prior["valid"]),
+        }
+    return MapResult(
+        x=centres,
+        z=depths,
+        params={n: grid(a) for n, a in est.items()},
+        std={n: grid(a) for n, a in std.items()},
+        valid=grid(valid),
+        reason=reason,
+        window=mo.window,
+        step=step_m,
+        method=method,
+        model=rheo.name,
+        quality={n: grid(a) for n, a in quality.items()},
+        prior=prior_out,
+        time_s=time.perf_counter() - t_start,
+    )
+
+
+def _prior_estimates(model: str, items: list[SWEData], opts: FitOptions) -> dict | None:
+    """The learned prior's estimates for every window (None where the model has no checkpoint)."""
+    from .prior import LearnedPrior
+
+    if not LearnedPrior.available(model):
+        return None
+    prior = LearnedPrior.load(model)
+    push = {
+        "push_duration": opts.push_duration,
+        "push_sigma": opts.push_sigma,
+        "push_sigma_z": opts.push_length(0),
+        "density": opts.density,
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # per-window validity goes into reason
+        out = prior.predict_data(items, push, push_sigma_z_known=opts.push_sigma_z != "unknown")
+    return {
+        "params": {n: out.params[n].double().numpy() for n in prior.names},
+        "std": {n: out.std[n].double().numpy() for n in prior.names},
+        "valid": out.valid.numpy().astype(bool),
+        "reasons": out.reasons,
+    }
+
+
+def _starts(prior: dict | None, names: Sequence[str], nz: int, nw: int) -> list[dict] | None:
+    """Each window's start: its prior estimate where valid, else that of the nearest window along
+    x (same depth strip, then any strip) whose prior is valid; None where no prior is valid."""
+    if prior is None or not prior["valid"].any():
+        return None
+    valid = prior["valid"].reshape(nz, nw)
+    out = []
+    for iz in range(nz):
+        cols = np.flatnonzero(valid[iz])
+        for iw in range(nw):
+            if cols.size:
+                src = iz * nw + int(cols[np.argmin(np.abs(cols - iw))])
+            else:
+                any_z, any_w = np.nonzero(valid)
+                j = int(np.argmin(np.abs(any_w - iw) + 1e-3 * np.abs(any_z - iz)))
+                src = int(any_z[j]) * nw + int(any_w[j])
+            out.append({n: float(prior["params"][n][src]) for n in names})
+    return out
