@@ -42,7 +42,7 @@ from .io import SWEData
 from .peaks import fk_spectrum
 from .rheology import get_model
 
-__all__ = ["MapOptions", "MapResult", "local_map", "window_starts", "window_ranges"]
+__all__ = ["MapOptions", "MapResult", "local_map", "phase_velocity_map", "window_starts", "window_ranges"]
 
 DEFAULT_WINDOW = 6e-3
 MIN_LINES = 8
@@ -395,4 +395,42 @@ def _starts(prior: dict | None, names: Sequence[str], nz: int, nw: int) -> list[
                 j = int(np.argmin(np.abs(any_w - iw) + 1e-3 * np.abs(any_z - iz)))
                 src = int(any_z[j]) * nw + int(any_w[j])
             out.append({n: float(prior["params"][n][src]) for n in names})
+    return out
+
+
+def phase_velocity_map(
+    data: SWEData,
+    frequency: float,
+    *,
+    window: float = DEFAULT_WINDOW,
+    step: float | None = None,
+    dk: float = 50.0,
+    density: float = 1000.0,
+) -> dict[str, np.ndarray]:
+    """The local phase-velocity map of the same windows: for each window, the k of the 2D-FT peak
+    (outward quadrant, zero-padded to ``dk`` rad/m, 3-point parabola) at the bin nearest
+    ``frequency`` (Hz), c = 2 pi f / k, and the storage modulus of an elastic reading, rho c^2 (Pa).
+
+    Returns ``{"x": centres (m), "c": m/s, "G": Pa}`` for a line v [nx, nt] (rows per strip for
+    [nz, nx, nt]).
+    """
+    positive(frequency, "frequency", "Hz", upper=1e5)
+    v_all = np.asarray(data.v)
+    v_all = v_all[None] if v_all.ndim == 2 else v_all.reshape(-1, *v_all.shape[-2:])
+    dx = float(data.x[1] - data.x[0])
+    n, starts = window_starts(data.x.size, dx, window, step if step is not None else window / 4)
+    acq = Acquisition(x=tuple(data.x[:n]), t=tuple(data.t), dk=dk, density=density)
+    wins = np.stack([v_all[:, s : s + n] for s in starts], 1)  # [nz, nw, n, nt]
+    f, k, mag = fk_spectrum(torch.from_numpy(np.ascontiguousarray(wins)), acq)
+    j = int(np.argmin(np.abs(f.numpy() - frequency)))
+    prof = mag[..., 1:, j].numpy()  # k > 0
+    i = np.clip(prof.argmax(-1), 1, prof.shape[-1] - 2)
+    a, b, c_ = (np.take_along_axis(prof, (i + d)[..., None], -1)[..., 0] for d in (-1, 0, 1))
+    den = a - 2 * b + c_
+    shift = np.where(den != 0, 0.5 * (a - c_) / np.where(den != 0, den, 1), 0.0)
+    k_peak = (i + 1 + np.clip(shift, -0.5, 0.5)) * float(k[1] - k[0])
+    speed = 2 * math.pi * float(f[j]) / k_peak
+    out = {"x": np.array([data.x[s : s + n].mean() for s in starts]), "c": speed, "G": density * speed**2}
+    if np.asarray(data.v).ndim == 2:
+        out["c"], out["G"] = out["c"][0], out["G"][0]
     return out

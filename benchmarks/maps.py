@@ -1,0 +1,330 @@
+"""Maps benchmark: local TPM across heterogeneous media (markdown).
+
+    python benchmarks/maps.py > docs/benchmarks/maps.md
+    python benchmarks/maps.py --draws 2 --sections media    # a quick look
+
+Media (:mod:`benchmarks.map_media`, simulated by :mod:`tpm_torch.heterogeneous`): uniform 2 kPa /
+0.5 ms; two regions across a flat interface at x = 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms); a cylindrical
+inclusion of radius 3 mm centred 15 mm from the push, 3x stiffer (6 kPa, 0.3 ms) or 0.5x (1 kPa,
+0.8 ms), in the uniform background. Lines from 2 mm to 27 mm every 0.25 mm, frames every 0.1 ms
+to 20 ms; eq. 24 noise (0.30 / 0.007) referred to the lines kept, seeded draws. The truth of a
+window is the medium at its centre.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import resource
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from machine import machine_line
+
+sys.path.insert(0, str(Path(__file__).parent))
+from map_media import fields  # noqa: E402
+
+import tpm_torch as tpm  # noqa: E402
+from tpm_torch.heterogeneous import Medium, _solve, simulate_medium, solver_grid  # noqa: E402
+from tpm_torch.maps import local_map, phase_velocity_map  # noqa: E402
+
+INTERFACE = 12e-3
+CENTRE, RADIUS = 15e-3, 3e-3
+PV_FREQUENCY = 100.0
+
+
+def noisy(v: np.ndarray, seed: int) -> np.ndarray:
+    g = torch.Generator().manual_seed(seed)
+    return tpm.add_noise(torch.from_numpy(v), 0.30, 0.007, generator=g).numpy()
+
+
+def run_maps(acq, v: np.ndarray, draws: int, window: float, prior_only: bool = False) -> list:
+    """[(map, phase-velocity map)] for the noise-free field (first) and ``draws`` noisy ones."""
+    out = []
+    for seed in [None] + list(range(1000, 1000 + draws)):
+        vv = v if seed is None else noisy(v, seed)
+        d = tpm.SWEData(vv, np.asarray(acq.x), np.asarray(acq.t))
+        out.append(
+            (local_map(d, window=window, prior_only=prior_only), phase_velocity_map(d, PV_FREQUENCY, window=window))
+        )
+    return out
+
+
+def region_errors(m, truth: dict, sel: np.ndarray) -> tuple[float, float, float]:
+    """(mean abs % G0, mean abs % tau, share valid) over the windows ``sel``."""
+    ok = sel & m.valid
+    if not ok.any():
+        return math.nan, math.nan, 0.0
+    eg = np.abs(m.params["G0"][ok] / truth["G0"][ok] - 1).mean() * 100
+    et = np.abs(m.params["tau"][ok] / truth["tau"][ok] - 1).mean() * 100
+    return eg, et, ok.sum() / max(sel.sum(), 1)
+
+
+def edge_width(x: np.ndarray, g: np.ndarray, lo: float, hi: float) -> float:
+    """10-90 % width (m) of a rising profile g(x) from level lo to hi (first crossings)."""
+
+    def cross(level: float) -> float:
+        above = np.flatnonzero(g >= level)
+        if above.size == 0 or above[0] == 0:
+            return math.nan
+        i = above[0]
+        return x[i - 1] + (level - g[i - 1]) / (g[i] - g[i - 1]) * (x[i] - x[i - 1])
+
+    return cross(lo + 0.9 * (hi - lo)) - cross(lo + 0.1 * (hi - lo))
+
+
+def z_scores(runs, medium: Medium) -> np.ndarray:
+    """|estimate - truth| / std for every valid window and parameter of the noisy draws."""
+    zs = []
+    for m, _ in runs[1:]:
+        truth = medium.profile(m.x)
+        for n in ("G0", "tau"):
+            ok = m.valid & np.isfinite(m.std[n]) & (m.std[n] > 0)
+            zs.append(np.abs(m.params[n][ok] - truth[n][ok]) / m.std[n][ok])
+    return np.concatenate(zs) if zs else np.zeros(0)
+
+
+def fmt(v: float, spec: str = ".1f") -> str:
+    return "-" if not np.isfinite(v) else format(v, spec)
+
+
+def section_media(acq, media, vs, draws: int, window: float) -> dict:
+    print(f"## Local TPM maps (window W = {window * 1e3:.3g} mm, step W / 4; {draws} noisy draws)\n")
+    runs = {name: run_maps(acq, vs[name], draws, window) for name in media}
+    W = window
+
+    # --- two regions
+    print("### Two regions across a flat interface at 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms)\n")
+    print(
+        "Windows whose centre lies more than W from the interface; mean abs error over the valid windows, "
+        "then the mean over draws (noise-free: its own row). Phase velocity: rho c^2 at "
+        f"{PV_FREQUENCY:.0f} Hz from the same windows, against G0 (G' of Kelvin-Voigt).\n"
+    )
+    print(
+        "| data | region | windows | valid | G0 error (TPM) | tau error (TPM) | rho c^2 error (phase velocity) |\n"
+        "|---|---|---|---|---|---|---|"
+    )
+    m0 = media["two regions"]
+    rows = {"clean": runs["two regions"][:1], "noisy": runs["two regions"][1:]}
+    summary = {}
+    for label, rr in rows.items():
+        for region, side in (("near (2 kPa)", -1), ("far (6 kPa)", +1)):
+            eg, et, val, epv, count = [], [], [], [], 0
+            for m, pv in rr:
+                truth = m0.profile(m.x)
+                sel = (m.x - INTERFACE) * side > W
+                count = int(sel.sum())
+                a, b, c = region_errors(m, truth, sel)
+                eg.append(a), et.append(b), val.append(c)
+                epv.append(np.abs(pv["G"][sel] / truth["G0"][sel] - 1).mean() * 100 if sel.any() else math.nan)
+            summary[(label, region)] = (np.nanmean(eg), np.nanmean(et), np.mean(val))
+            print(
+                f"| {label} | {region} | {count} | {np.mean(val) * 100:.0f} % | {fmt(np.nanmean(eg))} % | "
+                f"{fmt(np.nanmean(et))} % | {fmt(np.nanmean(epv))} % |"
+            )
+    # edge width from the mean noisy G0 profile
+    mean_g = np.nanmean([np.where(m.valid, m.params["G0"], np.nan) for m, _ in runs["two regions"][1:]], 0)
+    x = runs["two regions"][0][0].x
+    width = edge_width(x, mean_g, 2000.0, 6000.0)
+    clean_w = edge_width(x, runs["two regions"][0][0].params["G0"], 2000.0, 6000.0)
+    print(
+        f"\n10-90 % edge width of the G0 profile: {fmt(width * 1e3, '.2f')} mm = {fmt(width / W, '.2f')} W "
+        f"(mean noisy profile), {fmt(clean_w * 1e3, '.2f')} mm noise-free.\n"
+    )
+    print("Profile of the noise-free map and the mean of the noisy ones (valid windows):\n")
+    print(
+        "| x (mm) | true G0 (kPa) | G0 noise-free | G0 noisy mean | true tau (ms) | tau noise-free | tau noisy mean |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    mean_t = np.nanmean([np.where(m.valid, m.params["tau"], np.nan) for m, _ in runs["two regions"][1:]], 0)
+    m_clean = runs["two regions"][0][0]
+    truth = m0.profile(x)
+    for i, xi in enumerate(x):
+        print(
+            f"| {xi * 1e3:.1f} | {truth['G0'][i] / 1e3:.1f} | {m_clean.params['G0'][i] / 1e3:.2f} | "
+            f"{fmt(mean_g[i] / 1e3, '.2f')} | {truth['tau'][i] * 1e3:.2f} | {m_clean.params['tau'][i] * 1e3:.3f} | "
+            f"{fmt(mean_t[i] * 1e3, '.3f')} |"
+        )
+
+    # --- calibration
+    print("\n### Reported std against the error (valid windows of the noisy draws, G0 and tau pooled)\n")
+    print("| medium | valid windows x parameters | > 3 std | > 5 std | median abs error / std |\n|---|---|---|---|---|")
+    for name, medium in media.items():
+        z = z_scores(runs[name], medium)
+        if z.size:
+            print(
+                f"| {name} | {z.size} | {np.mean(z > 3) * 100:.1f} % | {np.mean(z > 5) * 100:.1f} % | "
+                f"{np.median(z):.2f} |"
+            )
+
+    # --- inclusions
+    print(f"\n### Inclusions (radius {RADIUS * 1e3:.0f} mm, centre {CENTRE * 1e3:.0f} mm)\n")
+    print(
+        "Contrast = mean estimate of the valid windows centred within 1.5 mm of the inclusion's centre over "
+        "that of the valid background windows clear of it (centre more than R + W/2 away); error against the "
+        "true contrast, mean over the noisy draws (noise-free in brackets).\n"
+    )
+    print(
+        "| medium | true G0 contrast | G0 contrast (TPM) | error | rho c^2 contrast (phase velocity) | error | "
+        "true tau contrast | tau contrast (TPM) |\n|---|---|---|---|---|---|---|---|"
+    )
+    for name in ("inclusion 3x", "inclusion 0.5x"):
+        medium = media[name]
+        inc = medium.regions[0]
+        true_g, true_t = inc.G0 / medium.G0, inc.tau / medium.tau
+
+        def contrast(m, values):
+            inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
+            outside = (np.abs(m.x - CENTRE) > RADIUS + W / 2) & m.valid
+            if not inside.any() or not outside.any():
+                return math.nan
+            return values[inside].mean() / values[outside].mean()
+
+        def pv_contrast(m, pv):
+            inside = np.abs(pv["x"] - CENTRE) <= 1.5e-3
+            outside = np.abs(pv["x"] - CENTRE) > RADIUS + W / 2
+            return pv["G"][inside].mean() / pv["G"][outside].mean()
+
+        cg = [contrast(m, m.params["G0"]) for m, _ in runs[name]]
+        ct = [contrast(m, m.params["tau"]) for m, _ in runs[name]]
+        cp = [pv_contrast(m, pv) for m, pv in runs[name]]
+        print(
+            f"| {name} | {true_g:.2f} | {fmt(np.nanmean(cg[1:]), '.2f')} ({fmt(cg[0], '.2f')}) | "
+            f"{fmt((np.nanmean(cg[1:]) / true_g - 1) * 100, '+.0f')} % | {np.mean(cp[1:]):.2f} ({cp[0]:.2f}) | "
+            f"{(np.mean(cp[1:]) / true_g - 1) * 100:+.0f} % | {true_t:.2f} | {fmt(np.nanmean(ct[1:]), '.2f')} "
+            f"({fmt(ct[0], '.2f')}) |"
+        )
+
+    # --- uniform
+    print("\n### Uniform medium (2 kPa, 0.5 ms)\n")
+    print(
+        "Per noisy draw: the spread (std over the valid windows) of the estimates over the mean reported std; "
+        "mean over draws.\n"
+    )
+    print("| parameter | mean abs error | spread / reported std | valid |\n|---|---|---|---|")
+    for n, true in (("G0", 2000.0), ("tau", 0.5e-3)):
+        ratio, err, val = [], [], []
+        for m, _ in runs["uniform"][1:]:
+            ok = m.valid
+            val.append(ok.mean())
+            if ok.sum() >= 3:
+                ratio.append(np.std(m.params[n][ok], ddof=1) / np.mean(m.std[n][ok]))
+                err.append(np.abs(m.params[n][ok] / true - 1).mean() * 100)
+        print(f"| {n} | {fmt(np.mean(err))} % | {fmt(np.mean(ratio), '.2f')} | {np.mean(val) * 100:.0f} % |")
+    return summary
+
+
+def section_speed(acq, vs, window: float) -> None:
+    print("\n## Speed: 520 windows (26 along x, 20 depth strips)\n")
+    v = vs["two regions"]
+    vol = np.stack([noisy(v, 2000 + i) for i in range(20)])
+    d = tpm.SWEData(vol, np.asarray(acq.x), np.asarray(acq.t), {"z": list(np.linspace(15e-3, 25e-3, 20))})
+    step = 0.75e-3
+    print("| mode | windows | wall time | valid |\n|---|---|---|---|")
+    for prior_only in (True, False):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            m = local_map(d, window=window, step=step, prior_only=prior_only)
+            el = time.perf_counter() - t0
+        print(
+            f"| {'prior only' if prior_only else 'refined'} | {m.valid.size} | {el:.2f} s | "
+            f"{m.valid.mean() * 100:.0f} % |"
+        )
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\nPeak resident memory of the benchmark process so far: {rss:.0f} MiB.\n")
+
+
+def section_solver(facts: dict) -> None:
+    print("## The heterogeneous solver\n")
+    print(
+        f"The four benchmark media: one batched run on {facts['nodes'][0]} x {facts['nodes'][1]} nodes "
+        f"(h = {facts['h_mm']:.3g} mm), step {facts['dt_us']:.2f} us, {facts['seconds']:.0f} s (2 cores, float64).\n"
+    )
+    print("Uniform media on the paper grid against `simulate(..., dims=2)` (relative L2 over x >= 1 mm):\n")
+    print("| G0, tau | h | nodes | time step | wall time | rel. L2 | max twin-peak difference |")
+    print("|---|---|---|---|---|---|---|")
+    acq = tpm.Acquisition.paper()
+    for g0, tau in ((2000.0, 0.5e-3), (6000.0, 0.3e-3)):
+        m = Medium.uniform(g0, tau)
+        ref = tpm.simulate(
+            "kv", {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}, acq
+        )[0]
+        pr = tpm.twin_peaks(ref, acq, (100.0, 500.0), (500.0, 1500.0))
+        for h in (0.5e-3, 0.25e-3, 0.125e-3):
+            if h < 0.2e-3 and g0 > 3000:
+                continue
+            g = solver_grid(acq, [m], h=h)
+            t0 = time.perf_counter()
+            v = simulate_medium(m, acq, grid=g)[0]
+            el = time.perf_counter() - t0
+            sel = np.asarray(acq.x) >= 1e-3
+            err = float((v - ref)[sel].norm() / ref[sel].norm())
+            p = tpm.twin_peaks(v, acq, (100.0, 500.0), (500.0, 1500.0))
+            dp = max(
+                float(((p.f_of_k - pr.f_of_k).abs() / pr.f_of_k).max()),
+                float(((p.k_of_f - pr.k_of_f).abs() / pr.k_of_f).max()),
+            )
+            print(
+                f"| {g0 / 1e3:.0f} kPa, {tau * 1e3:.1f} ms | {h * 1e3:.3g} mm | {g.nx} x {g.ny} | "
+                f"{g.dt * 1e6:.2f} us | {el:.1f} s | {err:.2e} | {dp * 100:.2f} % |"
+            )
+    print(
+        "\nPlane wave at normal incidence on 2 -> 6 kPa (0.5 -> 0.3 ms): reflection and transmission at one "
+        "frequency against R = (Z1 - Z2) / (Z1 + Z2), T = 2 Z1 / (Z1 + Z2), Z = sqrt(rho G*):\n"
+    )
+    print("| h | f | R closed form | R solver | rel. error | T closed form | T solver | rel. error |")
+    print("|---|---|---|---|---|---|---|---|")
+    xi, dd = INTERFACE, 2e-3
+    acq1 = tpm.Acquisition.from_grid(xi - dd, dd, 4, 0.0, 0.05e-3, 800, push_sigma=0.5e-3)
+    near, far = (2000.0, 0.5e-3), (6000.0, 0.3e-3)
+    hom, het = Medium.uniform(*near), Medium.two_regions(xi, near, far)
+    for h in (0.25e-3, 0.125e-3):
+        g = dataclasses.replace(solver_grid(acq1, [hom, het], h=h, behind=60e-3, margin=100e-3), ny=4)
+        v = _solve([hom, het], acq1, g, torch.float64, None, plane=True).numpy()
+        for f0 in (100.0, 200.0, 400.0):
+            w = 2 * np.pi * f0
+            V = (v * np.exp(-1j * w * np.asarray(acq1.t))).sum(-1)
+            z1, z2 = (np.sqrt(1000 * a * (1 + 1j * w * b)) for a, b in (near, far))
+            k1, k2 = (w * np.sqrt(1000 / (a * (1 + 1j * w * b))) for a, b in (near, far))
+            rc, tc = (z1 - z2) / (z1 + z2), 2 * z1 / (z1 + z2)
+            r = (V[1, 0] - V[0, 0]) / V[0, 0] * np.exp(2j * k1 * dd)
+            t = V[1, 2] / V[0, 0] * np.exp(1j * (k1 + k2) * dd)
+            print(
+                f"| {h * 1e3:.3g} mm | {f0:.0f} Hz | {rc:.4f} | {r:.4f} | {abs(r - rc) / abs(rc):.1e} | {tc:.4f} | "
+                f"{t:.4f} | {abs(t - tc) / abs(tc):.1e} |"
+            )
+    print()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--draws", type=int, default=10)
+    ap.add_argument("--window", type=float, default=None, help="window width, m (default: the library's)")
+    ap.add_argument("--sections", nargs="+", choices=("media", "speed", "solver"), default=("media", "speed", "solver"))
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    from tpm_torch.maps import DEFAULT_WINDOW
+
+    window = args.window or DEFAULT_WINDOW
+    print("# Local viscoelastic maps\n")
+    print(machine_line() + "\n")
+    print(__doc__.split("\n\n", 2)[2].strip() + "\n")
+    t0 = time.perf_counter()
+    acq, media, vs, facts = fields(verbose=False)
+    if "media" in args.sections:
+        section_media(acq, media, vs, args.draws, window)
+    if "speed" in args.sections:
+        section_speed(acq, vs, window)
+    if "solver" in args.sections:
+        section_solver(facts)
+    print(f"_(total {time.perf_counter() - t0:.0f} s)_")
+
+
+if __name__ == "__main__":
+    main()
