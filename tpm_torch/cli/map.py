@@ -16,7 +16,12 @@ def register(sub, common) -> None:
     p.add_argument(
         "file", help="x-t velocity (.npz / .mat / .h5; v [nx, nt] or [nz, nx, nt]), or beamformed IQ with --iq"
     )
-    p.add_argument("--iq", action="store_true", help="FILE is beamformed IQ: track it first (per strip with --depths)")
+    p.add_argument(
+        "--iq",
+        dest="from_iq",
+        action="store_true",
+        help="FILE is beamformed IQ: track it first (per strip with --depths)",
+    )
     p.add_argument("--model", default="kv", help="rheology model of every window")
     p.add_argument("--window", type=_positive_float, default=None, metavar="M", help="window width W, m (6 mm)")
     p.add_argument("--step", type=_positive_float, default=None, metavar="M", help="step between windows, m (W/4)")
@@ -51,7 +56,7 @@ def _volume(args):
     """(SWEData of the velocity line or volume, B-mode dict or None)."""
     from ..io import SWEData
 
-    if not args.iq:
+    if not args.from_iq:
         if args.depths:
             raise CLIError("--depths tracks depth strips of beamformed IQ: give it with --iq")
         data = _load_all(argparse_ns(args, files=[args.file]))[0]

@@ -1,0 +1,161 @@
+"""Local maps: window geometry, recovery on uniform media, a heterogeneous medium, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import tpm_torch as tpm
+from tpm_torch.cli import main
+from tpm_torch.heterogeneous import Medium, simulate_medium
+from tpm_torch.maps import MapOptions, local_map, phase_velocity_map, window_ranges, window_starts
+
+G0, TAU = 2000.0, 0.5e-3
+
+
+@pytest.fixture(scope="module")
+def line():
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 73, 0.1e-3, 0.1e-3, 150)
+    p = {"G0": torch.tensor([G0], dtype=torch.float64), "tau": torch.tensor([TAU], dtype=torch.float64)}
+    v = tpm.simulate("kv", p, acq)[0].numpy()
+    return tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+
+
+def test_window_geometry():
+    n, starts = window_starts(101, 0.25e-3, 6e-3, 1.5e-3)
+    assert n == 25 and starts == list(range(0, 77, 6))
+    with pytest.raises(ValueError, match="at least 8"):
+        window_starts(101, 0.5e-3, 2e-3, 1e-3)
+    with pytest.raises(ValueError, match="wider than the data"):
+        window_starts(20, 0.25e-3, 6e-3, 1e-3)
+
+
+def test_refined_map_of_a_uniform_medium_recovers_it_in_every_window(line):
+    m = tpm.map(line)
+    assert m.method == "refined" and m.x.size == 9
+    np.testing.assert_allclose(m.x, 5e-3 + 1.5e-3 * np.arange(9), atol=1e-12)
+    assert m.valid.all() and all(r is None for r in m.reason)
+    np.testing.assert_allclose(m.params["G0"], G0, rtol=5e-3)
+    np.testing.assert_allclose(m.params["tau"], TAU, rtol=5e-3)
+    assert np.all(m.std["G0"] < 0.01 * G0)  # noise-free: the curvature std is tiny
+    q = m.quality
+    assert np.all(q["f_lo"] < q["f_hi"]) and np.all(q["k_lo"] < q["k_hi"]) and np.all(q["objective"] < 1e-3)
+
+
+def test_prior_only_map_says_where_the_prior_is_outside_its_domain(line):
+    m = local_map(line, prior_only=True)
+    assert m.method == "prior"
+    first_x = m.x - 3e-3
+    inside = first_x <= 12e-3 * 1.02
+    assert m.valid[inside].all() and not m.valid[~inside].any()
+    assert all("prior: first x" in r for r, ok in zip(m.reason, m.valid) if not ok)
+    np.testing.assert_allclose(m.params["G0"][inside], G0, rtol=0.1)
+    np.testing.assert_allclose(m.params["tau"][inside], TAU, rtol=0.2)
+
+
+def test_a_volume_gives_rows_per_depth_and_nested_json(line):
+    vol = tpm.SWEData(np.stack([line.v, 2.0 * line.v]), line.x, line.t, {"z": [0.02, 0.021]})
+    m = local_map(vol, window=8e-3, step=4e-3, prior_only=True)
+    assert m.params["G0"].shape == (2, m.x.size) and m.valid.shape == (2, m.x.size)
+    np.testing.assert_allclose(m.params["G0"][0], m.params["G0"][1], rtol=1e-5)  # the scale does not matter
+    d = json.loads(json.dumps(m.to_dict()))
+    assert d["z"] == [0.02, 0.021] and len(d["params"]["G0"]) == 2 and len(d["reason"][0]) == m.x.size
+
+
+def test_bad_input_is_refused(line):
+    with pytest.raises(ValueError, match="z must hold one depth"):
+        local_map(tpm.SWEData(np.stack([line.v] * 2), line.x, line.t), z=[0.02], prior_only=True)
+    with pytest.raises(TypeError, match="chosen per window"):
+        local_map(line, f_range=(100, 500))
+    with pytest.raises(ValueError, match="window"):
+        MapOptions(window=-1.0)
+    with pytest.raises(ValueError, match="identically zero"):
+        local_map(tpm.SWEData(np.zeros_like(line.v), line.x, line.t))
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 25, 0.0, 0.1e-3, 150, dk=50.0)
+    assert window_ranges(torch.zeros(25, 150), acq)[2] == "no signal in the window"
+
+
+def test_phase_velocity_map_reads_the_kelvin_voigt_phase_speed(line):
+    pv = phase_velocity_map(line, 100.0)
+    # a plane KV wave at 100 Hz: rho c^2 = 2 |G*|^2 / (G' + |G*|) = 1.073 G0 at omega tau = 0.314
+    w = 2 * np.pi * 100.0
+    mod = G0 * np.sqrt(1 + (w * TAU) ** 2)
+    plane = 2 * mod**2 / (G0 + mod)
+    near = pv["x"] < 10e-3
+    # each short window is biased by its truncation (-9 % to +4 % here); their mean is not
+    assert np.mean(pv["G"][near]) == pytest.approx(plane, rel=0.06)
+    np.testing.assert_allclose(pv["G"][near], plane, rtol=0.12)
+
+
+def test_a_two_region_medium_reads_stiffer_beyond_the_interface():
+    # an independent route: the heterogeneous solver's field, 2 -> 4.5 kPa at 10 mm
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 73, 0.1e-3, 0.1e-3, 120)
+    medium = Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3))
+    v = simulate_medium(medium, acq)[0].numpy()
+    m = local_map(tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t)), window=5e-3)
+    near, far = m.x < 6.5e-3, (m.x > 13e-3) & m.valid
+    assert near.sum() == 2 and far.sum() >= 2
+    np.testing.assert_allclose(m.params["G0"][near], 2000.0, rtol=0.05)
+    np.testing.assert_allclose(m.params["tau"][near], 0.5e-3, rtol=0.1)
+    assert np.median(m.params["G0"][far]) > 1.4 * np.median(m.params["G0"][near])
+
+
+@pytest.mark.slow
+def test_benchmark_two_region_medium_far_from_the_interface():
+    # the benchmark's medium (2 -> 6 kPa at 12 mm, 20 ms), noise-free: windows more than W from
+    # the interface read each region within the errors docs/benchmarks/maps.md states
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 101, 0.1e-3, 0.1e-3, 200)
+    medium = Medium.two_regions(12e-3, (2000.0, 0.5e-3), (6000.0, 0.3e-3))
+    v = simulate_medium(medium, acq)[0].numpy()
+    m = local_map(tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t)))
+    truth = medium.profile(m.x)
+    away = np.abs(m.x - 12e-3) > m.window
+    err = np.abs(m.params["G0"][away] / truth["G0"][away] - 1)
+    assert m.valid[away].all() and err.mean() < 0.1 and err.max() < 0.15
+
+
+def test_cli_map_json_out_and_plot(line, tmp_path, capsys):
+    f = tmp_path / "v.npz"
+    tpm.save(f, line)
+    out, png = tmp_path / "map.npz", tmp_path / "map.png"
+    assert main(["map", str(f), "--json", "--out", str(out), "--plot", str(png), "--window", "0.006"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert {"x", "params", "std", "valid", "reason", "window"} <= set(d)
+    assert d["window"] == 0.006 and len(d["x"]) == len(d["params"]["G0"]) == len(d["std"]["tau"]) == len(d["valid"])
+    assert all(r is None for r in d["reason"]) and all(d["valid"])
+    saved = np.load(out)
+    np.testing.assert_allclose(saved["G0"], d["params"]["G0"])
+    assert png.stat().st_size > 10_000
+    assert main(["map", str(f), "--prior-only"]) == 0
+    assert "prior" in capsys.readouterr().out
+
+
+def test_cli_map_refuses_what_it_cannot_map(line, tmp_path, capsys):
+    vol = tmp_path / "vol.npz"
+    tpm.save(vol, tpm.SWEData(np.stack([line.v] * 2), line.x, line.t))
+    assert main(["map", str(vol), "--prior-only"]) == 2
+    assert "without its depths" in capsys.readouterr().err
+    f = tmp_path / "v.npz"
+    tpm.save(f, line)
+    assert main(["map", str(f), "--depths", "0.01", "0.02", "2"]) == 2
+    assert "--iq" in capsys.readouterr().err
+    assert main(["map", str(f), "--window", "0.001"]) == 2
+    assert "at least 8" in capsys.readouterr().err
+
+
+def test_cli_map_of_tracked_iq_by_depth_strips(tmp_path, capsys):
+    from tpm_torch.iqio import save_iq
+    from tpm_torch.iqsim import simulate_iq
+
+    acq = tpm.Acquisition.from_grid(2e-3, 0.3e-3, 40, 0.0, 0.1e-3, 100, push_sigma_z=5e-3)
+    data, _ = simulate_iq("kv", {"G0": 2000.0, "tau": 5e-4}, acq, depth=(18e-3, 22e-3), seed=3)
+    iq = save_iq(tmp_path / "iq.npz", data)
+    png = tmp_path / "map.png"
+    argv = ["map", str(iq), "--iq", "--depths", "0.019", "0.021", "2", "--prior-only", "--json", "--plot", str(png)]
+    assert main(argv + ["--push-sigma-z", "5e-3", "--dims", "3"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["z"] == pytest.approx([0.0195, 0.0205]) and len(d["valid"]) == 2
+    assert png.stat().st_size > 10_000
