@@ -219,6 +219,53 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
     return summary
 
 
+def section_windows(acq, media, vs, draws: int) -> None:
+    print("\n## Window width\n")
+    print(
+        f"Mean over {draws} noisy draws: region errors (windows more than W from the interface, valid ones), the "
+        "edge width of the mean G0 profile, and the G0 contrast of the 3x inclusion (definitions above).\n"
+    )
+    print(
+        "| W | near windows | near G0 / tau error | far windows | far G0 / tau error | edge width | "
+        "3x inclusion G0 contrast |\n|---|---|---|---|---|---|---|"
+    )
+    for w in (4e-3, 6e-3, 8e-3):
+        two = run_maps(acq, vs["two regions"], draws, w)[1:]
+        inc = run_maps(acq, vs["inclusion 3x"], draws, w)[1:]
+        cells = []
+        for side in (-1, +1):
+            errs = []
+            for m, _ in two:
+                sel = (m.x - INTERFACE) * side > w
+                errs.append(region_errors(m, media["two regions"].profile(m.x), sel))
+            n = int(((two[0][0].x - INTERFACE) * side > w).sum())
+            eg, et = np.nanmean([e[0] for e in errs]), np.nanmean([e[1] for e in errs])
+            cells.append(f"{n} | {fmt(eg)} / {fmt(et)} %")
+        mean_g = np.nanmean([np.where(m.valid, m.params["G0"], np.nan) for m, _ in two], 0)
+        width = edge_width(two[0][0].x, mean_g, 2000.0, 6000.0)
+        cg = []
+        for m, _ in inc:
+            inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
+            outside = (np.abs(m.x - CENTRE) > RADIUS + w / 2) & m.valid
+            cg.append(
+                m.params["G0"][inside].mean() / m.params["G0"][outside].mean()
+                if inside.any() and outside.any()
+                else math.nan
+            )
+        print(
+            f"| {w * 1e3:.0f} mm | {cells[0]} | {cells[1]} | {fmt(width * 1e3, '.2f')} mm "
+            f"({fmt(width / w, '.2f')} W) | {fmt(np.nanmean(cg), '.2f')} (true 3) |"
+        )
+
+
+def figure(acq, media, vs, path: str) -> None:
+    from tpm_torch.plots import plot_map
+
+    d = tpm.SWEData(noisy(vs["two regions"], 1000), np.asarray(acq.x), np.asarray(acq.t))
+    m = local_map(d)
+    plot_map(m, path, truth=media["two regions"].profile(m.x))
+
+
 def section_speed(acq, vs, window: float) -> None:
     print("\n## Speed: 520 windows (26 along x, 20 depth strips)\n")
     v = vs["two regions"]
@@ -306,12 +353,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--draws", type=int, default=10)
     ap.add_argument("--window", type=float, default=None, help="window width, m (default: the library's)")
-    ap.add_argument("--sections", nargs="+", choices=("media", "speed", "solver"), default=("media", "speed", "solver"))
+    ap.add_argument(
+        "--sections",
+        nargs="+",
+        choices=("media", "windows", "speed", "solver"),
+        default=("media", "windows", "speed", "solver"),
+    )
+    ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     args = ap.parse_args()
     torch.set_num_threads(2)
     from tpm_torch.maps import DEFAULT_WINDOW
 
     window = args.window or DEFAULT_WINDOW
+    if args.figure:
+        acq, media, vs, _ = fields(verbose=False)
+        figure(acq, media, vs, args.figure)
+        return
     print("# Local viscoelastic maps\n")
     print(machine_line() + "\n")
     print(__doc__.split("\n\n", 2)[2].strip() + "\n")
@@ -319,6 +376,8 @@ def main() -> None:
     acq, media, vs, facts = fields(verbose=False)
     if "media" in args.sections:
         section_media(acq, media, vs, args.draws, window)
+    if "windows" in args.sections:
+        section_windows(acq, media, vs, max(2, args.draws // 3))
     if "speed" in args.sections:
         section_speed(acq, vs, window)
     if "solver" in args.sections:

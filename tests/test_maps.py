@@ -46,7 +46,8 @@ def test_refined_map_of_a_uniform_medium_recovers_it_in_every_window(line):
 
 
 def test_prior_only_map_says_where_the_prior_is_outside_its_domain(line):
-    m = local_map(line, prior_only=True)
+    with pytest.warns(UserWarning, match=r"local map: \d+ of 9 windows not valid \(prior: first x"):
+        m = local_map(line, prior_only=True)
     assert m.method == "prior"
     first_x = m.x - 3e-3
     inside = first_x <= 12e-3 * 1.02
@@ -130,7 +131,8 @@ def test_cli_map_json_out_and_plot(line, tmp_path, capsys):
     np.testing.assert_allclose(saved["G0"], d["params"]["G0"])
     assert png.stat().st_size > 10_000
     assert main(["map", str(f), "--prior-only"]) == 0
-    assert "prior" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "(prior)" in cap.out and "warning: local map:" in cap.err  # invalid windows reach stderr
 
 
 def test_cli_map_refuses_what_it_cannot_map(line, tmp_path, capsys):

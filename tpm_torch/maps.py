@@ -106,8 +106,8 @@ class MapResult:
     method : str
         ``"prior"`` or ``"refined"``.
     quality : dict of ndarray
-        Per window: ``f_lo``, ``f_hi`` (Hz), ``k_lo``, ``k_hi`` (rad/m), ``objective`` (eq. 23 of the
-        refined fit, NaN prior-only), ``n_lines``.
+        Per window: ``f_lo``, ``f_hi`` (Hz), ``k_lo``, ``k_hi`` (rad/m) of the refinement's ranges and
+        ``objective`` (eq. 23 of its fit), all NaN prior-only; ``n_lines``.
     prior : dict
         The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
     time_s : float
@@ -171,9 +171,19 @@ def window_ranges(
 ) -> tuple[tuple[float, float] | None, tuple[float, float] | None, str | None]:
     """(f_range Hz, k_range rad/m, None) of one window's x-t data v [nx, nt] on ``acq`` (its padded
     processing), or (None, None, reason) where the window has no usable band."""
-    f, k, mag = fk_spectrum(torch.as_tensor(v, dtype=torch.float64), acq)
-    mag = mag.numpy()
+    return _batch_ranges(torch.as_tensor(v)[None], acq, level)[0]
+
+
+def _batch_ranges(v: torch.Tensor, acq: Acquisition, level: float, min_k_span: float | None = None) -> list[tuple]:
+    """:func:`window_ranges` of windows v [B, nx, nt] on one acquisition (one f-k transform); a
+    k(f) line must span ``min_k_span`` rad/m (default: 2 bins of ``acq``)."""
+    f, k, mag = fk_spectrum(v.to(torch.float64), acq)
     f, k = f.numpy(), k.numpy()
+    span = 2 * float(k[1] - k[0]) if min_k_span is None else min_k_span
+    return [_ranges_of(f, k, m, level, span) for m in mag.numpy()]
+
+
+def _ranges_of(f: np.ndarray, k: np.ndarray, mag: np.ndarray, level: float, min_k_span: float) -> tuple:
     ridge = mag[1:, 1:].max(0)  # the largest |V| over k > 0 at each f > 0
     if not np.any(ridge > 0):
         return None, None, "no signal in the window"
@@ -192,8 +202,7 @@ def window_ranges(
     # it needs a few bins of the padded transform along each line
     if hi - lo < 2:
         return None, None, f"band {f_lo:.0f}-{f_hi:.0f} Hz holds {hi - lo + 1} frequency bins (< 3)"
-    dk = float(k[1] - k[0])
-    if k_hi - k_lo < 2 * dk:
+    if k_hi - k_lo < min_k_span:
         return None, None, f"k(f) line flat across {f_lo:.0f}-{f_hi:.0f} Hz ({k_lo:.0f}-{k_hi:.0f} rad/m)"
     return (f_lo, f_hi), (k_lo, k_hi), None
 
@@ -258,18 +267,25 @@ def local_map(
 
     # every (depth, window) is one problem
     items: list[SWEData] = []
-    acqs: list[Acquisition] = []
-    ranges: list[tuple | None] = []
     reasons: list[list[str]] = []
     for iz in range(nz):
         for s in starts:
             d = SWEData(v_all[iz, s : s + n_lines], data.x[s : s + n_lines], data.t, dict(data.meta))
-            acq = opts.acquisition(d, index=0)
-            fr, kr, why = window_ranges(torch.from_numpy(d.v), acq, mo.level)
             items.append(d)
-            acqs.append(acq)
-            ranges.append((fr, kr) if why is None else None)
-            reasons.append([] if why is None else [why])
+            reasons.append([])
+    ranges: list[tuple | None] = [None] * (nz * nw)
+    if not mo.prior_only:
+        # one f-k transform per window position serves every depth strip; the ranges are read on
+        # half the fit's padding in k (a band's limits need no finer grid), at half the cost
+        for iw, s in enumerate(starts):
+            acq = opts.acquisition(items[iw], index=0).replace(dk=2 * mo.dk)
+            v_w = torch.from_numpy(np.ascontiguousarray(v_all[:, s : s + n_lines]))
+            got = _batch_ranges(v_w, acq, mo.level, min_k_span=2 * mo.dk)
+            for iz, (fr, kr, why) in enumerate(got):
+                i = iz * nw + iw
+                ranges[i] = (fr, kr) if why is None else None
+                if why is not None:
+                    reasons[i].append(why)
 
     prior = _prior_estimates(rheo.name, items, opts)
     B = len(items)
@@ -315,6 +331,13 @@ def local_map(
             if np.isfinite(e) and not (np.isfinite(s) and s <= mo.max_rel_std * abs(e)):
                 reasons[i].append(f"std of {n} {s / abs(e) * 100:.0f} % of the estimate (> {mo.max_rel_std:.0%})")
     valid = np.array([not r for r in reasons])
+    if not valid.all():
+        first = next(r for r in reasons if r)
+        warnings.warn(
+            f"local map: {int((~valid).sum())} of {valid.size} windows not valid ({'; '.join(first)}; "
+            "each window's reason is in the result)",
+            stacklevel=2,
+        )
     shape = (nw,) if depths is None else (nz, nw)
 
     def grid(a: np.ndarray) -> np.ndarray:

@@ -327,7 +327,7 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
             scale, unit = _map_scale(n)
             y, e = np.asarray(result.params[n]) * scale, np.asarray(result.std[n]) * scale
             if truth is not None and n in truth:
-                ax.plot(x_mm, np.asarray(truth[n]) * scale, "k-", lw=1, label="truth")
+                ax.plot(x_mm, np.asarray(truth[n]) * scale, "k-", lw=1, drawstyle="steps-mid", label="truth")
             ax.errorbar(x_mm[valid], y[valid], yerr=e[valid], fmt="o", color="C0", ms=4, capsize=2, label="valid")
             if (~valid).any():
                 ax.errorbar(
