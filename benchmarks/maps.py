@@ -223,7 +223,8 @@ def section_windows(acq, media, vs, draws: int) -> None:
     print("\n## Window width\n")
     print(
         f"Mean over {draws} noisy draws: region errors (windows more than W from the interface, valid ones), the "
-        "edge width of the mean G0 profile, and the G0 contrast of the 3x inclusion (definitions above).\n"
+        "10-90 % edge width of the mean G0 profile, and the G0 contrast of the 3x inclusion (the valid windows "
+        "centred within 1.5 mm of its centre over the valid background windows clear of it).\n"
     )
     print(
         "| W | near windows | near G0 / tau error | far windows | far G0 / tau error | edge width | "

@@ -20,8 +20,8 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   which failed: no usable band, a prior outside its domain (prior-only maps), a fit that is not a
   verified minimum or fits poorly, or a relative std above ``max_rel_std``.
 
-Defaults: W = 6 mm and a step of W / 4 (1.5 mm); the resolution is set by W, the 10-90 % width of
-a step in G0 is about W (``docs/benchmarks/maps.md`` has the measured figures).
+Defaults: W = 6 mm and a step of W / 4 (1.5 mm); the resolution is set by W (the measured 10-90 %
+width of a step in G0 is in ``docs/benchmarks/maps.md``).
 """
 
 from __future__ import annotations
