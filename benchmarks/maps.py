@@ -259,6 +259,61 @@ def section_windows(acq, media, vs, draws: int) -> None:
         )
 
 
+def section_tracked(acq, media, draws: int) -> None:
+    from tpm_torch.heterogeneous import displacement_field
+    from tpm_torch.iqsim import simulate_iq
+    from tpm_torch.tracking import track
+
+    print(f"\n## Tracked synthetic IQ at 40 dB ({draws} draws of speckle and noise)\n")
+    print(
+        "The media's displacement (`tpm_torch.heterogeneous.displacement_field`, a line push) imaged as IQ "
+        "(`simulate_iq(field=...)`: 7.6 MHz, 60 % bandwidth, 8 um peak, depths 19-21 mm around a 20 mm focus, "
+        "echo SNR 40 dB), tracked with the default settings (`track`), mapped with the defaults. Same "
+        "definitions as above.\n"
+    )
+    print("| medium | valid | near G0 / tau error | far G0 / tau error | G0 contrast (true) |\n|---|---|---|---|---|")
+    W = 6e-3
+    for name in ("two regions", "inclusion 3x"):
+        medium = media[name]
+        line: dict = {}
+
+        def field(x, t, depths, medium=medium, line=line):
+            if "u" not in line:
+                line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
+            return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
+
+        maps = []
+        for seed in range(draws):
+            iq, _ = simulate_iq(
+                "kv",
+                {"G0": medium.G0, "tau": medium.tau},
+                acq.replace(push_sigma_z=None),
+                field=field,
+                depth=(19e-3, 21e-3),
+                snr_db=40.0,
+                seed=3000 + seed,
+            )
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                maps.append(local_map(track(iq)))
+        valid = np.mean([m.valid.mean() for m in maps])
+        if name == "two regions":
+            cells = []
+            for side in (-1, +1):
+                errs = [region_errors(m, medium.profile(m.x), (m.x - INTERFACE) * side > W) for m in maps]
+                cells.append(f"{fmt(np.nanmean([e[0] for e in errs]))} / {fmt(np.nanmean([e[1] for e in errs]))} %")
+            print(f"| {name} | {valid * 100:.0f} % | {cells[0]} | {cells[1]} | - |")
+        else:
+            cg = []
+            for m in maps:
+                inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
+                outside = (np.abs(m.x - CENTRE) > RADIUS + W / 2) & m.valid
+                ok = inside.any() and outside.any()
+                cg.append(m.params["G0"][inside].mean() / m.params["G0"][outside].mean() if ok else math.nan)
+            true = medium.regions[0].G0 / medium.G0
+            print(f"| {name} | {valid * 100:.0f} % | - | - | {fmt(np.nanmean(cg), '.2f')} ({true:.2f}) |")
+
+
 def figure(acq, media, vs, path: str) -> None:
     from tpm_torch.plots import plot_map
 
@@ -357,8 +412,8 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         nargs="+",
-        choices=("media", "windows", "speed", "solver"),
-        default=("media", "windows", "speed", "solver"),
+        choices=("media", "windows", "tracked", "speed", "solver"),
+        default=("media", "windows", "tracked", "speed", "solver"),
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     args = ap.parse_args()
@@ -379,6 +434,8 @@ def main() -> None:
         section_media(acq, media, vs, args.draws, window)
     if "windows" in args.sections:
         section_windows(acq, media, vs, max(2, args.draws // 3))
+    if "tracked" in args.sections:
+        section_tracked(acq, media, max(1, args.draws // 3))
     if "speed" in args.sections:
         section_speed(acq, vs, window)
     if "solver" in args.sections:

@@ -112,3 +112,33 @@ def test_bad_input_is_refused_with_a_clear_error(call, match):
     acq = Acquisition.from_grid(1e-3, 0.5e-3, 8, 0.0, 0.2e-3, 20)
     with pytest.raises((ValueError, TypeError), match=match):
         call(acq)
+
+
+def test_displacement_field_integrates_the_closed_form_velocity():
+    from tpm_torch.heterogeneous import displacement_field
+
+    x = 2e-3 + 0.5e-3 * np.arange(12)
+    t = np.concatenate([[-1e-4], 4e-4 + 1e-4 * np.arange(50)])
+    u = displacement_field(Medium.uniform(3000.0, 0.4e-3), x, t, np.array([0.0, 1e-3]))
+    assert u.shape == (t.size, 2, x.size) and np.array_equal(u[:, 0], u[:, 1]) and np.all(u[0] == 0)
+    # the analytic 2D model's velocity on a fine grid, integrated the same way
+    fine = Acquisition.from_grid(2e-3, 0.5e-3, 12, 12.5e-6, 12.5e-6, 440)
+    p = {"G0": torch.tensor([3000.0], dtype=torch.float64), "tau": torch.tensor([0.4e-3], dtype=torch.float64)}
+    v = np.concatenate([np.zeros((12, 1)), simulate("kv", p, fine)[0].numpy()], -1)
+    uc = np.concatenate([np.zeros((12, 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * 12.5e-6, -1)], -1)
+    ref = np.stack([np.interp(np.clip(t, 0, None), 12.5e-6 * np.arange(441), uc[j]) for j in range(12)], -1)
+    assert np.abs(u[:, 0] - ref).max() < 3e-3 * np.abs(ref).max()
+
+
+def test_simulate_iq_takes_a_field_and_checks_its_shape():
+    from tpm_torch.iqsim import simulate_iq
+
+    acq = Acquisition.from_grid(2e-3, 0.5e-3, 8, 0.0, 0.2e-3, 12)
+
+    def flat(x, t, d):
+        return np.ones((t.size, d.size, x.size)) * np.clip(t, 0, None)[:, None, None]
+
+    data, truth = simulate_iq("kv", {"G0": 1.0, "tau": 1.0}, acq, field=flat, depth=(19.5e-3, 20.5e-3), seed=0)
+    assert data.iq.shape[-1] == 8 and np.allclose(truth.u[-1], 8e-6)  # scaled to the peak displacement
+    with pytest.raises(ValueError, match="field must return u"):
+        simulate_iq("kv", {}, acq, field=lambda x, t, d: np.zeros((2, 2)), depth=(19.5e-3, 20.5e-3))

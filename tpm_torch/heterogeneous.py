@@ -41,7 +41,15 @@ from torch import Tensor
 
 from .acquisition import Acquisition, positive
 
-__all__ = ["Region", "Medium", "SolverGrid", "default_step", "solver_grid", "simulate_medium"]
+__all__ = [
+    "Region",
+    "Medium",
+    "SolverGrid",
+    "default_step",
+    "solver_grid",
+    "simulate_medium",
+    "displacement_field",
+]
 
 _C1, _C2 = 9.0 / 8.0, -1.0 / 24.0  # fourth-order staggered first difference
 _PAD = 3  # ghost nodes each side (the long stencil reaches 3 nodes from a node through 2 faces)
@@ -407,3 +415,38 @@ def _solve(
         t_now = tk
         out[:, :, k] = v[:, :, 0] @ weights.T
     return out
+
+
+def displacement_field(
+    medium: Medium,
+    x: np.ndarray,
+    t: np.ndarray,
+    depths: np.ndarray,
+    *,
+    push_duration: float = 400e-6,
+    push_sigma: float = 0.3e-3,
+    oversample: int = 8,
+    h: float | None = None,
+) -> np.ndarray:
+    """u [frames, depths, lines] (m for a unit peak push force density) of a line push in ``medium``
+    at lateral distances ``x`` (m, > 0) and frame times ``t`` (s; 0 at and before the push start):
+    the velocity of :func:`simulate_medium` on a time grid ``oversample`` times finer than the
+    frames, integrated by the trapezoid rule. A line push's field is the same at every depth, so
+    ``depths`` only sets the output's shape (the ``field`` of :func:`tpm_torch.iqsim.simulate_iq`)."""
+    x, t = np.asarray(x, dtype=float), np.asarray(t, dtype=float)
+    frame = float(np.median(np.diff(t)))
+    dt_f = frame / int(oversample)
+    nt = int(math.ceil(float(t.max()) / dt_f)) + 1
+    acq = Acquisition(
+        x=tuple(x),
+        t=tuple(dt_f * np.arange(1, nt + 1)),
+        push_duration=push_duration,
+        push_sigma=push_sigma,
+        density=medium.density,
+    )
+    v = simulate_medium(medium, acq, h=h)[0].numpy()  # [lines, nt]
+    v = np.concatenate([np.zeros((x.size, 1)), v], -1)  # v = 0 at t = 0
+    u = np.concatenate([np.zeros((x.size, 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt_f, -1)], -1)
+    grid = dt_f * np.arange(nt + 1)
+    out = np.stack([np.interp(np.clip(t, 0.0, None), grid, u[j]) for j in range(x.size)], -1)  # [frames, lines]
+    return np.broadcast_to(out[:, None, :], (t.size, np.asarray(depths).size, x.size)).copy()

@@ -16,7 +16,7 @@ attenuation's shift of the centre frequency); complex white noise gives an echo 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,6 +120,7 @@ def simulate_iq(
     n_references: int = 3,
     seed: int = 0,
     field_depth_step: float = 0.5e-3,
+    field: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[IQData, IQTruth]:
     """Synthetic IQ [frames, depth, lines] of a medium pushed at depth ``focus``, and its truth.
 
@@ -148,8 +149,14 @@ def simulate_iq(
         Relative shift of the echoes' centre frequency below f0.
     seed : int
         Seeds the scatterers and the noise.
+    field : callable, optional
+        ``field(x, t, depths)`` -> u [frames, depths, lines]: the displacement of a unit push at lateral
+        distances ``x`` (m), frame times ``t`` (s, 0 before the push) and depth offsets ``depths`` from
+        the push centre (m), in place of the 3D model of ``model`` and ``params`` (which then only
+        label the data): a heterogeneous medium's field, for example
+        (:func:`tpm_torch.heterogeneous.displacement_field`).
     """
-    if acquisition.push_sigma_z is None:
+    if field is None and acquisition.push_sigma_z is None:
         raise ValueError("simulate_iq needs a finite push: acquisition.push_sigma_z (m)")
     if not (0.05 <= bandwidth <= 2.0):
         raise ValueError(f"bandwidth must be a fraction of f0 in [0.05, 2]; got {bandwidth}")
@@ -171,7 +178,13 @@ def simulate_iq(
     # the displacement field at depths around the image, scaled to the peak displacement at the focus
     z_field = np.arange(lo - 3 * sigma_z, hi + 3 * sigma_z + field_depth_step, field_depth_step)
     push = {"push_duration": acquisition.push_duration, "push_sigma": acquisition.push_sigma}
-    u_unit = displacement_field(model, params, x, t, z_field - focus, acquisition.push_sigma_z, **push)
+    if field is None:
+        u_unit = displacement_field(model, params, x, t, z_field - focus, acquisition.push_sigma_z, **push)
+    else:
+        u_unit = np.asarray(field(x, t, z_field - focus), dtype=float)
+        want = (t.size, z_field.size, x.size)
+        if u_unit.shape != want:
+            raise ValueError(f"field must return u [frames, depths, lines] = {list(want)}; got {list(u_unit.shape)}")
     at_focus = _interp2(u_unit, z_field, x, np.full(x.size, focus), x)  # [frames, lines]
     scale = peak_displacement / max(float(np.abs(at_focus).max()), 1e-300)
     u_field = u_unit * scale
