@@ -2,6 +2,7 @@
 
     python benchmarks/maps.py > docs/benchmarks/maps.md
     python benchmarks/maps.py --draws 2 --sections media    # a quick look
+    python benchmarks/maps.py --sections tracked --tracked-draws 3   # more IQ draws (slow)
 
 Media (:mod:`benchmarks.map_media`, simulated by :mod:`tpm_torch.heterogeneous`): uniform 2 kPa /
 0.5 ms; two regions across a flat interface at x = 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms); a cylindrical
@@ -264,7 +265,7 @@ def section_tracked(acq, media, draws: int) -> None:
     from tpm_torch.iqsim import simulate_iq
     from tpm_torch.tracking import track
 
-    print(f"\n## Tracked synthetic IQ at 40 dB ({draws} draws of speckle and noise)\n")
+    print(f"\n## Tracked synthetic IQ at 40 dB ({draws} draw{'s' if draws != 1 else ''} of speckle and noise)\n")
     print(
         "The media's displacement (`tpm_torch.heterogeneous.displacement_field`, a line push) imaged as IQ "
         "(`simulate_iq(field=...)`: 7.6 MHz, 60 % bandwidth, 8 um peak, depths 19-21 mm around a 20 mm focus, "
@@ -409,6 +410,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--draws", type=int, default=10)
     ap.add_argument("--window", type=float, default=None, help="window width, m (default: the library's)")
+    ap.add_argument("--tracked-draws", type=int, default=1, help="IQ draws per medium (each ~5-10 min on 2 cores)")
     ap.add_argument(
         "--sections",
         nargs="+",
@@ -435,7 +437,7 @@ def main() -> None:
     if "windows" in args.sections:
         section_windows(acq, media, vs, max(2, args.draws // 3))
     if "tracked" in args.sections:
-        section_tracked(acq, media, max(1, args.draws // 3))
+        section_tracked(acq, media, args.tracked_draws)
     if "speed" in args.sections:
         section_speed(acq, vs, window)
     if "solver" in args.sections:
