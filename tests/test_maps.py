@@ -161,3 +161,21 @@ def test_cli_map_of_tracked_iq_by_depth_strips(tmp_path, capsys):
     d = json.loads(capsys.readouterr().out)
     assert d["z"] == pytest.approx([0.0195, 0.0205]) and len(d["valid"]) == 2
     assert png.stat().st_size > 10_000
+
+
+def test_without_a_checkpoint_the_map_refines_from_the_grid(line, monkeypatch):
+    from tpm_torch.prior import LearnedPrior
+
+    monkeypatch.setattr(LearnedPrior, "available", classmethod(lambda cls, model: False))
+    m = local_map(line, window=8e-3, step=4e-3)
+    assert m.method == "refined" and m.prior == {} and m.valid.all()
+    np.testing.assert_allclose(m.params["G0"], G0, rtol=5e-3)
+    with pytest.raises(ValueError, match="a prior-only map needs one"):
+        local_map(line, prior_only=True)
+
+
+def test_cli_map_refuses_an_output_it_cannot_write_before_any_work(line, tmp_path, capsys):
+    f = tmp_path / "v.npz"
+    tpm.save(f, line)
+    assert main(["map", str(f), "--out", str(tmp_path / "map.txt")]) == 2
+    assert "--out writes .npz" in capsys.readouterr().err and not (tmp_path / "map.txt").exists()

@@ -40,6 +40,7 @@ import torch
 from torch import Tensor
 
 from .acquisition import Acquisition, positive
+from .iqsim import frames_displacement
 
 __all__ = [
     "Region",
@@ -445,8 +446,5 @@ def displacement_field(
         density=medium.density,
     )
     v = simulate_medium(medium, acq, h=h)[0].numpy()  # [lines, nt]
-    v = np.concatenate([np.zeros((x.size, 1)), v], -1)  # v = 0 at t = 0
-    u = np.concatenate([np.zeros((x.size, 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt_f, -1)], -1)
-    grid = dt_f * np.arange(nt + 1)
-    out = np.stack([np.interp(np.clip(t, 0.0, None), grid, u[j]) for j in range(x.size)], -1)  # [frames, lines]
+    out = frames_displacement(np.concatenate([np.zeros((x.size, 1)), v], -1), dt_f, t)  # v = 0 at t = 0
     return np.broadcast_to(out[:, None, :], (t.size, np.asarray(depths).size, x.size)).copy()

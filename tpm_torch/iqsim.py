@@ -26,7 +26,7 @@ from .acquisition import Acquisition
 from .forward import simulate
 from .tracking import IQData
 
-__all__ = ["IQTruth", "displacement_field", "simulate_iq"]
+__all__ = ["IQTruth", "displacement_field", "frames_displacement", "simulate_iq"]
 
 
 @dataclass
@@ -92,13 +92,20 @@ def displacement_field(
             max_wave_speed=10.0,
             **push,
         )
-        v = simulate(model, p, acq, dims=3)[0].numpy()  # [lines, nt]
-        u = np.concatenate([np.zeros((x.size, 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt_f, -1)], -1)
-        pos = np.clip(t / dt_f, 0.0, nt - 1.000001)  # the fine grid starts at t = 0 (u = 0 before)
-        i0 = np.floor(pos).astype(int)
-        w = pos - i0
-        out[:, j] = (u[:, i0] * (1 - w) + u[:, i0 + 1] * w).T
+        out[:, j] = frames_displacement(simulate(model, p, acq, dims=3)[0].numpy(), dt_f, t)
     return out
+
+
+def frames_displacement(v: np.ndarray, dt_f: float, t: np.ndarray) -> np.ndarray:
+    """u [frames, lines] at frame times ``t`` (s) from velocity v [lines, n] sampled every ``dt_f``
+    from t = 0: the trapezoid rule on the fine grid, then linear interpolation (u = 0 at and
+    before t = 0)."""
+    n = v.shape[-1]
+    u = np.concatenate([np.zeros((v.shape[0], 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt_f, -1)], -1)
+    pos = np.clip(t / dt_f, 0.0, n - 1.000001)
+    i0 = np.floor(pos).astype(int)
+    w = pos - i0
+    return (u[:, i0] * (1 - w) + u[:, i0 + 1] * w).T
 
 
 def simulate_iq(

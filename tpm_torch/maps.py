@@ -39,7 +39,7 @@ import torch
 from .acquisition import Acquisition, positive
 from .fitting import FitOptions, fit_batch
 from .io import SWEData
-from .peaks import fk_spectrum
+from .peaks import fk_spectrum, refined_argmax
 from .rheology import get_model
 
 __all__ = ["MapOptions", "MapResult", "local_map", "phase_velocity_map", "window_starts", "window_ranges"]
@@ -292,8 +292,8 @@ def local_map(
     est = {n: np.full(B, np.nan) for n in names}
     std = {n: np.full(B, np.nan) for n in names}
     objective = np.full(B, np.nan)
-    if mo.prior_only or prior is None:
-        if prior is None and mo.prior_only:
+    if mo.prior_only:
+        if prior is None:
             raise ValueError(f"no learned prior for model {rheo.name!r}: a prior-only map needs one")
         for n in names:
             est[n], std[n] = prior["params"][n].copy(), prior["std"][n].copy()
@@ -407,6 +407,7 @@ def _starts(prior: dict | None, names: Sequence[str], nz: int, nw: int) -> list[
     if prior is None or not prior["valid"].any():
         return None
     valid = prior["valid"].reshape(nz, nw)
+    any_z, any_w = np.nonzero(valid)
     out = []
     for iz in range(nz):
         cols = np.flatnonzero(valid[iz])
@@ -414,7 +415,6 @@ def _starts(prior: dict | None, names: Sequence[str], nz: int, nw: int) -> list[
             if cols.size:
                 src = iz * nw + int(cols[np.argmin(np.abs(cols - iw))])
             else:
-                any_z, any_w = np.nonzero(valid)
                 j = int(np.argmin(np.abs(any_w - iw) + 1e-3 * np.abs(any_z - iz)))
                 src = int(any_z[j]) * nw + int(any_w[j])
             out.append({n: float(prior["params"][n][src]) for n in names})
@@ -446,12 +446,7 @@ def phase_velocity_map(
     wins = np.stack([v_all[:, s : s + n] for s in starts], 1)  # [nz, nw, n, nt]
     f, k, mag = fk_spectrum(torch.from_numpy(np.ascontiguousarray(wins)), acq)
     j = int(np.argmin(np.abs(f.numpy() - frequency)))
-    prof = mag[..., 1:, j].numpy()  # k > 0
-    i = np.clip(prof.argmax(-1), 1, prof.shape[-1] - 2)
-    a, b, c_ = (np.take_along_axis(prof, (i + d)[..., None], -1)[..., 0] for d in (-1, 0, 1))
-    den = a - 2 * b + c_
-    shift = np.where(den != 0, 0.5 * (a - c_) / np.where(den != 0, den, 1), 0.0)
-    k_peak = (i + 1 + np.clip(shift, -0.5, 0.5)) * float(k[1] - k[0])
+    k_peak = refined_argmax(mag[..., j], lo=1).numpy() * float(k[1] - k[0])  # over k > 0
     speed = 2 * math.pi * float(f[j]) / k_peak
     out = {"x": np.array([data.x[s : s + n].mean() for s in starts]), "c": speed, "G": density * speed**2}
     if np.asarray(data.v).ndim == 2:

@@ -295,13 +295,6 @@ def fit_report(
     return path
 
 
-_MAP_UNITS = {"G0": (1e-3, "kPa"), "tau": (1e3, "ms")}
-
-
-def _map_scale(name: str) -> tuple[float, str]:
-    return _MAP_UNITS.get(name, (1.0, ""))
-
-
 def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = None, truth: Mapping | None = None):
     """The figure of a local map (:class:`tpm_torch.maps.MapResult`).
 
@@ -319,12 +312,13 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
     from matplotlib.patches import Rectangle
 
     names = list(result.params)
+    units = get_model(result.model).units
     x_mm = np.asarray(result.x) * 1e3
     valid = np.asarray(result.valid)
     if result.z is None:
         fig, axes = plt.subplots(len(names), 1, figsize=(6.5, 2.6 * len(names)), sharex=True, squeeze=False)
         for ax, n in zip(axes[:, 0], names):
-            scale, unit = _map_scale(n)
+            scale, unit = _DISPLAY.get(units[n], (1.0, units[n]))
             y, e = np.asarray(result.params[n]) * scale, np.asarray(result.std[n]) * scale
             if truth is not None and n in truth:
                 ax.plot(x_mm, np.asarray(truth[n]) * scale, "k-", lw=1, drawstyle="steps-mid", label="truth")
@@ -357,7 +351,7 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
         dz = (z_mm[1] - z_mm[0]) if z_mm.size > 1 else 1.0
         extent = (x_mm[0] - dx / 2, x_mm[-1] + dx / 2, z_mm[-1] + dz / 2, z_mm[0] - dz / 2)
         for ax, n in zip(axes, names):
-            scale, unit = _map_scale(n)
+            scale, unit = _DISPLAY.get(units[n], (1.0, units[n]))
             img = np.ma.masked_where(~valid, np.asarray(result.params[n]) * scale)
             ax.set_facecolor("0.85")
             im = ax.imshow(img, extent=extent, aspect="auto", cmap="viridis", interpolation="nearest")

@@ -226,6 +226,11 @@ def _parse_params(items: Sequence[str], what: str = "--param") -> dict[str, floa
     return out
 
 
+def with_args(args: argparse.Namespace, **changes) -> argparse.Namespace:
+    """A copy of the parsed arguments with some of them changed (one file, one depth strip)."""
+    return argparse.Namespace(**{**vars(args), **changes})
+
+
 def _load_all(args) -> list:
     from ..io import load
 
@@ -274,7 +279,7 @@ def _load_each(args) -> tuple[list, list[tuple[str, str]]]:
     one reported on stderr by name (one line in all when none could be read)."""
     good, names, failed = [], [], []
     for f in args.files:
-        one = argparse.Namespace(**{**vars(args), "files": [f]})
+        one = with_args(args, files=[f])
         try:
             d = _load_all(one)[0]
             d.check_signal()

@@ -6,7 +6,17 @@ import json
 
 import numpy as np
 
-from .common import EXIT_OK, CLIError, _add_data, _add_push, _load_all, _positive_float, _push_kwargs, check_outputs
+from .common import (
+    EXIT_OK,
+    CLIError,
+    _add_data,
+    _add_push,
+    _load_all,
+    _positive_float,
+    _push_kwargs,
+    check_outputs,
+    with_args,
+)
 from .track import add_tracking_args, tracked
 
 
@@ -59,12 +69,12 @@ def _volume(args):
     if not args.from_iq:
         if args.depths:
             raise CLIError("--depths tracks depth strips of beamformed IQ: give it with --iq")
-        data = _load_all(argparse_ns(args, files=[args.file]))[0]
+        data = _load_all(with_args(args, files=[args.file]))[0]
         return data, None
     strips = _depth_strips(args.depths) if args.depths else [None]
     lines, iq = [], None
     for s in strips:
-        one = argparse_ns(args, depth=s if s is not None else args.depth)
+        one = with_args(args, depth=s if s is not None else args.depth)
         d, iq = tracked(one, args.file, args.push_duration)
         lines.append(d)
     bmode = {"image": iq.bmode(), "z": np.asarray(iq.z), "x": np.asarray(iq.x)}
@@ -75,16 +85,12 @@ def _volume(args):
     return SWEData(np.stack([d.v for d in lines]), lines[0].x, lines[0].t, meta), bmode
 
 
-def argparse_ns(args, **changes):
-    import argparse
-
-    return argparse.Namespace(**{**vars(args), **changes})
-
-
 def cmd_map(args) -> int:
     from ..maps import MapOptions, local_map
 
     check_outputs(args, args.out, args.plot)
+    if args.out and not str(args.out).endswith(".npz"):
+        raise CLIError(f"--out writes .npz; got {args.out}")
     data, bmode = _volume(args)
     if data.v.ndim == 3 and "z" not in data.meta:
         raise CLIError(
@@ -116,8 +122,6 @@ def _save_map(path: str, result) -> None:
         arrays[n], arrays[f"{n}_std"] = result.params[n], result.std[n]
     reasons = result.reason if result.z is not None else [result.reason]
     arrays["reason"] = np.array([[r or "" for r in row] for row in reasons], dtype=str)
-    if not str(path).endswith(".npz"):
-        raise CLIError(f"--out writes .npz; got {path}")
     np.savez(path, **arrays)
 
 
