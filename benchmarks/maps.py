@@ -15,7 +15,6 @@ window is the medium at its centre.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import resource
 import sys
@@ -31,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from map_media import fields  # noqa: E402
 
 import tpm_torch as tpm  # noqa: E402
-from tpm_torch.heterogeneous import Medium, _solve, simulate_medium, solver_grid  # noqa: E402
+from tpm_torch.heterogeneous import Medium, interface_coefficients, simulate_medium, solver_grid  # noqa: E402
 from tpm_torch.maps import local_map, phase_velocity_map  # noqa: E402
 
 INTERFACE = 12e-3
@@ -384,21 +383,14 @@ def section_solver(facts: dict) -> None:
     )
     print("| h | f | R closed form | R solver | rel. error | T closed form | T solver | rel. error |")
     print("|---|---|---|---|---|---|---|---|")
-    xi, dd = INTERFACE, 2e-3
-    acq1 = tpm.Acquisition.from_grid(xi - dd, dd, 4, 0.0, 0.05e-3, 800, push_sigma=0.5e-3)
     near, far = (2000.0, 0.5e-3), (6000.0, 0.3e-3)
-    hom, het = Medium.uniform(*near), Medium.two_regions(xi, near, far)
+    freqs = (100.0, 200.0, 400.0)
     for h in (0.25e-3, 0.125e-3):
-        g = dataclasses.replace(solver_grid(acq1, [hom, het], h=h, behind=60e-3, margin=100e-3), ny=4)
-        v = _solve([hom, het], acq1, g, torch.float64, None, plane=True).numpy()
-        for f0 in (100.0, 200.0, 400.0):
+        got = interface_coefficients(near, far, freqs, h=h, interface=INTERFACE)
+        for f0, r, t in zip(freqs, got["R"], got["T"]):
             w = 2 * np.pi * f0
-            V = (v * np.exp(-1j * w * np.asarray(acq1.t))).sum(-1)
             z1, z2 = (np.sqrt(1000 * a * (1 + 1j * w * b)) for a, b in (near, far))
-            k1, k2 = (w * np.sqrt(1000 / (a * (1 + 1j * w * b))) for a, b in (near, far))
             rc, tc = (z1 - z2) / (z1 + z2), 2 * z1 / (z1 + z2)
-            r = (V[1, 0] - V[0, 0]) / V[0, 0] * np.exp(2j * k1 * dd)
-            t = V[1, 2] / V[0, 0] * np.exp(1j * (k1 + k2) * dd)
             print(
                 f"| {h * 1e3:.3g} mm | {f0:.0f} Hz | {rc:.4f} | {r:.4f} | {abs(r - rc) / abs(rc):.1e} | {tc:.4f} | "
                 f"{t:.4f} | {abs(t - tc) / abs(tc):.1e} |"

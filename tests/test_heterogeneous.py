@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
 
 from tpm_torch import Acquisition, simulate, twin_peaks
-from tpm_torch.heterogeneous import Medium, Region, _solve, default_step, simulate_medium, solver_grid
+from tpm_torch.heterogeneous import Medium, Region, default_step, interface_coefficients, simulate_medium, solver_grid
 
 PAPER_F, PAPER_K = (100.0, 500.0), (500.0, 1500.0)
 
@@ -50,22 +48,14 @@ def test_a_stiffer_medium_is_told_apart():
 def test_plane_wave_reflection_and_transmission_at_a_flat_interface():
     # a plane wave (a push uniform in y) normally incident on 2 -> 6 kPa at x = 12 mm; at one
     # frequency R = (Z1 - Z2) / (Z1 + Z2) and T = 2 Z1 / (Z1 + Z2), Z = sqrt(rho G*)
-    xi, d = 12e-3, 2e-3
-    acq = Acquisition.from_grid(xi - d, d, 4, 0.0, 0.05e-3, 800, push_sigma=0.5e-3)
     near, far = (2000.0, 0.5e-3), (6000.0, 0.3e-3)
-    hom, het = Medium.uniform(*near), Medium.two_regions(xi, near, far)
-    g = dataclasses.replace(solver_grid(acq, [hom, het], h=0.25e-3, behind=60e-3, margin=100e-3), ny=4)
-    v = _solve([hom, het], acq, g, torch.float64, None, plane=True).numpy()
-    assert np.abs(v[:, :, -50:]).max() < 1e-6 * np.abs(v).max()  # the record holds the whole pulse
+    got = interface_coefficients(near, far, [200.0])
+    assert got["tail"] < 1e-6  # the record holds the whole pulse
     w = 2 * np.pi * 200.0
-    V = (v * np.exp(-1j * w * np.asarray(acq.t))).sum(-1)
     z1, z2 = (np.sqrt(1000 * g0 * (1 + 1j * w * tau)) for g0, tau in (near, far))
-    k1, k2 = (w * np.sqrt(1000 / (g0 * (1 + 1j * w * tau))) for g0, tau in (near, far))
     r_closed, t_closed = (z1 - z2) / (z1 + z2), 2 * z1 / (z1 + z2)
-    r = (V[1, 0] - V[0, 0]) / V[0, 0] * np.exp(2j * k1 * d)
-    t = V[1, 2] / V[0, 0] * np.exp(1j * (k1 + k2) * d)
-    assert abs(r - r_closed) / abs(r_closed) < 1e-2
-    assert abs(t - t_closed) / abs(t_closed) < 2e-3
+    assert abs(got["R"][0] - r_closed) / abs(r_closed) < 1e-2
+    assert abs(got["T"][0] - t_closed) / abs(t_closed) < 2e-3
 
 
 def test_a_batch_of_media_equals_single_runs():

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -50,6 +50,7 @@ __all__ = [
     "solver_grid",
     "simulate_medium",
     "displacement_field",
+    "interface_coefficients",
 ]
 
 _C1, _C2 = 9.0 / 8.0, -1.0 / 24.0  # fourth-order staggered first difference
@@ -448,3 +449,33 @@ def displacement_field(
     v = simulate_medium(medium, acq, h=h)[0].numpy()  # [lines, nt]
     out = frames_displacement(np.concatenate([np.zeros((x.size, 1)), v], -1), dt_f, t)  # v = 0 at t = 0
     return np.broadcast_to(out[:, None, :], (t.size, np.asarray(depths).size, x.size)).copy()
+
+
+def interface_coefficients(
+    near: tuple[float, float],
+    far: tuple[float, float],
+    frequencies: Sequence[float],
+    *,
+    h: float = 0.25e-3,
+    interface: float = 12e-3,
+    offset: float = 2e-3,
+    density: float = 1000.0,
+) -> dict[str, np.ndarray | float]:
+    """The solver's reflection and transmission of a plane wave at a flat interface, at each of
+    ``frequencies`` (Hz): a push uniform in y, media (G0 Pa, tau s) ``near`` before ``interface``
+    (m) and ``far`` beyond it, against a run in the near medium alone. R is the displacement ratio
+    of the reflected to the incident wave at the interface, T that of the transmitted one, both
+    read ``offset`` (m) either side and carried to the interface with the media's complex
+    wavenumbers. Returns ``{"R", "T"}`` (complex, one per frequency) and ``"tail"``: the largest
+    |v| of the record's last 50 samples over its peak (the transforms need the whole pulse)."""
+    acq = Acquisition.from_grid(interface - offset, offset, 4, 0.0, 0.05e-3, 800, push_sigma=0.5e-3, density=density)
+    hom = Medium.uniform(*near, density=density)
+    het = Medium.two_regions(interface, near, far, density=density)
+    g = replace(solver_grid(acq, [hom, het], h=h, behind=60e-3, margin=100e-3), ny=_PAD + 1)
+    v = _solve([hom, het], acq, g, torch.float64, None, plane=True).numpy()
+    w = 2 * np.pi * np.asarray(frequencies, dtype=float)
+    V = np.einsum("mjt,ft->fmj", v, np.exp(-1j * w[:, None] * np.asarray(acq.t)))  # [nf, 2 media, 4 lines]
+    k1, k2 = (w * np.sqrt(density / (g0 * (1 + 1j * w * tau))) for g0, tau in (near, far))
+    r = (V[:, 1, 0] - V[:, 0, 0]) / V[:, 0, 0] * np.exp(2j * k1 * offset)
+    t = V[:, 1, 2] / V[:, 0, 0] * np.exp(1j * (k1 + k2) * offset)
+    return {"R": r, "T": t, "tail": float(np.abs(v[:, :, -50:]).max() / np.abs(v).max())}
