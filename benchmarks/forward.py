@@ -297,7 +297,7 @@ def main() -> None:
 
 def fft_lengths(repeats: int, dev) -> dict[int, float]:
     """Seconds per output sample of torch.fft.irfft at 5-smooth lengths near the paper grid's
-    frequency-route length (the multiples of 16 that ``_frequency_length`` picks and the others)."""
+    frequency-route length (the multiples of 16 that ``forward.frequency.frequency_length`` picks and the others)."""
     out = {}
     for n in (375, 384, 400, 432, 450, 480, 500, 512):
         spec = torch.randn(3, 330, n // 2 + 1, dtype=torch.complex64, device=dev)

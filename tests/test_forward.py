@@ -435,7 +435,7 @@ def test_frequency_route_period_converged(paper_acq, window, monkeypatch):
     """The frequency route's period (2.5 t_end, wrap-around damped to 1e-4) against 6 t_end with
     1e-8: random samples of every non-Kelvin-Voigt model, peaks within 2e-8 in eq. 23 terms (largest
     1.2e-8, one spring-pot line) and v within 5e-4 of max |v| (a period of 2 t_end gives 6.6e-3)."""
-    from tpm_torch import forward
+    from tpm_torch.forward import frequency
 
     acq = paper_acq
     if window == "delayed":
@@ -465,7 +465,7 @@ def test_frequency_route_period_converged(paper_acq, window, monkeypatch):
         p = {k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}
         pk, v = run(model, p)
         with monkeypatch.context() as m:
-            m.setattr(forward, "_REFERENCE_PERIOD", (6.0, 1e8))
+            m.setattr(frequency, "REFERENCE_PERIOD", (6.0, 1e8))
             pk_long, v_long = run(model, p)
         e23 = objective(pk_long, pk, squared=True)
         dv = (v - v_long).abs().amax((-2, -1)) / v_long.abs().amax((-2, -1))
@@ -772,10 +772,11 @@ def test_batched_fused_peak_gradients_match_finite_differences(dims, t0, nt):
     product-and-sum form of small chunks and the slice form of large ones), row by row, against
     central differences of the forward (float64, relative step 1e-6)."""
     from tpm_torch.forward import get_simulator
+    from tpm_torch.forward.modal import time_chunk
 
     acq = Acquisition.from_grid(0.25e-3, 0.25e-3, 120, t0, 1e-4, nt, push_sigma_z=5e-3)
     sim = get_simulator(acq, "kv", dims, "auto", torch.float64)
-    n = sim._time_chunk() + 3  # a full chunk, then one of 3 rows
+    n = time_chunk(sim.kappa.numel(), sim.blocks) + 3  # a full chunk, then one of 3 rows
     rng = np.random.default_rng(3)
     g0 = torch.tensor(np.exp(rng.uniform(np.log(1e3), np.log(8e3), n)), dtype=torch.float64)
     tau = torch.tensor(np.exp(rng.uniform(np.log(1e-4), np.log(1e-3), n)), dtype=torch.float64)

@@ -41,7 +41,7 @@ Two temporal routes share K:
   dS/db = (t C - S) / (2 b) (b = q^2; a power series where |b| t^2 < 1), evaluated on the values
   the forward pass made, so the backward pass costs a few elementwise passes. Through the fused
   twin peaks, the gradient of each factor of the modal response is a contraction of the lines'
-  adjoint with the other factor (:class:`_KVLines`), so the modal response is never kept.
+  adjoint with the other factor (:class:`fused.KVLines`), so the modal response is never kept.
 * ``method="frequency"`` (any model): M(kappa, omega) = (1 - e^{-i omega T}) / (G*(omega) kappa^2 / rho
   - omega^2) on a periodic frequency grid evaluated at omega - i eta (period P >= 2.5 t_max with the
   closed-form reference, 3 t_max without; eta set so wrap-around is damped by 1e-4, 1e-5), inverse
@@ -54,75 +54,30 @@ Two temporal routes share K:
   The reference is held constant in the gradient (m depends on where it sits only through the
   truncation of the Fourier series): on the paper grid the gradients of spring-pot twin peaks agree
   with central differences of the forward to 7e-4 relative.
+
+Modules: :mod:`.quadrature` (kappa nodes, radial kernel), :mod:`.endpoint` (the 2D endpoint series
+and the modal moments), :mod:`.kelvin_voigt` (the closed-form time route), :mod:`.frequency` (the
+frequency route of any model, functions of a frozen plan), :mod:`.modal` (the layouts of m),
+:mod:`.fused` (the twin peaks from m and their adjoint) and :mod:`.simulator` (the module that holds
+an acquisition's buffers, the cache of simulators, :func:`simulate`).
 """
 
 from __future__ import annotations
 
-from .endpoint import _ENDPOINT_RATIO as _ENDPOINT_RATIO
-from .endpoint import _MIDPOINT_BERNOULLI as _MIDPOINT_BERNOULLI
-from .endpoint import (
-    ENDPOINT_TERMS,
-    endpoint_correction,
-    endpoint_series,
-    kv_moments,
-    push_integrals,
-)
-from .endpoint import _kv_moment_table as _kv_moment_table
-from .endpoint import endpoint_weights as endpoint_weights
-from .kelvin_voigt import _DSDB_COEFS as _DSDB_COEFS
-from .kelvin_voigt import _MERGE_PARTS as _MERGE_PARTS
-from .kelvin_voigt import _SERIES_LIMIT as _SERIES_LIMIT
-from .kelvin_voigt import _SINC_COEFS as _SINC_COEFS
-from .kelvin_voigt import _SMALL_BATCH as _SMALL_BATCH
-from .kelvin_voigt import _TINY_ROOT as _TINY_ROOT
-from .kelvin_voigt import TimeBlocks as TimeBlocks
-from .kelvin_voigt import _block_starts as _block_starts
-from .kelvin_voigt import _block_terms as _block_terms
-from .kelvin_voigt import _factor_times as _factor_times
-from .kelvin_voigt import _flush_ as _flush_
-from .kelvin_voigt import _kv_factor_series as _kv_factor_series
-from .kelvin_voigt import _KVModalFactors as _KVModalFactors
-from .kelvin_voigt import _needs_grad as _needs_grad
-from .kelvin_voigt import _pair_sensitivities as _pair_sensitivities
-from .kelvin_voigt import _power_series as _power_series
-from .kelvin_voigt import _series as _series
-from .kelvin_voigt import _series_starts as _series_starts
-from .kelvin_voigt import _to_sample_times as _to_sample_times
+from .endpoint import ENDPOINT_TERMS, endpoint_correction, endpoint_series, endpoint_weights, kv_moments, push_integrals
+from .frequency import FrequencyPlan
 from .kelvin_voigt import (
+    TimeBlocks,
     damped_pair,
     kv_impulse_response,
+    kv_modal_blocks,
+    kv_modal_factors,
     kv_modal_velocity,
     time_blocks,
 )
-from .kelvin_voigt import kv_modal_blocks as kv_modal_blocks
-from .kelvin_voigt import kv_modal_factors as kv_modal_factors
-from .quadrature import _IMAGE_SAFETY as _IMAGE_SAFETY
-from .quadrature import _SPECTRUM_CUTOFF as _SPECTRUM_CUTOFF
-from .quadrature import MAX_MODAL_ELEMENTS as MAX_MODAL_ELEMENTS
-from .quadrature import (
-    Quadrature,
-    radial_kernel,
-    wavenumber_grid,
-)
-from .quadrature import _check_dims as _check_dims
-from .quadrature import gl_nodes as gl_nodes
-from .simulator import _CHUNK_ELEMENTS as _CHUNK_ELEMENTS
-from .simulator import _FREQ_CHUNK_ELEMENTS as _FREQ_CHUNK_ELEMENTS
-from .simulator import _MOMENT_PERIOD as _MOMENT_PERIOD
-from .simulator import _PLAIN_PERIOD as _PLAIN_PERIOD
-from .simulator import _REFERENCE_PERIOD as _REFERENCE_PERIOD
-from .simulator import _SIMULATORS as _SIMULATORS
-from .simulator import ModalParts as ModalParts
-from .simulator import (
-    Simulator,
-    simulate,
-)
-from .simulator import _frequency_length as _frequency_length
-from .simulator import _FrequencyCorrection as _FrequencyCorrection
-from .simulator import _KVLines as _KVLines
-from .simulator import _model_key as _model_key
-from .simulator import _resolve_method as _resolve_method
-from .simulator import get_simulator as get_simulator
+from .modal import ModalParts
+from .quadrature import MAX_MODAL_ELEMENTS, Quadrature, gl_nodes, radial_kernel, wavenumber_grid
+from .simulator import Simulator, get_simulator, simulate
 
 __all__ = [
     "Quadrature",
@@ -139,4 +94,13 @@ __all__ = [
     "time_blocks",
     "Simulator",
     "simulate",
+    "get_simulator",
+    "endpoint_weights",
+    "kv_modal_blocks",
+    "kv_modal_factors",
+    "gl_nodes",
+    "TimeBlocks",
+    "ModalParts",
+    "FrequencyPlan",
+    "MAX_MODAL_ELEMENTS",
 ]

@@ -1,154 +1,35 @@
-"""The frequency route, the fused twin peaks, the :class:`Simulator` module and :func:`simulate`."""
+"""The :class:`Simulator` module (an acquisition's buffers and the routes that use them), the cache of
+simulators (:func:`get_simulator`) and :func:`simulate`."""
 
 from __future__ import annotations
 
 import math
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.autograd.function import once_differentiable
 
 from .._batching import in_chunks
-from ..acquisition import Acquisition, next_fast_len
+from ..acquisition import Acquisition
 from ..peaks import CrossPlan, TwinPeaks, cross_plan
 from ..rheology import KelvinVoigt, RheologyModel, get_model
 from .endpoint import ENDPOINT_TERMS, endpoint_series, endpoint_weights, kv_moments, push_integrals
-from .kelvin_voigt import (
-    _SMALL_BATCH,
-    TimeBlocks,
-    _needs_grad,
-    _to_sample_times,
-    kv_modal_blocks,
-    kv_modal_factors,
-    kv_modal_velocity,
-    time_blocks,
+from .frequency import (
+    MOMENT_PERIOD,
+    FrequencyCorrection,
+    FrequencyPlan,
+    SpectrumCoefficients,
+    correction_samples,
+    damped_grid,
+    frequency_grid,
+    plain_samples,
 )
+from .fused import AdjointOperators, CrossOperators, KVLines, KVLinesPlan, adjoint_operators, cross_lines
+from .kelvin_voigt import _needs_grad, kv_modal_blocks, kv_modal_factors, kv_modal_velocity, time_blocks
+from .modal import ModalParts, time_chunk, time_parts
 from .quadrature import Quadrature, radial_kernel, wavenumber_grid
-
-_CHUNK_ELEMENTS = 2**19
-
-
-_FREQ_CHUNK_ELEMENTS = 2**18
-
-
-# frequency route: (minimum period / t_end, wrap-around damping) with and without the reference
-_REFERENCE_PERIOD, _PLAIN_PERIOD = (2.5, 1e4), (3.0, 1e5)
-
-
-#: the modal moments' Fourier route: (period / t_end, wrap-around damping); the moments grow like
-#: t^(2c + 1), so the damping is much stronger than the modal route's
-_MOMENT_PERIOD = (3.0, 1e10)
-
-
-class CrossOperators(NamedTuple):
-    """The kernels of the fused twin peaks (:meth:`Simulator.twin_peaks`) for one cross plan:
-    ``h_rows`` K^T diag(wx) Ax on the block axis' right side, ``k_cols`` K^T diag(wx), the temporal
-    DFT at the f bins ``e_rows`` (block axis) and ``e_samples`` (sample axis), the taper along t
-    ``w_t`` and ``n2k`` = 2 Nk."""
-
-    h_rows: Tensor
-    k_cols: Tensor
-    e_rows: Tensor
-    e_samples: Tensor
-    w_t: Tensor
-    n2k: int
-
-
-class AdjointOperators(NamedTuple):
-    """The operators of the fused peaks' backward pass (:meth:`Simulator._kv_lines_grad`): the
-    block rows of the samples at t > 0 ``full``, ``h_t`` [2 Nk, nk], ``e_t`` [n_full, 2 Nf] (zero
-    past a range's last sample), ``k_t`` [nx, nk], the taper at t > 0 ``w_pos`` and ``n2k``."""
-
-    full: Tensor
-    h_t: Tensor
-    e_t: Tensor
-    k_t: Tensor
-    w_pos: Tensor
-    n2k: int
-
-
-class _FrequencyCorrection(torch.autograd.Function):
-    """m [b, nk, nt] of the frequency route (its Fourier correction plus the reference ``ref``) as a
-    function of g = G*/rho at the frequencies [b, nf]; the backward pass is analytic
-    (:meth:`Simulator._correction_grad`): one FFT per mode and a few elementwise passes, instead of
-    the adjoint of every operation of the spectrum, and no intermediate kept for it."""
-
-    @staticmethod
-    def forward(ctx, g: Tensor, cf: Tensor, ref: Tensor, sim: Simulator):
-        ctx.save_for_backward(g.detach())
-        ctx.sim = sim
-        return sim._correction_samples(cf, ref)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_m: Tensor):
-        (g,) = ctx.saved_tensors
-        return ctx.sim._correction_grad(g, grad_m.contiguous()), None, None, None
-
-
-class _KVLines(torch.autograd.Function):
-    """The two lines of :meth:`Simulator.twin_peaks` (time route) as a function of the Kelvin-Voigt
-    factors (:func:`kv_modal_factors`), with an analytic backward pass.
-
-    The lines are linear in m, and m is bilinear in the factors (m[a L + beta] = U[a] C_in[beta] +
-    W[a] S_in[beta]), so the gradient of each factor is a contraction of dL/dm with the other
-    factor of its product. Nothing but the factors is kept for it (not m, nor the broadcast
-    products autograd would keep), and the batch is chunked inside, so a chunk's gradient is
-    written into the whole batch's once instead of added over zeros of its full size.
-    """
-
-    @staticmethod
-    def forward(ctx, u: Tensor, w: Tensor, c_in: Tensor, s_in: Tensor, sim: Simulator, ops: CrossOperators):
-        ctx.save_for_backward(u, w, c_in, s_in)
-        ctx.sim, ctx.ops = sim, ops
-        return sim._time_parts((u, w, c_in, s_in), lambda m: sim._lines(m, ops))
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, g_rows: Tensor, g_cols: Tensor):
-        grads = ctx.sim._kv_lines_grad(ctx.saved_tensors, ctx.ops, g_rows, g_cols)
-        return (*grads, None, None)
-
-
-@dataclass(frozen=True)
-class ModalParts:
-    """The modal velocity m(kappa, t) of a chunk of samples, kept in the layout it is made in.
-
-    Either ``blocks`` (the time route: m on the block axis of ``time_blocks``, [b, n_rows, nk]) or
-    ``samples`` (the frequency route: m on the acquisition samples, [b, nk, nt]). The forward only
-    needs products of m with acquisition-only operators, and each layout is multiplied as it is
-    (no gather or transpose of the full m).
-    """
-
-    time_blocks: TimeBlocks
-    blocks: Tensor | None = None
-    samples: Tensor | None = None
-
-    def right(self, op: Tensor) -> Tensor:
-        """sum_kappa m(t, kappa) op[kappa, c] on the acquisition samples, [b, nt, c]."""
-        if self.blocks is not None:
-            return _to_sample_times(
-                torch.bmm(self.blocks, op.expand(self.blocks.shape[0], *op.shape)), self.time_blocks
-            )
-        return torch.bmm(self.samples.transpose(1, 2), op.expand(self.samples.shape[0], *op.shape))
-
-    def left(self, op_rows: Tensor, op_samples: Tensor) -> Tensor:
-        """sum_t op(r, t) m(t, kappa), [b, r, nk], for an operator given on the block axis
-        (``op_rows`` [r, n_rows]) and on the acquisition samples (``op_samples`` [r, nt])."""
-        if self.blocks is not None:
-            return torch.bmm(op_rows.expand(self.blocks.shape[0], *op_rows.shape), self.blocks)
-        return torch.bmm(op_samples.expand(self.samples.shape[0], *op_samples.shape), self.samples.transpose(1, 2))
-
-    def dense(self) -> Tensor:
-        """m [b, nt, nk] on the acquisition samples."""
-        if self.blocks is not None:
-            return _to_sample_times(self.blocks, self.time_blocks)
-        return self.samples.transpose(1, 2)
 
 
 class Simulator(nn.Module):
@@ -267,31 +148,11 @@ class Simulator(nn.Module):
     # ---------------------------------------------------------------- frequency plan
     def _build_frequency_plan(self, dtype, device) -> None:
         acq = self.acquisition
-        t_end = max(acq.t_max, acq.push_duration)
-        if self.frequency_reference:
-            # only the difference to the closed-form reference goes through the FFT: a period of
-            # 2.5 t_end with wrap-around damped to 1e-4 (rounding amplified by 1e4^(1/1.5) = 464 at
-            # t_end). Against a period of 6 t_end (random spring-pot, Maxwell, fractional KV and
-            # Zener samples; paper grid, 3D push, delayed and finer windows; float64) the peaks stay
-            # within 7e-10 in eq. 23 terms (95th percentile) and v within 2e-4 of max |v|; the FFT
-            # length on the paper grid drops from 450 to 384
-            factor, damping = _REFERENCE_PERIOD
-            # the reference carries the content above the acquisition's Nyquist frequency (it
-            # matches G* there), so the difference needs no finer time step
-            dt_fine = acq.dt / max(1, self.frequency_oversample)
-        else:
-            # the whole response goes through the FFT
-            factor, damping = _PLAIN_PERIOD
-            omega_max = acq.max_wave_speed * float(self.quadrature.kappa[-1])
-            dt_fine = min(acq.dt, math.pi / omega_max, acq.push_duration / 4)
-        # an integer number of fine steps per acquisition step keeps the sampling exact
-        sub = int(math.ceil(acq.dt / dt_fine - 1e-9))
-        dt_fine = acq.dt / sub
-        n = _frequency_length(int(math.ceil(factor * t_end / dt_fine)))
-        period = n * dt_fine
-        eta = math.log(damping) / (period - t_end)
-        omega = 2 * math.pi * np.arange(n // 2 + 1) / period
-        self.freq_n, self.freq_sub, self.freq_period, self.freq_eta = n, sub, period, eta
+        grid, sub = frequency_grid(
+            acq, self.frequency_reference, self.frequency_oversample, float(self.quadrature.kappa[-1])
+        )
+        omega, eta = grid.omega, grid.eta
+        self.freq_n, self.freq_sub, self.freq_period, self.freq_eta = grid.n, sub, grid.period, eta
         cdtype = torch.complex128 if dtype == torch.float64 else torch.complex64
         self.register_buffer("omega_c", torch.tensor(omega - 1j * eta, dtype=cdtype, device=device))
         # sampling the fine grid at the acquisition times; t0 is folded in as a phase shift of the
@@ -301,26 +162,34 @@ class Simulator(nn.Module):
         # the push's spectrum with the phase shift: the numerator of every modal spectrum
         num = (1 - np.exp(-1j * (omega - 1j * eta) * acq.push_duration)) * shift
         self.register_buffer("freq_num", torch.tensor(num, dtype=cdtype, device=device))
-        tt = acq.t_array()
-        self.register_buffer("undo_weight", torch.tensor(np.exp(eta * tt) / dt_fine, dtype=dtype, device=device))
+        undo = np.exp(eta * acq.t_array()) / grid.dt
+        self.register_buffer("undo_weight", torch.tensor(undo, dtype=dtype, device=device))
+
+    def frequency_plan(self) -> FrequencyPlan:
+        """The frequency route's plan on this simulator's current buffers (device and dtype)."""
+        return FrequencyPlan(
+            self.freq_n,
+            self.freq_sub,
+            self.acquisition.nt,
+            self.n_zero,
+            self.omega_c,
+            self.freq_num,
+            self.undo_weight,
+            self.kappa,
+        )
 
     def _build_moment_plan(self, device) -> None:
         """The Fourier grid of the modal moments of models without a closed form (float64)."""
         acq = self.acquisition
-        t_end = max(acq.t_max, acq.push_duration)
-        factor, damping = _MOMENT_PERIOD
-        n = _frequency_length(int(math.ceil(factor * t_end / acq.dt)))
-        period = n * acq.dt
-        eta = math.log(damping) / (period - t_end)
-        omega = 2 * math.pi * np.arange(n // 2 + 1) / period
-        w = omega - 1j * eta
-        self.moment_n = n
+        grid = damped_grid(max(acq.t_max, acq.push_duration), acq.dt, *MOMENT_PERIOD)
+        w = grid.omega - 1j * grid.eta
+        self.moment_n = grid.n
         self.register_buffer("moment_omega", torch.tensor(w, dtype=torch.complex128, device=device))
-        num = (1 - np.exp(-1j * w * acq.push_duration)) * np.exp(1j * omega * acq.t0)
+        num = (1 - np.exp(-1j * w * acq.push_duration)) * np.exp(1j * grid.omega * acq.t0)
         # -num / w^(2c + 2), c = 1 .. K - 1: the factor of (g^c - r^c) in the moments' spectra
         lead = np.stack([-num / w ** (2 * c + 2) for c in range(1, ENDPOINT_TERMS)])
         self.register_buffer("moment_lead", torch.tensor(lead, dtype=torch.complex128, device=device))
-        undo = np.exp(eta * acq.t_array()) / acq.dt
+        undo = np.exp(grid.eta * acq.t_array()) / acq.dt
         self.register_buffer("moment_undo", torch.tensor(undo, dtype=torch.float64, device=device))
 
     # ---------------------------------------------------------------- endpoint correction
@@ -378,10 +247,10 @@ class Simulator(nn.Module):
         setup = self._frequency_setup(params)
         return self._frequency_chunk(setup, 0, setup[0].shape[0]).dense()
 
-    def _frequency_setup(self, params: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, ...]]:
+    def _frequency_setup(self, params: Mapping[str, Tensor]) -> tuple[Tensor, SpectrumCoefficients, tuple[Tensor, ...]]:
         """Per-sample parts of the frequency route with its Kelvin-Voigt reference: g = G*/rho at
         the frequencies [B, nf] (complex, differentiable in the parameters), the spectrum
-        coefficients [8, B, nf] (real and imaginary parts of A, Bq, C, L below; no autograd) and
+        coefficients (:class:`SpectrumCoefficients` of A, Bq, C, L below; no autograd) and
         the reference's modal factors (:func:`kv_modal_factors`).
 
         The correction's spectrum is x (r - g) / ((g x - w^2)(r x - w^2)) = L / P(x) with x = kappa^2,
@@ -398,113 +267,28 @@ class Simulator(nn.Module):
             gd = g.detach()
             r = c2_ref[:, None] * (1 + 1j * w * tau_ref[:, None])  # [B, nf]: the reference's G* / rho
             a, bq, c, lead = gd * r, w2 * (gd + r), (w2 * w2).expand_as(gd), self.freq_num * (r - gd)
-            coefs = torch.stack([t for z in (a, bq, c, lead) for t in (z.real, z.imag)])
+            coefs = SpectrumCoefficients.of(a, bq, c, lead)
         return g, coefs, kv_modal_factors(self.kappa, c2_ref, tau_ref, self.blocks)
 
-    def _frequency_chunk(self, setup: tuple[Tensor, Tensor, tuple[Tensor, ...]], lo: int, size: int) -> ModalParts:
+    def _frequency_chunk(
+        self, setup: tuple[Tensor, SpectrumCoefficients, tuple[Tensor, ...]], lo: int, size: int
+    ) -> ModalParts:
         """m of batch rows lo .. lo + size - 1 from :meth:`_frequency_setup`, as :class:`ModalParts`:
         the Fourier correction on the samples with the closed-form reference added."""
         g, coefs, factors = setup
         ref = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)  # [b, n_rows, nk]
-        cf = coefs.narrow(1, lo, size).transpose(0, 1)  # [size, 8, nf]
+        cf = coefs.narrow(lo, size)
         if _needs_grad(g):
-            m = _FrequencyCorrection.apply(g.narrow(0, lo, size), cf, ref, self)
+            m = FrequencyCorrection.apply(g.narrow(0, lo, size), cf, ref, self.frequency_plan())
         else:
-            m = self._correction_samples(cf, ref)
+            m = correction_samples(self.frequency_plan(), cf, ref)
         return ModalParts(self.blocks, samples=m)
-
-    def _correction_samples(self, cf: Tensor, ref: Tensor) -> Tensor:
-        """m [b, nk, nt] from the spectrum coefficients cf [b, 8, nf] and the reference on the block
-        axis ref [b, n_rows, nk] (no autograd): each inverse FFT's samples go straight into m."""
-        x = (self.kappa * self.kappa)[None, :, None]  # [1, nk, 1]
-        ix = torch.reciprocal(x)
-        size, nf, nk = cf.shape[0], cf.shape[-1], self.kappa.numel()
-        m = cf.new_empty(size, nk, self.acquisition.nt)
-        per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
-        for i in range(0, size, per):
-            ar, ai, br, bi, cr, ci, lr, li = (t[:, None, :] for t in cf[i : i + per].unbind(1))  # [b, 1, nf]
-            # P from separate real and imaginary parts (contiguous, vectorised passes)
-            pr = torch.addcmul(torch.addcmul(-br, ar, x), cr, ix)  # [b, nk, nf]
-            pi = torch.addcmul(torch.addcmul(-bi, ai, x), ci, ix)
-            if pr.dtype == torch.float64:
-                # one complex division: in float64 faster than the real passes below, in float32 not
-                spec = torch.complex(lr, li) / torch.complex(pr, pi)
-            else:
-                inv = torch.reciprocal(torch.addcmul(pr * pr, pi, pi))
-                sr = torch.addcmul(pr * lr, pi, li).mul_(inv)  # L conj(P) / |P|^2
-                si = torch.addcmul(pr * li, pi, lr, value=-1.0).mul_(inv)
-                spec = torch.complex(sr, si)
-            # only the difference to the closed-form reference goes through the FFT; it is smooth
-            # in time, so the truncated Fourier series converges fast
-            fine = torch.fft.irfft(spec, n=self.freq_n, dim=-1)
-            torch.mul(self._fine_samples(fine), self.undo_weight, out=m[i : i + per])
-        m[..., self.blocks.n_zero :].add_(ref.transpose(1, 2))
-        return m
-
-    def _correction_grad(self, g: Tensor, grad_m: Tensor) -> Tensor:
-        """The gradient with respect to g [b, nf] of sum(grad_m * m) for :meth:`_correction_samples`.
-
-        The spectrum S = num / (g x - w^2) - num / (r x - w^2) is holomorphic in g with
-        dS/dg = -num x / (g x - w^2)^2, and the sampled, weighted inverse FFT is real-linear in S,
-        its adjoint a forward FFT: grad_g = sum_k conj(dS/dg) c_f FFT(undo_weight grad_m) with
-        c_f = 2 / n inside the spectrum and 1 / n at its ends (PyTorch's convention for complex
-        gradients, grad = dL/dRe + i dL/dIm).
-        """
-        n, sub, nt = self.freq_n, self.freq_sub, self.acquisition.nt
-        nk, nf = self.kappa.numel(), g.shape[-1]
-        x = (self.kappa * self.kappa)[None, :, None]
-        w2 = self.omega_c * self.omega_c
-        cfac = torch.full((nf,), 2.0 / n, dtype=x.dtype, device=x.device)
-        cfac[0] = 1.0 / n
-        if n % 2 == 0:
-            cfac[-1] = 1.0 / n
-        lead = -(self.freq_num.conj() * cfac)  # [nf]: conj(-num) c_f
-        out = torch.empty_like(g)
-        per = int(_FREQ_CHUNK_ELEMENTS // (nf * nk)) or 1
-        for i in range(0, g.shape[0], per):
-            gw = grad_m[i : i + per] * self.undo_weight  # [b, nk, nt]
-            if sub == 1:
-                gs = torch.fft.rfft(gw, n=n, dim=-1)
-            else:
-                full = gw.new_zeros(*gw.shape[:-1], n)
-                full[..., : nt * sub : sub] = gw
-                gs = torch.fft.rfft(full, dim=-1)
-            gb = g[i : i + per, None, :]
-            # conj(1 / Q1) = Q1 / |Q1|^2 with Q1 = g x - w^2 = qr + i qi
-            qr = torch.addcmul(-w2.real, gb.real, x)
-            qi = torch.addcmul(-w2.imag, gb.imag, x)
-            if qr.dtype == torch.float64:
-                # FFT(grad) / conj(Q1)^2 by one complex division (float64: faster than real passes)
-                cq = torch.complex(qr, qi.neg_())
-                prod = gs.div_(cq.mul_(cq))
-            else:
-                inv = torch.reciprocal(torch.addcmul(qr * qr, qi, qi))
-                cq = torch.complex(qr.mul_(inv), qi.mul_(inv))
-                prod = gs.mul_(cq).mul_(cq)  # FFT(grad) conj(1 / Q1)^2
-            # the sum over kappa with the weight x: one matrix product on the real view
-            red = torch.matmul(x[0, :, 0], torch.view_as_real(prod).reshape(prod.shape[0], nk, 2 * nf))
-            out[i : i + per] = torch.view_as_complex(red.view(-1, nf, 2).contiguous()) * lead
-        return out
-
-    def _fine_samples(self, sig: Tensor) -> Tensor:
-        """The acquisition samples [b, nk, nt] (a strided view) of an inverse FFT on the fine grid."""
-        return sig[..., : self.acquisition.nt * self.freq_sub : self.freq_sub]
 
     def _frequency_plain_parts(self, params: Mapping[str, Tensor]) -> ModalParts:
         """The plain Fourier route (no reference): 1 / (x g - w^2) through the inverse FFT."""
-        acq = self.acquisition
-        w = self.omega_c
         p = {k: v[:, None] for k, v in params.items()}
-        g = self.model.complex_modulus(w, p) / acq.density
-        num = self.freq_num
-        x = (self.kappa * self.kappa).to(w.real.dtype)
-
-        def modal(g_: Tensor) -> Tensor:
-            spec = num / (x[None, :, None] * g_[:, None, :] - (w * w)[None, None, :])
-            return self._fine_samples(torch.fft.irfft(spec, n=self.freq_n, dim=-1)) * self.undo_weight
-
-        per = int(_FREQ_CHUNK_ELEMENTS // (w.numel() * x.numel())) or 1
-        return ModalParts(self.blocks, samples=in_chunks(modal, g.shape[0], per, g))
+        g = self.model.complex_modulus(self.omega_c, p) / self.acquisition.density
+        return ModalParts(self.blocks, samples=plain_samples(self.frequency_plan(), g))
 
     def _kv_reference(self, params: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Kelvin-Voigt oscillator matching G* at the fine grid's Nyquist frequency (per sample)."""
@@ -536,9 +320,10 @@ class Simulator(nn.Module):
         ops = CrossOperators(*self._cross_operators(plan), 2 * plan.n_k)
         if self.method == "time" and _needs_grad(p["G0"], p["tau"]):
             factors = kv_modal_factors(self.kappa, p["G0"] / self.acquisition.density, p["tau"], self.blocks)
-            rows, cols = _KVLines.apply(*factors, self, ops)
+            adjoint = self._adjoint_operators(ops, factors[0].shape[0] * factors[2].shape[0])
+            rows, cols = KVLines.apply(*factors, KVLinesPlan(self.blocks, ops, adjoint))
         else:
-            rows, cols = self._per_chunk(p, lambda m: self._lines(m, ops))
+            rows, cols = self._per_chunk(p, lambda m: cross_lines(m, ops))
         if self.dims == 2:
             rows_e, cols_e = self._endpoint_lines(plan, p)
             rows, cols = rows + rows_e, cols + cols_e
@@ -569,102 +354,10 @@ class Simulator(nn.Module):
         self._cross_cache[key] = (owner, value)
         return value
 
-    def _lines(self, m: ModalParts, ops: CrossOperators) -> tuple[Tensor, Tensor]:
-        """The f(k) lines [b, 2 Nk, nt] and the k(f) lines [b, 2 Nf, nx] of :meth:`twin_peaks` from m."""
-        h_rows, k_cols, e_rows, e_samples, w_t, n2k = (
-            ops.h_rows,
-            ops.k_cols,
-            ops.e_rows,
-            ops.e_samples,
-            ops.w_t,
-            ops.n2k,
-        )
-        # f(k) lines: the spatial DFT at the k bins is folded into the radial kernel
-        rows = m.right(h_rows)[..., :n2k] * w_t[None, :, None]
-        # k(f) lines: the temporal DFT of every mode at the f bins, then the radial sum
-        modal_f = m.left(e_rows, e_samples)  # [b, 2 Nf, nk]
-        cols = torch.bmm(modal_f, k_cols.expand(modal_f.shape[0], *k_cols.shape))  # [b, 2 Nf, nx]
-        return rows.transpose(1, 2), cols
-
-    def _time_chunk(self) -> int:
-        """Batch rows per chunk: about _CHUNK_ELEMENTS elements of m."""
-        return _CHUNK_ELEMENTS // (self.kappa.numel() * self.n_rows)
-
-    def _time_parts(self, factors: tuple[Tensor, ...], fn):
-        """fn(m) over chunks of the batch for the time route, m made chunk by chunk from the
-        factors of the whole batch (:func:`kv_modal_factors`)."""
-        n = factors[0].shape[1]
-
-        def chunk(index: Tensor):
-            lo, size = int(index[0]), index.numel()
-            m = kv_modal_blocks(*(f.narrow(1, lo, size) for f in factors), self.blocks)
-            return fn(ModalParts(self.blocks, blocks=m))
-
-        return in_chunks(chunk, n, self._time_chunk(), torch.arange(n))
-
     def _adjoint_operators(self, ops: CrossOperators, n_full: int) -> AdjointOperators:
-        """The operators of :meth:`_kv_lines_grad` for the kernels ``ops`` (cached with them)."""
-        h_rows, k_cols, e_rows, w_t, n2k = ops.h_rows, ops.k_cols, ops.e_rows, ops.w_t, ops.n2k
-
-        def build():
-            full = torch.as_tensor(self.blocks.full_rows, device=h_rows.device)
-            e_t = e_rows.new_zeros(n_full, e_rows.shape[0])
-            e_t[full] = e_rows.T
-            return AdjointOperators(
-                full, h_rows[:, :n2k].T.contiguous(), e_t, k_cols.T.contiguous(), w_t[self.n_zero :], n2k
-            )
-
-        return self._cached(("adjoint", id(h_rows), n_full), h_rows, build)
-
-    def _kv_lines_grad(
-        self, factors: tuple[Tensor, ...], ops: CrossOperators, g_rows: Tensor, g_cols: Tensor
-    ) -> tuple[Tensor, ...]:
-        """Gradients of sum(g_rows * rows) + sum(g_cols * cols) of :meth:`_lines` with respect
-        to the factors (U, W, C_in, S_in), each in its factor's layout.
-
-        dL/dm comes from the adjoints of the two lines' products, on the full block axis (rows
-        past a range's last sample are zero there); then, with G[a, beta] = dL/dm[a L + beta],
-        dL/dU[a] = sum_beta G[a, beta] C_in[beta], dL/dC_in[beta] = sum_a G[a, beta] U[a], and
-        likewise W and S_in.
-        """
-        u, w, c_in, s_in = factors
-        na, n, nk = u.shape
-        ln = c_in.shape[0]
-        n_zero = self.n_zero
-        adj = self._adjoint_operators(ops, na * ln)
-        full, h_t, e_t, k_t, w_pos, n2k = adj.full, adj.h_t, adj.e_t, adj.k_t, adj.w_pos, adj.n2k
-        out = [torch.empty_like(f) for f in factors]
-        per = max(1, self._time_chunk())
-        for lo in range(0, n, per):
-            b = min(per, n - lo)
-            gr = u.new_zeros(b, na * ln, n2k)
-            gr[:, full] = (g_rows[lo : lo + b, :, n_zero:] * w_pos).transpose(1, 2)
-            gm = torch.bmm(gr, h_t.expand(b, *h_t.shape))  # [b, na L, nk]
-            gmf = torch.bmm(g_cols[lo : lo + b], k_t.expand(b, *k_t.shape))  # [b, 2 Nf, nk]
-            gm.baddbmm_(e_t.expand(b, *e_t.shape), gmf)
-            g4 = gm.view(b, na, ln, nk)
-            cu, cw, cc, cs = (o.narrow(1, lo, b) for o in out)  # [na | L, b, nk] views
-            fu, fw, fc, fs = (f.narrow(1, lo, b) for f in factors)
-            if b <= _SMALL_BATCH:
-                # fewest operations: a product and a sum per factor
-                cu.copy_((g4 * fc.transpose(0, 1)[:, None]).sum(2).transpose(0, 1))
-                cw.copy_((g4 * fs.transpose(0, 1)[:, None]).sum(2).transpose(0, 1))
-                cc.copy_((g4 * fu.transpose(0, 1)[:, :, None]).sum(1).transpose(0, 1))
-                cs.copy_((g4 * fw.transpose(0, 1)[:, :, None]).sum(1).transpose(0, 1))
-                continue
-            # one slice at a time: no temporary of the size of G
-            ga = g4.transpose(0, 1)  # [na, b, L, nk]
-            torch.mul(ga[:, :, 0], fc[0], out=cu)
-            torch.mul(ga[:, :, 0], fs[0], out=cw)
-            for beta in range(1, ln):
-                cu.addcmul_(ga[:, :, beta], fc[beta])
-                cw.addcmul_(ga[:, :, beta], fs[beta])
-            torch.mul(ga[0].transpose(0, 1), fu[0], out=cc)
-            torch.mul(ga[0].transpose(0, 1), fw[0], out=cs)
-            for a in range(1, na):
-                cc.addcmul_(ga[a].transpose(0, 1), fu[a])
-                cs.addcmul_(ga[a].transpose(0, 1), fw[a])
-        return tuple(out)
+        """The operators of the fused peaks' adjoint for the kernels ``ops`` (cached with them)."""
+        build = lambda: adjoint_operators(ops, self.blocks, n_full)  # noqa: E731
+        return self._cached(("adjoint", id(ops.h_rows), n_full), ops.h_rows, build)
 
     def _per_chunk(self, p: Mapping[str, Tensor], fn):
         """fn(m) over chunks of the batch, m the :class:`ModalParts` of each chunk.
@@ -680,12 +373,12 @@ class Simulator(nn.Module):
             return in_chunks(
                 lambda index: fn(self._frequency_chunk(setup, int(index[0]), index.numel())),
                 n,
-                self._time_chunk(),
+                time_chunk(self.kappa.numel(), self.blocks),
                 torch.arange(n),
             )
         # the factors are small: computed for the whole batch, m chunk by chunk
         factors = kv_modal_factors(self.kappa, p["G0"] / self.acquisition.density, p["tau"], self.blocks)
-        return self._time_parts(factors, fn)
+        return time_parts(factors, self.blocks, fn)
 
     def _cross_operators(self, plan: CrossPlan) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Kernels of :meth:`twin_peaks` for one plan, cached on the simulator: K^T diag(wx) Ax
@@ -714,17 +407,6 @@ class Simulator(nn.Module):
                 "raise max_wave_speed",
                 stacklevel=3,
             )
-
-
-def _frequency_length(n: int) -> int:
-    """The frequency route's FFT length: the smallest 5-smooth multiple of 16 >= n.
-
-    Lengths with a large power of two run two to three times faster through the inverse real FFT
-    than other 5-smooth lengths such as 450 = 2 3^2 5^2 (``benchmarks/forward.py`` times both)."""
-    m = next_fast_len(max(16, n))
-    while m % 16:
-        m = next_fast_len(m + 1)
-    return m
 
 
 def _resolve_method(model: RheologyModel, method: str) -> str:
