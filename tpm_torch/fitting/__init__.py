@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 from ..io import SWEData
@@ -125,7 +126,7 @@ def _model_list(model) -> list:
 def _run(problems: list[list[SWEData]], model, opts: FitOptions) -> list[FitResult]:
     """The fit driver, with the push length estimated where it is unknown."""
     if opts.push_sigma_z == "unknown":
-        return fit_unknown_push(problems, model, opts, run)
+        return fit_unknown_push(problems, model, opts)
     return run(problems, model, opts)
 
 
@@ -147,11 +148,9 @@ def _fit_models(problems: list[list[SWEData]], model, opts: FitOptions) -> list[
         acqs = [opts.acquisition(d) for d in datasets]
         n_ind = independent_residuals(cands[0].measured, [(*a.fft_shape, a.nx, a.nt) for a in acqs])
         best, rows = select(cands, n_ind)
-        chosen = cands[best]
-        chosen.candidates = rows
         names = ", ".join(r["model"] for r in rows)
-        chosen.message += f"; selected by BIC on {n_ind:.0f} independent peak residuals among {names}"
-        out.append(chosen)
+        why = f"; selected by BIC on {n_ind:.0f} independent peak residuals among {names}"
+        out.append(replace(cands[best], candidates=rows, message=cands[best].message + why))
     chosen_models = {r.model for r in out}
     for fits, caught in zip(per_model, heard):
         if fits and fits[0].model in chosen_models:

@@ -4,12 +4,14 @@ parameters, else the value), which the polish, the verification and the curvatur
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from ..rheology import RheologyModel
 
-__all__ = ["theta_of_u", "u_of_theta"]
+__all__ = ["theta_of_u", "u_of_theta", "theta_of_params"]
 
 
 def theta_of_u(model: RheologyModel, bounds: dict, u: Tensor) -> Tensor:
@@ -22,3 +24,8 @@ def u_of_theta(model: RheologyModel, bounds: dict, theta: Tensor) -> Tensor:
     """Inverse of :func:`theta_of_u` (clamped inside the bounds)."""
     vals = {p.name: (torch.exp(theta[:, j]) if p.log else theta[:, j]) for j, p in enumerate(model.parameters)}
     return model.to_unconstrained(vals, bounds)
+
+
+def theta_of_params(model: RheologyModel, params: dict) -> list[float]:
+    """A parameter dict (SI floats) -> its search coordinates theta (log of log-scaled parameters)."""
+    return [math.log(params[p.name]) if p.log else params[p.name] for p in model.parameters]

@@ -30,14 +30,16 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 from ..io import SWEData
 from ..rheology import RheologyModel, get_model
+from .coordinates import theta_of_params
 from .options import FitOptions
+from .refine import run
 from .result import FitResult, normal_interval
 from .starts import per_problem_estimate
 
@@ -78,7 +80,7 @@ def _prior_penalty(problems: list[list[SWEData]], mdl: RheologyModel, options: F
 
 
 def _theta(mdl: RheologyModel, params: dict) -> np.ndarray:
-    return np.array([math.log(params[q.name]) if q.log else params[q.name] for q in mdl.parameters])
+    return np.array(theta_of_params(mdl, params))
 
 
 def _cells(result: FitResult, options: FitOptions, problem: list[SWEData]) -> float:
@@ -118,11 +120,9 @@ def _length_spread(logs, score, theta, j, w, log_s, th_s) -> tuple[float, np.nda
     return sd, np.sqrt((w[:, None] * (theta - th_s) ** 2).sum(0))
 
 
-def fit_unknown_push(
-    problems: list[list[SWEData]], model: str | RheologyModel, options: FitOptions, run: Callable
-) -> list[FitResult]:
-    """Fit every problem with the axial push length estimated (see the module docstring); ``run`` is
-    the fit driver for a known length."""
+def fit_unknown_push(problems: list[list[SWEData]], model: str | RheologyModel, options: FitOptions) -> list[FitResult]:
+    """Fit every problem with the axial push length estimated (see the module docstring), by the fit
+    driver :func:`~tpm_torch.fitting.refine.run` at known lengths."""
     t_start = time.perf_counter()
     mdl = get_model(model)
     n_s, n_p = len(SIGMA_Z_GRID), len(problems)
@@ -204,11 +204,15 @@ def fit_unknown_push(
             s_curv = r.std[q.name]
             s_len = spread[k] * (r.params[q.name] if q.log else 1.0)
             std[q.name] = math.sqrt(s_curv**2 + s_len**2) if math.isfinite(s_curv) else math.inf
+        spread_of_length = {}
         if std:
-            r.std = std
-            r.interval95 = normal_interval(mdl, r.params, std)
-            r.uncertainty += "; plus the unknown push length's share (the parameters' change along log sigma_z)"
-        r.push = {
+            spread_of_length = {
+                "std": std,
+                "interval95": normal_interval(mdl, r.params, std),
+                "uncertainty": r.uncertainty
+                + "; plus the unknown push length's share (the parameters' change along log sigma_z)",
+            }
+        push = {
             "sigma_z": starts[i],
             "sigma_z_log_std": log_sd,
             "sigma_z_interval68": [math.exp(log_s - log_sd), math.exp(log_s + log_sd)],
@@ -221,7 +225,13 @@ def fit_unknown_push(
                 "weight": w.tolist(),
             },
         }
-        r.message += f"; push_sigma_z estimated: {starts[i] * 1e3:.3g} mm (x/ {math.exp(log_sd):.2g})"
-        r.time_s = (time.perf_counter() - t_start) / len(problems)
-        out.append(r)
+        out.append(
+            replace(
+                r,
+                **spread_of_length,
+                push=push,
+                message=r.message + f"; push_sigma_z estimated: {starts[i] * 1e3:.3g} mm (x/ {math.exp(log_sd):.2g})",
+                time_s=(time.perf_counter() - t_start) / len(problems),
+            )
+        )
     return out

@@ -28,7 +28,7 @@ from .result import FitResult, normal_interval
 from .starts import starts
 from .uncertainty import CURVATURE_NOTE, curvature_std
 
-__all__ = ["run", "compass", "verify", "assess", "VERIFY_STEP", "POLISH_STEPS"]
+__all__ = ["run", "solve", "Solution", "compass", "verify", "assess", "VERIFY_STEP", "POLISH_STEPS"]
 
 _BOUND_TOL = 1e-4  # sigmoid within this of 0 or 1 counts as "on a bound"
 #: compass steps of the polish, in search coordinates (log-parameters: 0.3 = 30 %)
@@ -208,7 +208,7 @@ def polish(obj: Objective, u: Tensor, f: Tensor, steps: Sequence[float] = POLISH
     return u, f, moves, nfev
 
 
-def refine(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, max_iter: int):
+def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, max_iter: int):
     """L-BFGS again from u for the rows ``rows`` (a mask): its end point is kept where no higher.
 
     Returns (u, f, iterations [B], nfev [B], L-BFGS status of the refined rows or -1 [B]).
@@ -308,12 +308,29 @@ def assess(
     return Assessment(True, "converged", f"converged: verified local minimum (no compass neighbour at {h} is lower)")
 
 
-def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitOptions) -> list[FitResult]:
-    """Fit every problem (a list of datasets sharing parameters) independently, in one batch."""
-    t_start = time.perf_counter()
-    mdl = get_model(model)
+@dataclass(frozen=True)
+class Solution:
+    """The end points of one batched solve, one row per problem: ``u`` [B, P] and the squared
+    objective ``f`` [B], the L-BFGS ``status``, ``nit`` and ``nfev`` [B], the verification, and where
+    each problem started (``x0`` [B, P], ``methods``, ``n_starts``)."""
+
+    objective: Objective
+    choices: list
+    u: Tensor
+    f: Tensor
+    status: Tensor
+    nit: Tensor
+    nfev: Tensor
+    verification: Verification
+    x0: Tensor
+    methods: list[str]
+    n_starts: list[int]
+
+
+def solve(problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions) -> Solution:
+    """Starts, a first L-BFGS stage, the polish, L-BFGS again where needed and the verification,
+    for every problem in one batch."""
     obj, choices = build_objective(problems, mdl, options)
-    bnd = obj.bounds
     n_prob, p = obj.n, len(mdl.parameters)
     u0, methods, used = starts(obj, problems, options)
     n_s = u0.shape[1]
@@ -351,27 +368,88 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
         nit += mv
         nfev += ev
     budget = options.max_iter - first if bool(unfinished.any()) else options.max_iter
-    u, f, it_r, ev_r, st_r = refine(obj, u, f, moved | (unfinished & (options.max_iter > first)), budget)
+    u, f, it_r, ev_r, st_r = resume_lbfgs(obj, u, f, moved | (unfinished & (options.max_iter > first)), budget)
     nit += it_r
     nfev += ev_r
     status = torch.where(st_r >= 0, st_r, status)
     ver = verify(obj, u, f)
-    u, f = ver.u, ver.f
-    nit += ver.moves
-    nfev += ver.nfev
-    std = curvature_std(obj, u) if options.uncertainty in ("curvature", "bootstrap") else None
+    return Solution(
+        obj,
+        choices,
+        ver.u,
+        ver.f,
+        status,
+        nit + ver.moves,
+        nfev + ver.nfev,
+        ver,
+        x0[pick],
+        methods,
+        [int(n) for n in used.sum(1)],
+    )
+
+
+class Uncertainty(NamedTuple):
+    """One problem's uncertainty: ``std`` and ``interval95`` (SI), how they were obtained, and with
+    a bootstrap the curvature std beside it and the bootstrap's report."""
+
+    std: dict
+    interval95: dict
+    note: str
+    std_curvature: dict
+    bootstrap: dict
+
+
+def uncertainties(
+    sol: Solution, params: list[dict], problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
+) -> list[Uncertainty]:
+    """The curvature std of every end point and, with ``uncertainty="bootstrap"``, the refits of the
+    bootstrap's replicas (one batch of :func:`run` in chunks) summarised."""
+    if options.uncertainty not in ("curvature", "bootstrap"):
+        return [Uncertainty({}, {}, "not computed", {}, {}) for _ in params]
+    std = curvature_std(sol.objective, sol.u)
+    curv = [{k: float(v[i]) for k, v in std.items()} if std else {} for i in range(len(params))]
+    note = CURVATURE_NOTE if std else "not computed"
+    if options.uncertainty != "bootstrap":
+        return [Uncertainty(c, normal_interval(mdl, p, c), note, {}, {}) for p, c in zip(params, curv)]
+    from . import bootstrap
+
+    ranges = [(c.f_range, c.k_range) for c in sol.choices]
+    reps = bootstrap.replicas(params, ranges, problems, mdl, options)
+    refits: list[FitResult] = []
+    with warnings.catch_warnings():
+        # refits of noisy replicas can be poor matches; their warnings are not the user's
+        warnings.simplefilter("ignore", UserWarning)
+        # in chunks (each refit is independent of the others in its batch): memory stays bounded
+        for lo in range(0, len(reps.problems), bootstrap.BOOT_CHUNK):
+            part = slice(lo, lo + bootstrap.BOOT_CHUNK)
+            refits.extend(run(reps.problems[part], mdl, reps.options_for(part)))
+    note = bootstrap.BOOTSTRAP_NOTE.format(n=options.n_boot)
+    return [
+        Uncertainty(b.std, b.interval95, note, c, b.report)
+        for b, c in zip(bootstrap.summaries(mdl, params, refits, reps), curv)
+    ]
+
+
+def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitOptions) -> list[FitResult]:
+    """Fit every problem (a list of datasets sharing parameters) independently, in one batch."""
+    t_start = time.perf_counter()
+    mdl = get_model(model)
+    sol = solve(problems, mdl, options)
+    obj, ver, p = sol.objective, sol.verification, len(mdl.parameters)
     with torch.no_grad():
-        fitted = [obj.simulated_peaks(t, u[t.problem]) for t in obj.terms]
-    params = mdl.from_unconstrained(u, bnd)
-    init_params = mdl.from_unconstrained(x0[pick], bnd)
-    elapsed = time.perf_counter() - t_start
+        fitted = [obj.simulated_peaks(t, sol.u[t.problem]) for t in obj.terms]
+    as_dicts = lambda tensors: [{k: float(v[i]) for k, v in tensors.items()} for i in range(obj.n)]  # noqa: E731
+    params = as_dicts(mdl.from_unconstrained(sol.u, obj.bounds))
+    init_params = as_dicts(mdl.from_unconstrained(sol.x0, obj.bounds))
+    unc = uncertainties(sol, params, problems, mdl, options)
+    time_s = (time.perf_counter() - t_start) / obj.n
     out = []
-    for i in range(n_prob):
-        sig = torch.sigmoid(u[i])
+    for i in range(obj.n):
+        sig = torch.sigmoid(sol.u[i])
         on_bound = [mdl.names[j] for j in range(p) if sig[j] < _BOUND_TOL or sig[j] > 1 - _BOUND_TOL]
-        fun_i = float(torch.sqrt(f[i]))
+        fun_i = float(torch.sqrt(sol.f[i]))
         success, word, msg = assess(
-            lbfgs_status=int(status[i]),
+            lbfgs_status=int(sol.status[i]),
             max_iter=options.max_iter,
             passed=bool(ver.passed[i]),
             flat=bool(ver.flat[i]),
@@ -381,7 +459,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
             moves=int(ver.moves[i]),
             step=VERIFY_STEP,
         )
-        msg += f"; L-BFGS: {STATUS[int(status[i])]}"
+        msg += f"; L-BFGS: {STATUS[int(sol.status[i])]}"
         entries = obj.entries(i)
         # each problem's own bins of the term's union of ranges
         meas_i = [_own_bins(t.measured[j], t, j) for t, j in entries]
@@ -390,57 +468,45 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
         if quality["poor"]:
             msg += "; poor match: " + "; ".join(quality["notes"])
         single = len(problems[i]) == 1
+        acq = entries[0][0].sim.acquisition
+        lowest = float(ver.lowest[i])
         out.append(
             FitResult(
                 model=mdl.name,
-                params={k: float(v[i]) for k, v in params.items()},
+                params=params[i],
                 fun=fun_i,
                 success=success,
                 message=msg,
                 status=word,
-                nit=int(nit[i]),
-                nfev=int(nfev[i]),
-                init={
-                    "method": methods[i],
-                    "params": {k: float(v[i]) for k, v in init_params.items()},
-                    "n_starts": int(used[i].sum()),
-                },
+                nit=int(sol.nit[i]),
+                nfev=int(sol.nfev[i]),
+                init={"method": sol.methods[i], "params": init_params[i], "n_starts": sol.n_starts[i]},
                 measured=meas_i[0] if single else meas_i,
                 fitted=fit_i[0] if single else fit_i,
-                time_s=elapsed / n_prob,
-                std={k: float(v[i]) for k, v in std.items()} if std else {},
-                uncertainty=CURVATURE_NOTE if std else "not computed",
-                x=u[i].tolist(),
+                time_s=time_s,
+                std=unc[i].std,
+                uncertainty=unc[i].note,
+                x=sol.u[i].tolist(),
                 dims=options.dims,
-                f_range=choices[i].f_range,
-                k_range=choices[i].k_range,
-                ranges=choices[i].as_dict(),
-                processing=_processing(entries[0][0].sim.acquisition),
+                f_range=sol.choices[i].f_range,
+                k_range=sol.choices[i].k_range,
+                ranges=sol.choices[i].as_dict(),
+                processing=_processing(acq),
                 on_bound=on_bound,
                 quality=quality,
                 verification={
                     "step": VERIFY_STEP,
                     "neighbours": ver.n_neighbours,
-                    "lowest_neighbour": math.sqrt(float(ver.lowest[i]))
-                    if math.isfinite(float(ver.lowest[i]))
-                    else None,
+                    "lowest_neighbour": math.sqrt(lowest) if math.isfinite(lowest) else None,
                     "passed": bool(ver.passed[i]),
                     # the simulator's wave-speed limit: what tpm.landscape needs to repeat the check
-                    "max_wave_speed": entries[0][0].sim.acquisition.max_wave_speed,
+                    "max_wave_speed": acq.max_wave_speed,
                 },
+                interval95=unc[i].interval95,
+                std_curvature=unc[i].std_curvature,
+                bootstrap=unc[i].bootstrap,
             )
         )
-    for r in out:
-        r.interval95 = normal_interval(mdl, r.params, r.std)
-    if options.uncertainty == "bootstrap":
-        from .bootstrap import BOOTSTRAP_NOTE, bootstrap
-
-        for r, (std_b, iv, report) in zip(
-            out, bootstrap(out, problems, mdl, options, options.n_boot, options.seed, run)
-        ):
-            r.std_curvature, r.std, r.interval95, r.bootstrap = r.std, std_b, iv, report
-            r.uncertainty = BOOTSTRAP_NOTE.format(n=options.n_boot)
-            r.time_s = (time.perf_counter() - t_start) / n_prob
     for r in out:
         if r.quality["poor"]:
             warnings.warn(f"poor fit (objective {r.fun:.3g}): " + "; ".join(r.quality["notes"]), stacklevel=3)

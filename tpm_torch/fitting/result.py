@@ -34,7 +34,7 @@ def json_safe(values: dict) -> dict:
     return {k: one(v) for k, v in values.items()}
 
 
-@dataclass
+@dataclass(frozen=True)
 class FitResult:
     """Outcome of a TPM fit, shaped like ``scipy.optimize.OptimizeResult``.
 
