@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .._batching import in_chunks
 from ..forward import get_simulator
 from ..io import SWEData
 from ..objective import objective
@@ -75,14 +76,17 @@ def landscape(
     acqs = [opts.acquisition(d, c_max) for d in items]
     choice = problem_ranges(items, acqs, opts)
     acqs = [opts.processed(a, choice.f_range, choice.k_range, len(mdl.parameters)) for a in acqs]
+    names = list(points)
     total = torch.zeros(ga.numel(), dtype=DTYPE)
     for d, acq in zip(items, acqs):
         meas = twin_peaks(torch.as_tensor(d.v, dtype=DTYPE), acq, choice.f_range, choice.k_range)
         sim = get_simulator(acq, mdl, opts.dims, "auto", DTYPE)
-        for i in range(0, ga.numel(), 64):
-            p = {k: v[i : i + 64] for k, v in points.items()}
-            peaks = sim.twin_peaks(p, choice.f_range, choice.k_range)
-            total[i : i + 64] += objective(meas, peaks, squared=True)
+
+        def losses(*cols: torch.Tensor, meas=meas, sim=sim) -> torch.Tensor:
+            peaks = sim.twin_peaks(dict(zip(names, cols)), choice.f_range, choice.k_range)
+            return objective(meas, peaks, squared=True)
+
+        total += in_chunks(losses, ga.numel(), 64, *points.values())
     obj = torch.sqrt(total / len(items)).reshape(ga.shape)
     return {
         "names": (na, nb),

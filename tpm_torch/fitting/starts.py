@@ -7,6 +7,7 @@ import warnings
 import torch
 from torch import Tensor
 
+from .._batching import in_chunks
 from ..io import SWEData
 from ..objective import objective
 from ..peaks import TwinPeaks
@@ -45,19 +46,17 @@ def grid_losses(obj: Objective, grid: Tensor) -> Tensor:
     move by < 1e-3 bin); the refinement from the chosen starts runs in float64.
     """
     out = grid.new_zeros(obj.n, grid.shape[0])
-    chunk = 64
     for term in obj.terms:
         meas = term.measured
-        for i in range(0, grid.shape[0], chunk):
-            sim = obj.simulated_peaks(term, grid[i : i + chunk], coarse=True)  # batch [g]
-            f2 = objective(
-                TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None]),
-                sim,
-                True,
-                term.f_weight[:, None],
-                term.k_weight[:, None],
-            )  # [n, g]
-            out[:, i : i + chunk].index_add_(0, term.problem, term.weight * f2)
+        measured = TwinPeaks(meas.k, meas.f_of_k[:, None], meas.f, meas.k_of_f[:, None])
+
+        def losses(points: Tensor, term=term, measured=measured) -> Tensor:
+            sim = obj.simulated_peaks(term, points, coarse=True)  # batch [g]
+            f2 = objective(measured, sim, True, term.f_weight[:, None], term.k_weight[:, None])  # [n, g]
+            return f2.T
+
+        f2 = in_chunks(losses, grid.shape[0], 64, grid).T  # [n, G]
+        out.index_add_(0, term.problem, term.weight * f2)
     return out
 
 
