@@ -274,9 +274,9 @@ def _push_kwargs(args) -> dict:
     )
 
 
-def _load_each(args) -> tuple[list, list[tuple[str, str]]]:
-    """--batch: every file read on its own; (the good ones, [(file, reason)] of the bad ones), each bad
-    one reported on stderr by name (one line in all when none could be read)."""
+def _load_each(args) -> tuple[list, list[str], list[tuple[str, str]]]:
+    """--batch: every file read on its own; (the good ones, their names, [(file, reason)] of the bad
+    ones), each bad one reported on stderr by name (one line in all when none could be read)."""
     good, names, failed = [], [], []
     for f in args.files:
         one = with_args(args, files=[f])
@@ -292,8 +292,7 @@ def _load_each(args) -> tuple[list, list[tuple[str, str]]]:
         raise CLIError("; ".join(msg for _, msg in failed))
     for _, msg in failed:
         print(f"error: {msg}", file=sys.stderr)
-    args.files = names
-    return good, failed
+    return good, names, failed
 
 
 def _named(f: str, exc: BaseException) -> str:

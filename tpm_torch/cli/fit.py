@@ -67,13 +67,13 @@ def cmd_fit(args) -> int:
         if args.files:
             raise CLIError("give either data files or --iq IQFILE, not both")
         datasets = [tracked(args, args.iq, args.push_duration)[0]]
-        args.files = [args.iq]
+        files = [args.iq]
     elif not args.files:
         raise CLIError("no data: give one or more x-t files, or --iq IQFILE")
     elif args.batch:
-        datasets, failed = _load_each(args)
+        datasets, files, failed = _load_each(args)
     else:
-        datasets = _load_all(args)
+        datasets, files = _load_all(args), list(args.files)
     if args.max_iter < 1:
         raise CLIError(f"--max-iter must be >= 1; got {args.max_iter}")
     if args.bootstrap and args.bootstrap < 2:
@@ -90,13 +90,12 @@ def cmd_fit(args) -> int:
         **_push_kwargs(args),
     )
     if args.batch:
-        files, results, failed = _fit_each(args.files, datasets, failed, kw)
-        args.files = files
+        files, results, failed = _fit_each(files, datasets, failed, kw)
     else:
         results = [fit(datasets if len(datasets) > 1 else datasets[0], **kw)]
     summaries = [_summary(r) for r in results]
     if args.batch:
-        summaries = [dict(s, file=f) for f, s in zip(args.files, summaries)] + [
+        summaries = [dict(s, file=f) for f, s in zip(files, summaries)] + [
             {"file": f, "error": msg} for f, msg in failed
         ]
     if args.out:
@@ -104,11 +103,11 @@ def cmd_fit(args) -> int:
             args.out,
             {
                 "results": [r.to_dict(peaks=True) for r in results],
-                "files": args.files,
+                "files": files,
                 "failed": [{"file": f, "error": msg} for f, msg in failed],
             }
             if args.batch
-            else dict(results[0].to_dict(peaks=True), files=args.files),
+            else dict(results[0].to_dict(peaks=True), files=files),
         )
     if args.plot:
         from ..plots import fit_report
@@ -118,7 +117,7 @@ def cmd_fit(args) -> int:
     if args.json:
         print(json.dumps(summaries if args.batch else summaries[0]))
     else:
-        for f, r in zip(args.files if args.batch else [", ".join(args.files)], results):
+        for f, r in zip(files if args.batch else [", ".join(files)], results):
             print(_table(r, f))
     if failed:
         return EXIT_SOME_FAILED
