@@ -104,6 +104,7 @@ class Summary(NamedTuple):
 def replicas(
     params: list[dict],
     ranges: list[tuple],
+    *,
     problems: list[list[SWEData]],
     model: RheologyModel,
     options: FitOptions,
@@ -147,7 +148,7 @@ def replicas(
     return Replicas(redrawn, opts, reports, n_boot)
 
 
-def summaries(model: RheologyModel, params: list[dict], refits: list[FitResult], reps: Replicas) -> list[Summary]:
+def summaries(model: RheologyModel, params: list[dict], *, refits: list[FitResult], reps: Replicas) -> list[Summary]:
     """Step 4 of the module docstring: each fit's std and interval from the refits of its replicas."""
     n = reps.n_boot
     return [

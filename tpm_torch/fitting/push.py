@@ -102,7 +102,7 @@ def _vertex(logs: np.ndarray, score: np.ndarray, j: int) -> float:
     return float(np.clip(-b / (2 * a), x[0], x[2]))
 
 
-def _length_spread(logs, score, theta, j, w, log_s, th_s) -> tuple[float, np.ndarray]:
+def _length_spread(logs, score, theta, *, j, w, log_s, th_s) -> tuple[float, np.ndarray]:
     """(std of log sigma_z, the parameters' std from it in search coordinates [P]).
 
     exp(-J / 2) is the length's posterior on the grid. Where the lowest J is inside the grid, its
@@ -196,7 +196,7 @@ def fit_unknown_push(problems: list[list[SWEData]], model: str | RheologyModel, 
         w = np.exp(-(score - score.min()) / 2)
         w /= w.sum()
         log_s = math.log(starts[i])
-        log_sd, spread = _length_spread(logs, score, theta, j, w, log_s, th_s)
+        log_sd, spread = _length_spread(logs, score, theta, j=j, w=w, log_s=log_s, th_s=th_s)
         std = {}
         for k, q in enumerate(mdl.parameters):
             if q.name not in r.std:  # uncertainty="none"

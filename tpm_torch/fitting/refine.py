@@ -81,10 +81,39 @@ def _own_bins(peaks, term, j: int):
     return type(peaks)(peaks.k[k_sel], peaks.f_of_k[..., k_sel], peaks.f[f_sel], peaks.k_of_f[..., f_sel])
 
 
+class Neighbours(NamedTuple):
+    """The compass neighbours of n rows: their ``losses`` [n, M] and ``points`` [n, M, P]."""
+
+    losses: Tensor
+    points: Tensor
+
+
+class CompassRun(NamedTuple):
+    """Where a compass search (or the polish) left its rows: ``u`` [B, P], ``f`` [B], ``moves`` and
+    ``nfev`` [B], and the neighbour losses of each row's last pass ``last`` [B, M]."""
+
+    u: Tensor
+    f: Tensor
+    moves: Tensor
+    nfev: Tensor
+    last: Tensor
+
+
+class Resumed(NamedTuple):
+    """L-BFGS continued for some rows: ``u``, ``f``, iterations ``nit`` and ``nfev`` [B], and the
+    L-BFGS ``status`` of the continued rows (-1 elsewhere) [B]."""
+
+    u: Tensor
+    f: Tensor
+    nit: Tensor
+    nfev: Tensor
+    status: Tensor
+
+
 @torch.no_grad()
 def _neighbour_losses(
-    obj: Objective, u: Tensor, rows: Tensor, h: float, stencil: str, coarse: bool = False
-) -> tuple[Tensor, Tensor]:
+    obj: Objective, u: Tensor, rows: Tensor, *, h: float, stencil: str, coarse: bool = False
+) -> Neighbours:
     """Losses [n, M] and points [n, M, P] of the M compass neighbours (search-coordinate step h,
     directions of ``stencil``) of the problem rows ``rows`` [n] at u [n, P] (``coarse``: by the
     float32 simulator)."""
@@ -97,20 +126,21 @@ def _neighbour_losses(
     exp_rows = (rows[:, None] * m + torch.arange(m)[None, :]).reshape(-1)
     many = obj.expanded(m)
     losses = many.loss(cand, exp_rows, coarse=True) if coarse else many.loss(cand, exp_rows)
-    return losses.view(n, m), cand.view(n, m, p)
+    return Neighbours(losses.view(n, m), cand.view(n, m, p))
 
 
 def compass(
     obj: Objective,
     u: Tensor,
     f: Tensor,
+    *,
     rows: Tensor,
     h: float,
     passes: int,
     final_check: bool,
     stencil: str = "full",
     screen: bool = False,
-):
+) -> CompassRun:
     """Compass search at step h (directions of ``stencil``, see :func:`_offsets`) for the rows
     selected by the mask ``rows`` [B].
 
@@ -118,8 +148,7 @@ def compass(
     where that is lower; rows that did not move drop out. With ``final_check`` the last pass only
     evaluates. With ``screen`` the neighbours are ranked by the float32 simulator and only the
     lowest is evaluated in float64, which decides the move (every move lowers the float64
-    objective; nfev counts both). Returns (u, f, moves [B], nfev [B], neighbour losses of each
-    row's last pass [B, M]).
+    objective; nfev counts both).
     """
     n = u.shape[0]
     u, f = u.clone(), f.clone()
@@ -132,7 +161,7 @@ def compass(
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
-        fc, cand = _neighbour_losses(obj, u[idx], idx, h, stencil, screen)
+        fc, cand = _neighbour_losses(obj, u[idx], idx, h=h, stencil=stencil, coarse=screen)
         nfev[idx] += m
         last[idx] = fc
         if final_check and k == passes - 1:
@@ -152,14 +181,17 @@ def compass(
         moved[go] += 1
         active = torch.zeros(n, dtype=torch.bool)
         active[go] = True
-    return u, f, moved, nfev, last
+    return CompassRun(u, f, moved, nfev, last)
 
 
-def verify(obj: Objective, u: Tensor, f: Tensor, h: float = VERIFY_STEP, moves: int = 4) -> Verification:
+def verify(obj: Objective, u: Tensor, f: Tensor, *, h: float = VERIFY_STEP, moves: int = 4) -> Verification:
     """Compass check at step h along the 2P coordinate directions: move to a lower neighbour (at
     most ``moves`` times), then check. (The polish before it searches all 3^P - 1 directions.)"""
     n = u.shape[0]
-    u2, f2, moved, nfev, last = compass(obj, u, f, torch.ones(n, dtype=torch.bool), h, moves + 1, True, "axes")
+    every_row = torch.ones(n, dtype=torch.bool)
+    u2, f2, moved, nfev, last = compass(
+        obj, u, f, rows=every_row, h=h, passes=moves + 1, final_check=True, stencil="axes"
+    )
     finite = torch.isfinite(last).all(1)
     lowest = torch.where(torch.isfinite(last), last, torch.full_like(last, math.inf)).min(1).values
     passed = finite & (lowest >= f2 * (1 - _LOWER)) & torch.isfinite(f2)
@@ -190,36 +222,34 @@ def gauss_newton_inverse(obj: Objective, u: Tensor, h: float = 0.01) -> Tensor:
     return torch.linalg.inv(gn)
 
 
-def polish(obj: Objective, u: Tensor, f: Tensor, steps: Sequence[float] = POLISH_STEPS):
+def polish(obj: Objective, u: Tensor, f: Tensor, *, steps: Sequence[float] = POLISH_STEPS) -> CompassRun:
     """Escape the shallow local minima that peak-bin jumps leave in noisy objectives.
 
     A compass search in the search coordinates at the given steps (at most 3 moves each), for the
-    rows whose objective is not a noise-free match. Returns (u, f, moves [B], nfev [B]).
+    rows whose objective is not a noise-free match (``last``: the last step's neighbours).
     """
     n = u.shape[0]
     rough = f > _SMOOTH_LOSS
     moves = torch.zeros(n, dtype=torch.long)
     nfev = torch.zeros(n, dtype=torch.long)
+    last = torch.full((n, 0), math.nan, dtype=DTYPE)
     for h in steps:
         # ranked in float32, each move confirmed in float64: the same moves at about half the cost
-        u, f, mv, ev, _ = compass(obj, u, f, rough, h, passes=3, final_check=False, screen=True)
+        u, f, mv, ev, last = compass(obj, u, f, rows=rough, h=h, passes=3, final_check=False, screen=True)
         moves += mv
         nfev += ev
-    return u, f, moves, nfev
+    return CompassRun(u, f, moves, nfev, last)
 
 
-def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, max_iter: int):
-    """L-BFGS again from u for the rows ``rows`` (a mask): its end point is kept where no higher.
-
-    Returns (u, f, iterations [B], nfev [B], L-BFGS status of the refined rows or -1 [B]).
-    """
+def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, *, rows: Tensor, max_iter: int) -> Resumed:
+    """L-BFGS again from u for the rows ``rows`` (a mask): its end point is kept where no higher."""
     n = u.shape[0]
     nit = torch.zeros(n, dtype=torch.long)
     nfev = torch.zeros(n, dtype=torch.long)
     status = torch.full((n,), -1, dtype=torch.long)
     idx = torch.nonzero(rows).flatten()
     if idx.numel() == 0 or max_iter < 1:
-        return u, f, nit, nfev, status
+        return Resumed(u, f, nit, nfev, status)
     sub_u = u[idx].clone()
     res = batched_lbfgs(
         lambda x, r: obj.closure(x, idx[r]),
@@ -236,7 +266,7 @@ def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, rows: Tensor, max_iter: i
     u[idx[keep]] = res.x[keep]
     f[idx[keep]] = res.fun[keep]
     status[idx] = torch.where(keep, res.status, status[idx])
-    return u, f, nit, nfev, status
+    return Resumed(u, f, nit, nfev, status)
 
 
 class _RowView:
@@ -363,12 +393,13 @@ def solve(problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
     unfinished = status == 2
     moved = torch.zeros_like(unfinished)
     if options.polish:
-        u, f, mv, ev = polish(obj, u, f, POLISH_STEPS)
+        u, f, mv, ev, _ = polish(obj, u, f)
         moved = mv > 0
         nit += mv
         nfev += ev
     budget = options.max_iter - first if bool(unfinished.any()) else options.max_iter
-    u, f, it_r, ev_r, st_r = resume_lbfgs(obj, u, f, moved | (unfinished & (options.max_iter > first)), budget)
+    again = moved | (unfinished & (options.max_iter > first))
+    u, f, it_r, ev_r, st_r = resume_lbfgs(obj, u, f, rows=again, max_iter=budget)
     nit += it_r
     nfev += ev_r
     status = torch.where(st_r >= 0, st_r, status)
@@ -400,7 +431,7 @@ class Uncertainty(NamedTuple):
 
 
 def uncertainties(
-    sol: Solution, params: list[dict], problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
+    sol: Solution, params: list[dict], *, problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
 ) -> list[Uncertainty]:
     """The curvature std of every end point and, with ``uncertainty="bootstrap"``, the refits of the
     bootstrap's replicas (one batch of :func:`run` in chunks) summarised."""
@@ -414,7 +445,7 @@ def uncertainties(
     from . import bootstrap
 
     ranges = [(c.f_range, c.k_range) for c in sol.choices]
-    reps = bootstrap.replicas(params, ranges, problems, mdl, options)
+    reps = bootstrap.replicas(params, ranges, problems=problems, model=mdl, options=options)
     refits: list[FitResult] = []
     with warnings.catch_warnings():
         # refits of noisy replicas can be poor matches; their warnings are not the user's
@@ -426,7 +457,7 @@ def uncertainties(
     note = bootstrap.BOOTSTRAP_NOTE.format(n=options.n_boot)
     return [
         Uncertainty(b.std, b.interval95, note, c, b.report)
-        for b, c in zip(bootstrap.summaries(mdl, params, refits, reps), curv)
+        for b, c in zip(bootstrap.summaries(mdl, params, refits=refits, reps=reps), curv)
     ]
 
 
@@ -441,7 +472,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     as_dicts = lambda tensors: [{k: float(v[i]) for k, v in tensors.items()} for i in range(obj.n)]  # noqa: E731
     params = as_dicts(mdl.from_unconstrained(sol.u, obj.bounds))
     init_params = as_dicts(mdl.from_unconstrained(sol.x0, obj.bounds))
-    unc = uncertainties(sol, params, problems, mdl, options)
+    unc = uncertainties(sol, params, problems=problems, mdl=mdl, options=options)
     time_s = (time.perf_counter() - t_start) / obj.n
     out = []
     for i in range(obj.n):
