@@ -163,6 +163,41 @@ def test_bootstrap_recovers_the_noise_and_brackets_the_estimate(paper_acq):
     assert r2.std == r.std
 
 
+def test_bootstrap_replicas_follow_the_fitted_noise_and_keep_each_fits_start_and_ranges(paper_acq):
+    """The replicas the driver refits: n_boot per problem, problem-major, each started at its fit's
+    estimate with its fit's ranges, and drawn from the fitted eq. 24 noise (the levels found again in
+    a replica by the independent maximum-likelihood fit of :func:`noise_levels`)."""
+    import dataclasses
+
+    from tpm_torch.fitting import FitOptions
+    from tpm_torch.fitting.bootstrap import noise_levels, replicas
+    from tpm_torch.rheology import get_model
+
+    d1 = _noisy(paper_acq, G0=2500.0, tau=4e-4, seed=5)
+    d2 = _noisy(paper_acq, G0=5000.0, tau=2e-4, seed=6, noise=(0.20, 0.01))
+    fits = fit_batch([d1, d2], f_range=(100, 500), k_range=(500, 1500))
+    opts = FitOptions(uncertainty="bootstrap", n_boot=3, seed=2)
+    params = [r.params for r in fits]
+    reps = replicas(
+        params, [(r.f_range, r.k_range) for r in fits], problems=[[d1], [d2]], model=get_model("kv"), options=opts
+    )
+    assert len(reps.problems) == 6 and reps.n_boot == 3
+    assert reps.options.init == [params[0]] * 3 + [params[1]] * 3
+    assert reps.options.f_range == [(100.0, 500.0)] * 6 and reps.options.uncertainty == "none"
+    for i, (want_m, want_a) in enumerate(((0.30, 0.007), (0.20, 0.01))):
+        fitted = reps.noise[i][0]
+        assert fitted["multiplicative"] == pytest.approx(want_m, rel=0.25)
+        assert fitted["additive"] == pytest.approx(want_a, rel=0.25)
+        sim = simulate("kv", {k: torch.tensor([v], dtype=D) for k, v in params[i].items()}, paper_acq)[0].numpy()
+        found = np.array([noise_levels(reps.problems[3 * i + b][0].v, sim)[2:] for b in range(3)])
+        assert found[:, 0].mean() == pytest.approx(fitted["multiplicative"], rel=0.10)
+        assert found[:, 1].mean() == pytest.approx(fitted["additive"], rel=0.10)
+    assert reps.options_for(slice(2, 4)).init == [params[0], params[1]]
+    # the driver builds each result once: a result is not changed afterwards
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fits[0].success = True
+
+
 def test_per_problem_starts_and_ranges_in_fit_batch(paper_acq):
     from tpm_torch import fit_batch
 

@@ -7,9 +7,12 @@ space of :meth:`RheologyModel.to_unconstrained`, with autograd gradients through
 the peak extraction, followed by a compass-search polish and a verification of the end point.
 
 Modules: :mod:`.options` (the validated :class:`FitOptions`), :mod:`.problem` (the objective over
-datasets), :mod:`.starts` (grid, learned and explicit starts), :mod:`.refine` (driver, polish,
-verification), :mod:`.uncertainty` (curvature std), :mod:`.quality`, :mod:`.landscape`,
-:mod:`.result` (:class:`FitResult`).
+datasets), :mod:`.starts` (grid, learned and explicit starts), :mod:`.refine` (the driver: ``solve``
+for the end points, polish and verification, ``uncertainties``, then each :class:`FitResult` built
+once), :mod:`.coordinates` (unconstrained and search coordinates), :mod:`.uncertainty` (curvature
+std), :mod:`.bootstrap` (the replicas the driver refits, and their summary), :mod:`.push` (an
+unknown push length), :mod:`.select` (model selection), :mod:`.quality`, :mod:`.ranges`,
+:mod:`.landscape`, :mod:`.result`.
 """
 
 from __future__ import annotations
