@@ -411,7 +411,7 @@ def test_checkpoint_integrity(tmp_path, monkeypatch):
 def test_checkpoint_json_is_checked_before_anything_is_built_or_read(tmp_path, monkeypatch):
     import os
 
-    import tpm_torch.prior as tp
+    import tpm_torch.checkpoint as tp
 
     stem = _copy_checkpoint(tmp_path)
     meta = stem.with_suffix(".json")

@@ -11,15 +11,14 @@ held-out split (``calibration`` in the checkpoint JSON). A checkpoint may hold a
 (:class:`PriorEnsemble`): networks trained alike from different seeds whose Gaussians are merged
 into one (mixture mean and variance) before that calibration.
 
-Checkpoints: ``<model>.safetensors`` (weights and input normalisation) and ``<model>.json``
-(architecture, parameter box, training protocol = the validity domain, feature grid, calibration,
-dataset, metrics, format version, SHA-256 of the weights).
+The network lives in :mod:`tpm_torch.network`, the checkpoint files (``<model>.safetensors`` and
+``<model>.json``: architecture, parameter box, training protocol = the validity domain, feature grid,
+calibration, dataset, metrics, format version, SHA-256 of the weights) in
+:mod:`tpm_torch.checkpoint`; both are re-exported here.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
 import warnings
@@ -30,15 +29,23 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from .acquisition import Acquisition
+from .checkpoint import (
+    CHECKPOINT_FORMAT,
+    TRACKED_COVARIATES,
+    checkpoint_dirs,
+    load_checkpoint_net,
+    read_checkpoint_config,
+    regular_file,
+    save_checkpoint,
+)
+from .network import LOGVAR_MIN, PriorEnsemble, PriorNet, build_net, from_box, to_box
 from .protocol import (
     DESCRIPTOR_NAMES,
-    N_DESCRIPTOR_INPUTS,
     FeatureGrid,
     Protocol,
-    descriptor_inputs,
     descriptors,
     prior_features,
 )
@@ -53,167 +60,17 @@ __all__ = [
     "to_box",
     "from_box",
     "save_checkpoint",
+    "read_checkpoint_config",
+    "load_checkpoint_net",
     "CHECKPOINT_FORMAT",
+    "TRACKED_COVARIATES",
+    "LOGVAR_MIN",
 ]
 
-#: Version of the checkpoint layout (JSON fields and weight names) this release reads and writes.
-CHECKPOINT_FORMAT = 4
 #: an estimate whose box logit is beyond this (within 1 % of an end of the box) is at its edge
 _EDGE_LOGIT = math.log(99.0)
 #: acquisitions per prediction batch in :meth:`LearnedPrior.predict_data`
 _PREDICT_BATCH = 2048
-
-
-def checkpoint_dirs() -> list[Path]:
-    """Where checkpoints are looked up: $TPM_CHECKPOINTS, the installed ``tpm_torch/checkpoints``
-    (what ``pip install .`` carries), then the repository's top-level ``checkpoints/``."""
-    dirs = []
-    env = os.environ.get("TPM_CHECKPOINTS")
-    if env:
-        dirs.append(Path(env))
-    installed = Path(__file__).resolve().parent / "checkpoints"
-    repo = Path(__file__).resolve().parent.parent / "checkpoints"
-    for d in (installed, repo):
-        if d not in dirs:
-            dirs.append(d)
-    return dirs
-
-
-def to_box(params: Mapping[str, Tensor], prior: Mapping[str, Sequence], names: Sequence[str]) -> Tensor:
-    """Physical parameters -> unconstrained [B, P] (logit of the position in the prior box)."""
-    cols = []
-    for n in names:
-        lo, hi, log = prior[n]
-        v = torch.as_tensor(params[n], dtype=torch.float64)
-        if log:
-            lo, hi, v = math.log(lo), math.log(hi), torch.log(v)
-        s = ((v - lo) / (hi - lo)).clamp(1e-6, 1 - 1e-6)
-        cols.append(torch.log(s) - torch.log1p(-s))
-    return torch.stack(cols, -1)
-
-
-def from_box(u: Tensor, prior: Mapping[str, Sequence], names: Sequence[str]) -> dict[str, Tensor]:
-    """Inverse of :func:`to_box`."""
-    out = {}
-    for i, n in enumerate(names):
-        lo, hi, log = prior[n]
-        s = torch.sigmoid(u[..., i].to(torch.float64))
-        out[n] = torch.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * s) if log else lo + (hi - lo) * s
-    return out
-
-
-#: log-variance floor of networks whose architecture record does not name one (trained with it)
-LOGVAR_MIN = -9.0
-
-
-class PriorNet(nn.Module):
-    """MLP: [features, descriptor inputs] -> (mean [B, P], log-variance [B, P]) in the box space.
-
-    Parameters
-    ----------
-    n_features : int
-        Length of the feature vector (``FeatureGrid.n_features``).
-    n_params : int
-        Number of model parameters.
-    hidden : sequence of int
-        Hidden layer widths.
-    logvar_min : float
-        Floor of the log-variance (a box-space sigma of exp(logvar_min / 2)); below it the output
-        has no gradient, so it must lie under the smallest spread the data allow.
-    """
-
-    def __init__(
-        self, n_features: int, n_params: int, hidden: Sequence[int] = (384, 384, 192), logvar_min: float = LOGVAR_MIN
-    ) -> None:
-        super().__init__()
-        self.n_features, self.n_params, self.hidden = int(n_features), int(n_params), tuple(int(h) for h in hidden)
-        self.logvar_min = float(logvar_min)
-        n_in = self.n_features + N_DESCRIPTOR_INPUTS
-        layers: list[nn.Module] = []
-        for h in self.hidden:
-            layers += [nn.Linear(n_in, h), nn.SiLU()]
-            n_in = h
-        self.body = nn.Sequential(*layers)
-        self.head = nn.Linear(n_in, 2 * self.n_params)
-        self.register_buffer("in_mean", torch.zeros(self.n_features + N_DESCRIPTOR_INPUTS))
-        self.register_buffer("in_std", torch.ones(self.n_features + N_DESCRIPTOR_INPUTS))
-
-    def set_normalisation(self, x: Tensor) -> None:
-        """Store input mean/std from a sample of inputs [N, n_in] (std floored at 1e-3)."""
-        self.in_mean.copy_(x.mean(0))
-        self.in_std.copy_(x.std(0).clamp_min(1e-3))
-
-    def inputs(self, features: Tensor, desc: Tensor) -> Tensor:
-        return torch.cat([features.to(torch.float32), descriptor_inputs(desc)], dim=-1)
-
-    def forward(self, features: Tensor, desc: Tensor) -> tuple[Tensor, Tensor]:
-        x = (self.inputs(features, desc) - self.in_mean) / self.in_std
-        out = self.head(self.body(x))
-        mean, logvar = out[..., : self.n_params], out[..., self.n_params :]
-        return mean, logvar.clamp(self.logvar_min, 5.0)
-
-    def config(self) -> dict[str, Any]:
-        return {
-            "n_features": self.n_features,
-            "n_params": self.n_params,
-            "hidden": list(self.hidden),
-            "logvar_min": self.logvar_min,
-        }
-
-
-class PriorEnsemble(nn.Module):
-    """Several :class:`PriorNet` trained alike from different seeds, read as one Gaussian.
-
-    The mean is the members' average and the variance the mixture's: the members' mean variance
-    plus the spread of their means, so disagreement between members widens the interval where the
-    training data leave the mapping uncertain.
-
-    Parameters
-    ----------
-    n_features, n_params, hidden, logvar_min
-        As :class:`PriorNet`, shared by every member.
-    members : int
-        Number of networks (>= 2).
-    """
-
-    def __init__(
-        self,
-        n_features: int,
-        n_params: int,
-        hidden: Sequence[int] = (384, 384, 192),
-        members: int = 2,
-        logvar_min: float = LOGVAR_MIN,
-    ) -> None:
-        super().__init__()
-        if int(members) < 2:
-            raise ValueError(f"an ensemble needs members >= 2; got {members}")
-        self.members = nn.ModuleList(PriorNet(n_features, n_params, hidden, logvar_min) for _ in range(int(members)))
-
-    @classmethod
-    def of(cls, nets: Sequence[PriorNet]) -> PriorEnsemble:
-        """The ensemble holding copies of the weights of ``nets`` (same architecture)."""
-        first = nets[0]
-        ens = cls(first.n_features, first.n_params, first.hidden, len(nets), first.logvar_min)
-        for dst, src in zip(ens.members, nets):
-            dst.load_state_dict(src.state_dict())
-        return ens
-
-    def forward(self, features: Tensor, desc: Tensor) -> tuple[Tensor, Tensor]:
-        outs = [m(features, desc) for m in self.members]
-        means = torch.stack([o[0] for o in outs])
-        var = torch.stack([torch.exp(o[1]) for o in outs]).mean(0) + means.var(0, unbiased=False)
-        return means.mean(0), torch.log(var)
-
-    def config(self) -> dict[str, Any]:
-        return {**self.members[0].config(), "members": len(self.members)}
-
-
-def build_net(arch: Mapping[str, Any]) -> PriorNet | PriorEnsemble:
-    """The (untrained) network an ``architecture`` record describes: an ensemble when it names
-    ``members`` > 1."""
-    arch = dict(arch)
-    members = int(arch.pop("members", 1))
-    return PriorEnsemble(**arch, members=members) if members > 1 else PriorNet(**arch)
 
 
 @dataclass
@@ -241,17 +98,6 @@ class PriorEstimate:
     reasons: list[list[str]] = field(default_factory=list)
     u_mean: Tensor | None = None
     u_sigma: Tensor | None = None
-
-
-#: the covariates of the sigma on tracked velocity (``calibration.tracked.covariates``)
-TRACKED_COVARIATES = (
-    "1",
-    "ln(dt / 0.1 ms)",
-    "ln(x length / 25 mm)",
-    "ln(t length / 15 ms)",
-    "ln(push_sigma_z / 5 mm), 0 for a line push or an unknown length",
-    "box-space estimate of the parameter",
-)
 
 
 def tracked_covariates(desc: Tensor, u_mean: Tensor) -> Tensor:
@@ -316,7 +162,7 @@ class LearnedPrior:
     @staticmethod
     def find(model: str) -> Path | None:
         for d in checkpoint_dirs():
-            if _regular(d / f"{model}.safetensors") and _regular(d / f"{model}.json"):
+            if regular_file(d / f"{model}.safetensors") and regular_file(d / f"{model}.json"):
                 return d / model
         return None
 
@@ -335,7 +181,7 @@ class LearnedPrior:
         """
         stem = Path(model_or_path)
         by_name = None
-        if not (_regular(stem.with_suffix(".json")) and _regular(stem.with_suffix(".safetensors"))):
+        if not (regular_file(stem.with_suffix(".json")) and regular_file(stem.with_suffix(".safetensors"))):
             found = cls.find(str(model_or_path))
             if found is None:
                 raise ValueError(
@@ -509,174 +355,3 @@ class LearnedPrior:
                 stacklevel=2,
             )
         return out
-
-
-#: limits a checkpoint's JSON must keep before anything is built or read
-MAX_WEIGHTS_BYTES = 512 * 2**20
-_ARCH_LIMITS = {"n_features": 100_000, "n_params": 16, "width": 8192, "layers": 16, "members": 64}
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(2**20), b""):  # in blocks: memory stays flat
-            h.update(block)
-    return h.hexdigest()
-
-
-def _check_architecture(stem: Path, arch: Any) -> None:
-    """The architecture record within limits (checked before the network is built)."""
-    if not isinstance(arch, dict):
-        raise ValueError(f"{stem}.json: architecture must be an object; got {arch!r}")
-    hidden = arch.get("hidden", [])
-    lim = _ARCH_LIMITS
-    ok = (
-        isinstance(hidden, list)
-        and len(hidden) <= lim["layers"]
-        and all(isinstance(h, int) and 1 <= h <= lim["width"] for h in hidden)
-        and isinstance(arch.get("n_features"), int)
-        and 1 <= arch["n_features"] <= lim["n_features"]
-        and isinstance(arch.get("n_params"), int)
-        and 1 <= arch["n_params"] <= lim["n_params"]
-        and isinstance(arch.get("members", 1), int)
-        and 1 <= arch.get("members", 1) <= lim["members"]
-    )
-    if not ok:
-        raise ValueError(
-            f"{stem}.json: architecture {arch!r} outside what a prior can be (hidden: at most {lim['layers']} "
-            f"layers of 1-{lim['width']}; n_features 1-{lim['n_features']}; n_params 1-{lim['n_params']}; members "
-            f"1-{lim['members']})"
-        )
-
-
-def _check_calibration(stem: Path, config: dict) -> None:
-    n = len(config["parameter_names"])
-    cal = config.get("calibration", {})
-    if not isinstance(cal, dict):
-        raise ValueError(f"{stem}.json: calibration must be an object")
-    tracked = cal.get("tracked")
-    if tracked is not None:
-        if not (isinstance(tracked, dict) and tracked.get("covariates") == list(TRACKED_COVARIATES)):
-            raise ValueError(
-                f"{stem}.json: calibration tracked must name the covariates {list(TRACKED_COVARIATES)}; "
-                f"got {tracked.get('covariates') if isinstance(tracked, dict) else tracked!r}"
-            )
-        for key in ("mean_coef", "coef"):
-            coef = tracked.get(key)
-            good = isinstance(coef, list) and len(coef) == n
-            good = good and all(
-                isinstance(row, list)
-                and len(row) == len(TRACKED_COVARIATES)
-                and all(
-                    isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and abs(c) < 50
-                    for c in row
-                )
-                for row in coef
-            )
-            if not good:
-                raise ValueError(
-                    f"{stem}.json: calibration tracked {key} must be {n} rows of {len(TRACKED_COVARIATES)} "
-                    "finite numbers"
-                )
-    for key in ("sigma_scale", "sigma_scale_unknown_push"):
-        if key not in cal:
-            continue
-        val = cal[key]
-        good = isinstance(val, list) and len(val) == n
-        good = good and all(isinstance(v, (int, float)) and math.isfinite(v) and 0 < v < 1e3 for v in val)
-        if not good:
-            raise ValueError(f"{stem}.json: calibration {key} must be {n} finite positive factors; got {val!r}")
-
-
-def _regular(path: Path) -> bool:
-    """True for a regular file; False where nothing is; ValueError for what is there but cannot be
-    a checkpoint file (a directory, a FIFO, a broken or looping link)."""
-    if not os.path.lexists(path):
-        return False
-    try:
-        if path.is_file():
-            return True
-    except OSError as exc:  # a symlink loop
-        raise ValueError(f"{path}: not a readable checkpoint file ({exc.strerror or exc})") from exc
-    raise ValueError(f"{path}: not a regular file (a directory, device, FIFO or broken link); expected a checkpoint")
-
-
-def read_checkpoint_config(stem: str | os.PathLike) -> dict[str, Any]:
-    """The JSON of a checkpoint, checked for the fields and format version this release reads."""
-    stem = Path(stem)
-    try:
-        config = json.loads(stem.with_suffix(".json").read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{stem}.json: unreadable prior checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(config, dict):
-        raise ValueError(f"{stem}.json: unreadable prior checkpoint (not a JSON object)")
-    fmt = config.get("format")
-    if fmt != CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"{stem}.json: checkpoint format {fmt!r}, this tpm-torch reads format {CHECKPOINT_FORMAT} "
-            "(retrain it, or use the tpm-torch version that wrote it)"
-        )
-    needed = ("model", "parameter_names", "prior", "architecture", "weights_sha256")
-    missing = [k for k in needed if k not in config]
-    if missing:
-        raise ValueError(f"{stem}.json: unreadable prior checkpoint (missing {', '.join(missing)})")
-    if not (isinstance(config["parameter_names"], list) and 1 <= len(config["parameter_names"]) <= 16):
-        raise ValueError(f"{stem}.json: parameter_names must be a list of 1-16 names")
-    _check_architecture(stem, config["architecture"])
-    _check_calibration(stem, config)
-    return config
-
-
-def load_checkpoint_net(stem: str | os.PathLike, config: dict[str, Any]) -> PriorNet | PriorEnsemble:
-    """The network of a checkpoint: SHA-256 checked, safetensors weights, strict state dict."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    stem = Path(stem)
-    weights = stem.with_suffix(".safetensors")
-    _check_architecture(stem, config["architecture"])
-    try:
-        size = weights.stat().st_size
-    except OSError as exc:
-        raise ValueError(f"{weights}: unreadable prior weights ({exc})") from exc
-    if size > MAX_WEIGHTS_BYTES:
-        raise ValueError(f"{weights}: {size / 2**20:.0f} MiB, above the {MAX_WEIGHTS_BYTES >> 20} MiB a prior can take")
-    try:
-        digest = _sha256(weights)
-    except OSError as exc:
-        raise ValueError(f"{weights}: unreadable prior weights ({exc})") from exc
-    if digest != config["weights_sha256"]:
-        raise ValueError(
-            f"{weights}: SHA-256 {digest[:12]}... does not match {config['weights_sha256'][:12]}... recorded in "
-            f"{stem.name}.json (the weights were altered, truncated or belong to another checkpoint)"
-        )
-    arch = config["architecture"]
-    try:
-        net = build_net(arch)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{stem}.json: bad architecture {arch!r} ({exc})") from exc
-    try:
-        state = load_file(str(weights))
-        net.load_state_dict(state, strict=True)
-    except (SafetensorError, RuntimeError, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(f"{weights}: weights do not fit the architecture {arch} in its JSON ({first})") from exc
-    return net
-
-
-def save_checkpoint(
-    net: PriorNet | PriorEnsemble, config: dict[str, Any], stem: str | os.PathLike
-) -> tuple[Path, Path]:
-    """Write ``stem.safetensors`` (weights and normalisation buffers) and ``stem.json`` (with their SHA-256)."""
-    from safetensors.torch import save_file
-
-    stem = Path(stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    weights = stem.with_suffix(".safetensors")
-    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    save_file(state, str(weights))
-    weights.chmod(0o644)  # safetensors writes owner-only; a shipped checkpoint is world-readable
-    cfg = dict(config)
-    cfg.update(format=CHECKPOINT_FORMAT, architecture=net.config(), weights_sha256=_sha256(weights))
-    stem.with_suffix(".json").write_text(json.dumps(cfg, indent=2))
-    return weights, stem.with_suffix(".json")
