@@ -896,3 +896,59 @@ def test_frequency_route_gradient_matches_finite_differences(model, params, dims
             lo[name][i] -= h
             fd = ((f(hi) - f(lo)) / (2 * h)).item()
             assert grad[i].item() == pytest.approx(fd, rel=1e-6), (name, i)
+
+
+def test_autograd_functions_hold_their_plan_not_the_simulator(paper_acq):
+    """The fused peaks' and the frequency route's backward nodes keep a frozen plan of tensors (no
+    Simulator, so a graph never runs back into the module), and a gradient through the frequency
+    route's plan alone equals the one through the simulator."""
+    from tpm_torch.forward.frequency import FrequencyCorrection, FrequencyPlan
+    from tpm_torch.forward.fused import KVLinesPlan
+
+    p = kv(2500.0, 3e-4)
+    p = {k: v.double().requires_grad_() for k, v in p.items()}
+    kv_sim = Simulator(paper_acq, "kv", 2, "time", torch.float64)
+    pk = kv_sim.twin_peaks(p, F_RANGE, K_RANGE)
+    nodes, stack = [], [pk.f_of_k.grad_fn]
+    while stack:
+        n = stack.pop()
+        if n is None or n in nodes:
+            continue
+        nodes.append(n)
+        stack.extend(f for f, _ in n.next_functions)
+    custom = [n for n in nodes if hasattr(n, "plan")]
+    assert custom and all(isinstance(n.plan, KVLinesPlan) for n in custom)
+    assert not any(hasattr(n, "sim") for n in nodes)
+
+    sp = Simulator(paper_acq, "springpot", 2, "frequency", torch.float64)
+    plan = sp.frequency_plan()
+    assert isinstance(plan, FrequencyPlan) and plan.omega_c.dtype == torch.complex128
+    g0 = torch.tensor([3000.0], dtype=torch.float64, requires_grad=True)
+    alpha = torch.tensor([0.2], dtype=torch.float64, requires_grad=True)
+    params = {"G0": g0, "alpha": alpha}
+    g, coefs, factors = sp._frequency_setup(params)
+    from tpm_torch.forward.kelvin_voigt import kv_modal_blocks
+
+    ref = kv_modal_blocks(*factors, sp.blocks)
+    m = FrequencyCorrection.apply(g, coefs, ref, plan)
+    assert isinstance(m.grad_fn.plan, FrequencyPlan) and not hasattr(m.grad_fn, "sim")
+    w = torch.randn(m.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    grads = torch.autograd.grad((m * w).sum(), (g0, alpha))
+    # central differences of the correction's forward in g along each parameter, the reference
+    # held where it is (as the analytic gradient holds it)
+    from tpm_torch.forward.frequency import SpectrumCoefficients, correction_samples
+
+    c2_ref, tau_ref = sp._kv_reference({k: v.detach() for k, v in params.items()})
+    wc = plan.omega_c
+    r = c2_ref[:, None] * (1 + 1j * wc * tau_ref[:, None])
+    for j, t in enumerate((g0, alpha)):
+        h = 1e-6 * float(t.detach())
+        vals = []
+        for sgn in (1, -1):
+            q = {k: v.detach().clone() for k, v in params.items()}
+            list(q.values())[j].add_(sgn * h)
+            gq = sp.model.complex_modulus(wc, {k: v[:, None] for k, v in q.items()}) / paper_acq.density
+            cf = SpectrumCoefficients.of(gq * r, wc * wc * (gq + r), (wc**4).expand_as(gq), plan.num * (r - gq))
+            vals.append(float((correction_samples(plan, cf, ref.detach()) * w).sum()))
+        fd = (vals[0] - vals[1]) / (2 * h)
+        assert float(grads[j]) == pytest.approx(fd, rel=1e-5)
