@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from map_media import fields  # noqa: E402
 
 import tpm_torch as tpm  # noqa: E402
-from tpm_torch.heterogeneous import Medium, interface_coefficients, simulate_medium, solver_grid  # noqa: E402
+from tpm_torch.heterogeneous import Medium, default_step, interface_coefficients, simulate_medium, solver_grid  # noqa: E402
 from tpm_torch.maps import local_map, phase_velocity_map  # noqa: E402
 
 INTERFACE = 12e-3
@@ -377,6 +377,35 @@ def section_solver(facts: dict) -> None:
                 f"| {g0 / 1e3:.0f} kPa, {tau * 1e3:.1f} ms | {h * 1e3:.3g} mm | {g.nx} x {g.ny} | "
                 f"{g.dt * 1e6:.2f} us | {el:.1f} s | {err:.2e} | {dp * 100:.2f} % |"
             )
+    print(
+        "\nA uniform standard linear solid (the `zener` model: G0 3 kPa, Ginf 2 kPa, beta 1000 1/s; "
+        "`Medium.zener`, the relaxation mechanism's memory variables) on a 10 mm x 8 ms grid against "
+        '`simulate("zener", ..., dims=2)` (the frequency route):\n'
+    )
+    print("| h | nodes | time step | wall time | rel. L2 | max twin-peak difference |")
+    print("|---|---|---|---|---|---|")
+    acq_z = tpm.Acquisition.from_grid(0.25e-3, 0.25e-3, 40, 0.0, 0.1e-3, 80)
+    zp = {"G0": 3000.0, "Ginf": 2000.0, "beta": 1000.0}
+    mz = Medium.zener(zp["G0"], zp["Ginf"], zp["beta"])
+    ref = tpm.simulate("zener", {k: torch.tensor([v], dtype=torch.float64) for k, v in zp.items()}, acq_z)[0]
+    pr = tpm.twin_peaks(ref, acq_z, (100.0, 500.0), (500.0, 1500.0))
+    for h in (0.25e-3, 0.125e-3, 0.0625e-3):
+        g = solver_grid(acq_z, [mz], h=h)
+        t0 = time.perf_counter()
+        v = simulate_medium(mz, acq_z, grid=g)[0]
+        el = time.perf_counter() - t0
+        sel = np.asarray(acq_z.x) >= 1e-3
+        err = float((v - ref)[sel].norm() / ref[sel].norm())
+        p = tpm.twin_peaks(v, acq_z, (100.0, 500.0), (500.0, 1500.0))
+        dp = max(
+            float(((p.f_of_k - pr.f_of_k).abs() / pr.f_of_k).max()),
+            float(((p.k_of_f - pr.k_of_f).abs() / pr.k_of_f).max()),
+        )
+        default = " (default)" if abs(h - default_step(acq_z, [mz])) < 1e-12 else ""
+        print(
+            f"| {h * 1e3:.3g} mm{default} | {g.nx} x {g.ny} | {g.dt * 1e6:.2f} us | {el:.1f} s | {err:.2e} | "
+            f"{dp * 100:.4f} % |"
+        )
     print(
         "\nPlane wave at normal incidence on 2 -> 6 kPa (0.5 -> 0.3 ms): reflection and transmission at one "
         "frequency against R = (Z1 - Z2) / (Z1 + Z2), T = 2 Z1 / (Z1 + Z2), Z = sqrt(rho G*):\n"

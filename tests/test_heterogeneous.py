@@ -86,9 +86,39 @@ def test_default_step_resolves_the_shortest_wave():
     assert h <= 0.16e-3 and abs(acq.dx / h - round(acq.dx / h)) < 1e-9
 
 
+def test_a_standard_linear_solid_converges_to_the_zener_model_at_fourth_order():
+    """One relaxation mechanism (memory variables on the faces) against the frequency route of the
+    ``zener`` model on a 10 mm x 8 ms grid: the error falls > 10x per halving of h (7.2e-2 at 0.25 mm,
+    5.4e-3 at 0.125 mm) and the twin peaks agree to 3e-4 and 2e-5 (relative)."""
+    acq = Acquisition.from_grid(0.25e-3, 0.25e-3, 40, 0.0, 0.1e-3, 80)
+    p = {"G0": 3000.0, "Ginf": 2000.0, "beta": 1000.0}
+    m = Medium.zener(p["G0"], p["Ginf"], p["beta"])
+    assert m.relaxes and m.max_rate == 1000.0 and m.max_speed == pytest.approx(np.sqrt(3.0))
+    ref = simulate("zener", {k: torch.tensor([v], dtype=torch.float64) for k, v in p.items()}, acq)[0]
+    sel = np.asarray(acq.x) >= 1e-3
+    pr = twin_peaks(ref, acq, PAPER_F, PAPER_K)
+    errs, dps = [], []
+    for h in (0.25e-3, 0.125e-3):
+        v = simulate_medium(m, acq, h=h)[0]
+        errs.append(float((v - ref)[sel].norm() / ref[sel].norm()))
+        pk = twin_peaks(v, acq, PAPER_F, PAPER_K)
+        dps.append(max(float((pk.f_of_k / pr.f_of_k - 1).abs().max()), float((pk.k_of_f / pr.k_of_f - 1).abs().max())))
+    assert errs[1] < 6e-3 and errs[0] / errs[1] > 10, errs
+    assert dps[0] < 1e-3 and dps[1] < 5e-5, dps
+    # without the mechanism the same medium is the relaxed elastic one: far off
+    v_el = simulate_medium(Medium(2000.0, 0.0), acq, h=0.25e-3)[0]
+    assert float((v_el - ref)[sel].norm() / ref[sel].norm()) > 0.1
+    # the default step takes an eighth of the wavelength where a mechanism is present
+    assert default_step(acq, [m]) == pytest.approx(0.0625e-3)
+    assert default_step(acq, [Medium(2000.0, 0.1e-3)]) == pytest.approx(0.125e-3)
+
+
 @pytest.mark.parametrize(
     "call, match",
     [
+        (lambda acq: Medium.zener(2000.0, 3000.0, 100.0), "G0 > Ginf"),
+        (lambda acq: Medium(2000.0, 0.0, G_relax=500.0), "beta > 0"),
+        (lambda acq: Region("disc", 1000.0, -1e-3, 0.01, radius=1e-3), "tau"),
         (lambda acq: simulate_medium(Medium.uniform(2000.0, 0.5e-3, density=1100.0), acq), "density"),
         (lambda acq: simulate_medium([], acq), "non-empty"),
         (lambda acq: simulate_medium(Medium.uniform(2000.0, 0.5e-3), "paper"), "Acquisition"),

@@ -3,10 +3,15 @@ r"""A heterogeneous forward model for validating local maps: the 2D antiplane Ke
 A line push along the depth axis z drives a displacement u_z(x, y, t) that obeys, in the plane
 normal to the push,
 
-.. math:: \rho u_{tt} = \nabla \cdot (G \nabla u + G \tau \nabla u_t) + f(x, y, t),
+.. math:: \rho u_{tt} = \nabla \cdot (G \nabla u + G \tau \nabla u_t + G_r \xi) + f(x, y, t),
+   \qquad \xi_t = \nabla u_t - \beta \xi,
 
-with G(x, y) and tau(x, y) maps of the medium and f the push of the analytic models (a Gaussian
-of std ``push_sigma`` in x and y, unit peak force density, lasting ``push_duration``). For a uniform
+with G(x, y), tau(x, y), G_r(x, y) and beta(x, y) maps of the medium: a Kelvin-Voigt part
+G* = G (1 + i omega tau) and, where G_r > 0, one relaxation mechanism G_r i omega / (beta + i omega)
+(the memory variable xi, on the faces). Kelvin-Voigt is G_r = 0; a standard linear solid (Zener,
+G0, Ginf, beta) is G = Ginf, tau = 0, G_r = G0 - Ginf (:meth:`Medium.zener`). f is the push of the
+analytic models (a Gaussian of std ``push_sigma`` in x and y, unit peak force density, lasting
+``push_duration``). For a uniform
 medium this is the field of ``simulate(..., dims=2)``; the medium here may vary in x and y (a medium
 that is uniform in z: layers parallel to the push, cylinders along it).
 
@@ -59,6 +64,14 @@ _RK4_REAL = 2.78  # RK4's stability limit on the negative real axis
 _SUBSAMPLES = 8  # sub-samples across a face's cell for the harmonic mean
 
 
+def _check_mechanism(tau: float, g_relax: float, beta: float) -> None:
+    for name, val, unit, upper in (("tau", tau, "s", 0.1), ("G_relax", g_relax, "Pa", 1e7), ("beta", beta, "1/s", 1e7)):
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and 0 <= val <= upper):
+            raise ValueError(f"{name} must be a finite number in 0-{upper:g} {unit}; got {val!r}")
+    if g_relax > 0 and not beta > 0:
+        raise ValueError(f"a relaxation mechanism (G_relax {g_relax:g} Pa) needs a rate beta > 0 1/s; got {beta!r}")
+
+
 @dataclass(frozen=True)
 class Region:
     """A part of the medium with its own Kelvin-Voigt parameters (SI units).
@@ -71,7 +84,10 @@ class Region:
     G0 : float
         Shear modulus, Pa.
     tau : float
-        Viscous time G1 / G0, s.
+        Viscous time G1 / G0, s (0 for none).
+    G_relax, beta : float
+        A relaxation mechanism G_relax i omega / (beta + i omega) added to G0 (1 + i omega tau):
+        its strength (Pa, 0 for none) and rate (1/s).
     """
 
     shape: str
@@ -80,12 +96,14 @@ class Region:
     x0: float
     y0: float = 0.0
     radius: float = 0.0
+    G_relax: float = 0.0
+    beta: float = 0.0
 
     def __post_init__(self) -> None:
         if self.shape not in ("halfplane", "disc"):
             raise ValueError(f"Region shape must be 'halfplane' or 'disc'; got {self.shape!r}")
         positive(self.G0, "G0", "Pa", lower=1.0, upper=1e7)
-        positive(self.tau, "tau", "s", upper=0.1)
+        _check_mechanism(self.tau, self.G_relax, self.beta)
         for name in ("x0", "y0"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and abs(val) <= 0.5):
@@ -112,10 +130,12 @@ class Medium:
     tau: float
     regions: tuple[Region, ...] = ()
     density: float = 1000.0
+    G_relax: float = 0.0
+    beta: float = 0.0
 
     def __post_init__(self) -> None:
         positive(self.G0, "G0", "Pa", lower=1.0, upper=1e7)
-        positive(self.tau, "tau", "s", upper=0.1)
+        _check_mechanism(self.tau, self.G_relax, self.beta)
         positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
         object.__setattr__(self, "regions", tuple(self.regions))
         for r in self.regions:
@@ -126,6 +146,14 @@ class Medium:
     @classmethod
     def uniform(cls, G0: float, tau: float, density: float = 1000.0) -> Medium:
         return cls(G0, tau, (), density)
+
+    @classmethod
+    def zener(cls, G0: float, Ginf: float, beta: float, density: float = 1000.0) -> Medium:
+        """A uniform standard linear solid: G* = Ginf + (G0 - Ginf) i omega / (beta + i omega), the
+        ``"zener"`` model of :mod:`tpm_torch.rheology` (G0 > Ginf, Pa; beta 1/s)."""
+        if not G0 > Ginf:
+            raise ValueError(f"a Zener solid needs G0 > Ginf (instantaneous above relaxed); got {G0!r}, {Ginf!r}")
+        return cls(Ginf, 0.0, (), density, G0 - Ginf, beta)
 
     @classmethod
     def two_regions(
@@ -159,6 +187,27 @@ class Medium:
             g[m], tau[m] = r.G0, r.tau
         return g, tau
 
+    def sample_relaxation(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(G_relax Pa, beta 1/s) at the points (x, y), m."""
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        gr = np.full(x.shape, float(self.G_relax))
+        beta = np.full(x.shape, float(self.beta))
+        for r in self.regions:
+            m = r.inside(x, y)
+            gr[m], beta[m] = r.G_relax, r.beta
+        return gr, beta
+
+    @property
+    def relaxes(self) -> bool:
+        """Whether any part of the medium has a relaxation mechanism."""
+        return self.G_relax > 0 or any(r.G_relax > 0 for r in self.regions)
+
+    @property
+    def max_rate(self) -> float:
+        """The largest relaxation rate beta of a mechanism, 1/s (0 without one)."""
+        parts = [(self.G_relax, self.beta)] + [(r.G_relax, r.beta) for r in self.regions]
+        return max([b for gr, b in parts if gr > 0], default=0.0)
+
     def profile(self, x: Sequence[float] | np.ndarray) -> dict[str, np.ndarray]:
         """The true G0 and tau along the imaging line y = 0 at ``x`` (m)."""
         g, tau = self.sample(np.asarray(x, dtype=float), np.zeros(len(x)))
@@ -166,7 +215,9 @@ class Medium:
 
     @property
     def max_speed(self) -> float:
-        return math.sqrt(max([self.G0] + [r.G0 for r in self.regions]) / self.density)
+        """The fastest wave, m/s: that of the instantaneous modulus G0 + G_relax."""
+        moduli = [self.G0 + self.G_relax] + [r.G0 + r.G_relax for r in self.regions]
+        return math.sqrt(max(moduli) / self.density)
 
     @property
     def max_diffusivity(self) -> float:
@@ -194,11 +245,16 @@ class SolverGrid:
 def default_step(acq: Acquisition, media: Sequence[Medium]) -> float:
     """The node step, m: a quarter of the shortest wavelength the media carry to the line (the
     slowest speed at the highest frequency that survives, min(1 / push_duration, 1 / (2 pi tau))),
-    at most 0.25 mm, and a divisor of the line spacing where that is coarser (lines on nodes)."""
+    an eighth where a relaxation mechanism is present (it hardly damps what is above its rate, so
+    more of the push's spectrum reaches the line), at most 0.25 mm, and a divisor of the line
+    spacing where that is coarser (lines on nodes)."""
     c_min = min(math.sqrt(min([m.G0] + [r.G0 for r in m.regions]) / m.density) for m in media)
     tau_min = min(min([m.tau] + [r.tau for r in m.regions]) for m in media)
-    f_hi = min(1.0 / acq.push_duration, 1.0 / (2 * math.pi * tau_min))
-    h = min(0.25e-3, c_min / (4 * f_hi))
+    f_hi = 1.0 / acq.push_duration
+    if tau_min > 0:
+        f_hi = min(f_hi, 1.0 / (2 * math.pi * tau_min))
+    per_wavelength = 8 if any(m.relaxes for m in media) else 4
+    h = min(0.25e-3, c_min / (per_wavelength * f_hi))
     if acq.dx >= h:
         h = acq.dx / math.ceil(acq.dx / h - 1e-9)
     return h
@@ -241,7 +297,8 @@ def solver_grid(
     mu = 2 * (2 / h) ** 2 * (_C1 - _C2) ** 2
     nu = max(m.max_diffusivity for m in media)
     gamma = _sponge_strength(c, ns * h)
-    dt_max = 0.8 * _RK4_REAL / (nu * mu + c * math.sqrt(mu) + gamma)
+    beta = max(m.max_rate for m in media)
+    dt_max = 0.8 * _RK4_REAL / (nu * mu + c * math.sqrt(mu) + gamma + beta)
     return SolverGrid(h, hi - lo + 1, ny, lo * h, ns, dt_max)
 
 
@@ -260,8 +317,29 @@ def _face_values(medium: Medium, xs: np.ndarray, ys: np.ndarray, axis: int, h: f
     else:
         X, Y = xs[:, None, None], ys[None, :, None] + s[None, None, :]
     g, tau = medium.sample(X, Y)
-    eta = g * tau
-    return 1.0 / np.mean(1.0 / g, -1), 1.0 / np.mean(1.0 / eta, -1)
+    return _harmonic(g), _harmonic(g * tau)
+
+
+def _harmonic(a: np.ndarray) -> np.ndarray:
+    """The harmonic mean over the last axis; 0 where any sub-sample is 0 (a face with no viscosity
+    on part of its cell carries none)."""
+    out = np.zeros(a.shape[:-1])
+    pos = (a > 0).all(-1)
+    out[pos] = 1.0 / np.mean(1.0 / a[pos], -1)
+    return out
+
+
+def _face_relaxation(
+    medium: Medium, xs: np.ndarray, ys: np.ndarray, axis: int, h: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """G_relax and beta on the faces (the means over the face's cell, as :func:`_face_values`)."""
+    s = (np.arange(_SUBSAMPLES) + 0.5) / _SUBSAMPLES * h
+    if axis == 0:
+        X, Y = xs[:, None, None] + s[None, None, :], ys[None, :, None]
+    else:
+        X, Y = xs[:, None, None], ys[None, :, None] + s[None, None, :]
+    gr, beta = medium.sample_relaxation(X, Y)
+    return gr.mean(-1), beta.mean(-1)
 
 
 def _lagrange_weights(x_out: np.ndarray, x_first: float, h: float, n: int) -> np.ndarray:
@@ -354,6 +432,13 @@ def _solve(
     ex = torch.tensor(np.stack([f[1] for f in faces[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
     gy = torch.tensor(np.stack([f[0] for f in faces[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
     ey = torch.tensor(np.stack([f[1] for f in faces[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
+    relax = any(m.relaxes for m in media)
+    if relax:
+        rel = [[_face_relaxation(m, xs, ys, a, hh) for m in media] for a in (0, 1)]
+        rx = torch.tensor(np.stack([f[0] for f in rel[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
+        bx = torch.tensor(np.stack([f[1] for f in rel[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
+        ry = torch.tensor(np.stack([f[0] for f in rel[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
+        by = torch.tensor(np.stack([f[1] for f in rel[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
     rho = acq.density
     X, Y = np.meshgrid(xs[p:-p], ys[p:-p], indexing="ij")
     r2 = X**2 if plane else X**2 + Y**2
@@ -366,34 +451,42 @@ def _solve(
     gamma0 = _sponge_strength(max(m.max_speed for m in media), width)
     gamma = torch.tensor(gamma0 * (dx_lo**2 + dx_hi**2 + dy_hi**2), **kw)
 
-    def rate(u: Tensor, v: Tensor, on: bool) -> tuple[Tensor, Tensor]:
+    def rate(state: tuple[Tensor, ...], on: bool) -> tuple[Tensor, ...]:
+        u, v = state[0], state[1]
         uv = _pad(torch.stack([u, v]), plane)
         # x faces: along dim -2 of the padded [2, B, NX, NY], rows restricted to the real y nodes
         dxs = _diff(uv[..., p : p + g.ny], -2)  # [2, B, nx + 3, ny]
         dys = _diff(uv[..., p : p + g.nx, :], -1)  # [2, B, nx, ny + 3]
         qx = gx * dxs[0] + ex * dxs[1]
         qy = gy * dys[0] + ey * dys[1]
+        if relax:
+            # the memory variables (times h, like the differences) on the faces
+            xi_x, xi_y = state[2], state[3]
+            qx = qx + rx * xi_x
+            qy = qy + ry * xi_y
         div = (_C1 * (qx[:, 2:-1] - qx[:, 1:-2]) + _C2 * (qx[:, 3:] - qx[:, :-3])) + (
             _C1 * (qy[..., 2:-1] - qy[..., 1:-2]) + _C2 * (qy[..., 3:] - qy[..., :-3])
         )
         a = div / (rho * hh * hh) - gamma * v
         if on:
             a = a + push
+        if relax:
+            return v, a, dxs[1] - bx * xi_x, dys[1] - by * xi_y
         return v, a
 
-    def step(u: Tensor, v: Tensor, dt: float, on: bool) -> tuple[Tensor, Tensor]:
-        k1u, k1v = rate(u, v, on)
-        k2u, k2v = rate(u + 0.5 * dt * k1u, v + 0.5 * dt * k1v, on)
-        k3u, k3v = rate(u + 0.5 * dt * k2u, v + 0.5 * dt * k2v, on)
-        k4u, k4v = rate(u + dt * k3u, v + dt * k3v, on)
-        return (
-            u + dt / 6 * (k1u + 2 * k2u + 2 * k3u + k4u),
-            v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v),
-        )
+    def step(state: tuple[Tensor, ...], dt: float, on: bool) -> tuple[Tensor, ...]:
+        def shifted(k: tuple[Tensor, ...], c: float) -> tuple[Tensor, ...]:
+            return tuple(s_ + c * k_ for s_, k_ in zip(state, k))
+
+        k1 = rate(state, on)
+        k2 = rate(shifted(k1, 0.5 * dt), on)
+        k3 = rate(shifted(k2, 0.5 * dt), on)
+        k4 = rate(shifted(k3, dt), on)
+        return tuple(s_ + dt / 6 * (a + 2 * b + 2 * c + d) for s_, a, b, c, d in zip(state, k1, k2, k3, k4))
 
     T = acq.push_duration
 
-    def advance(u: Tensor, v: Tensor, ta: float, tb: float) -> tuple[Tensor, Tensor]:
+    def advance(state: tuple[Tensor, ...], ta: float, tb: float) -> tuple[Tensor, ...]:
         # split where the push ends, so the forcing is smooth within every step
         cuts = [ta] + ([T] if ta < T < tb else []) + [tb]
         for a, b in zip(cuts[:-1], cuts[1:]):
@@ -401,21 +494,23 @@ def _solve(
             d = (b - a) / n
             on = a < T
             for _ in range(n):
-                u, v = step(u, v, d, on)
-        return u, v
+                state = step(state, d, on)
+        return state
 
     weights = torch.tensor(_lagrange_weights(np.asarray(acq.x), g.x_first, hh, g.nx), **kw)
     B = len(media)
     u = torch.zeros(B, g.nx, g.ny, **kw)
-    v = torch.zeros_like(u)
+    state: tuple[Tensor, ...] = (u, torch.zeros_like(u))
+    if relax:
+        state = (*state, torch.zeros(B, g.nx + 3, g.ny, **kw), torch.zeros(B, g.nx, g.ny + 3, **kw))
     out = torch.zeros(B, acq.nx, acq.nt, **kw)
     t_now = 0.0
     for k, tk in enumerate(acq.t):
         if tk <= 0:
             continue
-        u, v = advance(u, v, t_now, tk)
+        state = advance(state, t_now, tk)
         t_now = tk
-        out[:, :, k] = v[:, :, 0] @ weights.T
+        out[:, :, k] = state[1][:, :, 0] @ weights.T
     return out
 
 
