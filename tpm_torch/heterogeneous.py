@@ -74,7 +74,8 @@ def _check_mechanism(tau: float, g_relax: float, beta: float) -> None:
 
 @dataclass(frozen=True)
 class Region:
-    """A part of the medium with its own Kelvin-Voigt parameters (SI units).
+    """A part of the medium with its own parameters (SI units): Kelvin-Voigt, and optionally one
+    relaxation mechanism.
 
     Parameters
     ----------
@@ -119,9 +120,11 @@ class Region:
 
 @dataclass(frozen=True)
 class Medium:
-    """A Kelvin-Voigt medium that varies in the plane normal to a line push.
+    """A medium that varies in the plane normal to a line push: Kelvin-Voigt (``G0`` Pa, ``tau`` s)
+    plus, where ``G_relax`` > 0, a relaxation mechanism (``G_relax`` Pa, ``beta`` 1/s; see
+    :class:`Region` and :meth:`zener`).
 
-    The background (``G0`` Pa, ``tau`` s) holds wherever no region does; later regions win where
+    The background holds wherever no region does; later regions win where
     regions overlap. Media are symmetric about the imaging plane y = 0 (a disc centred at y0 is
     mirrored to -y0).
     """
