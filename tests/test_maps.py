@@ -179,3 +179,32 @@ def test_cli_map_refuses_an_output_it_cannot_write_before_any_work(line, tmp_pat
     tpm.save(f, line)
     assert main(["map", str(f), "--out", str(tmp_path / "map.txt")]) == 2
     assert "--out writes .npz" in capsys.readouterr().err and not (tmp_path / "map.txt").exists()
+
+
+def test_windows_dominated_by_an_incoming_wave_are_flagged_and_mirrored_data_refused(line):
+    """A window whose band carries more energy towards the push than away is not fitted (its reason
+    says why) instead of stopping the whole map; most windows so are mirrored data, refused."""
+    from tpm_torch.fitting import FitOptions
+    from tpm_torch.maps import _check_outward
+
+    n = 25
+    out = tpm.SWEData(line.v[:n], line.x[:n], line.t)
+    # the same lines read from the far end: the wave travels towards the push
+    inward = tpm.SWEData(line.v[n - 1 :: -1].copy(), line.x[:n], line.t)
+    band = ((50.0, 250.0), (400.0, 1500.0))
+    opts = FitOptions(dk=50.0)
+    items, ranges, reasons = [out, inward, out], [band, band, band], [[], [], []]
+    _check_outward(items, ranges, reasons, opts)
+    assert ranges[0] == band and ranges[2] == band and not reasons[0]
+    assert ranges[1] is None and "incoming wave dominates" in reasons[1][0]
+    share = float(reasons[1][0].split("outward share ")[1].split()[0])
+    assert share < 0.25  # 1 - 0.83, the share of the same lines the right way round
+    with pytest.raises(ValueError, match="2 of 3 windows .* mirrored"):
+        _check_outward([inward, inward, out], [band] * 3, [[], [], []], opts)
+    # the fit's own guard, and its switch for data known to travel outwards
+    with pytest.raises(ValueError, match="towards the push"):
+        tpm.fit(inward, f_range=band[0], k_range=band[1], dk=50.0)
+    r = tpm.fit(inward, f_range=band[0], k_range=band[1], dk=50.0, check_direction=False, max_iter=2)
+    assert np.isfinite(r.fun)
+    with pytest.raises(ValueError, match="check_direction must be True or False"):
+        FitOptions(check_direction="no")

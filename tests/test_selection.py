@@ -184,6 +184,7 @@ def test_bootstrap_replicas_follow_the_fitted_noise_and_keep_each_fits_start_and
     assert len(reps.problems) == 6 and reps.n_boot == 3
     assert reps.options.init == [params[0]] * 3 + [params[1]] * 3
     assert reps.options.f_range == [(100.0, 500.0)] * 6 and reps.options.uncertainty == "none"
+    assert reps.options.check_direction is False  # replicas travel outwards by construction
     for i, (want_m, want_a) in enumerate(((0.30, 0.007), (0.20, 0.01))):
         fitted = reps.noise[i][0]
         assert fitted["multiplicative"] == pytest.approx(want_m, rel=0.25)

@@ -17,8 +17,9 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   batched TPM refinement of all windows together (:func:`tpm_torch.fit_batch`), each started from
   the prior where it is valid and otherwise from the nearest window whose prior is.
 * **Validity.** A window is valid only if each of its checks passes; otherwise ``reason`` says
-  which failed: no usable band, a prior outside its domain (prior-only maps), a fit that is not a
-  verified minimum or fits poorly, or a relative std above ``max_rel_std``.
+  which failed: no usable band, a band that carries more energy towards the push than away (an
+  incoming wave dominates; not fitted), a prior outside its domain (prior-only maps), a fit that
+  is not a verified minimum or fits poorly, or a relative std above ``max_rel_std``.
 
 Defaults: W = 6 mm and a step of W / 4 (1.5 mm); the resolution is set by W (the measured 10-90 %
 width of a step in G0 is in ``docs/benchmarks/maps.md``).
@@ -38,8 +39,9 @@ import torch
 
 from .acquisition import Acquisition, positive
 from .fitting import FitOptions, fit_batch
+from .fitting.problem import OUTWARD_MIN
 from .io import SWEData
-from .peaks import fk_spectrum, refined_argmax
+from .peaks import fk_spectrum, outward_fraction, refined_argmax
 from .rheology import get_model
 
 __all__ = ["MapOptions", "MapResult", "local_map", "phase_velocity_map", "window_starts", "window_ranges"]
@@ -286,6 +288,7 @@ def local_map(
                 ranges[i] = (fr, kr) if why is None else None
                 if why is not None:
                     reasons[i].append(why)
+        _check_outward(items, ranges, reasons, opts)
 
     prior = _prior_estimates(rheo.name, items, opts)
     B = len(items)
@@ -312,6 +315,8 @@ def local_map(
                     [items[i] for i in todo],
                     rheo.name,
                     options=opts.replace(
+                        # each window's direction was checked on its own band above
+                        check_direction=False,
                         f_range=[ranges[i][0] for i in todo],
                         k_range=[ranges[i][1] for i in todo],
                         init=[starts_[i] for i in todo] if starts_ is not None else "grid",
@@ -375,6 +380,30 @@ def local_map(
         prior=prior_out,
         time_s=time.perf_counter() - t_start,
     )
+
+
+def _check_outward(items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions) -> None:
+    """Windows whose band carries more energy towards the push than away from it (an incoming wave,
+    such as a reflection, dominates) are not fitted; where that holds for most windows the data
+    are refused as mirrored (the fit's own guard, :data:`OUTWARD_MIN`)."""
+    checked, inward = 0, 0
+    for i, (d, r) in enumerate(zip(items, ranges)):
+        if r is None:
+            continue
+        share = float(outward_fraction(torch.as_tensor(d.v, dtype=torch.float64), opts.acquisition(d), r[0]))
+        checked += 1
+        if share < OUTWARD_MIN:
+            inward += 1
+            ranges[i] = None
+            reasons[i].append(
+                f"more energy towards the push than away in {r[0][0]:.0f}-{r[0][1]:.0f} Hz (outward share "
+                f"{share:.2f} < {OUTWARD_MIN}): an incoming wave dominates"
+            )
+    if checked and inward > checked / 2:
+        raise ValueError(
+            f"{inward} of {checked} windows carry more spectral energy towards the push (-x) than away from it: "
+            "data mirrored the wrong way, or x counted towards the push? Reverse v along x"
+        )
 
 
 def _prior_estimates(model: str, items: list[SWEData], opts: FitOptions) -> dict | None:

@@ -144,6 +144,9 @@ def replicas(
         f_range=[tuple(f) for f, _ in ranges for _ in range(n_boot)],
         k_range=[tuple(k) for _, k in ranges for _ in range(n_boot)],
         uncertainty="none",
+        # a noisy replica of a weak window may carry as much energy inwards as outwards; it is
+        # outward by construction, so the guard against mirrored input does not apply
+        check_direction=False,
     )
     return Replicas(redrawn, opts, reports, n_boot)
 

@@ -134,6 +134,10 @@ class FitOptions:
         Seed of the bootstrap's noise draws.
     polish : bool
         Compass-search polish after L-BFGS (escapes the shallow minima of noisy peaks).
+    check_direction : bool
+        Refuse data that carry more spectral energy towards the push than away from it in
+        ``f_range`` (outward share below 0.4: mirrored data, or x counted towards the push).
+        ``False`` for data known to travel outwards, such as the bootstrap's replicas.
     pad_factor, nfft_x, nfft_t, df, dk, taper, peak_smoothing, peak_smoothing_k
         f-k processing (see :class:`tpm_torch.Acquisition`), the same for measured and simulated peaks.
         Defaults :data:`DEFAULT_PROCESSING` (no window; ``peak_smoothing="auto"``: chosen per
@@ -159,6 +163,7 @@ class FitOptions:
     n_boot: int = 50
     seed: int = 0
     polish: bool = True
+    check_direction: bool = True
     pad_factor: float = 4.0
     nfft_x: int | None = None
     nfft_t: int | None = None
@@ -198,6 +203,9 @@ class FitOptions:
                 )
             positive(self.push_sigma_z, "push_sigma_z", "m", upper=1.0)
         positive(self.density, "density", "kg/m^3", lower=1.0, upper=1e5)
+        for name in ("polish", "check_direction"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False; got {getattr(self, name)!r}")
         if self.dims not in (2, 3):
             raise ValueError(f"dims must be 2 (line push) or 3 (finite push); got {self.dims!r}")
         if self.dims == 3 and self.push_sigma_z is None:

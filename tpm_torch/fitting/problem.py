@@ -218,7 +218,8 @@ def build_objective(
         v = torch.stack(grp["v"])
         meas = twin_peaks(v, acq, f_union, k_union)
         outward = outward_fraction(v, acq, f_union)
-        _check_direction(outward, f_union)
+        if options.check_direction:
+            _check_direction(outward, f_union)
         f_w = torch.stack([_inside(meas.f, c.f_range) for c in own])
         k_w = torch.stack([_inside(meas.k, c.k_range) for c in own])
         weight = 1.0 / grp["n_sets"]
