@@ -343,6 +343,23 @@ def section_speed(acq, vs, window: float) -> None:
     print(f"\nPeak resident memory of the benchmark process so far: {rss:.0f} MiB.\n")
 
 
+def _against_closed_form(medium: Medium, acq, h: float, ref, ref_peaks) -> tuple:
+    """(grid, wall time s, rel. L2 over x >= 1 mm, max relative twin-peak difference) of the solver
+    at node step ``h`` against the closed-form field ``ref`` and its peaks."""
+    g = solver_grid(acq, [medium], h=h)
+    t0 = time.perf_counter()
+    v = simulate_medium(medium, acq, grid=g)[0]
+    el = time.perf_counter() - t0
+    sel = np.asarray(acq.x) >= 1e-3
+    err = float((v - ref)[sel].norm() / ref[sel].norm())
+    p = tpm.twin_peaks(v, acq, (100.0, 500.0), (500.0, 1500.0))
+    dp = max(
+        float(((p.f_of_k - ref_peaks.f_of_k).abs() / ref_peaks.f_of_k).max()),
+        float(((p.k_of_f - ref_peaks.k_of_f).abs() / ref_peaks.k_of_f).max()),
+    )
+    return g, el, err, dp
+
+
 def section_solver(facts: dict) -> None:
     print("## The heterogeneous solver\n")
     print(
@@ -362,17 +379,7 @@ def section_solver(facts: dict) -> None:
         for h in (0.5e-3, 0.25e-3, 0.125e-3):
             if h < 0.2e-3 and g0 > 3000:
                 continue
-            g = solver_grid(acq, [m], h=h)
-            t0 = time.perf_counter()
-            v = simulate_medium(m, acq, grid=g)[0]
-            el = time.perf_counter() - t0
-            sel = np.asarray(acq.x) >= 1e-3
-            err = float((v - ref)[sel].norm() / ref[sel].norm())
-            p = tpm.twin_peaks(v, acq, (100.0, 500.0), (500.0, 1500.0))
-            dp = max(
-                float(((p.f_of_k - pr.f_of_k).abs() / pr.f_of_k).max()),
-                float(((p.k_of_f - pr.k_of_f).abs() / pr.k_of_f).max()),
-            )
+            g, el, err, dp = _against_closed_form(m, acq, h, ref, pr)
             print(
                 f"| {g0 / 1e3:.0f} kPa, {tau * 1e3:.1f} ms | {h * 1e3:.3g} mm | {g.nx} x {g.ny} | "
                 f"{g.dt * 1e6:.2f} us | {el:.1f} s | {err:.2e} | {dp * 100:.2f} % |"
@@ -390,17 +397,7 @@ def section_solver(facts: dict) -> None:
     ref = tpm.simulate("zener", {k: torch.tensor([v], dtype=torch.float64) for k, v in zp.items()}, acq_z)[0]
     pr = tpm.twin_peaks(ref, acq_z, (100.0, 500.0), (500.0, 1500.0))
     for h in (0.25e-3, 0.125e-3, 0.0625e-3):
-        g = solver_grid(acq_z, [mz], h=h)
-        t0 = time.perf_counter()
-        v = simulate_medium(mz, acq_z, grid=g)[0]
-        el = time.perf_counter() - t0
-        sel = np.asarray(acq_z.x) >= 1e-3
-        err = float((v - ref)[sel].norm() / ref[sel].norm())
-        p = tpm.twin_peaks(v, acq_z, (100.0, 500.0), (500.0, 1500.0))
-        dp = max(
-            float(((p.f_of_k - pr.f_of_k).abs() / pr.f_of_k).max()),
-            float(((p.k_of_f - pr.k_of_f).abs() / pr.k_of_f).max()),
-        )
+        g, el, err, dp = _against_closed_form(mz, acq_z, h, ref, pr)
         default = " (default)" if abs(h - default_step(acq_z, [mz])) < 1e-12 else ""
         print(
             f"| {h * 1e3:.3g} mm{default} | {g.nx} x {g.ny} | {g.dt * 1e6:.2f} us | {el:.1f} s | {err:.2e} | "

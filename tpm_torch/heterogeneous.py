@@ -182,23 +182,20 @@ class Medium:
     # ------------------------------------------------------------------ sampling
     def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(G0, tau) at the points (x, y), m (arrays broadcast together)."""
-        x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
-        g = np.full(x.shape, float(self.G0))
-        tau = np.full(x.shape, float(self.tau))
-        for r in self.regions:
-            m = r.inside(x, y)
-            g[m], tau[m] = r.G0, r.tau
-        return g, tau
+        return self._sample(x, y, ("G0", "tau"))
 
     def sample_relaxation(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(G_relax Pa, beta 1/s) at the points (x, y), m."""
+        return self._sample(x, y, ("G_relax", "beta"))
+
+    def _sample(self, x: np.ndarray, y: np.ndarray, names: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
         x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
-        gr = np.full(x.shape, float(self.G_relax))
-        beta = np.full(x.shape, float(self.beta))
+        out = [np.full(x.shape, float(getattr(self, n))) for n in names]
         for r in self.regions:
             m = r.inside(x, y)
-            gr[m], beta[m] = r.G_relax, r.beta
-        return gr, beta
+            for a, n in zip(out, names):
+                a[m] = getattr(r, n)
+        return out[0], out[1]
 
     @property
     def relaxes(self) -> bool:
@@ -314,13 +311,16 @@ def _sponge_strength(c: float, width: float) -> float:
 def _face_values(medium: Medium, xs: np.ndarray, ys: np.ndarray, axis: int, h: float) -> tuple[np.ndarray, np.ndarray]:
     """G and G tau on the faces between nodes along ``axis`` (0: x, 1: y): the harmonic mean over
     the face's cell. ``xs``, ``ys`` are the node coordinates of the padded grid."""
+    g, tau = medium.sample(*_face_cells(xs, ys, axis, h))
+    return _harmonic(g), _harmonic(g * tau)
+
+
+def _face_cells(xs: np.ndarray, ys: np.ndarray, axis: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(X, Y) of :data:`_SUBSAMPLES` points across each face's cell along ``axis`` (the last axis)."""
     s = (np.arange(_SUBSAMPLES) + 0.5) / _SUBSAMPLES * h
     if axis == 0:
-        X, Y = xs[:, None, None] + s[None, None, :], ys[None, :, None]
-    else:
-        X, Y = xs[:, None, None], ys[None, :, None] + s[None, None, :]
-    g, tau = medium.sample(X, Y)
-    return _harmonic(g), _harmonic(g * tau)
+        return xs[:, None, None] + s[None, None, :], ys[None, :, None]
+    return xs[:, None, None], ys[None, :, None] + s[None, None, :]
 
 
 def _harmonic(a: np.ndarray) -> np.ndarray:
@@ -336,12 +336,7 @@ def _face_relaxation(
     medium: Medium, xs: np.ndarray, ys: np.ndarray, axis: int, h: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """G_relax and beta on the faces (the means over the face's cell, as :func:`_face_values`)."""
-    s = (np.arange(_SUBSAMPLES) + 0.5) / _SUBSAMPLES * h
-    if axis == 0:
-        X, Y = xs[:, None, None] + s[None, None, :], ys[None, :, None]
-    else:
-        X, Y = xs[:, None, None], ys[None, :, None] + s[None, None, :]
-    gr, beta = medium.sample_relaxation(X, Y)
+    gr, beta = medium.sample_relaxation(*_face_cells(xs, ys, axis, h))
     return gr.mean(-1), beta.mean(-1)
 
 
