@@ -424,19 +424,23 @@ def _solve(
     xs = g.x_first + hh * np.arange(-p, g.nx + p)
     ys = hh * np.arange(-p, g.ny + p)
     kw = {"dtype": dtype, "device": device}
-    faces = [[_face_values(m, xs, ys, a, hh) for m in media] for a in (0, 1)]
-    # face a along x sits between padded nodes a and a + 1; keep those the divergence reads
-    gx = torch.tensor(np.stack([f[0] for f in faces[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
-    ex = torch.tensor(np.stack([f[1] for f in faces[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
-    gy = torch.tensor(np.stack([f[0] for f in faces[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
-    ey = torch.tensor(np.stack([f[1] for f in faces[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
+
+    def on_faces(values) -> tuple[Tensor, ...]:
+        """The two fields of ``values(medium, xs, ys, axis, h)`` on the x faces and the y faces,
+        [B, nx + 3, ny] and [B, nx, ny + 3]: face a along an axis sits between padded nodes a and
+        a + 1, and only those the divergence reads are kept."""
+        cut = ((slice(1, 1 + g.nx + 3), slice(p, p + g.ny)), (slice(p, p + g.nx), slice(1, 1 + g.ny + 3)))
+        out = []
+        for axis in (0, 1):
+            per_medium = [values(m, xs, ys, axis, hh) for m in media]
+            rows, cols = cut[axis]
+            out += [torch.tensor(np.stack([f[j] for f in per_medium])[:, rows, cols], **kw) for j in (0, 1)]
+        return tuple(out)
+
+    gx, ex, gy, ey = on_faces(_face_values)
     relax = any(m.relaxes for m in media)
     if relax:
-        rel = [[_face_relaxation(m, xs, ys, a, hh) for m in media] for a in (0, 1)]
-        rx = torch.tensor(np.stack([f[0] for f in rel[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
-        bx = torch.tensor(np.stack([f[1] for f in rel[0]])[:, 1 : 1 + g.nx + 3, p : p + g.ny], **kw)
-        ry = torch.tensor(np.stack([f[0] for f in rel[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
-        by = torch.tensor(np.stack([f[1] for f in rel[1]])[:, p : p + g.nx, 1 : 1 + g.ny + 3], **kw)
+        rx, bx, ry, by = on_faces(_face_relaxation)
     rho = acq.density
     X, Y = np.meshgrid(xs[p:-p], ys[p:-p], indexing="ij")
     r2 = X**2 if plane else X**2 + Y**2

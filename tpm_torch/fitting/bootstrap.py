@@ -84,7 +84,10 @@ class Replicas(NamedTuple):
     problems: list[list[SWEData]]
     options: FitOptions
     noise: list[list[dict]]
-    n_boot: int
+
+    @property
+    def n_boot(self) -> int:
+        return self.options.n_boot
 
     def options_for(self, part: slice) -> FitOptions:
         """The options of the replicas ``part`` (their per-problem entries sliced)."""
@@ -118,13 +121,13 @@ def replicas(
     redrawn: list[list[SWEData]] = []
     reports = []
     for index, (fitted, problem) in enumerate(zip(params, problems)):
-        theta = {k: torch.tensor([v], dtype=DTYPE) for k, v in fitted.items()}
+        p_fit = {k: torch.tensor([v], dtype=DTYPE) for k, v in fitted.items()}
         mine: list[list[SWEData]] = [[] for _ in range(n_boot)]
         noise = []
         for d in problem:
             sim = get_simulator(options.acquisition(d, c_max, index), model, options.dims, "auto", DTYPE)
             with torch.no_grad():
-                vfit = sim(theta)[0].numpy()
+                vfit = sim(p_fit)[0].numpy()
             _, m, am, aa = noise_levels(d.v, vfit)
             noise.append({"multiplicative": am, "additive": aa})
             mt = torch.as_tensor(m)
@@ -148,7 +151,7 @@ def replicas(
         # outward by construction, so the guard against mirrored input does not apply
         check_direction=False,
     )
-    return Replicas(redrawn, opts, reports, n_boot)
+    return Replicas(redrawn, opts, reports)
 
 
 def summaries(model: RheologyModel, params: list[dict], *, refits: list[FitResult], reps: Replicas) -> list[Summary]:

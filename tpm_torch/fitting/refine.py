@@ -340,14 +340,12 @@ def assess(
 
 @dataclass(frozen=True)
 class Solution:
-    """The end points of one batched solve, one row per problem: ``u`` [B, P] and the squared
-    objective ``f`` [B], the L-BFGS ``status``, ``nit`` and ``nfev`` [B], the verification, and where
-    each problem started (``x0`` [B, P], ``methods``, ``n_starts``)."""
+    """The end points of one batched solve, one row per problem: the L-BFGS ``status``, ``nit`` and
+    ``nfev`` [B], the verification (whose ``u`` [B, P] and squared objective ``f`` [B] are the end
+    points), and where each problem started (``x0`` [B, P], ``methods``, ``n_starts``)."""
 
     objective: Objective
     choices: list
-    u: Tensor
-    f: Tensor
     status: Tensor
     nit: Tensor
     nfev: Tensor
@@ -355,6 +353,14 @@ class Solution:
     x0: Tensor
     methods: list[str]
     n_starts: list[int]
+
+    @property
+    def u(self) -> Tensor:
+        return self.verification.u
+
+    @property
+    def f(self) -> Tensor:
+        return self.verification.f
 
 
 def solve(problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions) -> Solution:
@@ -407,8 +413,6 @@ def solve(problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
     return Solution(
         obj,
         choices,
-        ver.u,
-        ver.f,
         status,
         nit + ver.moves,
         nfev + ver.nfev,
@@ -468,7 +472,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     sol = solve(problems, mdl, options)
     obj, ver, p = sol.objective, sol.verification, len(mdl.parameters)
     with torch.no_grad():
-        fitted = [obj.simulated_peaks(t, sol.u[t.problem]) for t in obj.terms]
+        fitted = {id(t): obj.simulated_peaks(t, sol.u[t.problem]) for t in obj.terms}
     as_dicts = lambda tensors: [{k: float(v[i]) for k, v in tensors.items()} for i in range(obj.n)]  # noqa: E731
     params = as_dicts(mdl.from_unconstrained(sol.u, obj.bounds))
     init_params = as_dicts(mdl.from_unconstrained(sol.x0, obj.bounds))
@@ -494,7 +498,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
         entries = obj.entries(i)
         # each problem's own bins of the term's union of ranges
         meas_i = [_own_bins(t.measured[j], t, j) for t, j in entries]
-        fit_i = [_own_bins(fitted[next(k for k, tt in enumerate(obj.terms) if tt is t)][j], t, j) for t, j in entries]
+        fit_i = [_own_bins(fitted[id(t)][j], t, j) for t, j in entries]
         quality = assess_quality(meas_i, fit_i, fun_i, [float(t.outward[j]) for t, j in entries])
         if quality["poor"]:
             msg += "; poor match: " + "; ".join(quality["notes"])

@@ -152,13 +152,12 @@ class Simulator(nn.Module):
             acq, self.frequency_reference, self.frequency_oversample, float(self.quadrature.kappa[-1])
         )
         omega, eta = grid.omega, grid.eta
-        self.freq_n, self.freq_sub, self.freq_period, self.freq_eta = grid.n, sub, grid.period, eta
+        self.freq_n, self.freq_sub = grid.n, sub
         cdtype = torch.complex128 if dtype == torch.float64 else torch.complex64
         self.register_buffer("omega_c", torch.tensor(omega - 1j * eta, dtype=cdtype, device=device))
         # sampling the fine grid at the acquisition times; t0 is folded in as a phase shift of the
         # weighted signal v e^{-eta t}, whose Fourier coefficients are V(omega - i eta)
         shift = np.exp(1j * omega * acq.t0)
-        self.register_buffer("shift", torch.tensor(shift, dtype=cdtype, device=device))
         # the push's spectrum with the phase shift: the numerator of every modal spectrum
         num = (1 - np.exp(-1j * (omega - 1j * eta) * acq.push_duration)) * shift
         self.register_buffer("freq_num", torch.tensor(num, dtype=cdtype, device=device))
