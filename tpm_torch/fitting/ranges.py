@@ -46,7 +46,8 @@ import numpy as np
 import torch
 
 from ..acquisition import Acquisition
-from ..peaks import fk_transform, refined_argmax, smooth_lines
+from ..peaks import fk_transform, refined_argmax
+from ..smoothing import smooth_lines
 
 __all__ = [
     "RangeChoice",
