@@ -31,7 +31,7 @@ from map_media import fields  # noqa: E402
 
 import tpm_torch as tpm  # noqa: E402
 from tpm_torch.heterogeneous import Medium, default_step, interface_coefficients, simulate_medium, solver_grid  # noqa: E402
-from tpm_torch.maps import local_map, phase_velocity_map  # noqa: E402
+from tpm_torch.maps import MapOptions, local_map, phase_velocity_map  # noqa: E402
 
 INTERFACE = 12e-3
 CENTRE, RADIUS = 15e-3, 3e-3
@@ -78,14 +78,21 @@ def edge_width(x: np.ndarray, g: np.ndarray, lo: float, hi: float) -> float:
     return cross(lo + 0.9 * (hi - lo)) - cross(lo + 0.1 * (hi - lo))
 
 
-def z_scores(runs, medium: Medium) -> np.ndarray:
-    """|estimate - truth| / std for every valid window and parameter of the noisy draws."""
+def own_std(m, n: str) -> np.ndarray:
+    """The curvature std of each window's own fit, before the pooled noise floor."""
+    return m.std[n] / m.quality["std_floor"]
+
+
+def z_scores(runs, medium: Medium, own: bool = False) -> np.ndarray:
+    """|estimate - truth| / std for every valid window and parameter of the noisy draws (``own``:
+    against each window's own curvature std)."""
     zs = []
     for m, _ in runs[1:]:
         truth = medium.profile(m.x)
         for n in ("G0", "tau"):
-            ok = m.valid & np.isfinite(m.std[n]) & (m.std[n] > 0)
-            zs.append(np.abs(m.params[n][ok] - truth[n][ok]) / m.std[n][ok])
+            sd = own_std(m, n) if own else m.std[n]
+            ok = m.valid & np.isfinite(sd) & (sd > 0)
+            zs.append(np.abs(m.params[n][ok] - truth[n][ok]) / sd[ok])
     return np.concatenate(zs) if zs else np.zeros(0)
 
 
@@ -153,13 +160,22 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
 
     # --- calibration
     print("\n### Reported std against the error (valid windows of the noisy draws, G0 and tau pooled)\n")
-    print("| medium | valid windows x parameters | > 3 std | > 5 std | median abs error / std |\n|---|---|---|---|---|")
+    print(
+        "The reported std (the curvature std raised to the noise level its neighbours' fits pool, "
+        "`MapOptions.noise_pool` = 1.5 W) beside each window's own curvature std (`noise_pool=0`, the "
+        "same windows).\n"
+    )
+    print(
+        "| medium | valid windows x parameters | > 3 std | > 5 std | median abs error / std | "
+        "own std: > 3 std | > 5 std | median |\n|---|---|---|---|---|---|---|---|"
+    )
     for name, medium in media.items():
-        z = z_scores(runs[name], medium)
+        z, zo = z_scores(runs[name], medium), z_scores(runs[name], medium, own=True)
         if z.size:
             print(
                 f"| {name} | {z.size} | {np.mean(z > 3) * 100:.1f} % | {np.mean(z > 5) * 100:.1f} % | "
-                f"{np.median(z):.2f} |"
+                f"{np.median(z):.2f} | {np.mean(zo > 3) * 100:.1f} % | {np.mean(zo > 5) * 100:.1f} % | "
+                f"{np.median(zo):.2f} |"
             )
 
     # --- inclusions
@@ -206,16 +222,21 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
         "Per noisy draw: the spread (std over the valid windows) of the estimates over the mean reported std; "
         "mean over draws.\n"
     )
-    print("| parameter | mean abs error | spread / reported std | valid |\n|---|---|---|---|")
+    print("| parameter | mean abs error | spread / reported std | spread / own std | valid |\n|---|---|---|---|---|")
     for n, true in (("G0", 2000.0), ("tau", 0.5e-3)):
-        ratio, err, val = [], [], []
+        ratio, ratio_own, err, val = [], [], [], []
         for m, _ in runs["uniform"][1:]:
             ok = m.valid
             val.append(ok.mean())
             if ok.sum() >= 3:
-                ratio.append(np.std(m.params[n][ok], ddof=1) / np.mean(m.std[n][ok]))
+                spread = np.std(m.params[n][ok], ddof=1)
+                ratio.append(spread / np.mean(m.std[n][ok]))
+                ratio_own.append(spread / np.mean(own_std(m, n)[ok]))
                 err.append(np.abs(m.params[n][ok] / true - 1).mean() * 100)
-        print(f"| {n} | {fmt(np.mean(err))} % | {fmt(np.mean(ratio), '.2f')} | {np.mean(val) * 100:.0f} % |")
+        print(
+            f"| {n} | {fmt(np.mean(err))} % | {fmt(np.mean(ratio), '.2f')} | {fmt(np.mean(ratio_own), '.2f')} | "
+            f"{np.mean(val) * 100:.0f} % |"
+        )
     return summary
 
 
@@ -312,6 +333,100 @@ def section_tracked(acq, media, draws: int) -> None:
                 cg.append(m.params["G0"][inside].mean() / m.params["G0"][outside].mean() if ok else math.nan)
             true = medium.regions[0].G0 / medium.G0
             print(f"| {name} | {valid * 100:.0f} % | - | - | {fmt(np.nanmean(cg), '.2f')} ({true:.2f}) |")
+
+
+def section_polish(acq, media, vs, draws: int) -> None:
+    print("\n## The fit's polish in maps\n")
+    print(
+        f"Each medium noise-free and {draws} noisy draws, mapped with the defaults (`MapOptions.polish` off) and "
+        "with the compass polish on: the window estimates that differ at all, and the wall time of all maps.\n"
+    )
+    print("| medium | maps | window estimates (x parameters) | differing | time, polish off | time, polish on |")
+    print("|---|---|---|---|---|---|")
+    for name in media:
+        n_diff = n_all = 0
+        times = {False: 0.0, True: 0.0}
+        for seed in [None] + list(range(1000, 1000 + draws)):
+            d = tpm.SWEData(vs[name] if seed is None else noisy(vs[name], seed), np.asarray(acq.x), np.asarray(acq.t))
+            got = {}
+            for polish in (False, True):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    t0 = time.perf_counter()
+                    got[polish] = local_map(d, map_options=MapOptions(polish=polish))
+                    times[polish] += time.perf_counter() - t0
+            for n in ("G0", "tau"):
+                a, b = got[False].params[n], got[True].params[n]
+                n_diff += int((~((a == b) | (np.isnan(a) & np.isnan(b)))).sum())
+                n_all += a.size
+        print(f"| {name} | {draws + 1} | {n_all} | {n_diff} | {times[False]:.1f} s | {times[True]:.1f} s |")
+
+
+def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
+    """The window's first line carried through a uniform Kelvin-Voigt medium to its other lines
+    (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0)), on the record's times."""
+    from scipy.special import hankel2e
+
+    nt = v_w.shape[1]
+    n = 4 * nt
+    w = 2 * np.pi * np.fft.rfftfreq(n, dt)
+    k = w * np.sqrt(rho / (g0 * (1 + 1j * w * tau)))
+    k[0] = 1e-12
+    ratio = hankel2e(0, k[None, :] * x_w[:, None]) / hankel2e(0, k * x_w[0])[None, :]
+    ratio *= np.exp(-1j * k[None, :] * (x_w - x_w[0])[:, None])
+    ratio[:, 0] = 1.0
+    return np.fft.irfft(np.fft.rfft(v_w[0], n=n)[None, :] * ratio, n=n, axis=-1)[:, :nt]
+
+
+def section_incoming(acq, media, vs) -> None:
+    from scipy.optimize import minimize
+
+    from tpm_torch.fitting import FitOptions
+    from tpm_torch.maps import window_starts
+    from tpm_torch.objective import objective
+
+    print("\n## The incoming wave as the model's source (noise-free)\n")
+    print(
+        "Each window fitted twice with the map's ranges and processing: by the map's model (a uniform medium from "
+        "the push to the window) and by a model that takes the window's own first line, the exact incoming wave, "
+        "and carries it through a uniform medium to the window's other lines (2D outgoing waves, causal: the "
+        "record's truncation is the data's), fitted by Nelder-Mead from the map's estimate. Errors against the "
+        "medium at the window's centre.\n"
+    )
+    x, t = np.asarray(acq.x), np.asarray(acq.t)
+    opts = FitOptions.build().replace(dk=50.0, n_starts=1)
+    print("| medium | x (mm) | G0 error (map) | tau error (map) | G0 error (first line) | tau error (first line) |")
+    print("|---|---|---|---|---|---|")
+    for name in ("uniform", "two regions"):
+        v = vs[name]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = local_map(tpm.SWEData(v, x, t))
+        n_lines, starts = window_starts(x.size, float(x[1] - x[0]), m.window, m.step)
+        truth = media[name].profile(m.x)
+        for i, s0 in enumerate(starts):
+            if name == "two regions" and m.x[i] - INTERFACE <= m.window:
+                continue
+            x_w, v_w = x[s0 : s0 + n_lines], v[s0 : s0 + n_lines]
+            a = opts.acquisition(tpm.SWEData(v_w, x_w, t))
+            q = m.quality
+            fr, kr = (q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i])
+            meas = tpm.twin_peaks(torch.from_numpy(v_w), a, fr, kr)
+
+            def loss(p, x_w=x_w, v_w=v_w, a=a, fr=fr, kr=kr, meas=meas):
+                vm = _first_line_model(v_w, x_w, float(t[1] - t[0]), math.exp(p[0]), math.exp(p[1]), a.density)
+                if not np.all(np.isfinite(vm)):
+                    return 1e3
+                return float(objective(meas, tpm.twin_peaks(torch.from_numpy(vm), a, fr, kr)))
+
+            start = np.log([m.params["G0"][i], m.params["tau"][i]])
+            r = minimize(loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+            g_fl, t_fl = np.exp(r.x)
+            err = lambda e, n: (e / truth[n][i] - 1) * 100  # noqa: E731
+            print(
+                f"| {name} | {m.x[i] * 1e3:.1f} | {err(m.params['G0'][i], 'G0'):+.1f} % | "
+                f"{err(m.params['tau'][i], 'tau'):+.1f} % | {err(g_fl, 'G0'):+.1f} % | {err(t_fl, 'tau'):+.1f} % |"
+            )
 
 
 def figure(acq, media, vs, path: str) -> None:
@@ -432,8 +547,8 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         nargs="+",
-        choices=("media", "windows", "tracked", "speed", "solver"),
-        default=("media", "windows", "tracked", "speed", "solver"),
+        choices=("media", "windows", "incoming", "polish", "tracked", "speed", "solver"),
+        default=("media", "windows", "incoming", "polish", "tracked", "speed", "solver"),
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     args = ap.parse_args()
@@ -454,6 +569,10 @@ def main() -> None:
         section_media(acq, media, vs, args.draws, window)
     if "windows" in args.sections:
         section_windows(acq, media, vs, max(2, args.draws // 3))
+    if "incoming" in args.sections:
+        section_incoming(acq, media, vs)
+    if "polish" in args.sections:
+        section_polish(acq, media, vs, max(2, args.draws // 3))
     if "tracked" in args.sections:
         section_tracked(acq, media, args.tracked_draws)
     if "speed" in args.sections:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -208,3 +209,71 @@ def test_windows_dominated_by_an_incoming_wave_are_flagged_and_mirrored_data_ref
     assert np.isfinite(r.fun)
     with pytest.raises(ValueError, match="check_direction must be True or False"):
         FitOptions(check_direction="no")
+
+
+def test_noise_floor_pools_the_residual_variance_of_the_neighbourhood():
+    from tpm_torch.maps import noise_floor
+
+    # windows at 0, 1, 2 and 10 mm (one line), then one at 0.5 mm whose fit is not pooled, one not fitted
+    x = np.array([0.0, 1.0, 2.0, 10.0, 0.5, 1.0]) * 1e-3
+    f = np.array([0.01, 0.02, 0.01, 0.05, 0.3, np.nan])
+    cells = np.array([4.0, 4.0, 6.0, 4.0, 4.0, np.nan])
+    pooled = np.array([True, True, True, True, False, False])
+    got = noise_floor(f, cells, 2, pooled, x=x, z=np.zeros(6), radius=1.5e-3)
+    # window 0 pools 0 and 1: (1e-4 + 4e-4) / (2 + 2) against its own 1e-4 / 2
+    # window 1 pools 0, 1 and 2: 6e-4 / 8 is below its own 4e-4 / 2, so its std is kept
+    # window 2 pools 1 and 2: 5e-4 / 6 against its own 1e-4 / 4
+    expected = [np.sqrt(1.25e-4 / 5e-5), 1.0, np.sqrt((5e-4 / 6) / 2.5e-5), 1.0, 1.0]
+    np.testing.assert_allclose(got[:5], expected, rtol=1e-12)
+    assert np.isnan(got[5])
+    # the same windows at depths 2 mm apart pool nothing but themselves
+    alone = noise_floor(f, cells, 2, pooled, x=x, z=np.arange(6) * 2e-3, radius=1.5e-3)
+    np.testing.assert_allclose(alone[:5], 1.0)
+
+
+def test_map_std_is_the_curvature_std_raised_to_the_pooled_noise_level(line):
+    from tpm_torch.maps import noise_floor
+
+    noisy = tpm.SWEData(
+        tpm.add_noise(torch.from_numpy(line.v), 0.3, 0.007, generator=torch.Generator().manual_seed(3)).numpy(),
+        line.x,
+        line.t,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # windows flagged for their std say so in their reason
+        own = local_map(noisy, map_options=MapOptions(noise_pool=0.0))
+        m = local_map(noisy)
+    q = m.quality
+    assert np.all(own.quality["std_floor"][np.isfinite(own.quality["std_floor"])] == 1.0)
+    fitted = np.isfinite(q["objective"])
+    ok = np.array([r is None or "std of" in r for r in m.reason]) & fitted
+    floor = noise_floor(q["objective"], q["independent_cells"], 2, ok, x=m.x, z=np.zeros(m.x.size), radius=1.5 * m.window)
+    np.testing.assert_allclose(q["std_floor"][fitted], floor[fitted], rtol=1e-12)
+    assert np.all(floor[fitted] >= 1.0) and np.any(floor[fitted] > 1.2)
+    for n in ("G0", "tau"):
+        np.testing.assert_allclose(m.params[n], own.params[n], rtol=0)  # the estimates do not move
+        np.testing.assert_allclose(m.std[n][fitted], own.std[n][fitted] * floor[fitted], rtol=1e-12)
+    # the reported std then covers the errors: no window of this noisy draw beyond 3 std, where
+    # each window's own variance left two of them beyond 3.5
+    def worst(r):
+        return max(float(np.max(np.abs(r.params[n][r.valid] / t - 1) * t / r.std[n][r.valid])) for n, t in (("G0", G0), ("tau", TAU)))
+
+    assert worst(own) > 3.5 and worst(m) < 3.0
+
+
+def test_maps_leave_the_polish_off_unless_asked(line, monkeypatch):
+    import tpm_torch.maps as maps_mod
+
+    seen = []
+    real = maps_mod.fit_batch
+
+    def spy(items, model, options):
+        seen.append(options.polish)
+        return real(items, model, options=options)
+
+    monkeypatch.setattr(maps_mod, "fit_batch", spy)
+    local_map(line, window=8e-3, step=4e-3)
+    local_map(line, window=8e-3, step=4e-3, map_options=MapOptions(polish=True))
+    assert seen == [False, True]
+    with pytest.raises(TypeError, match=r"\['polish'\] are chosen per window by the map"):
+        local_map(line, polish=True)

@@ -15,7 +15,9 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   plane and are not read.
 * **Estimates.** The learned prior (instant) for every window; then, unless ``prior_only``, a
   batched TPM refinement of all windows together (:func:`tpm_torch.fit_batch`), each started from
-  the prior where it is valid and otherwise from the nearest window whose prior is.
+  the prior where it is valid and otherwise from the nearest window whose prior is. The std of a
+  refined window is its fit's curvature std, raised where it falls below the noise level its
+  neighbours' fits pool (:func:`noise_floor`, ``noise_pool``).
 * **Validity.** A window is valid only if each of its checks passes; otherwise ``reason`` says
   which failed: no usable band, a band that carries more energy towards the push than away (an
   incoming wave dominates; not fitted), a prior outside its domain (prior-only maps), a fit that
@@ -44,7 +46,7 @@ from .io import SWEData
 from .peaks import fk_spectrum, outward_fraction, refined_argmax
 from .rheology import get_model
 
-__all__ = ["MapOptions", "MapResult", "local_map", "phase_velocity_map", "window_starts", "window_ranges"]
+__all__ = ["MapOptions", "MapResult", "local_map", "noise_floor", "phase_velocity_map", "window_starts", "window_ranges"]
 
 DEFAULT_WINDOW = 6e-3
 MIN_LINES = 8
@@ -68,6 +70,13 @@ class MapOptions:
         The ranges' threshold: the share of the ridge's peak |V| that bounds ``f_range``.
     max_rel_std : float
         A window whose std exceeds this share of its estimate (any parameter) is not valid.
+    noise_pool : float
+        Half-width, in window widths W, of the neighbourhood (along x, and in depth for a volume)
+        whose fits pool their residual variance: a window's curvature std is never below what that
+        pooled variance gives (see :func:`noise_floor`); 0 keeps each window's own.
+    polish : bool
+        The fit's compass polish (:class:`tpm_torch.FitOptions`) for every window. Off by default:
+        on the benchmark's media it never moved a window (``docs/benchmarks/maps.md``).
     """
 
     window: float = DEFAULT_WINDOW
@@ -76,6 +85,8 @@ class MapOptions:
     dk: float = 50.0
     level: float = 0.5
     max_rel_std: float = 0.5
+    noise_pool: float = 1.5
+    polish: bool = False
 
     def __post_init__(self) -> None:
         positive(self.window, "window", "m", upper=0.2)
@@ -85,6 +96,8 @@ class MapOptions:
         if not (0 < self.level < 1):
             raise ValueError(f"level must be a share in (0, 1) of the ridge's peak; got {self.level!r}")
         positive(self.max_rel_std, "max_rel_std", "(a share of the estimate)", upper=100.0)
+        if not (math.isfinite(self.noise_pool) and self.noise_pool >= 0):
+            raise ValueError(f"noise_pool must be a finite number of window widths >= 0; got {self.noise_pool!r}")
 
 
 @dataclass
@@ -109,7 +122,9 @@ class MapResult:
         ``"prior"`` or ``"refined"``.
     quality : dict of ndarray
         Per window: ``f_lo``, ``f_hi`` (Hz), ``k_lo``, ``k_hi`` (rad/m) of the refinement's ranges and
-        ``objective`` (eq. 23 of its fit), all NaN prior-only; ``n_lines``.
+        ``objective`` (eq. 23 of its fit), ``independent_cells`` (its fit's independent residuals) and
+        ``std_floor`` (the factor :func:`noise_floor` applied to its curvature std), all NaN
+        prior-only; ``n_lines``.
     prior : dict
         The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
     time_s : float
@@ -246,10 +261,10 @@ def local_map(
     if not isinstance(data, SWEData):
         raise TypeError(f"data must be a tpm_torch.SWEData; got {type(data).__name__}")
     data.check_signal()
-    fixed = sorted({"f_range", "k_range", "init", "dk", "nfft_x"} & set(settings))
+    fixed = sorted({"f_range", "k_range", "init", "dk", "nfft_x", "polish"} & set(settings))
     if fixed:
-        raise TypeError(f"{fixed} are chosen per window by the map; set MapOptions (dk, level) instead")
-    opts = FitOptions.build(options, **settings).replace(dk=mo.dk, n_starts=1)
+        raise TypeError(f"{fixed} are chosen per window by the map; set MapOptions (dk, level, polish) instead")
+    opts = FitOptions.build(options, **settings).replace(dk=mo.dk, n_starts=1, polish=mo.polish)
     rheo = get_model(model)
     names = rheo.names
     v_all = np.asarray(data.v)
@@ -295,6 +310,9 @@ def local_map(
     est = {n: np.full(B, np.nan) for n in names}
     std = {n: np.full(B, np.nan) for n in names}
     objective = np.full(B, np.nan)
+    cells = np.full(B, np.nan)
+    pooled = np.zeros(B, dtype=bool)
+    floor = np.full(B, np.nan)
     if mo.prior_only:
         if prior is None:
             raise ValueError(f"no learned prior for model {rheo.name!r}: a prior-only map needs one")
@@ -326,10 +344,26 @@ def local_map(
                 for n in names:
                     est[n][i], std[n][i] = r.params[n], r.std.get(n, math.nan)
                 objective[i] = r.fun
+                cells[i] = r.quality.get("independent_cells", math.nan)
                 if not r.success:
                     reasons[i].append(f"fit {r.status}")
                 elif r.quality.get("poor"):
                     reasons[i].append("poor fit: " + "; ".join(r.quality.get("notes", [])))
+                else:
+                    pooled[i] = True
+            if opts.uncertainty == "curvature":
+                zs = np.zeros(B) if depths is None else np.repeat(depths, nw)
+                floor = noise_floor(
+                    objective,
+                    cells,
+                    len(names),
+                    pooled,
+                    x=np.tile(centres, nz),
+                    z=zs,
+                    radius=mo.noise_pool * mo.window,
+                )
+                for n in names:
+                    std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
     for i in range(B):
         for n in names:
             e, s = est[n][i], std[n][i]
@@ -356,6 +390,8 @@ def local_map(
         "k_lo": np.array([r[1][0] if r else np.nan for r in ranges]),
         "k_hi": np.array([r[1][1] if r else np.nan for r in ranges]),
         "objective": objective,
+        "independent_cells": cells,
+        "std_floor": floor,
         "n_lines": np.full(B, float(n_lines)),
     }
     prior_out = {}
@@ -380,6 +416,39 @@ def local_map(
         prior=prior_out,
         time_s=time.perf_counter() - t_start,
     )
+
+
+def noise_floor(
+    objective: np.ndarray,
+    cells: np.ndarray,
+    n_params: int,
+    pooled: np.ndarray,
+    *,
+    x: np.ndarray,
+    z: np.ndarray,
+    radius: float,
+) -> np.ndarray:
+    """Factor [B] (>= 1) that lifts each window's curvature std to the noise level of its neighbourhood.
+
+    The curvature std of a fit scales with its residual variance s^2 = F^2 / (cells - P): the
+    squared objective per independent residual (``cells``, one per native resolution cell the
+    matched peaks span) less the P parameters. A short window spans few cells (a 6 mm window of the
+    benchmark about 4, so 2 degrees of freedom), so its own s^2 scatters widely, and a window whose
+    residuals happen to be small reports a std far below its error. The pooled variance of the
+    windows ``pooled`` [B] (bool) within ``radius`` (m) in x and in z, sum F^2 / sum (cells - P),
+    is steadier; each window's std is raised to it where its own is lower (factor
+    sqrt(pooled / own)) and kept where higher. NaN where the window is not fitted; 1 where its own
+    variance is 0 (a noise-free match) or it has no pooled neighbour.
+    """
+    dof = np.maximum(cells - n_params, 1.0)
+    own = objective**2 / dof
+    use = pooled & np.isfinite(own)
+    near = (np.abs(x[:, None] - x[None, :]) <= radius) & (np.abs(z[:, None] - z[None, :]) <= radius) & use[None, :]
+    total = np.where(near, np.where(use, objective**2, 0.0)[None, :], 0.0).sum(1)
+    count = np.where(near, np.where(use, dof, 0.0)[None, :], 0.0).sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where((own > 0) & (count > 0), total / np.where(count > 0, count, 1.0) / own, 1.0)
+    return np.where(np.isfinite(own), np.sqrt(np.maximum(ratio, 1.0)), np.nan)
 
 
 def _check_outward(items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions) -> None:

@@ -26,7 +26,7 @@ from .problem import DTYPE, Objective, build_objective
 from .quality import assess_quality
 from .result import FitResult, normal_interval
 from .starts import starts
-from .uncertainty import CURVATURE_NOTE, curvature_std
+from .uncertainty import CURVATURE_NOTE, curvature_std, independent_cells
 
 __all__ = ["run", "solve", "Solution", "compass", "verify", "assess", "VERIFY_STEP", "POLISH_STEPS"]
 
@@ -478,6 +478,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     init_params = as_dicts(mdl.from_unconstrained(sol.x0, obj.bounds))
     unc = uncertainties(sol, params, problems=problems, mdl=mdl, options=options)
     time_s = (time.perf_counter() - t_start) / obj.n
+    cells = independent_cells(obj)
     out = []
     for i in range(obj.n):
         sig = torch.sigmoid(sol.u[i])
@@ -500,6 +501,7 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
         meas_i = [_own_bins(t.measured[j], t, j) for t, j in entries]
         fit_i = [_own_bins(fitted[id(t)][j], t, j) for t, j in entries]
         quality = assess_quality(meas_i, fit_i, fun_i, [float(t.outward[j]) for t, j in entries])
+        quality["independent_cells"] = float(cells[i])
         if quality["poor"]:
             msg += "; poor match: " + "; ".join(quality["notes"])
         single = len(problems[i]) == 1

@@ -74,7 +74,9 @@ class FitResult:
         How well the model explains the data: ``objective``, ``outward_fraction`` (share of the
         spectral energy travelling away from the push), ``jumps`` (share of steps of each measured
         peak curve far larger than the fitted curve's), ``from_zero`` (share of each curve's
-        measured peaks from lines that fall from zero: no peak), ``poor`` and ``notes`` (why it is poor).
+        measured peaks from lines that fall from zero: no peak), ``poor`` and ``notes`` (why it is poor),
+        and ``independent_cells`` (the native resolution cells the matched peaks span: the
+        independent residuals over which the curvature std takes the residual variance).
     verification : dict
         The compass check of the end point: ``step`` (h), ``neighbours``, ``lowest_neighbour``
         (objective, eq. 23), ``passed`` and ``max_wave_speed`` (m/s, the simulator's limit; give it to
