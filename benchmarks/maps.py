@@ -422,7 +422,10 @@ def section_incoming(acq, media, vs) -> None:
             start = np.log([m.params["G0"][i], m.params["tau"][i]])
             r = minimize(loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
             g_fl, t_fl = np.exp(r.x)
-            err = lambda e, n: (e / truth[n][i] - 1) * 100  # noqa: E731
+
+            def err(e: float, n: str, i: int = i, truth: dict = truth) -> float:
+                return (e / truth[n][i] - 1) * 100
+
             print(
                 f"| {name} | {m.x[i] * 1e3:.1f} | {err(m.params['G0'][i], 'G0'):+.1f} % | "
                 f"{err(m.params['tau'][i], 'tau'):+.1f} % | {err(g_fl, 'G0'):+.1f} % | {err(t_fl, 'tau'):+.1f} % |"

@@ -247,16 +247,22 @@ def test_map_std_is_the_curvature_std_raised_to_the_pooled_noise_level(line):
     assert np.all(own.quality["std_floor"][np.isfinite(own.quality["std_floor"])] == 1.0)
     fitted = np.isfinite(q["objective"])
     ok = np.array([r is None or "std of" in r for r in m.reason]) & fitted
-    floor = noise_floor(q["objective"], q["independent_cells"], 2, ok, x=m.x, z=np.zeros(m.x.size), radius=1.5 * m.window)
+    floor = noise_floor(
+        q["objective"], q["independent_cells"], 2, ok, x=m.x, z=np.zeros(m.x.size), radius=1.5 * m.window
+    )
     np.testing.assert_allclose(q["std_floor"][fitted], floor[fitted], rtol=1e-12)
     assert np.all(floor[fitted] >= 1.0) and np.any(floor[fitted] > 1.2)
     for n in ("G0", "tau"):
         np.testing.assert_allclose(m.params[n], own.params[n], rtol=0)  # the estimates do not move
         np.testing.assert_allclose(m.std[n][fitted], own.std[n][fitted] * floor[fitted], rtol=1e-12)
+
     # the reported std then covers the errors: no window of this noisy draw beyond 3 std, where
     # each window's own variance left two of them beyond 3.5
     def worst(r):
-        return max(float(np.max(np.abs(r.params[n][r.valid] / t - 1) * t / r.std[n][r.valid])) for n, t in (("G0", G0), ("tau", TAU)))
+        return max(
+            float(np.max(np.abs(r.params[n][r.valid] / t - 1) * t / r.std[n][r.valid]))
+            for n, t in (("G0", G0), ("tau", TAU))
+        )
 
     assert worst(own) > 3.5 and worst(m) < 3.0
 

@@ -46,7 +46,15 @@ from .io import SWEData
 from .peaks import fk_spectrum, outward_fraction, refined_argmax
 from .rheology import get_model
 
-__all__ = ["MapOptions", "MapResult", "local_map", "noise_floor", "phase_velocity_map", "window_starts", "window_ranges"]
+__all__ = [
+    "MapOptions",
+    "MapResult",
+    "local_map",
+    "noise_floor",
+    "phase_velocity_map",
+    "window_starts",
+    "window_ranges",
+]
 
 DEFAULT_WINDOW = 6e-3
 MIN_LINES = 8
