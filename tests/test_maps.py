@@ -283,3 +283,18 @@ def test_maps_leave_the_polish_off_unless_asked(line, monkeypatch):
     assert seen == [False, True]
     with pytest.raises(TypeError, match=r"\['polish'\] are chosen per window by the map"):
         local_map(line, polish=True)
+
+
+def test_cli_map_noise_pool(line, tmp_path, capsys):
+    noisy = tpm.add_noise(torch.from_numpy(line.v), 0.3, 0.007, generator=torch.Generator().manual_seed(3)).numpy()
+    f = tmp_path / "v.npz"
+    tpm.save(f, tpm.SWEData(noisy, line.x, line.t))
+    got = {}
+    for pool in ("0", "1.5"):
+        assert main(["map", str(f), "--json", "--noise-pool", pool]) == 0
+        got[pool] = json.loads(capsys.readouterr().out)
+    assert all(v in (None, 1.0) for v in got["0"]["quality"]["std_floor"])
+    assert max(v for v in got["1.5"]["quality"]["std_floor"] if v is not None) > 1.2
+    assert got["0"]["params"] == got["1.5"]["params"]
+    assert main(["map", str(f), "--noise-pool", "-1"]) == 2
+    assert "noise_pool must be a finite number of window widths >= 0; got -1.0" in capsys.readouterr().err

@@ -42,6 +42,14 @@ def register(sub, common) -> None:
         help="with --iq: N depth strips tiling A-B (m), one map row each",
     )
     p.add_argument("--prior-only", action="store_true", help="the learned prior's estimates only (instant, no fit)")
+    p.add_argument(
+        "--noise-pool",
+        type=float,
+        default=None,
+        metavar="W",
+        help="half-width, in window widths, of the neighbourhood whose pooled residual variance floors each "
+        "window's std (1.5; 0: each window's own)",
+    )
     _add_push(p, unknown=True)
     _add_data(p)
     add_tracking_args(p)
@@ -99,7 +107,11 @@ def cmd_map(args) -> int:
         )
     if data.v.ndim > 3:
         raise CLIError(f"{args.file}: v must be [nx, nt] or [nz, nx, nt]; got {data.v.shape}")
-    mo = MapOptions(**{k: v for k, v in (("window", args.window), ("step", args.step)) if v is not None})
+    given = (("window", args.window), ("step", args.step), ("noise_pool", args.noise_pool))
+    try:
+        mo = MapOptions(**{k: v for k, v in given if v is not None})
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
     result = local_map(data, args.model, map_options=mo, prior_only=args.prior_only, **_push_kwargs(args))
     if args.out:
         _save_map(args.out, result)
