@@ -83,15 +83,27 @@ def own_std(m, n: str) -> np.ndarray:
     return m.std[n] / m.quality["std_floor"]
 
 
-def z_scores(runs, medium: Medium, own: bool = False) -> np.ndarray:
+#: where each medium's G0 and tau change along the line (m)
+EDGES = {
+    "uniform": (),
+    "two regions": (INTERFACE,),
+    "inclusion 3x": (CENTRE - RADIUS, CENTRE + RADIUS),
+    "inclusion 0.5x": (CENTRE - RADIUS, CENTRE + RADIUS),
+}
+
+
+def z_scores(runs, medium: Medium, own: bool = False, edges: tuple = (), near: bool | None = None) -> np.ndarray:
     """|estimate - truth| / std for every valid window and parameter of the noisy draws (``own``:
-    against each window's own curvature std)."""
+    against each window's own curvature std; ``near`` True / False: only the windows whose centre
+    lies within / beyond W of one of ``edges``)."""
     zs = []
     for m, _ in runs[1:]:
         truth = medium.profile(m.x)
+        dist = np.min(np.abs(m.x[:, None] - np.asarray(edges)[None, :]), 1) if edges else np.full(m.x.size, np.inf)
+        where = np.ones(m.x.size, bool) if near is None else (dist <= m.window) == near
         for n in ("G0", "tau"):
             sd = own_std(m, n) if own else m.std[n]
-            ok = m.valid & np.isfinite(sd) & (sd > 0)
+            ok = m.valid & where & np.isfinite(sd) & (sd > 0)
             zs.append(np.abs(m.params[n][ok] - truth[n][ok]) / sd[ok])
     return np.concatenate(zs) if zs else np.zeros(0)
 
@@ -177,6 +189,22 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
                 f"{np.median(z):.2f} | {np.mean(zo > 3) * 100:.1f} % | {np.mean(zo > 5) * 100:.1f} % | "
                 f"{np.median(zo):.2f} |"
             )
+    print(
+        "\nThe same, split by where the window's centre lies: within W of a change of the medium (the interface, "
+        "the inclusion's boundary on the line) or beyond it.\n"
+    )
+    print(
+        "| medium | within W: windows x parameters | > 3 std | > 5 std | beyond W: windows x parameters | > 3 std | > 5 std |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for name, medium in media.items():
+        cells = []
+        for near in (True, False):
+            z = z_scores(runs[name], medium, edges=EDGES[name], near=near)
+            cells.append(
+                f"{z.size} | {np.mean(z > 3) * 100:.1f} % | {np.mean(z > 5) * 100:.1f} %" if z.size else "0 | - | -"
+            )
+        print(f"| {name} | {cells[0]} | {cells[1]} |")
 
     # --- inclusions
     print(f"\n### Inclusions (radius {RADIUS * 1e3:.0f} mm, centre {CENTRE * 1e3:.0f} mm)\n")
