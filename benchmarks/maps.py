@@ -194,7 +194,8 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
         "the inclusion's boundary on the line) or beyond it.\n"
     )
     print(
-        "| medium | within W: windows x parameters | > 3 std | > 5 std | beyond W: windows x parameters | > 3 std | > 5 std |"
+        "| medium | within W: windows x parameters | > 3 std | > 5 std | "
+        "beyond W: windows x parameters | > 3 std | > 5 std |"
     )
     print("|---|---|---|---|---|---|---|")
     for name, medium in media.items():
