@@ -80,7 +80,12 @@ def edge_width(x: np.ndarray, g: np.ndarray, lo: float, hi: float) -> float:
 
 def own_std(m, n: str) -> np.ndarray:
     """The curvature std of each window's own fit, before the pooled noise floor."""
-    return m.std[n] / m.quality["std_floor"]
+    return m.std_noise[n] / m.quality["std_floor"]
+
+
+def std_of(m, n: str, kind: str) -> np.ndarray:
+    """The reported std (``"reported"``), its noise part (``"noise"``) or each window's own curvature std."""
+    return own_std(m, n) if kind == "own" else {"reported": m.std, "noise": m.std_noise}[kind][n]
 
 
 #: where each medium's G0 and tau change along the line (m)
@@ -92,17 +97,17 @@ EDGES = {
 }
 
 
-def z_scores(runs, medium: Medium, own: bool = False, edges: tuple = (), near: bool | None = None) -> np.ndarray:
-    """|estimate - truth| / std for every valid window and parameter of the noisy draws (``own``:
-    against each window's own curvature std; ``near`` True / False: only the windows whose centre
-    lies within / beyond W of one of ``edges``)."""
+def z_scores(runs, medium: Medium, kind: str = "reported", edges: tuple = (), near: bool | None = None) -> np.ndarray:
+    """|estimate - truth| / std for every valid window and parameter of the noisy draws (the std
+    :func:`std_of` ``kind``; ``near`` True / False: only the windows whose centre lies within /
+    beyond W of one of ``edges``)."""
     zs = []
     for m, _ in runs[1:]:
         truth = medium.profile(m.x)
         dist = np.min(np.abs(m.x[:, None] - np.asarray(edges)[None, :]), 1) if edges else np.full(m.x.size, np.inf)
         where = np.ones(m.x.size, bool) if near is None else (dist <= m.window) == near
         for n in ("G0", "tau"):
-            sd = own_std(m, n) if own else m.std[n]
+            sd = std_of(m, n, kind)
             ok = m.valid & where & np.isfinite(sd) & (sd > 0)
             zs.append(np.abs(m.params[n][ok] - truth[n][ok]) / sd[ok])
     return np.concatenate(zs) if zs else np.zeros(0)
@@ -173,21 +178,34 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
     # --- calibration
     print("\n### Reported std against the error (valid windows of the noisy draws, G0 and tau pooled)\n")
     print(
-        "The reported std (the curvature std raised to the noise level its neighbours' fits pool, "
-        "`MapOptions.noise_pool` = 1.5 W) beside each window's own curvature std (`noise_pool=0`, the "
-        "same windows).\n"
+        "The reported std (its noise part and the map's variation across the window, `MapOptions.edge_span` = "
+        "1 W, in quadrature) beside the map without the variation term (`edge_span=0`: the noise part alone, the "
+        "curvature std raised to the noise level its neighbours' fits pool, `MapOptions.noise_pool` = 1.5 W; its "
+        "own valid windows), and each window's own curvature std on those windows (`noise_pool=0`).\n"
     )
     print(
         "| medium | valid windows x parameters | > 3 std | > 5 std | median abs error / std | "
-        "own std: > 3 std | > 5 std | median |\n|---|---|---|---|---|---|---|---|"
+        "edge_span=0: valid windows x parameters | > 3 std | > 5 std | own std: > 3 std | > 5 std |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     for name, medium in media.items():
-        z, zo = z_scores(runs[name], medium), z_scores(runs[name], medium, own=True)
+        without = [None] + [
+            (
+                local_map(
+                    tpm.SWEData(noisy(vs[name], seed), np.asarray(acq.x), np.asarray(acq.t)),
+                    map_options=MapOptions(edge_span=0.0),
+                ),
+                None,
+            )
+            for seed in range(1000, 1000 + draws)
+        ]
+        z = z_scores(runs[name], medium)
+        zn, zo = z_scores(without, medium), z_scores(without, medium, "own")
         if z.size:
             print(
                 f"| {name} | {z.size} | {np.mean(z > 3) * 100:.1f} % | {np.mean(z > 5) * 100:.1f} % | "
-                f"{np.median(z):.2f} | {np.mean(zo > 3) * 100:.1f} % | {np.mean(zo > 5) * 100:.1f} % | "
-                f"{np.median(zo):.2f} |"
+                f"{np.median(z):.2f} | {zn.size} | {np.mean(zn > 3) * 100:.1f} % | {np.mean(zn > 5) * 100:.1f} % | "
+                f"{np.mean(zo > 3) * 100:.1f} % | {np.mean(zo > 5) * 100:.1f} % |"
             )
     print(
         "\nThe same, split by where the window's centre lies: within W of a change of the medium (the interface, "
@@ -251,20 +269,25 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
         "Per noisy draw: the spread (std over the valid windows) of the estimates over the mean reported std; "
         "mean over draws.\n"
     )
-    print("| parameter | mean abs error | spread / reported std | spread / own std | valid |\n|---|---|---|---|---|")
+    print(
+        "| parameter | mean abs error | spread / reported std | spread / noise std | spread / own std | valid |\n"
+        "|---|---|---|---|---|---|"
+    )
     for n, true in (("G0", 2000.0), ("tau", 0.5e-3)):
-        ratio, ratio_own, err, val = [], [], [], []
+        ratio = {"reported": [], "noise": [], "own": []}
+        err, val = [], []
         for m, _ in runs["uniform"][1:]:
             ok = m.valid
             val.append(ok.mean())
             if ok.sum() >= 3:
                 spread = np.std(m.params[n][ok], ddof=1)
-                ratio.append(spread / np.mean(m.std[n][ok]))
-                ratio_own.append(spread / np.mean(own_std(m, n)[ok]))
+                for kind, got in ratio.items():
+                    got.append(spread / np.mean(std_of(m, n, kind)[ok]))
                 err.append(np.abs(m.params[n][ok] / true - 1).mean() * 100)
         print(
-            f"| {n} | {fmt(np.mean(err))} % | {fmt(np.mean(ratio), '.2f')} | {fmt(np.mean(ratio_own), '.2f')} | "
-            f"{np.mean(val) * 100:.0f} % |"
+            f"| {n} | {fmt(np.mean(err))} % | "
+            + " | ".join(fmt(np.mean(r), ".2f") for r in ratio.values())
+            + f" | {np.mean(val) * 100:.0f} % |"
         )
     return summary
 

@@ -241,7 +241,7 @@ def test_map_std_is_the_curvature_std_raised_to_the_pooled_noise_level(line):
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # windows flagged for their std say so in their reason
-        own = local_map(noisy, map_options=MapOptions(noise_pool=0.0))
+        own = local_map(noisy, map_options=MapOptions(noise_pool=0.0, edge_span=0.0))
         m = local_map(noisy)
     q = m.quality
     assert np.all(own.quality["std_floor"][np.isfinite(own.quality["std_floor"])] == 1.0)
@@ -254,7 +254,7 @@ def test_map_std_is_the_curvature_std_raised_to_the_pooled_noise_level(line):
     assert np.all(floor[fitted] >= 1.0) and np.any(floor[fitted] > 1.2)
     for n in ("G0", "tau"):
         np.testing.assert_allclose(m.params[n], own.params[n], rtol=0)  # the estimates do not move
-        np.testing.assert_allclose(m.std[n][fitted], own.std[n][fitted] * floor[fitted], rtol=1e-12)
+        np.testing.assert_allclose(m.std_noise[n][fitted], own.std[n][fitted] * floor[fitted], rtol=1e-12)
 
     # the reported std then covers the errors: no window of this noisy draw beyond 3 std, where
     # each window's own variance left two of them beyond 3.5
@@ -296,5 +296,51 @@ def test_cli_map_noise_pool(line, tmp_path, capsys):
     assert all(v in (None, 1.0) for v in got["0"]["quality"]["std_floor"])
     assert max(v for v in got["1.5"]["quality"]["std_floor"] if v is not None) > 1.2
     assert got["0"]["params"] == got["1.5"]["params"]
+    assert main(["map", str(f), "--json", "--noise-pool", "0", "--edge-span", "0"]) == 0
+    bare = json.loads(capsys.readouterr().out)
+    assert bare["std"] == bare["std_noise"] and bare["std"] != got["0"]["std"]
     assert main(["map", str(f), "--noise-pool", "-1"]) == 2
     assert "noise_pool must be a finite number of window widths >= 0; got -1.0" in capsys.readouterr().err
+
+
+def test_edge_term_is_half_the_variation_across_a_window_beyond_its_noise():
+    from tpm_torch.maps import edge_term
+
+    # a step from 2 to 6 between the third and the fourth window, windows 1.5 mm apart, span 6 mm
+    x = np.arange(7) * 1.5e-3
+    values = np.array([2.0, 2.0, 2.0, 6.0, 6.0, 6.0, 6.0])
+    std = np.full(7, 0.1)
+    usable = np.ones(7, bool)
+    got = edge_term(values, std, usable, x=x, z=np.zeros(7), span=6e-3)
+    # windows within 3 mm see the step (range 4) unless they lie two windows past it
+    np.testing.assert_allclose(got, [0.0, 1.9, 1.9, 1.9, 1.9, 0.0, 0.0], rtol=1e-12)
+    # variation within twice the noise std adds nothing; unusable windows are not read
+    assert np.all(edge_term(values, np.full(7, 2.0), usable, x=x, z=np.zeros(7), span=6e-3) == 0.0)
+    only_low = usable & (values < 3)
+    assert np.all(edge_term(values, std, only_low, x=x, z=np.zeros(7), span=6e-3) == 0.0)
+    # strips at other depths do not count
+    assert np.all(edge_term(values, std, usable, x=x, z=np.arange(7.0), span=6e-3) == 0.0)
+
+
+def test_a_refined_map_adds_its_variation_to_the_noise_std():
+    from tpm_torch.maps import edge_term
+
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 73, 0.1e-3, 0.1e-3, 120)
+    medium = Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3))
+    v = simulate_medium(medium, acq)[0].numpy()
+    d = tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = local_map(d, window=5e-3)
+        off = local_map(d, window=5e-3, map_options=MapOptions(edge_span=0.0))
+    for n in ("G0", "tau"):
+        np.testing.assert_allclose(m.params[n], off.params[n], rtol=0)
+        np.testing.assert_allclose(m.std_noise[n], off.std[n], rtol=0)
+        usable = np.array([r is None or r.startswith("std of") for r in off.reason]) & np.isfinite(off.params[n])
+        term = edge_term(m.params[n], m.std_noise[n], usable, x=m.x, z=np.zeros(m.x.size), span=m.window)
+        np.testing.assert_allclose(m.std[n], np.hypot(m.std_noise[n], term), rtol=1e-12)
+    # noise-free, the windows around the interface carry the step, more than any window beyond W of it
+    step = np.abs(m.x - 10e-3) <= 0.5 * m.window
+    away = np.abs(m.x - 10e-3) > m.window
+    assert np.all(m.std["G0"][step] > 0.25 * 2000.0) and m.std["G0"][step].min() > m.std["G0"][away].max()
+    assert json.loads(json.dumps(m.to_dict()))["std_noise"]["G0"][0] == pytest.approx(m.std_noise["G0"][0])

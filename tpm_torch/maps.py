@@ -17,7 +17,9 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   batched TPM refinement of all windows together (:func:`tpm_torch.fit_batch`), each started from
   the prior where it is valid and otherwise from the nearest window whose prior is. The std of a
   refined window is its fit's curvature std, raised where it falls below the noise level its
-  neighbours' fits pool (:func:`noise_floor`, ``noise_pool``).
+  neighbours' fits pool (:func:`noise_floor`, ``noise_pool``), with the map's own variation across
+  the window added in quadrature (:func:`edge_term`, ``edge_span``): the noise part alone is
+  ``std_noise``.
 * **Validity.** A window is valid only if each of its checks passes; otherwise ``reason`` says
   which failed: no usable band, a band that carries more energy towards the push than away (an
   incoming wave dominates; not fitted), a prior outside its domain (prior-only maps), a fit that
@@ -49,6 +51,7 @@ from .rheology import get_model
 __all__ = [
     "MapOptions",
     "MapResult",
+    "edge_term",
     "local_map",
     "noise_floor",
     "phase_velocity_map",
@@ -85,6 +88,9 @@ class MapOptions:
     polish : bool
         The fit's compass polish (:class:`tpm_torch.FitOptions`) for every window. Off by default:
         on the benchmark's media it never moved a window (``docs/benchmarks/maps.md``).
+    edge_span : float
+        Span, in window widths W, of the map's own profile (along x, per depth strip) whose
+        variation a refined window's std takes in (:func:`edge_term`); 0 leaves the noise std alone.
     """
 
     window: float = DEFAULT_WINDOW
@@ -95,6 +101,7 @@ class MapOptions:
     max_rel_std: float = 0.5
     noise_pool: float = 1.5
     polish: bool = False
+    edge_span: float = 1.0
 
     def __post_init__(self) -> None:
         positive(self.window, "window", "m", upper=0.2)
@@ -104,8 +111,10 @@ class MapOptions:
         if not (0 < self.level < 1):
             raise ValueError(f"level must be a share in (0, 1) of the ridge's peak; got {self.level!r}")
         positive(self.max_rel_std, "max_rel_std", "(a share of the estimate)", upper=100.0)
-        if not (math.isfinite(self.noise_pool) and self.noise_pool >= 0):
-            raise ValueError(f"noise_pool must be a finite number of window widths >= 0; got {self.noise_pool!r}")
+        for name in ("noise_pool", "edge_span"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
 
 
 @dataclass
@@ -119,7 +128,9 @@ class MapResult:
     z : ndarray [nz] or None
         Depths of the strips, m (None for one line).
     params, std : dict of ndarray [nw] or [nz, nw]
-        Estimates and one-sigma std per window, SI (NaN where no estimate exists).
+        Estimates and one-sigma std per window, SI (NaN where no estimate exists). A refined map's
+        std is its noise part ``std_noise`` and the map's variation across the window
+        (:func:`edge_term`) added in quadrature.
     valid : ndarray of bool, like params
         Whether each window passed every check.
     reason : list (of lists) of str or None
@@ -137,6 +148,9 @@ class MapResult:
         The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
     time_s : float
         Wall time, s.
+    std_noise : dict of ndarray, like ``std``
+        The noise part of ``std``: the curvature std of each window's fit raised to the pooled
+        noise level (:func:`noise_floor`); the prior's std for a prior-only map.
     """
 
     x: np.ndarray
@@ -152,6 +166,7 @@ class MapResult:
     quality: dict[str, np.ndarray] = field(default_factory=dict)
     prior: dict[str, Any] = field(default_factory=dict)
     time_s: float = 0.0
+    std_noise: dict[str, np.ndarray] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: ``x``, ``z`` (volumes), ``params``, ``std``, ``valid``, ``reason``, ``window``,
@@ -166,6 +181,7 @@ class MapResult:
             out["z"] = clean(self.z)
         out["params"] = {n: clean(a) for n, a in self.params.items()}
         out["std"] = {n: clean(a) for n, a in self.std.items()}
+        out["std_noise"] = {n: clean(a) for n, a in self.std_noise.items()}
         out["valid"] = self.valid.tolist()
         out["reason"] = self.reason
         out["quality"] = {n: clean(a) for n, a in self.quality.items()}
@@ -318,6 +334,7 @@ def local_map(
     est = {n: np.full(B, np.nan) for n in names}
     std = {n: np.full(B, np.nan) for n in names}
     objective = np.full(B, np.nan)
+    std_noise = std
     cells = np.full(B, np.nan)
     pooled = np.zeros(B, dtype=bool)
     floor = np.full(B, np.nan)
@@ -359,19 +376,17 @@ def local_map(
                     reasons[i].append("poor fit: " + "; ".join(r.quality.get("notes", [])))
                 else:
                     pooled[i] = True
+            xs = np.tile(centres, nz)
+            zs = np.zeros(B) if depths is None else np.repeat(depths, nw)
             if opts.uncertainty == "curvature":
-                zs = np.zeros(B) if depths is None else np.repeat(depths, nw)
-                floor = noise_floor(
-                    objective,
-                    cells,
-                    len(names),
-                    pooled,
-                    x=np.tile(centres, nz),
-                    z=zs,
-                    radius=mo.noise_pool * mo.window,
-                )
+                floor = noise_floor(objective, cells, len(names), pooled, x=xs, z=zs, radius=mo.noise_pool * mo.window)
                 for n in names:
                     std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
+            std_noise = {n: a.copy() for n, a in std.items()}
+            if mo.edge_span > 0:
+                for n in names:
+                    term = edge_term(est[n], std[n], pooled, x=xs, z=zs, span=mo.edge_span * mo.window)
+                    std[n] = np.hypot(std[n], term)
     for i in range(B):
         for n in names:
             e, s = est[n][i], std[n][i]
@@ -414,6 +429,7 @@ def local_map(
         z=depths,
         params={n: grid(a) for n, a in est.items()},
         std={n: grid(a) for n, a in std.items()},
+        std_noise={n: grid(a) for n, a in std_noise.items()},
         valid=grid(valid),
         reason=reason,
         window=mo.window,
@@ -457,6 +473,34 @@ def noise_floor(
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where((own > 0) & (count > 0), total / np.where(count > 0, count, 1.0) / own, 1.0)
     return np.where(np.isfinite(own), np.sqrt(np.maximum(ratio, 1.0)), np.nan)
+
+
+def edge_term(
+    values: np.ndarray,
+    std: np.ndarray,
+    usable: np.ndarray,
+    *,
+    x: np.ndarray,
+    z: np.ndarray,
+    span: float,
+) -> np.ndarray:
+    """The part [B] of each window's std that the map's variation across the window gives.
+
+    A window's estimate stands for the medium across its width, and where the medium changes
+    within it (an interface, an inclusion's boundary) the value at its centre can lie anywhere
+    between the values on either side. So each window takes half the range of the ``usable``
+    windows' ``values`` whose centres lie within ``span`` / 2 (m) of its own (along x, at its own
+    z), less what its noise explains (2 ``std``): 0.5 max(0, range - 2 std). The term is 0 where
+    fewer than two windows are usable or the variation is noise; it is added to the noise std in
+    quadrature.
+    """
+    ok = usable & np.isfinite(values)
+    near = (np.abs(x[:, None] - x[None, :]) <= 0.5 * span * (1 + 1e-9)) & (z[:, None] == z[None, :]) & ok[None, :]
+    hi = np.where(near, values[None, :], -np.inf).max(1)
+    lo = np.where(near, values[None, :], np.inf).min(1)
+    enough = near.sum(1) >= 2
+    spread = np.where(enough, hi - lo, 0.0)
+    return 0.5 * np.maximum(0.0, spread - 2.0 * np.where(np.isfinite(std), std, 0.0))
 
 
 def _check_outward(items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions) -> None:

@@ -50,6 +50,14 @@ def register(sub, common) -> None:
         help="half-width, in window widths, of the neighbourhood whose pooled residual variance floors each "
         "window's std (1.5; 0: each window's own)",
     )
+    p.add_argument(
+        "--edge-span",
+        type=float,
+        default=None,
+        metavar="W",
+        help="span, in window widths, of the map's own profile whose variation each refined window's std takes in "
+        "(1; 0: the noise std alone)",
+    )
     _add_push(p, unknown=True)
     _add_data(p)
     add_tracking_args(p)
@@ -107,7 +115,12 @@ def cmd_map(args) -> int:
         )
     if data.v.ndim > 3:
         raise CLIError(f"{args.file}: v must be [nx, nt] or [nz, nx, nt]; got {data.v.shape}")
-    given = (("window", args.window), ("step", args.step), ("noise_pool", args.noise_pool))
+    given = (
+        ("window", args.window),
+        ("step", args.step),
+        ("noise_pool", args.noise_pool),
+        ("edge_span", args.edge_span),
+    )
     try:
         mo = MapOptions(**{k: v for k, v in given if v is not None})
     except ValueError as exc:
