@@ -130,6 +130,7 @@ def test_cli_map_json_out_and_plot(line, tmp_path, capsys):
     assert all(r is None for r in d["reason"]) and all(d["valid"])
     saved = np.load(out)
     np.testing.assert_allclose(saved["G0"], d["params"]["G0"])
+    np.testing.assert_allclose(saved["G0_std_noise"], d["std_noise"]["G0"])
     assert png.stat().st_size > 10_000
     assert main(["map", str(f), "--prior-only"]) == 0
     cap = capsys.readouterr()

@@ -61,7 +61,9 @@ def register(sub, common) -> None:
     _add_push(p, unknown=True)
     _add_data(p)
     add_tracking_args(p)
-    p.add_argument("--out", metavar="MAP.npz", help="write the map (x, z, params, std, valid, reason) as .npz")
+    p.add_argument(
+        "--out", metavar="MAP.npz", help="write the map (x, z, params, std, std_noise, valid, reason) as .npz"
+    )
     p.add_argument("--plot", metavar="MAP.png", help="write the figure: profiles for a line, images for a volume")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.set_defaults(handler=cmd_map)
@@ -145,6 +147,8 @@ def _save_map(path: str, result) -> None:
         arrays["z"] = result.z
     for n in result.params:
         arrays[n], arrays[f"{n}_std"] = result.params[n], result.std[n]
+        if n in result.std_noise:
+            arrays[f"{n}_std_noise"] = result.std_noise[n]
     reasons = result.reason if result.z is not None else [result.reason]
     arrays["reason"] = np.array([[r or "" for r in row] for row in reasons], dtype=str)
     np.savez(path, **arrays)
