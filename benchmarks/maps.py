@@ -43,16 +43,18 @@ def noisy(v: np.ndarray, seed: int) -> np.ndarray:
     return tpm.add_noise(torch.from_numpy(v), 0.30, 0.007, generator=g).numpy()
 
 
+def draws_of(acq, v: np.ndarray, draws: int) -> list:
+    """The noise-free field (first) and ``draws`` noisy ones (seeds 1000, 1001, ...) as SWEData."""
+    fields_ = [v] + [noisy(v, seed) for seed in range(1000, 1000 + draws)]
+    return [tpm.SWEData(vv, np.asarray(acq.x), np.asarray(acq.t)) for vv in fields_]
+
+
 def run_maps(acq, v: np.ndarray, draws: int, window: float, prior_only: bool = False) -> list:
     """[(map, phase-velocity map)] for the noise-free field (first) and ``draws`` noisy ones."""
-    out = []
-    for seed in [None] + list(range(1000, 1000 + draws)):
-        vv = v if seed is None else noisy(v, seed)
-        d = tpm.SWEData(vv, np.asarray(acq.x), np.asarray(acq.t))
-        out.append(
-            (local_map(d, window=window, prior_only=prior_only), phase_velocity_map(d, PV_FREQUENCY, window=window))
-        )
-    return out
+    return [
+        (local_map(d, window=window, prior_only=prior_only), phase_velocity_map(d, PV_FREQUENCY, window=window))
+        for d in draws_of(acq, v, draws)
+    ]
 
 
 def region_errors(m, truth: dict, sel: np.ndarray) -> tuple[float, float, float]:
@@ -189,15 +191,9 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
         "|---|---|---|---|---|---|---|---|---|---|"
     )
     for name, medium in media.items():
+        # the noisy draws only (z_scores reads from the second entry on)
         without = [None] + [
-            (
-                local_map(
-                    tpm.SWEData(noisy(vs[name], seed), np.asarray(acq.x), np.asarray(acq.t)),
-                    map_options=MapOptions(edge_span=0.0),
-                ),
-                None,
-            )
-            for seed in range(1000, 1000 + draws)
+            (local_map(d, map_options=MapOptions(edge_span=0.0)), None) for d in draws_of(acq, vs[name], draws)[1:]
         ]
         z = z_scores(runs[name], medium)
         zn, zo = z_scores(without, medium), z_scores(without, medium, "own")
@@ -398,8 +394,7 @@ def section_polish(acq, media, vs, draws: int) -> None:
     for name in media:
         n_diff = n_all = 0
         times = {False: 0.0, True: 0.0}
-        for seed in [None] + list(range(1000, 1000 + draws)):
-            d = tpm.SWEData(vs[name] if seed is None else noisy(vs[name], seed), np.asarray(acq.x), np.asarray(acq.t))
+        for d in draws_of(acq, vs[name], draws):
             got = {}
             for polish in (False, True):
                 with warnings.catch_warnings():
