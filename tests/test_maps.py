@@ -345,3 +345,36 @@ def test_a_refined_map_adds_its_variation_to_the_noise_std():
     away = np.abs(m.x - 10e-3) > m.window
     assert np.all(m.std["G0"][step] > 0.25 * 2000.0) and m.std["G0"][step].min() > m.std["G0"][away].max()
     assert json.loads(json.dumps(m.to_dict()))["std_noise"]["G0"][0] == pytest.approx(m.std_noise["G0"][0])
+
+
+def test_map_fits_simulate_up_to_twice_the_fastest_prior_speed(line, monkeypatch):
+    import tpm_torch.maps as maps_mod
+
+    limits = []
+    real = maps_mod.fit_batch
+
+    def spy(items, model, options):
+        limits.append((len(items), options.max_wave_speed))
+        return real(items, model, options=options)
+
+    monkeypatch.setattr(maps_mod, "fit_batch", spy)
+    m = local_map(line)
+    prior_g0 = m.prior["params"]["G0"][m.prior["valid"]]
+    assert limits == [(9, pytest.approx(2 * np.sqrt(prior_g0.max() / 1000.0), rel=1e-12))]
+    assert limits[0][1] < 0.5 * np.sqrt(5e4 / 1000.0)  # far below the speed of the bounds
+    limits.clear()
+    full = local_map(line, map_options=MapOptions(speed_margin=0))
+    assert limits == [(9, None)]
+    # twice the medium's speed keeps the fits' wrap-around far below their accuracy
+    for n in ("G0", "tau"):
+        np.testing.assert_allclose(m.params[n], full.params[n], rtol=1e-3)
+    limits.clear()
+    # a limit no fit clears (the prior's own speed): every window is fitted again without it,
+    # which gives the unlimited map bit for bit (a fit does not depend on its batch)
+    tight = local_map(line, map_options=MapOptions(speed_margin=1.0))
+    assert [n for n, _ in limits] == [9, 9] and limits[1][1] is None
+    for n in ("G0", "tau"):
+        np.testing.assert_array_equal(tight.params[n], full.params[n])
+        np.testing.assert_array_equal(tight.std[n], full.std[n])
+    with pytest.raises(ValueError, match="speed_margin must be 0"):
+        MapOptions(speed_margin=0.5)

@@ -20,6 +20,8 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   neighbours' fits pool (:func:`noise_floor`, ``noise_pool``), with the map's own variation across
   the window added in quadrature (:func:`edge_term`, ``edge_span``): the noise part alone is
   ``std_noise``.
+* **Cost.** The fits simulate waves up to twice the fastest prior estimate (``speed_margin``),
+  not up to the modulus' upper bound; a window that fits faster is fitted again without the limit.
 * **Validity.** A window is valid only if each of its checks passes; otherwise ``reason`` says
   which failed: no usable band, a band that carries more energy towards the push than away (an
   incoming wave dominates; not fitted), a prior outside its domain (prior-only maps), a fit that
@@ -62,6 +64,8 @@ __all__ = [
 
 DEFAULT_WINDOW = 6e-3
 MIN_LINES = 8
+#: a window's fitted speed times this must stay within the map's wave-speed limit, else it is refitted
+SPEED_HEADROOM = 1.5
 
 
 @dataclass(frozen=True)
@@ -92,6 +96,13 @@ class MapOptions:
     edge_span : float
         Span, in window widths W, of the map's own profile (along x, per depth strip) whose
         variation a refined window's std takes in (:func:`edge_term`); 0 leaves the noise std alone.
+    speed_margin : float
+        The fits' simulator represents waves up to this factor times the fastest valid prior
+        estimate (sqrt(G0 / density)) instead of the speed of the modulus' upper bound: each
+        simulation sums fewer wavenumbers (on the benchmark's 520-window volume 4.5 instead of
+        7.2 m/s). A window whose fit comes out faster than the limit over
+        :data:`SPEED_HEADROOM` is fitted again with the bounds' limit. 0: the bounds' limit for
+        every window (also where ``FitOptions.max_wave_speed`` is set or no prior is valid).
     """
 
     window: float = DEFAULT_WINDOW
@@ -103,6 +114,7 @@ class MapOptions:
     noise_pool: float = 1.5
     polish: bool = False
     edge_span: float = 1.0
+    speed_margin: float = 2.0
 
     def __post_init__(self) -> None:
         positive(self.window, "window", "m", upper=0.2)
@@ -116,6 +128,9 @@ class MapOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
+        m = self.speed_margin
+        if not (isinstance(m, (int, float)) and math.isfinite(m) and (m == 0 or m >= 1)):
+            raise ValueError(f"speed_margin must be 0 (the limit of the bounds) or a factor >= 1; got {m!r}")
 
 
 @dataclass
@@ -354,19 +369,31 @@ def local_map(
         todo = [i for i in range(B) if ranges[i] is not None]
         starts_ = _starts(prior, names, nz, nw)
         if todo:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # per-window verdicts go into reason
-                results = fit_batch(
-                    [items[i] for i in todo],
-                    rheo.name,
-                    options=opts.replace(
-                        # each window's direction was checked on its own band above
-                        check_direction=False,
-                        f_range=[ranges[i][0] for i in todo],
-                        k_range=[ranges[i][1] for i in todo],
-                        init=[starts_[i] for i in todo] if starts_ is not None else "grid",
-                    ),
-                )
+            init = [starts_[i] for i in todo] if starts_ is not None else "grid"
+            fit_opts = opts.replace(
+                # each window's direction was checked on its own band above
+                check_direction=False,
+                f_range=[ranges[i][0] for i in todo],
+                k_range=[ranges[i][1] for i in todo],
+            )
+            speed = _speed_limit(rheo, prior, opts, mo.speed_margin)
+            results = _fit_windows([items[i] for i in todo], rheo.name, fit_opts.replace(max_wave_speed=speed), init)
+            if speed is not None:
+                # a window faster than the limit allows is fitted again with the limit of the bounds
+                fast = [j for j, r in enumerate(results) if _wave_speed(rheo, r.params, opts) * SPEED_HEADROOM > speed]
+                if fast:
+                    again = _fit_windows(
+                        [items[todo[j]] for j in fast],
+                        rheo.name,
+                        opts.replace(
+                            check_direction=False,
+                            f_range=[ranges[todo[j]][0] for j in fast],
+                            k_range=[ranges[todo[j]][1] for j in fast],
+                        ),
+                        [init[j] for j in fast] if isinstance(init, list) else init,
+                    )
+                    for j, r in zip(fast, again):
+                        results[j] = r
             for i, r in zip(todo, results):
                 for n in names:
                     est[n][i], std[n][i] = r.params[n], r.std.get(n, math.nan)
@@ -439,6 +466,30 @@ def local_map(
         prior=prior_out,
         time_s=time.perf_counter() - t_start,
     )
+
+
+def _fit_windows(items: list[SWEData], model: str, opts: FitOptions, init: Any) -> list:
+    """One batched TPM fit of windows (their ranges in ``opts``); verdicts go into each result."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # per-window verdicts go into reason
+        return fit_batch(items, model, options=opts.replace(init=init))
+
+
+def _wave_speed(rheo: Any, params: dict, opts: FitOptions) -> float:
+    """sqrt(elastic modulus / density) of one parameter set, m/s."""
+    p = {n: torch.tensor([float(params[n])], dtype=torch.float64) for n in rheo.names}
+    return math.sqrt(max(float(rheo.elastic_modulus(p)[0]), 0.0) / opts.density)
+
+
+def _speed_limit(rheo: Any, prior: dict | None, opts: FitOptions, margin: float) -> float | None:
+    """The simulator's wave-speed limit for a map's fits: ``margin`` times the fastest valid prior
+    estimate (the limit sets the number of wavenumbers each simulation sums, so the fits' cost);
+    None (the limit of the bounds) where the options fix it, the margin is 0 or no prior is valid."""
+    if opts.max_wave_speed is not None or margin <= 0 or prior is None or not prior["valid"].any():
+        return None
+    g = {n: torch.as_tensor(prior["params"][n][prior["valid"]]) for n in rheo.names}
+    fastest = math.sqrt(float(rheo.elastic_modulus(g).max()) / opts.density)
+    return margin * fastest if math.isfinite(fastest) and fastest > 0 else None
 
 
 def _check_outward(items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions) -> None:
