@@ -241,3 +241,22 @@ def test_an_acquisition_too_large_to_transform_is_refused_before_memory_runs_out
     data = SWEData(np.random.default_rng(0).normal(size=(n, n)), 1e-4 + 1e-5 * np.arange(n), 5e-6 * np.arange(n))
     with pytest.raises(ValueError, match=r"f-k transform of this acquisition \(1100 x 1100 samples\)"):
         fit(data, dims=2, init="grid")
+
+
+def test_a_looser_gradient_tolerance_stops_sooner_near_the_same_minimum(paper_acq):
+    from tpm_torch import add_noise
+    from tpm_torch.fitting import FitOptions
+
+    d = _data(paper_acq, G0=2000.0, tau=5e-4)
+    v = add_noise(torch.from_numpy(d.v), 0.3, 0.007, generator=torch.Generator().manual_seed(6)).numpy()
+    noisy = SWEData(v, d.x, d.t)
+    tight = fit(noisy, "kv", F_RANGE, K_RANGE, init={"G0": 3000.0, "tau": 3e-4}, n_starts=1)
+    loose = fit(noisy, "kv", F_RANGE, K_RANGE, init={"G0": 3000.0, "tau": 3e-4}, n_starts=1, gtol=1e-4)
+    assert tight.success and loose.success
+    assert loose.nfev < tight.nfev
+    for n in ("G0", "tau"):
+        # well inside the std the noise gives (several % here)
+        assert loose.params[n] == pytest.approx(tight.params[n], rel=1e-3)
+        assert abs(loose.params[n] - tight.params[n]) < 0.05 * tight.std[n]
+    with pytest.raises(ValueError, match="gtol must be finite and > 0"):
+        FitOptions(gtol=0.0)

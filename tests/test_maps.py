@@ -355,6 +355,7 @@ def test_map_fits_simulate_up_to_twice_the_fastest_prior_speed(line, monkeypatch
 
     def spy(items, model, options):
         limits.append((len(items), options.max_wave_speed))
+        assert options.gtol == MapOptions().gtol == 1e-4
         return real(items, model, options=options)
 
     monkeypatch.setattr(maps_mod, "fit_batch", spy)
@@ -378,3 +379,5 @@ def test_map_fits_simulate_up_to_twice_the_fastest_prior_speed(line, monkeypatch
         np.testing.assert_array_equal(tight.std[n], full.std[n])
     with pytest.raises(ValueError, match="speed_margin must be 0"):
         MapOptions(speed_margin=0.5)
+    with pytest.raises(TypeError, match=r"\['gtol'\] are chosen per window by the map"):
+        local_map(line, gtol=1e-6)

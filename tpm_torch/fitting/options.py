@@ -123,6 +123,11 @@ class FitOptions:
         ``{name: (lower, upper)}`` overriding the model's bounds (SI).
     max_iter : int
         L-BFGS iterations per run.
+    gtol : float
+        L-BFGS stops where the largest component of the squared objective's gradient in the search
+        coordinates is at most this (the distance to the minimum times the curvature: on the maps
+        benchmark's windows, 1e-4 instead of 1e-7 moved G0 and tau by at most 3e-4 relative).
+        Whether a fit converged is decided afterwards, by the compass check of the end point.
     n_starts : int or None
         Starts refined per problem (in parallel); ``None`` = 2 from the grid, 1 from the prior.
     uncertainty : {"curvature", "bootstrap", "none"}
@@ -158,6 +163,7 @@ class FitOptions:
     init: Any = "auto"
     bounds: Mapping[str, tuple[float, float]] | None = None
     max_iter: int = 60
+    gtol: float = 1e-7
     n_starts: int | None = None
     uncertainty: Any = "curvature"
     n_boot: int = 50
@@ -225,6 +231,7 @@ class FitOptions:
             set_(self, "bounds", {str(k): tuple(v) for k, v in self.bounds.items()})
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ValueError(f"max_iter must be an integer >= 1; got {self.max_iter!r}")
+        positive(self.gtol, "gtol", "(a gradient of the squared objective)", upper=1.0)
         if self.n_starts is not None and not (isinstance(self.n_starts, int) and 1 <= self.n_starts <= MAX_STARTS):
             raise ValueError(f"n_starts must be None or an integer in 1-{MAX_STARTS}; got {self.n_starts!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter <= MAX_ITER):

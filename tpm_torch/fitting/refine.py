@@ -241,7 +241,7 @@ def polish(obj: Objective, u: Tensor, f: Tensor, *, steps: Sequence[float] = POL
     return CompassRun(u, f, moves, nfev, last)
 
 
-def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, *, rows: Tensor, max_iter: int) -> Resumed:
+def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, *, rows: Tensor, max_iter: int, gtol: float = 1e-7) -> Resumed:
     """L-BFGS again from u for the rows ``rows`` (a mask): its end point is kept where no higher."""
     n = u.shape[0]
     nit = torch.zeros(n, dtype=torch.long)
@@ -255,6 +255,7 @@ def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, *, rows: Tensor, max_iter
         lambda x, r: obj.closure(x, idx[r]),
         sub_u,
         max_iter=max_iter,
+        gtol=gtol,
         value=lambda x, r: obj.value(x, idx[r]),
         max_ls=_MAX_LS,
         xtol_abs=_XTOL_BOX,
@@ -380,6 +381,7 @@ def solve(problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
         lambda x, r: expanded.closure(x, live[r]),
         x0[live],
         max_iter=first,
+        gtol=options.gtol,
         value=lambda x, r: expanded.value(x, live[r]),
         max_ls=_MAX_LS,
         xtol_abs=_XTOL_BOX,
@@ -405,7 +407,7 @@ def solve(problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
         nfev += ev
     budget = options.max_iter - first if bool(unfinished.any()) else options.max_iter
     again = moved | (unfinished & (options.max_iter > first))
-    u, f, it_r, ev_r, st_r = resume_lbfgs(obj, u, f, rows=again, max_iter=budget)
+    u, f, it_r, ev_r, st_r = resume_lbfgs(obj, u, f, rows=again, max_iter=budget, gtol=options.gtol)
     nit += it_r
     nfev += ev_r
     status = torch.where(st_r >= 0, st_r, status)
