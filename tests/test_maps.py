@@ -196,13 +196,23 @@ def test_windows_dominated_by_an_incoming_wave_are_flagged_and_mirrored_data_ref
     band = ((50.0, 250.0), (400.0, 1500.0))
     opts = FitOptions(dk=50.0)
     items, ranges, reasons = [out, inward, out], [band, band, band], [[], [], []]
-    _check_outward(items, ranges, reasons, opts)
+    # three depth strips of one window position: one transform for all of them
+    _check_outward(items, ranges, reasons, opts, nz=3, nw=1)
     assert ranges[0] == band and ranges[2] == band and not reasons[0]
     assert ranges[1] is None and "incoming wave dominates" in reasons[1][0]
     share = float(reasons[1][0].split("outward share ")[1].split()[0])
     assert share < 0.25  # 1 - 0.83, the share of the same lines the right way round
+    # each strip's share on its own band, as the fit's check reads it alone
+    from tpm_torch.peaks import outward_fraction, outward_fractions
+
+    acq = opts.acquisition(out)
+    bands = [(50.0, 250.0), (80.0, 120.0), (100.0, 400.0)]
+    both = torch.from_numpy(np.stack([out.v, inward.v, out.v]))
+    alone = [float(outward_fraction(torch.from_numpy(d.v), acq, b)) for d, b in zip([out, inward, out], bands)]
+    np.testing.assert_allclose(outward_fractions(both, acq, bands).numpy(), alone, rtol=1e-12)
+    assert alone[0] != alone[2]  # the bands differ, and so do the shares
     with pytest.raises(ValueError, match="2 of 3 windows .* mirrored"):
-        _check_outward([inward, inward, out], [band] * 3, [[], [], []], opts)
+        _check_outward([inward, inward, out], [band] * 3, [[], [], []], opts, nz=1, nw=3)
     # the fit's own guard, and its switch for data known to travel outwards
     with pytest.raises(ValueError, match="towards the push"):
         tpm.fit(inward, f_range=band[0], k_range=band[1], dk=50.0)

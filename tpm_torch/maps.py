@@ -48,7 +48,7 @@ from .fitting import FitOptions, fit_batch
 from .fitting.problem import OUTWARD_MIN
 from .io import SWEData
 from .map_uncertainty import edge_term, noise_floor
-from .peaks import fk_spectrum, outward_fraction, refined_argmax
+from .peaks import fk_spectrum, fk_transform, outward_fractions, refined_argmax
 from .rheology import get_model
 
 __all__ = [
@@ -240,18 +240,21 @@ def window_ranges(
 def _batch_ranges(v: torch.Tensor, acq: Acquisition, level: float, min_k_span: float | None = None) -> list[tuple]:
     """:func:`window_ranges` of windows v [B, nx, nt] on one acquisition (one f-k transform); a
     k(f) line must span ``min_k_span`` rad/m (default: 2 bins of ``acq``)."""
-    f, k, mag = fk_spectrum(v.to(torch.float64), acq)
+    # f-major: the transform along x runs on the last axis (about half the time of one along x in place)
+    f, k, spec = fk_transform(v.to(torch.float64), acq, f_major=True)
     f, k = f.numpy(), k.numpy()
     span = 2 * float(k[1] - k[0]) if min_k_span is None else min_k_span
-    return [_ranges_of(f, k, m, level, span) for m in mag.numpy()]
+    power = torch.addcmul(spec.real * spec.real, spec.imag, spec.imag).numpy()
+    return [_ranges_of(f, k, m, level, span) for m in power]
 
 
-def _ranges_of(f: np.ndarray, k: np.ndarray, mag: np.ndarray, level: float, min_k_span: float) -> tuple:
-    ridge = mag[1:, 1:].max(0)  # the largest |V| over k > 0 at each f > 0
+def _ranges_of(f: np.ndarray, k: np.ndarray, power: np.ndarray, level: float, min_k_span: float) -> tuple:
+    """The ranges of one window from its |V|^2 [nf, nk] (f-major; the thresholds are on |V|)."""
+    ridge = power[1:, 1:].max(1)  # the largest |V|^2 over k > 0 at each f > 0
     if not np.any(ridge > 0):
         return None, None, "no signal in the window"
     top = int(np.argmax(ridge))
-    above = ridge >= level * ridge[top]
+    above = ridge >= level * level * ridge[top]
     lo = top
     while lo > 0 and above[lo - 1]:
         lo -= 1
@@ -259,7 +262,7 @@ def _ranges_of(f: np.ndarray, k: np.ndarray, mag: np.ndarray, level: float, min_
     while hi + 1 < above.size and above[hi + 1]:
         hi += 1
     f_lo, f_hi = float(f[1 + lo]), float(f[1 + hi])
-    k_line = k[1 + np.argmax(mag[1:, 1 + lo : 2 + hi], axis=0)]
+    k_line = k[1 + np.argmax(power[1 + lo : 2 + hi, 1:], axis=1)]
     k_lo, k_hi = float(k_line.min()), float(k_line.max())
     # the fit reads peaks between bins, so a band narrower than a native cell still serves;
     # it needs a few bins of the padded transform along each line
@@ -349,7 +352,7 @@ def local_map(
                 ranges[i] = (fr, kr) if why is None else None
                 if why is not None:
                     reasons[i].append(why)
-        _check_outward(items, ranges, reasons, opts)
+        _check_outward(items, ranges, reasons, opts, nz, nw)
 
     prior = _prior_estimates(rheo.name, items, opts)
     B = len(items)
@@ -498,23 +501,30 @@ def _speed_limit(rheo: Any, prior: dict | None, opts: FitOptions, margin: float)
     return margin * fastest if math.isfinite(fastest) and fastest > 0 else None
 
 
-def _check_outward(items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions) -> None:
+def _check_outward(
+    items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions, nz: int, nw: int
+) -> None:
     """Windows whose band carries more energy towards the push than away from it (an incoming wave,
     such as a reflection, dominates) are not fitted; where that holds for most windows the data
-    are refused as mirrored (the fit's own guard, :data:`OUTWARD_MIN`)."""
+    are refused as mirrored (the fit's own guard, :data:`OUTWARD_MIN`). The depth strips of one
+    window position share one transform."""
     checked, inward = 0, 0
-    for i, (d, r) in enumerate(zip(items, ranges)):
-        if r is None:
+    for iw in range(nw):
+        rows = [iz * nw + iw for iz in range(nz) if ranges[iz * nw + iw] is not None]
+        if not rows:
             continue
-        share = float(outward_fraction(torch.as_tensor(d.v, dtype=torch.float64), opts.acquisition(d), r[0]))
-        checked += 1
-        if share < OUTWARD_MIN:
-            inward += 1
-            ranges[i] = None
-            reasons[i].append(
-                f"more energy towards the push than away in {r[0][0]:.0f}-{r[0][1]:.0f} Hz (outward share "
-                f"{share:.2f} < {OUTWARD_MIN}): an incoming wave dominates"
-            )
+        v = torch.from_numpy(np.stack([np.asarray(items[i].v, dtype=np.float64) for i in rows]))
+        shares = outward_fractions(v, opts.acquisition(items[rows[0]]), [ranges[i][0] for i in rows])
+        for i, share in zip(rows, shares.tolist()):
+            r = ranges[i]
+            checked += 1
+            if share < OUTWARD_MIN:
+                inward += 1
+                ranges[i] = None
+                reasons[i].append(
+                    f"more energy towards the push than away in {r[0][0]:.0f}-{r[0][1]:.0f} Hz (outward share "
+                    f"{share:.2f} < {OUTWARD_MIN}): an incoming wave dominates"
+                )
     if checked and inward > checked / 2:
         raise ValueError(
             f"{inward} of {checked} windows carry more spectral energy towards the push (-x) than away from it: "

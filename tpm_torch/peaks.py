@@ -30,6 +30,7 @@ __all__ = [
     "peak_bins",
     "refined_argmax",
     "outward_fraction",
+    "outward_fractions",
     "tapered",
     "CrossPlan",
     "cross_plan",
@@ -533,17 +534,34 @@ def outward_fraction(v: Tensor, acquisition: Acquisition, f_range: Sequence[floa
     -------
     Tensor [...]
     """
+    v = check_data(v, acquisition)
+    flat = v.reshape(-1, acquisition.nx, acquisition.nt)
+    return outward_fractions(flat, acquisition, [f_range] * flat.shape[0]).reshape(v.shape[:-2])
+
+
+def outward_fractions(v: Tensor, acquisition: Acquisition, f_ranges: Sequence[Sequence[float]]) -> Tensor:
+    """:func:`outward_fraction` of each acquisition of v [B, nx, nt] on its own ``f_ranges[b]``
+    (one transform of the union of their frequency bins), [B]."""
     acq = acquisition
     v = check_data(v, acq)
+    if v.ndim != 3 or len(f_ranges) != v.shape[0]:
+        raise ValueError(f"outward_fractions needs v [B, nx, nt] and B f ranges; got {tuple(v.shape)}, {len(f_ranges)}")
     nfx, nft = acq.fft_shape
-    lo, hi = check_range(f_range, "f_range", "Hz", acq.f_nyquist)
     df = 1.0 / (nft * acq.dt)
-    f_idx = np.arange(max(1, math.ceil(lo / df - 1e-9)), min(nft // 2, math.floor(hi / df + 1e-9)) + 1)
-    if f_idx.size == 0:
-        f_idx = np.array([max(1, min(nft // 2, round(0.5 * (lo + hi) / df)))])
-    spec_t = torch.fft.rfft(tapered(v / _scale(v), acq), n=nft, dim=-1)[..., torch.as_tensor(f_idx, device=v.device)]
-    power = torch.fft.ifft(spec_t, n=nfx, dim=-2).abs().square().sum(-1)  # [..., nfx], e^{+ikx}
+    own = []
+    for rng in f_ranges:
+        lo, hi = check_range(rng, "f_range", "Hz", acq.f_nyquist)
+        f_idx = np.arange(max(1, math.ceil(lo / df - 1e-9)), min(nft // 2, math.floor(hi / df + 1e-9)) + 1)
+        if f_idx.size == 0:
+            f_idx = np.array([max(1, min(nft // 2, round(0.5 * (lo + hi) / df)))])
+        own.append(f_idx)
+    union = np.unique(np.concatenate(own))
+    mask = torch.zeros(len(own), union.size, dtype=v.dtype, device=v.device)
+    for b, f_idx in enumerate(own):
+        mask[b, torch.as_tensor(np.searchsorted(union, f_idx), device=v.device)] = 1.0
+    spec_t = torch.fft.rfft(tapered(v / _scale(v), acq), n=nft, dim=-1)[..., torch.as_tensor(union, device=v.device)]
+    power = torch.fft.ifft(spec_t, n=nfx, dim=-2).abs().square()  # [B, nfx, U], e^{+ikx}
     half = nfx // 2
-    outward = power[..., 1:half].sum(-1)
-    inward = power[..., half + 1 :].sum(-1)
+    outward = (power[:, 1:half].sum(1) * mask).sum(-1)
+    inward = (power[:, half + 1 :].sum(1) * mask).sum(-1)
     return outward / (outward + inward).clamp_min(torch.finfo(power.dtype).tiny)
