@@ -487,22 +487,52 @@ def figure(acq, media, vs, path: str) -> None:
     plot_map(m, path, truth=media["two regions"].profile(m.x))
 
 
-def section_speed(acq, vs, window: float) -> None:
+def section_speed(acq, vs, window: float, repeats: int = 3) -> None:
     print("\n## Speed: 520 windows (26 along x, 20 depth strips)\n")
     v = vs["two regions"]
     vol = np.stack([noisy(v, 2000 + i) for i in range(20)])
     d = tpm.SWEData(vol, np.asarray(acq.x), np.asarray(acq.t), {"z": list(np.linspace(15e-3, 25e-3, 20))})
     step = 0.75e-3
-    print("| mode | windows | wall time | valid |\n|---|---|---|---|")
-    for prior_only in (True, False):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t0 = time.perf_counter()
-            m = local_map(d, window=window, step=step, prior_only=prior_only)
-            el = time.perf_counter() - t0
+    # the fit's own limits: waves up to the speed of the modulus' upper bound, L-BFGS to a gradient of 1e-7
+    unlimited = MapOptions(speed_margin=0, gtol=1e-7)
+    print(
+        f"Wall and CPU time of `local_map` (W = {window * 1e3:.3g} mm, step {step * 1e3:.3g} mm), median of "
+        f"{repeats} runs with the slowest beside it (this machine's wall times vary by up to 1.5x between runs). "
+        "The last row maps with the fit's own limits instead of the map's (`MapOptions(speed_margin=0, "
+        "gtol=1e-7)`: waves up to the speed of the modulus' upper bound, L-BFGS to a gradient of 1e-7), "
+        "and the last column is the largest relative difference of its G0, tau and their std from the "
+        "default map's.\n"
+    )
+    print("| mode | windows | wall time (median / slowest) | CPU time | valid | largest difference |")
+    print("|---|---|---|---|---|---|")
+    maps = {}
+    for label, kw, n in (
+        ("prior only", dict(prior_only=True), repeats),
+        ("refined", {}, repeats),
+        ("refined, the fit's limits", dict(map_options=unlimited), 1),
+    ):
+        walls, cpus = [], []
+        for _ in range(n):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                t0, c0 = time.perf_counter(), time.process_time()
+                m = local_map(d, window=window, step=step, **kw)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+        maps[label] = m
+        diff = "-"
+        if label.startswith("refined, "):
+            ref = maps["refined"]
+            worst = 0.0
+            for n_ in ("G0", "tau"):
+                for a, b in ((m.params[n_], ref.params[n_]), (m.std[n_], ref.std[n_])):
+                    ok = np.isfinite(a) & np.isfinite(b) & (b != 0)
+                    worst = max(worst, float(np.max(np.abs(a[ok] / b[ok] - 1))))
+            same = int((m.valid == ref.valid).sum())
+            diff = f"{worst:.1e} (validity the same in {same} of {m.valid.size})"
+        wall = f"{np.median(walls):.2f} s / {max(walls):.2f} s" if n > 1 else f"{walls[0]:.2f} s"
         print(
-            f"| {'prior only' if prior_only else 'refined'} | {m.valid.size} | {el:.2f} s | "
-            f"{m.valid.mean() * 100:.0f} % |"
+            f"| {label} | {m.valid.size} | {wall} | {np.median(cpus):.1f} s | {m.valid.mean() * 100:.0f} % | {diff} |"
         )
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\nPeak resident memory of the benchmark process so far: {rss:.0f} MiB.\n")
