@@ -391,3 +391,28 @@ def test_map_fits_simulate_up_to_twice_the_fastest_prior_speed(line, monkeypatch
         MapOptions(speed_margin=0.5)
     with pytest.raises(TypeError, match=r"\['gtol'\] are chosen per window by the map"):
         local_map(line, gtol=1e-6)
+
+
+def test_a_window_faster_than_the_map_limit_is_refitted_with_room_for_its_own_speed(monkeypatch):
+    import tpm_torch.maps as maps_mod
+
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 49, 0.1e-3, 0.1e-3, 150)
+    p = {"G0": torch.tensor([2e4], dtype=torch.float64), "tau": torch.tensor([0.3e-3], dtype=torch.float64)}
+    stiff = tpm.SWEData(tpm.simulate("kv", p, acq)[0].numpy(), np.asarray(acq.x), np.asarray(acq.t))
+    calls = []
+    real = maps_mod.fit_batch
+
+    def spy(items, model, options):
+        out = real(items, model, options=options)
+        calls.append((options.max_wave_speed, [np.sqrt(r.params["G0"] / 1000.0) for r in out]))
+        return out
+
+    monkeypatch.setattr(maps_mod, "fit_batch", spy)
+    # a limit far below the medium's 4.5 m/s (as from a prior that reads it too soft)
+    monkeypatch.setattr(maps_mod, "_speed_limit", lambda *a: 1.0)
+    m = local_map(stiff, window=6e-3, step=3e-3)
+    assert len(calls) == 2 and calls[0][0] == 1.0
+    # twice the fastest first-pass speed, above the 7.2 m/s the bounds give
+    assert calls[1][0] == pytest.approx(2 * max(calls[0][1]), rel=1e-12) and calls[1][0] > 7.3
+    np.testing.assert_allclose(m.params["G0"], 2e4, rtol=5e-3)
+    np.testing.assert_allclose(m.params["tau"], 0.3e-3, rtol=1e-2)

@@ -45,7 +45,7 @@ import torch
 
 from .acquisition import Acquisition, positive
 from .fitting import FitOptions, fit_batch
-from .fitting.problem import OUTWARD_MIN
+from .fitting.problem import OUTWARD_MIN, wave_speed_needed
 from .io import SWEData
 from .map_uncertainty import edge_term, noise_floor
 from .peaks import fk_spectrum, fk_transform, outward_fractions, refined_argmax
@@ -101,7 +101,8 @@ class MapOptions:
         estimate (sqrt(G0 / density)) instead of the speed of the modulus' upper bound: each
         simulation sums fewer wavenumbers (on the benchmark's 520-window volume 4.5 instead of
         7.2 m/s). A window whose fit comes out faster than the limit over
-        :data:`SPEED_HEADROOM` is fitted again with the bounds' limit. 0: the bounds' limit for
+        :data:`SPEED_HEADROOM` is fitted again with the bounds' limit (or ``speed_margin`` times
+        its own speed where that is higher: a stiff medium). 0: the bounds' limit for
         every window (also where ``FitOptions.max_wave_speed`` is set or no prior is valid).
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`): 1e-4 instead of
@@ -388,9 +389,12 @@ def local_map(
             speed = _speed_limit(rheo, prior, opts, mo.speed_margin)
             results = _fit_windows([items[i] for i in todo], rheo.name, fit_opts.replace(max_wave_speed=speed), init)
             if speed is not None:
-                # a window faster than the limit allows is fitted again with the limit of the bounds
-                fast = [j for j, r in enumerate(results) if _wave_speed(rheo, r.params, opts) * SPEED_HEADROOM > speed]
+                # a window faster than the limit allows is fitted again with the limit of the bounds,
+                # or with the margin over its own speed where that is higher (a stiff medium)
+                fitted = [_wave_speed(rheo, r.params, opts) for r in results]
+                fast = [j for j, c in enumerate(fitted) if c * SPEED_HEADROOM > speed]
                 if fast:
+                    needed = mo.speed_margin * max(fitted[j] for j in fast)
                     again = _fit_windows(
                         [items[todo[j]] for j in fast],
                         rheo.name,
@@ -398,6 +402,7 @@ def local_map(
                             check_direction=False,
                             f_range=[ranges[todo[j]][0] for j in fast],
                             k_range=[ranges[todo[j]][1] for j in fast],
+                            max_wave_speed=needed if needed > _bounds_speed(rheo, opts) else None,
                         ),
                         [init[j] for j in fast] if isinstance(init, list) else init,
                     )
@@ -488,6 +493,12 @@ def _wave_speed(rheo: Any, params: dict, opts: FitOptions) -> float:
     """sqrt(elastic modulus / density) of one parameter set, m/s."""
     p = {n: torch.tensor([float(params[n])], dtype=torch.float64) for n in rheo.names}
     return math.sqrt(max(float(rheo.elastic_modulus(p)[0]), 0.0) / opts.density)
+
+
+def _bounds_speed(rheo: Any, opts: FitOptions) -> float:
+    """The wave-speed limit a fit takes from the bounds (:func:`tpm_torch.fitting.problem.wave_speed_needed`)."""
+    upper = {n: torch.tensor([hi], dtype=torch.float64) for n, (_, hi) in rheo.bounds(opts.bounds).items()}
+    return wave_speed_needed(rheo, upper, opts)
 
 
 def _speed_limit(rheo: Any, prior: dict | None, opts: FitOptions, margin: float) -> float | None:
