@@ -21,7 +21,8 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   the window added in quadrature (:func:`edge_term`, ``edge_span``): the noise part alone is
   ``std_noise``.
 * **Cost.** The fits simulate waves up to twice the fastest prior estimate (``speed_margin``),
-  not up to the modulus' upper bound; a window that fits faster is fitted again without the limit.
+  not up to the modulus' upper bound; a window that fits faster than that allows is fitted again
+  with room for its own speed. L-BFGS stops at a gradient of ``gtol`` = 1e-4 (the fit's: 1e-7).
 * **Validity.** A window is valid only if each of its checks passes; otherwise ``reason`` says
   which failed: no usable band, a band that carries more energy towards the push than away (an
   incoming wave dominates; not fitted), a prior outside its domain (prior-only maps), a fit that
