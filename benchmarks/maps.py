@@ -411,7 +411,8 @@ def section_polish(acq, media, vs, draws: int) -> None:
 
 def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
     """The window's first line carried through a uniform Kelvin-Voigt medium to its other lines
-    (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0)), on the record's times."""
+    (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0), x_w the lines'
+    distances from the wave's source), on the record's times."""
     from scipy.special import hankel2e
 
     nt = v_w.shape[1]
@@ -423,6 +424,15 @@ def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, ta
     ratio *= np.exp(-1j * k[None, :] * (x_w - x_w[0])[:, None])
     ratio[:, 0] = 1.0
     return np.fft.irfft(np.fft.rfft(v_w[0], n=n)[None, :] * ratio, n=n, axis=-1)[:, :nt]
+
+
+def _paraxial_distance(medium: Medium, x: np.ndarray) -> np.ndarray:
+    """Radius of the wavefront of a line source at x = 0 in the medium along the line y = 0, taken as
+    layered (paraxial rays, c = sqrt(G0 / rho)): R(x) = (1/c(x)) int_0^x c(s) ds; x for a uniform medium."""
+    s = np.linspace(0.0, float(x.max()), 4001)
+    c = np.sqrt(medium.profile(s)["G0"] / medium.density)
+    path = np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * np.diff(s))])
+    return np.interp(x, s, path) / np.sqrt(medium.profile(x)["G0"] / medium.density)
 
 
 def section_incoming(acq, media, vs) -> None:
@@ -437,13 +447,19 @@ def section_incoming(acq, media, vs) -> None:
         "Each window fitted twice with the map's ranges and processing: by the map's model (a uniform medium from "
         "the push to the window) and by a model that takes the window's own first line, the exact incoming wave, "
         "and carries it through a uniform medium to the window's other lines (2D outgoing waves, causal: the "
-        "record's truncation is the data's), fitted by Nelder-Mead from the map's estimate. Errors against the "
-        "medium at the window's centre.\n"
+        "record's truncation is the data's), fitted by Nelder-Mead from the map's estimate; the last two columns "
+        "carry the first line from the distance a layered medium gives its wavefront, R = (1/c(x)) int_0^x c ds "
+        "(paraxial rays through the flat interface, c = sqrt(G0 / rho) of the true medium: R = x where the "
+        "medium is uniform, 12 mm c1 / c2 + (x - 12 mm) beyond the interface). Errors against the medium at "
+        "the window's centre.\n"
     )
     x, t = np.asarray(acq.x), np.asarray(acq.t)
     opts = FitOptions.build().replace(dk=50.0, n_starts=1)
-    print("| medium | x (mm) | G0 error (map) | tau error (map) | G0 error (first line) | tau error (first line) |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| medium | x (mm) | G0 error (map) | tau error (map) | G0 error (first line) | tau error (first line) | "
+        "G0 error (first line, R) | tau error (first line, R) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for name in ("uniform", "two regions"):
         v = vs[name]
         with warnings.catch_warnings():
@@ -460,22 +476,26 @@ def section_incoming(acq, media, vs) -> None:
             fr, kr = (q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i])
             meas = tpm.twin_peaks(torch.from_numpy(v_w), a, fr, kr)
 
-            def loss(p, x_w=x_w, v_w=v_w, a=a, fr=fr, kr=kr, meas=meas):
-                vm = _first_line_model(v_w, x_w, float(t[1] - t[0]), math.exp(p[0]), math.exp(p[1]), a.density)
+            def loss(p, r_w, v_w=v_w, a=a, fr=fr, kr=kr, meas=meas):
+                vm = _first_line_model(v_w, r_w, float(t[1] - t[0]), math.exp(p[0]), math.exp(p[1]), a.density)
                 if not np.all(np.isfinite(vm)):
                     return 1e3
                 return float(objective(meas, tpm.twin_peaks(torch.from_numpy(vm), a, fr, kr)))
 
             start = np.log([m.params["G0"][i], m.params["tau"][i]])
-            r = minimize(loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
-            g_fl, t_fl = np.exp(r.x)
+            fitted = []
+            for r_w in (x_w, _paraxial_distance(media[name], x_w)):
+                r = minimize(loss, start, args=(r_w,), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+                fitted.append(np.exp(r.x))
+            (g_fl, t_fl), (g_r, t_r) = fitted
 
             def err(e: float, n: str, i: int = i, truth: dict = truth) -> float:
                 return (e / truth[n][i] - 1) * 100
 
             print(
                 f"| {name} | {m.x[i] * 1e3:.1f} | {err(m.params['G0'][i], 'G0'):+.1f} % | "
-                f"{err(m.params['tau'][i], 'tau'):+.1f} % | {err(g_fl, 'G0'):+.1f} % | {err(t_fl, 'tau'):+.1f} % |"
+                f"{err(m.params['tau'][i], 'tau'):+.1f} % | {err(g_fl, 'G0'):+.1f} % | {err(t_fl, 'tau'):+.1f} % | "
+                f"{err(g_r, 'G0'):+.1f} % | {err(t_r, 'tau'):+.1f} % |"
             )
 
 
