@@ -279,16 +279,16 @@ def test_map_std_is_the_curvature_std_raised_to_the_pooled_noise_level(line):
 
 
 def test_maps_leave_the_polish_off_unless_asked(line, monkeypatch):
-    import tpm_torch.maps as maps_mod
+    import tpm_torch.map_fit as fit_mod
 
     seen = []
-    real = maps_mod.fit_batch
+    real = fit_mod.fit_batch
 
     def spy(items, model, options):
         seen.append(options.polish)
         return real(items, model, options=options)
 
-    monkeypatch.setattr(maps_mod, "fit_batch", spy)
+    monkeypatch.setattr(fit_mod, "fit_batch", spy)
     local_map(line, window=8e-3, step=4e-3)
     local_map(line, window=8e-3, step=4e-3, map_options=MapOptions(polish=True))
     assert seen == [False, True]
@@ -358,17 +358,17 @@ def test_a_refined_map_adds_its_variation_to_the_noise_std():
 
 
 def test_map_fits_simulate_up_to_twice_the_fastest_prior_speed(line, monkeypatch):
-    import tpm_torch.maps as maps_mod
+    import tpm_torch.map_fit as fit_mod
 
     limits = []
-    real = maps_mod.fit_batch
+    real = fit_mod.fit_batch
 
     def spy(items, model, options):
         limits.append((len(items), options.max_wave_speed))
         assert options.gtol == MapOptions().gtol == 1e-4
         return real(items, model, options=options)
 
-    monkeypatch.setattr(maps_mod, "fit_batch", spy)
+    monkeypatch.setattr(fit_mod, "fit_batch", spy)
     m = local_map(line)
     prior_g0 = m.prior["params"]["G0"][m.prior["valid"]]
     assert limits == [(9, pytest.approx(2 * np.sqrt(prior_g0.max() / 1000.0), rel=1e-12))]
@@ -387,6 +387,10 @@ def test_map_fits_simulate_up_to_twice_the_fastest_prior_speed(line, monkeypatch
     for n in ("G0", "tau"):
         np.testing.assert_array_equal(tight.params[n], full.params[n])
         np.testing.assert_array_equal(tight.std[n], full.std[n])
+    limits.clear()
+    # a limit the caller sets is the fits' own
+    local_map(line, max_wave_speed=8.0)
+    assert limits == [(9, 8.0)]
     with pytest.raises(ValueError, match="speed_margin must be 0"):
         MapOptions(speed_margin=0.5)
     with pytest.raises(TypeError, match=r"\['gtol'\] are chosen per window by the map"):
@@ -394,22 +398,22 @@ def test_map_fits_simulate_up_to_twice_the_fastest_prior_speed(line, monkeypatch
 
 
 def test_a_window_faster_than_the_map_limit_is_refitted_with_room_for_its_own_speed(monkeypatch):
-    import tpm_torch.maps as maps_mod
+    import tpm_torch.map_fit as fit_mod
 
     acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 49, 0.1e-3, 0.1e-3, 150)
     p = {"G0": torch.tensor([2e4], dtype=torch.float64), "tau": torch.tensor([0.3e-3], dtype=torch.float64)}
     stiff = tpm.SWEData(tpm.simulate("kv", p, acq)[0].numpy(), np.asarray(acq.x), np.asarray(acq.t))
     calls = []
-    real = maps_mod.fit_batch
+    real = fit_mod.fit_batch
 
     def spy(items, model, options):
         out = real(items, model, options=options)
         calls.append((options.max_wave_speed, [np.sqrt(r.params["G0"] / 1000.0) for r in out]))
         return out
 
-    monkeypatch.setattr(maps_mod, "fit_batch", spy)
+    monkeypatch.setattr(fit_mod, "fit_batch", spy)
     # a limit far below the medium's 4.5 m/s (as from a prior that reads it too soft)
-    monkeypatch.setattr(maps_mod, "_speed_limit", lambda *a: 1.0)
+    monkeypatch.setattr(fit_mod, "speed_limit", lambda *a: 1.0)
     m = local_map(stiff, window=6e-3, step=3e-3)
     assert len(calls) == 2 and calls[0][0] == 1.0
     # twice the fastest first-pass speed, above the 7.2 m/s the bounds give

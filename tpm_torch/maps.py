@@ -45,9 +45,10 @@ import numpy as np
 import torch
 
 from .acquisition import Acquisition, positive
-from .fitting import FitOptions, fit_batch
-from .fitting.problem import OUTWARD_MIN, wave_speed_needed
+from .fitting import FitOptions
+from .fitting.problem import OUTWARD_MIN
 from .io import SWEData
+from .map_fit import prior_estimates, prior_starts, refine_windows
 from .map_uncertainty import edge_term, noise_floor
 from .peaks import fk_spectrum, fk_transform, outward_fractions, refined_argmax
 from .rheology import get_model
@@ -65,8 +66,6 @@ __all__ = [
 
 DEFAULT_WINDOW = 6e-3
 MIN_LINES = 8
-#: a window's fitted speed times this must stay within the map's wave-speed limit, else it is refitted
-SPEED_HEADROOM = 1.5
 
 
 @dataclass(frozen=True)
@@ -99,16 +98,16 @@ class MapOptions:
         variation a refined window's std takes in (:func:`edge_term`); 0 leaves the noise std alone.
     speed_margin : float
         The fits' simulator represents waves up to this factor times the fastest valid prior
-        estimate (sqrt(G0 / density)) instead of the speed of the modulus' upper bound: each
-        simulation sums fewer wavenumbers (on the benchmark's 520-window volume 4.5 instead of
-        7.2 m/s). A window whose fit comes out faster than the limit over
-        :data:`SPEED_HEADROOM` is fitted again with the bounds' limit (or ``speed_margin`` times
-        its own speed where that is higher: a stiff medium). 0: the bounds' limit for
-        every window (also where ``FitOptions.max_wave_speed`` is set or no prior is valid).
+        estimate (sqrt(G0 / density)) instead of the speed of the modulus' upper bound, so each
+        simulation sums fewer wavenumbers. A window whose fit comes out faster than the limit over
+        :data:`tpm_torch.map_fit.SPEED_HEADROOM` is fitted again with the bounds' limit (or
+        ``speed_margin`` times its own speed where that is higher: a stiff medium). 0: the bounds'
+        limit for every window (also where ``FitOptions.max_wave_speed`` is set or no prior is
+        valid).
     gtol : float
-        The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`): 1e-4 instead of
-        the fit's 1e-7 took 22 % fewer evaluations on the benchmark's 520-window volume and moved
-        its estimates by at most 3e-4 relative, far inside their std.
+        The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
+        default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
+        two limits save and the largest difference they make to its estimates and std.
     """
 
     window: float = DEFAULT_WINDOW
@@ -356,7 +355,7 @@ def local_map(
                     reasons[i].append(why)
         _check_outward(items, ranges, reasons, opts, nz, nw)
 
-    prior = _prior_estimates(rheo.name, items, opts)
+    prior = prior_estimates(rheo.name, items, opts)
     B = len(items)
     est = {n: np.full(B, np.nan) for n in names}
     std = {n: np.full(B, np.nan) for n in names}
@@ -378,37 +377,17 @@ def local_map(
     else:
         method = "refined"
         todo = [i for i in range(B) if ranges[i] is not None]
-        starts_ = _starts(prior, names, nz, nw)
+        starts_ = prior_starts(prior, names, nz, nw)
         if todo:
-            init = [starts_[i] for i in todo] if starts_ is not None else "grid"
-            fit_opts = opts.replace(
-                # each window's direction was checked on its own band above
-                check_direction=False,
-                f_range=[ranges[i][0] for i in todo],
-                k_range=[ranges[i][1] for i in todo],
+            results = refine_windows(
+                [items[i] for i in todo],
+                [ranges[i] for i in todo],
+                [starts_[i] for i in todo] if starts_ is not None else "grid",
+                rheo,
+                opts,
+                prior=prior,
+                margin=mo.speed_margin,
             )
-            speed = _speed_limit(rheo, prior, opts, mo.speed_margin)
-            results = _fit_windows([items[i] for i in todo], rheo.name, fit_opts.replace(max_wave_speed=speed), init)
-            if speed is not None:
-                # a window faster than the limit allows is fitted again with the limit of the bounds,
-                # or with the margin over its own speed where that is higher (a stiff medium)
-                fitted = [_wave_speed(rheo, r.params, opts) for r in results]
-                fast = [j for j, c in enumerate(fitted) if c * SPEED_HEADROOM > speed]
-                if fast:
-                    needed = mo.speed_margin * max(fitted[j] for j in fast)
-                    again = _fit_windows(
-                        [items[todo[j]] for j in fast],
-                        rheo.name,
-                        opts.replace(
-                            check_direction=False,
-                            f_range=[ranges[todo[j]][0] for j in fast],
-                            k_range=[ranges[todo[j]][1] for j in fast],
-                            max_wave_speed=needed if needed > _bounds_speed(rheo, opts) else None,
-                        ),
-                        [init[j] for j in fast] if isinstance(init, list) else init,
-                    )
-                    for j, r in zip(fast, again):
-                        results[j] = r
             for i, r in zip(todo, results):
                 for n in names:
                     est[n][i], std[n][i] = r.params[n], r.std.get(n, math.nan)
@@ -483,36 +462,6 @@ def local_map(
     )
 
 
-def _fit_windows(items: list[SWEData], model: str, opts: FitOptions, init: Any) -> list:
-    """One batched TPM fit of windows (their ranges in ``opts``); verdicts go into each result."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # per-window verdicts go into reason
-        return fit_batch(items, model, options=opts.replace(init=init))
-
-
-def _wave_speed(rheo: Any, params: dict, opts: FitOptions) -> float:
-    """sqrt(elastic modulus / density) of one parameter set, m/s."""
-    p = {n: torch.tensor([float(params[n])], dtype=torch.float64) for n in rheo.names}
-    return math.sqrt(max(float(rheo.elastic_modulus(p)[0]), 0.0) / opts.density)
-
-
-def _bounds_speed(rheo: Any, opts: FitOptions) -> float:
-    """The wave-speed limit a fit takes from the bounds (:func:`tpm_torch.fitting.problem.wave_speed_needed`)."""
-    upper = {n: torch.tensor([hi], dtype=torch.float64) for n, (_, hi) in rheo.bounds(opts.bounds).items()}
-    return wave_speed_needed(rheo, upper, opts)
-
-
-def _speed_limit(rheo: Any, prior: dict | None, opts: FitOptions, margin: float) -> float | None:
-    """The simulator's wave-speed limit for a map's fits: ``margin`` times the fastest valid prior
-    estimate (the limit sets the number of wavenumbers each simulation sums, so the fits' cost);
-    None (the limit of the bounds) where the options fix it, the margin is 0 or no prior is valid."""
-    if opts.max_wave_speed is not None or margin <= 0 or prior is None or not prior["valid"].any():
-        return None
-    g = {n: torch.as_tensor(prior["params"][n][prior["valid"]]) for n in rheo.names}
-    fastest = math.sqrt(float(rheo.elastic_modulus(g).max()) / opts.density)
-    return margin * fastest if math.isfinite(fastest) and fastest > 0 else None
-
-
 def _check_outward(
     items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions, nz: int, nw: int
 ) -> None:
@@ -542,50 +491,6 @@ def _check_outward(
             f"{inward} of {checked} windows carry more spectral energy towards the push (-x) than away from it: "
             "data mirrored the wrong way, or x counted towards the push? Reverse v along x"
         )
-
-
-def _prior_estimates(model: str, items: list[SWEData], opts: FitOptions) -> dict | None:
-    """The learned prior's estimates for every window (None where the model has no checkpoint)."""
-    from .prior import LearnedPrior
-
-    if not LearnedPrior.available(model):
-        return None
-    prior = LearnedPrior.load(model)
-    push = {
-        "push_duration": opts.push_duration,
-        "push_sigma": opts.push_sigma,
-        "push_sigma_z": opts.push_length(0),
-        "density": opts.density,
-    }
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # per-window validity goes into reason
-        out = prior.predict_data(items, push, push_sigma_z_known=opts.push_sigma_z != "unknown")
-    return {
-        "params": {n: out.params[n].double().numpy() for n in prior.names},
-        "std": {n: out.std[n].double().numpy() for n in prior.names},
-        "valid": out.valid.numpy().astype(bool),
-        "reasons": out.reasons,
-    }
-
-
-def _starts(prior: dict | None, names: Sequence[str], nz: int, nw: int) -> list[dict] | None:
-    """Each window's start: its prior estimate where valid, else that of the nearest window along
-    x (same depth strip, then any strip) whose prior is valid; None where no prior is valid."""
-    if prior is None or not prior["valid"].any():
-        return None
-    valid = prior["valid"].reshape(nz, nw)
-    any_z, any_w = np.nonzero(valid)
-    out = []
-    for iz in range(nz):
-        cols = np.flatnonzero(valid[iz])
-        for iw in range(nw):
-            if cols.size:
-                src = iz * nw + int(cols[np.argmin(np.abs(cols - iw))])
-            else:
-                j = int(np.argmin(np.abs(any_w - iw) + 1e-3 * np.abs(any_z - iz)))
-                src = int(any_z[j]) * nw + int(any_w[j])
-            out.append({n: float(prior["params"][n][src]) for n in names})
-    return out
 
 
 def phase_velocity_map(

@@ -125,8 +125,7 @@ class FitOptions:
         L-BFGS iterations per run.
     gtol : float
         L-BFGS stops where the largest component of the squared objective's gradient in the search
-        coordinates is at most this (the distance to the minimum times the curvature: on the maps
-        benchmark's windows, 1e-4 instead of 1e-7 moved G0 and tau by at most 3e-4 relative).
+        coordinates is at most this (about the distance to the minimum times the curvature).
         Whether a fit converged is decided afterwards, by the compass check of the end point.
     n_starts : int or None
         Starts refined per problem (in parallel); ``None`` = 2 from the grid, 1 from the prior.
