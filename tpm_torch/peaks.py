@@ -536,16 +536,20 @@ def outward_fraction(v: Tensor, acquisition: Acquisition, f_range: Sequence[floa
     """
     v = check_data(v, acquisition)
     flat = v.reshape(-1, acquisition.nx, acquisition.nt)
-    return outward_fractions(flat, acquisition, [f_range] * flat.shape[0]).reshape(v.shape[:-2])
+    return _outward_fractions(flat, acquisition, [f_range] * flat.shape[0]).reshape(v.shape[:-2])
 
 
 def outward_fractions(v: Tensor, acquisition: Acquisition, f_ranges: Sequence[Sequence[float]]) -> Tensor:
     """:func:`outward_fraction` of each acquisition of v [B, nx, nt] on its own ``f_ranges[b]``
     (one transform of the union of their frequency bins), [B]."""
-    acq = acquisition
-    v = check_data(v, acq)
+    v = check_data(v, acquisition)
     if v.ndim != 3 or len(f_ranges) != v.shape[0]:
         raise ValueError(f"outward_fractions needs v [B, nx, nt] and B f ranges; got {tuple(v.shape)}, {len(f_ranges)}")
+    return _outward_fractions(v, acquisition, f_ranges)
+
+
+def _outward_fractions(v: Tensor, acq: Acquisition, f_ranges: Sequence[Sequence[float]]) -> Tensor:
+    """:func:`outward_fractions` of checked data."""
     nfx, nft = acq.fft_shape
     df = 1.0 / (nft * acq.dt)
     own = []

@@ -241,7 +241,7 @@ def polish(obj: Objective, u: Tensor, f: Tensor, *, steps: Sequence[float] = POL
     return CompassRun(u, f, moves, nfev, last)
 
 
-def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, *, rows: Tensor, max_iter: int, gtol: float = 1e-7) -> Resumed:
+def resume_lbfgs(obj: Objective, u: Tensor, f: Tensor, *, rows: Tensor, max_iter: int, gtol: float) -> Resumed:
     """L-BFGS again from u for the rows ``rows`` (a mask): its end point is kept where no higher."""
     n = u.shape[0]
     nit = torch.zeros(n, dtype=torch.long)
