@@ -485,6 +485,9 @@ def section_incoming(acq, media, vs) -> None:
             start = np.log([m.params["G0"][i], m.params["tau"][i]])
             fitted = []
             for r_w in (x_w, _paraxial_distance(media[name], x_w)):
+                if fitted and np.allclose(r_w, x_w, rtol=1e-12, atol=0.0):
+                    fitted.append(fitted[0])  # a uniform medium: R = x, the same fit
+                    continue
                 r = minimize(loss, start, args=(r_w,), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
                 fitted.append(np.exp(r.x))
             (g_fl, t_fl), (g_r, t_r) = fitted
