@@ -27,7 +27,7 @@ import torch
 from machine import machine_line
 
 sys.path.insert(0, str(Path(__file__).parent))
-from map_media import fields  # noqa: E402
+from map_media import BACKGROUND, fields  # noqa: E402
 
 import tpm_torch as tpm  # noqa: E402
 from tpm_torch.heterogeneous import Medium, default_step, interface_coefficients, simulate_medium, solver_grid  # noqa: E402
@@ -409,6 +409,83 @@ def section_polish(acq, media, vs, draws: int) -> None:
         print(f"| {name} | {draws + 1} | {n_all} | {n_diff} | {times[False]:.1f} s | {times[True]:.1f} s |")
 
 
+GATES = (0.0, 3.0, 4.0)
+GATE_LINES = ((2000.0, 0.5e-3), (8000.0, 0.5e-3), (20000.0, 0.3e-3), (2000.0, 2e-3), (5000.0, 1e-3))
+
+
+def _gate_maps(acq, v: np.ndarray, draws: int, gate: float) -> list:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [local_map(d, map_options=MapOptions(gate=gate)) for d in draws_of(acq, v, draws)]
+
+
+def section_gate(acq, media, vs, draws: int) -> None:
+    print("\n## The record gate (`MapOptions.gate`)\n")
+    print(
+        f"Each medium noise-free and {draws} noisy draws, mapped with the whole record (gate 0, the default) and "
+        "with each window's record ending gate W / c after the wave's peak passes its far edge. Two regions and "
+        "inclusions: the definitions of the tables above (mean over the noisy draws; noise-free in brackets). "
+        "Uniform lines (the analytic 2D model on the same grid, not the heterogeneous solver): mean abs error "
+        "of the valid windows, their mean reported std, the share of valid windows x parameters more than 3 "
+        "std off, and the median record a window keeps.\n"
+    )
+    print("| medium | gate | near G0 / tau error | far G0 / tau error | far valid | median record |")
+    print("|---|---|---|---|---|---|")
+    name = "two regions"
+    x = None
+    for gate in GATES:
+        runs = _gate_maps(acq, vs[name], draws, gate)
+        x = runs[0].x
+        g, ta = media[name].sample(x, np.zeros_like(x))
+        truth = {"G0": g, "tau": ta}
+        near, far = x < INTERFACE - runs[0].window, x > INTERFACE + runs[0].window
+        e = np.array([region_errors(m, truth, near)[:2] + region_errors(m, truth, far) for m in runs])
+        rec = np.median(runs[0].quality["t_end"]) * 1e3
+        print(
+            f"| {name} | {gate:g} | {np.nanmean(e[1:, 0]):.1f} / {np.nanmean(e[1:, 1]):.1f} % "
+            f"({e[0, 0]:.1f} / {e[0, 1]:.1f}) | {np.nanmean(e[1:, 2]):.1f} / {np.nanmean(e[1:, 3]):.1f} % "
+            f"({e[0, 2]:.1f} / {e[0, 3]:.1f}) | {e[1:, 4].mean() * 100:.0f} % | {rec:.1f} ms |"
+        )
+    print("\n| medium | gate | G0 contrast (true) | tau contrast (true) | valid |\n|---|---|---|---|---|")
+    for name in ("inclusion 3x", "inclusion 0.5x"):
+        inside = media[name].regions[0]
+        for gate in GATES:
+            runs = _gate_maps(acq, vs[name], draws, gate)
+            x = runs[0].x
+            inc, bg = np.abs(x - CENTRE) <= 1.5e-3 + 1e-9, np.abs(x - CENTRE) > RADIUS + runs[0].window / 2
+            c = np.array(
+                [
+                    [m.params[n][m.valid & inc].mean() / m.params[n][m.valid & bg].mean() for n in ("G0", "tau")]
+                    for m in runs
+                ]
+            )
+            valid = np.mean([m.valid.mean() for m in runs[1:]]) * 100
+            print(
+                f"| {name} | {gate:g} | {c[1:, 0].mean():.2f} ({c[0, 0]:.2f}; {inside.G0 / BACKGROUND[0]:.2f}) | "
+                f"{c[1:, 1].mean():.2f} ({c[0, 1]:.2f}; {inside.tau / BACKGROUND[1]:.2f}) | {valid:.0f} % |"
+            )
+    print(
+        "\n| uniform line | gate | G0 / tau error | reported std G0 / tau | > 3 std | valid | median record |"
+        "\n|---|---|---|---|---|---|---|"
+    )
+    for G, tau in GATE_LINES:
+        p = {"G0": torch.tensor([G], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
+        v = tpm.simulate("kv", p, acq, dims=2)[0].numpy()
+        for gate in GATES:
+            rows = []
+            for m in _gate_maps(acq, v, draws, gate)[1:]:
+                ok = m.valid
+                err = [np.abs(m.params[n][ok] / T - 1).mean() * 100 for n, T in (("G0", G), ("tau", tau))]
+                sd = [np.mean(m.std[n][ok] / T) * 100 for n, T in (("G0", G), ("tau", tau))]
+                z = np.concatenate([np.abs(m.params[n][ok] - T) / m.std[n][ok] for n, T in (("G0", G), ("tau", tau))])
+                rows.append(err + sd + [np.mean(z > 3) * 100, ok.mean() * 100, np.median(m.quality["t_end"]) * 1e3])
+            r = np.nanmean(np.array(rows), 0)
+            print(
+                f"| {G / 1e3:g} kPa, {tau * 1e3:g} ms | {gate:g} | {r[0]:.2f} / {r[1]:.2f} % | {r[2]:.2f} / "
+                f"{r[3]:.2f} % | {r[4]:.1f} % | {r[5]:.0f} % | {r[6]:.1f} ms |"
+            )
+
+
 def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
     """The window's first line carried through a uniform Kelvin-Voigt medium to its other lines
     (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0), x_w the lines'
@@ -650,8 +727,8 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         nargs="+",
-        choices=("media", "windows", "incoming", "polish", "tracked", "speed", "solver"),
-        default=("media", "windows", "incoming", "polish", "tracked", "speed", "solver"),
+        choices=("media", "windows", "gate", "incoming", "polish", "tracked", "speed", "solver"),
+        default=("media", "windows", "gate", "incoming", "polish", "tracked", "speed", "solver"),
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     args = ap.parse_args()
@@ -672,6 +749,8 @@ def main() -> None:
         section_media(acq, media, vs, args.draws, window)
     if "windows" in args.sections:
         section_windows(acq, media, vs, max(2, args.draws // 3))
+    if "gate" in args.sections:
+        section_gate(acq, media, vs, args.draws)
     if "incoming" in args.sections:
         section_incoming(acq, media, vs)
     if "polish" in args.sections:

@@ -420,3 +420,58 @@ def test_a_window_faster_than_the_map_limit_is_refitted_with_room_for_its_own_sp
     assert calls[1][0] == pytest.approx(2 * max(calls[0][1]), rel=1e-12) and calls[1][0] > 7.3
     np.testing.assert_allclose(m.params["G0"], 2e4, rtol=5e-3)
     np.testing.assert_allclose(m.params["tau"], 0.3e-3, rtol=1e-2)
+
+
+def test_the_gate_ends_each_record_gate_widths_after_the_far_edge_peak(line):
+    from scipy.signal import hilbert
+
+    from tpm_torch.maps import record_ends
+
+    x, t = np.asarray(line.x), np.asarray(line.t)
+    n, starts = window_starts(x.size, 0.25e-3, 6e-3, 1.5e-3)
+    assert record_ends(line.v[None], x, t, starts, n, 6e-3, 0.0) == [t.size] * len(starts)
+    ends = record_ends(line.v[None], x, t, starts, n, 6e-3, 2.0)
+    for s, e in zip(starts, ends):
+        far = s + n - 1
+        peak = t[np.argmax(np.abs(hilbert(line.v[far])))]  # the far edge's own envelope peak
+        # the peak time the gate read off the robust line, within a sample and a half of that one
+        read = t[e - 1] / (1 + 2.0 * 6e-3 / x[far])
+        assert e == t.size or abs(read - peak) <= 1.5 * (t[1] - t[0])
+    assert ends[0] < t.size and ends == sorted(ends)  # the record grows with the distance
+    # eq. 24 noise moves the robust peak line, so each record's length, by less than 10 % (5 draws: 8 %)
+    for seed in range(5, 10):
+        g = torch.Generator().manual_seed(seed)
+        noisy = tpm.add_noise(torch.from_numpy(line.v), 0.3, 0.007, generator=g).numpy()
+        got = np.array(record_ends(noisy[None], x, t, starts, n, 6e-3, 2.0))
+        assert np.abs(got / np.array(ends) - 1).max() < 0.1
+
+
+def test_a_gated_map_keeps_a_uniform_medium_and_drops_a_late_reflection():
+    p = {"G0": torch.tensor([G0], dtype=torch.float64), "tau": torch.tensor([TAU], dtype=torch.float64)}
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 25, 0.1e-3, 0.1e-3, 200)
+    incident = tpm.simulate("kv", p, acq)[0].numpy()
+    # a flat interface at 12 mm as its image source: the reflected wave on the line at x travelled 24 mm - x
+    image = tpm.simulate("kv", p, acq.replace(x=tuple(24e-3 - np.asarray(acq.x)[::-1])))[0].numpy()[::-1]
+    gated = MapOptions(gate=3.0)
+    clean = tpm.SWEData(incident, np.asarray(acq.x), np.asarray(acq.t))
+    m = local_map(clean, map_options=gated)
+    assert m.quality["t_end"][0] < acq.t[-1]
+    np.testing.assert_allclose(m.params["G0"], G0, rtol=5e-3)  # the model sees the same record
+    np.testing.assert_allclose(m.params["tau"], TAU, rtol=5e-3)
+    echo = tpm.SWEData(incident - 0.27 * image, np.asarray(acq.x), np.asarray(acq.t))
+    whole, cut = local_map(echo), local_map(echo, map_options=gated)
+    assert whole.quality["t_end"][0] == pytest.approx(acq.t[-1])
+    for name, truth in (("G0", G0), ("tau", TAU)):
+        e_whole = abs(whole.params[name][0] / truth - 1)
+        e_cut = abs(cut.params[name][0] / truth - 1)
+        assert e_cut < 0.5 * e_whole and e_whole > 0.05, (name, e_whole, e_cut)
+
+
+def test_cli_map_gate(line, tmp_path, capsys):
+    f = tmp_path / "v.npz"
+    tpm.save(f, line)
+    assert main(["map", str(f), "--json", "--gate", "2", "--prior-only"]) == 0
+    ends = json.loads(capsys.readouterr().out)["quality"]["t_end"]
+    assert ends[0] < line.t[-1] - 1e-3 and ends[-1] == pytest.approx(line.t[-1])
+    assert main(["map", str(f), "--gate", "-1"]) == 2
+    assert "gate must be a finite number of window widths >= 0; got -1.0" in capsys.readouterr().err

@@ -6,6 +6,13 @@ own distance from the push, keeps the whole record in time, and is processed lik
 (the measured and the simulated window alike). The model of each window is a uniform medium: the
 estimate is the medium that, uniform, would give that window's twin peaks.
 
+* **Record.** Each window keeps the whole record, or with ``gate`` > 0 the record up to
+  ``gate`` W / c after the wave's peak passes its far edge (c = the far edge's distance from the
+  push over that peak's time): a reflection from an interface a distance D beyond the window
+  reaches the far edge 2 D / c after the incident peak, so the gate drops the late part of the
+  reflections from nearby interfaces. The simulated window has the same record, so a uniform
+  medium's noise-free estimate does not move; the gate trades the tail's information for it
+  (``docs/benchmarks/maps.md`` measures both sides).
 * **Spectrum.** Short windows are zero-padded along x to a wavenumber step of ``dk`` (rad/m)
   before the f-k transform, so their peaks are read on a fine grid whatever W is.
 * **Ranges.** From the window's own outward-wave spectrum: ``f_range`` is the band where the ridge
@@ -60,6 +67,7 @@ __all__ = [
     "local_map",
     "noise_floor",
     "phase_velocity_map",
+    "record_ends",
     "window_starts",
     "window_ranges",
 ]
@@ -104,6 +112,12 @@ class MapOptions:
         ``speed_margin`` times its own speed where that is higher: a stiff medium). 0: the bounds'
         limit for every window (also where ``FitOptions.max_wave_speed`` is set or no prior is
         valid).
+    gate : float
+        0 (default): every window keeps the whole record. Otherwise each window position's record
+        ends ``gate`` W / c after the wave's peak passes its far edge, c = that edge's distance
+        from the push over the peak's time (:func:`record_ends`). The gate table of
+        ``docs/benchmarks/maps.md`` gives what it gains beside an interface and what it costs in
+        uniform media.
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
         default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
@@ -121,6 +135,7 @@ class MapOptions:
     edge_span: float = 1.0
     speed_margin: float = 2.0
     gtol: float = 1e-4
+    gate: float = 0.0
 
     def __post_init__(self) -> None:
         positive(self.window, "window", "m", upper=0.2)
@@ -131,7 +146,7 @@ class MapOptions:
             raise ValueError(f"level must be a share in (0, 1) of the ridge's peak; got {self.level!r}")
         positive(self.max_rel_std, "max_rel_std", "(a share of the estimate)", upper=100.0)
         positive(self.gtol, "gtol", "(a gradient of the squared objective)", upper=1.0)
-        for name in ("noise_pool", "edge_span"):
+        for name in ("noise_pool", "edge_span", "gate"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
@@ -166,7 +181,8 @@ class MapResult:
         Per window: ``f_lo``, ``f_hi`` (Hz), ``k_lo``, ``k_hi`` (rad/m) of the refinement's ranges and
         ``objective`` (eq. 23 of its fit), ``independent_cells`` (its fit's independent residuals) and
         ``std_floor`` (the factor :func:`noise_floor` applied to its curvature std), all NaN
-        prior-only; ``n_lines``.
+        prior-only; ``n_lines``; ``t_end`` (s), the last time of the record it keeps
+        (:attr:`MapOptions.gate`).
     prior : dict
         The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
     time_s : float
@@ -228,6 +244,36 @@ def window_starts(nx: int, dx: float, window: float, step: float) -> tuple[int, 
         )
     s = max(1, int(round(step / dx)))
     return n, list(range(0, nx - n + 1, s))
+
+
+def record_ends(
+    v: np.ndarray, x: np.ndarray, t: np.ndarray, starts: Sequence[int], n_lines: int, window: float, gate: float
+) -> list[int]:
+    """Samples of the record each window position keeps (:attr:`MapOptions.gate`) of v [nz, nx, nt]
+    on lines x and times t (s from the push start): up to ``gate`` W / c after the wave's peak
+    passes the window's far edge, c = x_far / t_peak. The peak time of each line is the maximum of
+    its envelope (analytic signal along t, averaged over the strips); t_peak is the robust
+    (Theil-Sen) line through the window's peak times, read at the far edge, so that a noisy line
+    does not move the gate. The whole record where ``gate`` is 0 or the wave peaks at its start."""
+    nt = t.size
+    if gate <= 0:
+        return [nt] * len(starts)
+    from scipy.signal import hilbert
+    from scipy.stats import theilslopes
+
+    peaks = t[np.argmax(np.abs(hilbert(v, axis=-1)).mean(0), axis=-1)]  # [nx]
+    out = []
+    for s in starts:
+        xs, ts = x[s : s + n_lines], peaks[s : s + n_lines]
+        slope, icpt, _, _ = theilslopes(ts, xs)
+        x_far = float(xs[-1])
+        t_peak = float(icpt + slope * x_far)
+        if not (t_peak > t[0] and x_far > 0 and np.isfinite(t_peak)):
+            out.append(nt)
+            continue
+        end = t_peak * (1.0 + gate * window / x_far)
+        out.append(int(min(nt, max(2, np.searchsorted(t, end, side="right")))))
+    return out
 
 
 def window_ranges(
@@ -332,12 +378,13 @@ def local_map(
     nz, nw = v_all.shape[0], len(starts)
     centres = np.array([data.x[s : s + n_lines].mean() for s in starts])
 
-    # every (depth, window) is one problem
+    # every (depth, window) is one problem, on its position's record (the depth strips share it)
+    ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, mo.gate)
     items: list[SWEData] = []
     reasons: list[list[str]] = []
     for iz in range(nz):
-        for s in starts:
-            d = SWEData(v_all[iz, s : s + n_lines], data.x[s : s + n_lines], data.t, dict(data.meta))
+        for s, e in zip(starts, ends):
+            d = SWEData(v_all[iz, s : s + n_lines, :e], data.x[s : s + n_lines], data.t[:e], dict(data.meta))
             items.append(d)
             reasons.append([])
     ranges: list[tuple | None] = [None] * (nz * nw)
@@ -346,7 +393,7 @@ def local_map(
         # half the fit's padding in k (a band's limits need no finer grid), at half the cost
         for iw, s in enumerate(starts):
             acq = opts.acquisition(items[iw], index=0).replace(dk=2 * mo.dk)
-            v_w = torch.from_numpy(np.ascontiguousarray(v_all[:, s : s + n_lines]))
+            v_w = torch.from_numpy(np.ascontiguousarray(v_all[:, s : s + n_lines, : ends[iw]]))
             got = _batch_ranges(v_w, acq, mo.level, min_k_span=2 * mo.dk)
             for iz, (fr, kr, why) in enumerate(got):
                 i = iz * nw + iw
@@ -436,6 +483,7 @@ def local_map(
         "independent_cells": cells,
         "std_floor": floor,
         "n_lines": np.full(B, float(n_lines)),
+        "t_end": np.tile([float(data.t[e - 1]) for e in ends], nz),
     }
     prior_out = {}
     if prior is not None:

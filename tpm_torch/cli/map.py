@@ -58,6 +58,14 @@ def register(sub, common) -> None:
         help="span, in window widths, of the map's own profile whose variation each refined window's std takes in "
         "(1; 0: the noise std alone)",
     )
+    p.add_argument(
+        "--gate",
+        type=float,
+        default=None,
+        metavar="W",
+        help="end each window's record this many W / c after the wave's peak passes its far edge (c: the mean "
+        "speed from the push), dropping late reflections from interfaces beyond it (0: the whole record)",
+    )
     _add_push(p, unknown=True)
     _add_data(p)
     add_tracking_args(p)
@@ -122,6 +130,7 @@ def cmd_map(args) -> int:
         ("step", args.step),
         ("noise_pool", args.noise_pool),
         ("edge_span", args.edge_span),
+        ("gate", args.gate),
     )
     try:
         mo = MapOptions(**{k: v for k, v in given if v is not None})
