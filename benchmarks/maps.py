@@ -512,6 +512,50 @@ def _paraxial_distance(medium: Medium, x: np.ndarray) -> np.ndarray:
     return np.interp(x, s, path) / np.sqrt(medium.profile(x)["G0"] / medium.density)
 
 
+def _layered_path_model(
+    medium: Medium, x_w: np.ndarray, t: np.ndarray, g0: float, tau: float, rho: float
+) -> np.ndarray:
+    """The map's push model carried through the medium's path to the window, taken as layered along
+    y = 0 (paraxial rays): the true medium up to its last change before the window (x_c), the window
+    medium (g0, tau) from there on. The model's lines sit at R = (1/c) int_0^x c(s) ds, and its
+    spectrum is multiplied by the path's transmission (the product of the normal-incidence
+    coefficients 2 Z_j / (Z_j + Z_j+1), Z = sqrt(rho G*)) and exp(-i (int_0^x_c k*(s) ds -
+    k* R(x_c))), the path's delay and loss in place of the model's own; simulated on a record twice
+    as long and cut to the window's, so the record's end falls where the data's does."""
+    x0, dt = float(x_w[0]), float(t[1] - t[0])
+    s = np.linspace(0.0, x0, 2001)
+    prof = medium.profile(s)
+    changed = np.flatnonzero((np.diff(prof["G0"]) != 0) | (np.diff(prof["tau"]) != 0))
+    x_c = float(s[changed[-1] + 1]) if changed.size else 0.0
+    s = s[s <= x_c] if changed.size else s[:1]
+    gs, ts = prof["G0"][: s.size], prof["tau"][: s.size]
+    c, cw = np.sqrt(gs / rho), math.sqrt(g0 / rho)
+    r_c = float(np.sum(0.5 * (c[1:] + c[:-1]) * np.diff(s))) / cw
+    nt_long = 2 * t.size
+    a = tpm.Acquisition(
+        x=tuple(r_c + (x_w - x_c)),
+        t=tuple(t[0] + dt * np.arange(nt_long)),
+        density=rho,
+        max_wave_speed=max(5.0, 2 * cw),
+    )
+    p = {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
+    v = tpm.simulate("kv", p, a)[0].numpy()
+    if not changed.size:
+        return v[:, : t.size]
+    n = 2 * nt_long
+    w = 2 * np.pi * np.fft.rfftfreq(n, dt)
+    w[0] = w[1] * 1e-6
+    k = w[:, None] * np.sqrt(rho / (gs[None] * (1 + 1j * w[:, None] * ts[None])))  # [nw, ns]
+    moduli = np.concatenate([gs[None] * (1 + 1j * w[:, None] * ts[None]), (g0 * (1 + 1j * w * tau))[:, None]], 1)
+    z = np.sqrt(rho * moduli)
+    trans = np.prod(2 * z[:, :-1] / (z[:, :-1] + z[:, 1:]), axis=1)
+    phase = np.sum(0.5 * (k[:, 1:] + k[:, :-1]) * np.diff(s)[None], axis=1)
+    kw = w * np.sqrt(rho / (g0 * (1 + 1j * w * tau)))
+    filt = trans * np.exp(-1j * (phase - kw * r_c))
+    filt[0] = abs(filt[1])
+    return np.fft.irfft(np.fft.rfft(v, n=n, axis=-1) * filt[None], n=n, axis=-1)[:, : t.size]
+
+
 def section_incoming(acq, media, vs) -> None:
     from scipy.optimize import minimize
 
@@ -527,16 +571,20 @@ def section_incoming(acq, media, vs) -> None:
         "record's truncation is the data's), fitted by Nelder-Mead from the map's estimate; the last two columns "
         "carry the first line from the distance a layered medium gives its wavefront, R = (1/c(x)) int_0^x c ds "
         "(paraxial rays through the flat interface, c = sqrt(G0 / rho) of the true medium: R = x where the "
-        "medium is uniform, 12 mm c1 / c2 + (x - 12 mm) beyond the interface). Errors against the medium at "
-        "the window's centre.\n"
+        "medium is uniform, 12 mm c1 / c2 + (x - 12 mm) beyond the interface). The last two columns keep the "
+        "map's push model but carry it through the path, taken as layered: the true medium up to the interface, "
+        "the window's medium beyond; its lines at that R, its spectrum times the path's normal-incidence "
+        "transmission, delay and loss in place of its own up to the interface (`_layered_path_model`; where the "
+        "medium is uniform, R = x and no filter: the map's own model), fitted likewise. Errors against the "
+        "medium at the window's centre.\n"
     )
     x, t = np.asarray(acq.x), np.asarray(acq.t)
     opts = FitOptions.build().replace(dk=50.0, n_starts=1)
     print(
         "| medium | x (mm) | G0 error (map) | tau error (map) | G0 error (first line) | tau error (first line) | "
-        "G0 error (first line, R) | tau error (first line, R) |"
+        "G0 error (first line, R) | tau error (first line, R) | G0 error (path) | tau error (path) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in ("uniform", "two regions"):
         v = vs[name]
         with warnings.catch_warnings():
@@ -568,6 +616,18 @@ def section_incoming(acq, media, vs) -> None:
                 r = minimize(loss, start, args=(r_w,), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
                 fitted.append(np.exp(r.x))
             (g_fl, t_fl), (g_r, t_r) = fitted
+            if name == "uniform":
+                g_p, t_p = m.params["G0"][i], m.params["tau"][i]  # R = x, no filter: the map's own model
+            else:
+
+                def path_loss(p, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, medium=media[name]):
+                    vm = _layered_path_model(medium, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
+                    if not np.all(np.isfinite(vm)):
+                        return 1e3
+                    return float(objective(meas, tpm.twin_peaks(torch.from_numpy(np.ascontiguousarray(vm)), a, fr, kr)))
+
+                r = minimize(path_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+                g_p, t_p = np.exp(r.x)
 
             def err(e: float, n: str, i: int = i, truth: dict = truth) -> float:
                 return (e / truth[n][i] - 1) * 100
@@ -575,7 +635,8 @@ def section_incoming(acq, media, vs) -> None:
             print(
                 f"| {name} | {m.x[i] * 1e3:.1f} | {err(m.params['G0'][i], 'G0'):+.1f} % | "
                 f"{err(m.params['tau'][i], 'tau'):+.1f} % | {err(g_fl, 'G0'):+.1f} % | {err(t_fl, 'tau'):+.1f} % | "
-                f"{err(g_r, 'G0'):+.1f} % | {err(t_r, 'tau'):+.1f} % |"
+                f"{err(g_r, 'G0'):+.1f} % | {err(t_r, 'tau'):+.1f} % | {err(g_p, 'G0'):+.1f} % | "
+                f"{err(t_p, 'tau'):+.1f} % |"
             )
 
 
