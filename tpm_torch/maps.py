@@ -261,7 +261,10 @@ def record_ends(
     from scipy.signal import hilbert
     from scipy.stats import theilslopes
 
-    peaks = t[np.argmax(np.abs(hilbert(v, axis=-1)).mean(0), axis=-1)]  # [nx]
+    env = np.zeros(v.shape[-2:])
+    for strip in v:  # one strip at a time: the analytic signal of a whole volume can be large
+        env += np.abs(hilbert(strip, axis=-1))
+    peaks = t[np.argmax(env, axis=-1)]  # [nx]
     out = []
     for s in starts:
         xs, ts = x[s : s + n_lines], peaks[s : s + n_lines]
