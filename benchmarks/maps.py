@@ -2,7 +2,7 @@
 
     python benchmarks/maps.py > docs/benchmarks/maps.md
     python benchmarks/maps.py --draws 2 --sections media    # a quick look
-    python benchmarks/maps.py --sections tracked --tracked-draws 3   # more IQ draws (slow)
+    python benchmarks/maps.py --sections tracked --tracked-draws 2   # the IQ section, fewer draws
 
 Media (:mod:`benchmarks.map_media`, simulated by :mod:`tpm_torch.heterogeneous`): uniform 2 kPa /
 0.5 ms; two regions across a flat interface at x = 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms); a cylindrical
@@ -784,7 +784,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--draws", type=int, default=10)
     ap.add_argument("--window", type=float, default=None, help="window width, m (default: the library's)")
-    ap.add_argument("--tracked-draws", type=int, default=1, help="IQ draws per medium (each ~5-10 min on 2 cores)")
+    ap.add_argument("--tracked-draws", type=int, default=10, help="IQ draws of speckle and noise per medium")
     ap.add_argument(
         "--sections",
         nargs="+",
