@@ -337,8 +337,8 @@ def section_tracked(acq, media, draws: int) -> None:
     print(
         "The media's displacement (`tpm_torch.heterogeneous.displacement_field`, a line push) imaged as IQ "
         "(`simulate_iq(field=...)`: 7.6 MHz, 60 % bandwidth, 8 um peak, depths 19-21 mm around a 20 mm focus, "
-        "echo SNR 40 dB), tracked with the default settings (`track`), mapped with the defaults. Same "
-        "definitions as above.\n"
+        "echo SNR 40 dB), tracked with the default settings (`track`), mapped with the defaults (and the two "
+        f"regions also with the record gate at {GATES[1]:g}). Same definitions as above.\n"
     )
     print("| medium | valid | near G0 / tau error | far G0 / tau error | G0 contrast (true) |\n|---|---|---|---|---|")
     W = 6e-3
@@ -351,7 +351,7 @@ def section_tracked(acq, media, draws: int) -> None:
                 line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
             return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
 
-        maps = []
+        maps, gated = [], []
         for seed in range(draws):
             iq, _ = simulate_iq(
                 "kv",
@@ -364,15 +364,20 @@ def section_tracked(acq, media, draws: int) -> None:
             )
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                maps.append(local_map(track(iq)))
-        valid = np.mean([m.valid.mean() for m in maps])
+                tracked = track(iq)
+                maps.append(local_map(tracked))
+                if name == "two regions":
+                    gated.append(local_map(tracked, map_options=MapOptions(gate=GATES[1])))
         if name == "two regions":
-            cells = []
-            for side in (-1, +1):
-                errs = [region_errors(m, medium.profile(m.x), (m.x - INTERFACE) * side > W) for m in maps]
-                cells.append(f"{fmt(np.nanmean([e[0] for e in errs]))} / {fmt(np.nanmean([e[1] for e in errs]))} %")
-            print(f"| {name} | {valid * 100:.0f} % | {cells[0]} | {cells[1]} | - |")
+            for label, runs in ((name, maps), (f"{name}, gate {GATES[1]:g}", gated)):
+                valid = np.mean([m.valid.mean() for m in runs])
+                cells = []
+                for side in (-1, +1):
+                    errs = [region_errors(m, medium.profile(m.x), (m.x - INTERFACE) * side > W) for m in runs]
+                    cells.append(f"{fmt(np.nanmean([e[0] for e in errs]))} / {fmt(np.nanmean([e[1] for e in errs]))} %")
+                print(f"| {label} | {valid * 100:.0f} % | {cells[0]} | {cells[1]} | - |")
         else:
+            valid = np.mean([m.valid.mean() for m in maps])
             cg = []
             for m in maps:
                 inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
