@@ -252,7 +252,7 @@ def record_ends(
     """Samples of the record each window position keeps (:attr:`MapOptions.gate`) of v [nz, nx, nt]
     on lines x and times t (s from the push start): up to ``gate`` W / c after the wave's peak
     passes the window's far edge, c = x_far / t_peak. The peak time of each line is the maximum of
-    its envelope (analytic signal along t, averaged over the strips); t_peak is the robust
+    its envelope (analytic signal along t, summed over the strips); t_peak is the robust
     (Theil-Sen) line through the window's peak times, read at the far edge, so that a noisy line
     does not move the gate. The whole record where ``gate`` is 0 or the wave peaks at its start."""
     nt = t.size
