@@ -67,6 +67,17 @@ def region_errors(m, truth: dict, sel: np.ndarray) -> tuple[float, float, float]
     return eg, et, ok.sum() / max(sel.sum(), 1)
 
 
+def inclusion_contrast(m, values: np.ndarray, window: float) -> float:
+    """Mean of ``values`` over the valid windows centred within 1.5 mm of the inclusion's centre over
+    that of the valid background windows clear of it (centre more than R + W/2 away); NaN where
+    either set is empty."""
+    inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
+    outside = (np.abs(m.x - CENTRE) > RADIUS + window / 2) & m.valid
+    if not inside.any() or not outside.any():
+        return math.nan
+    return values[inside].mean() / values[outside].mean()
+
+
 def edge_width(x: np.ndarray, g: np.ndarray, lo: float, hi: float) -> float:
     """10-90 % width (m) of a rising profile g(x) from level lo to hi (first crossings)."""
 
@@ -237,20 +248,13 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
         inc = medium.regions[0]
         true_g, true_t = inc.G0 / medium.G0, inc.tau / medium.tau
 
-        def contrast(m, values):
-            inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
-            outside = (np.abs(m.x - CENTRE) > RADIUS + W / 2) & m.valid
-            if not inside.any() or not outside.any():
-                return math.nan
-            return values[inside].mean() / values[outside].mean()
-
         def pv_contrast(m, pv):
             inside = np.abs(pv["x"] - CENTRE) <= 1.5e-3
             outside = np.abs(pv["x"] - CENTRE) > RADIUS + W / 2
             return pv["G"][inside].mean() / pv["G"][outside].mean()
 
-        cg = [contrast(m, m.params["G0"]) for m, _ in runs[name]]
-        ct = [contrast(m, m.params["tau"]) for m, _ in runs[name]]
+        cg = [inclusion_contrast(m, m.params["G0"], W) for m, _ in runs[name]]
+        ct = [inclusion_contrast(m, m.params["tau"], W) for m, _ in runs[name]]
         cp = [pv_contrast(m, pv) for m, pv in runs[name]]
         print(
             f"| {name} | {true_g:.2f} | {fmt(np.nanmean(cg[1:]), '.2f')} ({fmt(cg[0], '.2f')}) | "
@@ -313,15 +317,7 @@ def section_windows(acq, media, vs, draws: int) -> None:
             cells.append(f"{n} | {fmt(eg)} / {fmt(et)} %")
         mean_g = np.nanmean([np.where(m.valid, m.params["G0"], np.nan) for m, _ in two], 0)
         width = edge_width(two[0][0].x, mean_g, 2000.0, 6000.0)
-        cg = []
-        for m, _ in inc:
-            inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
-            outside = (np.abs(m.x - CENTRE) > RADIUS + w / 2) & m.valid
-            cg.append(
-                m.params["G0"][inside].mean() / m.params["G0"][outside].mean()
-                if inside.any() and outside.any()
-                else math.nan
-            )
+        cg = [inclusion_contrast(m, m.params["G0"], w) for m, _ in inc]
         print(
             f"| {w * 1e3:.0f} mm | {cells[0]} | {cells[1]} | {fmt(width * 1e3, '.2f')} mm "
             f"({fmt(width / w, '.2f')} W) | {fmt(np.nanmean(cg), '.2f')} (true 3) |"
@@ -378,12 +374,7 @@ def section_tracked(acq, media, draws: int) -> None:
                 print(f"| {label} | {valid * 100:.0f} % | {cells[0]} | {cells[1]} | - |")
         else:
             valid = np.mean([m.valid.mean() for m in maps])
-            cg = []
-            for m in maps:
-                inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
-                outside = (np.abs(m.x - CENTRE) > RADIUS + W / 2) & m.valid
-                ok = inside.any() and outside.any()
-                cg.append(m.params["G0"][inside].mean() / m.params["G0"][outside].mean() if ok else math.nan)
+            cg = [inclusion_contrast(m, m.params["G0"], W) for m in maps]
             true = medium.regions[0].G0 / medium.G0
             print(f"| {name} | {valid * 100:.0f} % | - | - | {fmt(np.nanmean(cg), '.2f')} ({true:.2f}) |")
 
@@ -437,7 +428,6 @@ def section_gate(acq, media, vs, draws: int) -> None:
     print("| medium | gate | near G0 / tau error | far G0 / tau error | far valid | median record |")
     print("|---|---|---|---|---|---|")
     name = "two regions"
-    x = None
     for gate in GATES:
         runs = _gate_maps(acq, vs[name], draws, gate)
         x = runs[0].x
@@ -456,14 +446,7 @@ def section_gate(acq, media, vs, draws: int) -> None:
         inside = media[name].regions[0]
         for gate in GATES:
             runs = _gate_maps(acq, vs[name], draws, gate)
-            x = runs[0].x
-            inc, bg = np.abs(x - CENTRE) <= 1.5e-3 + 1e-9, np.abs(x - CENTRE) > RADIUS + runs[0].window / 2
-            c = np.array(
-                [
-                    [m.params[n][m.valid & inc].mean() / m.params[n][m.valid & bg].mean() for n in ("G0", "tau")]
-                    for m in runs
-                ]
-            )
+            c = np.array([[inclusion_contrast(m, m.params[n], m.window) for n in ("G0", "tau")] for m in runs])
             valid = np.mean([m.valid.mean() for m in runs[1:]]) * 100
             print(
                 f"| {name} | {gate:g} | {c[1:, 0].mean():.2f} ({c[0, 0]:.2f}; {inside.G0 / BACKGROUND[0]:.2f}) | "
