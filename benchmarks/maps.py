@@ -334,7 +334,8 @@ def section_tracked(acq, media, draws: int) -> None:
         "The media's displacement (`tpm_torch.heterogeneous.displacement_field`, a line push) imaged as IQ "
         "(`simulate_iq(field=...)`: 7.6 MHz, 60 % bandwidth, 8 um peak, depths 19-21 mm around a 20 mm focus, "
         "echo SNR 40 dB), tracked with the default settings (`track`), mapped with the defaults (and the two "
-        f"regions also with the record gate at {GATES[1]:g}). Same definitions as above.\n"
+        f"regions also with the record gate at {GATES[1]:g}; both media with the change gate at {GATES[1]:g}, "
+        "`MapOptions.change_gate`). Same definitions as above.\n"
     )
     print("| medium | valid | near G0 / tau error | far G0 / tau error | G0 contrast (true) |\n|---|---|---|---|---|")
     W = 6e-3
@@ -347,7 +348,7 @@ def section_tracked(acq, media, draws: int) -> None:
                 line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
             return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
 
-        maps, gated = [], []
+        maps, gated, changed = [], [], []
         for seed in range(draws):
             iq, _ = simulate_iq(
                 "kv",
@@ -362,10 +363,13 @@ def section_tracked(acq, media, draws: int) -> None:
                 warnings.simplefilter("ignore")
                 tracked = track(iq)
                 maps.append(local_map(tracked))
+                changed.append(local_map(tracked, map_options=MapOptions(change_gate=GATES[1])))
                 if name == "two regions":
                     gated.append(local_map(tracked, map_options=MapOptions(gate=GATES[1])))
+        rows = [(name, maps), (f"{name}, change gate {GATES[1]:g}", changed)]
         if name == "two regions":
-            for label, runs in ((name, maps), (f"{name}, gate {GATES[1]:g}", gated)):
+            rows.insert(1, (f"{name}, gate {GATES[1]:g}", gated))
+            for label, runs in rows:
                 valid = np.mean([m.valid.mean() for m in runs])
                 cells = []
                 for side in (-1, +1):
@@ -373,10 +377,11 @@ def section_tracked(acq, media, draws: int) -> None:
                     cells.append(f"{fmt(np.nanmean([e[0] for e in errs]))} / {fmt(np.nanmean([e[1] for e in errs]))} %")
                 print(f"| {label} | {valid * 100:.0f} % | {cells[0]} | {cells[1]} | - |")
         else:
-            valid = np.mean([m.valid.mean() for m in maps])
-            cg = [inclusion_contrast(m, m.params["G0"], W) for m in maps]
             true = medium.regions[0].G0 / medium.G0
-            print(f"| {name} | {valid * 100:.0f} % | - | - | {fmt(np.nanmean(cg), '.2f')} ({true:.2f}) |")
+            for label, runs in rows:
+                valid = np.mean([m.valid.mean() for m in runs])
+                cg = [inclusion_contrast(m, m.params["G0"], W) for m in runs]
+                print(f"| {label} | {valid * 100:.0f} % | - | - | {fmt(np.nanmean(cg), '.2f')} ({true:.2f}) |")
 
 
 def section_polish(acq, media, vs, draws: int) -> None:
@@ -406,30 +411,43 @@ def section_polish(acq, media, vs, draws: int) -> None:
 
 
 GATES = (0.0, 3.0, 4.0)
+#: the gate column's rows: every window gated by each of GATES, then the change gate (only the
+#: positions with a change ahead of them gated, at GATES[1])
+GATE_ROWS = tuple((f"{g:g}", MapOptions(gate=g)) for g in GATES) + (
+    (f"change, {GATES[1]:g}", MapOptions(change_gate=GATES[1])),
+)
 GATE_LINES = ((2000.0, 0.5e-3), (8000.0, 0.5e-3), (20000.0, 0.3e-3), (2000.0, 2e-3), (5000.0, 1e-3))
 
 
-def _gate_maps(acq, v: np.ndarray, draws: int, gate: float) -> list:
+def _gate_maps(acq, v: np.ndarray, draws: int, mo: MapOptions) -> list:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return [local_map(d, map_options=MapOptions(gate=gate)) for d in draws_of(acq, v, draws)]
+        return [local_map(d, map_options=mo) for d in draws_of(acq, v, draws)]
+
+
+def _gated_share(runs) -> float:
+    """Share (%) of the window positions of the noisy draws' maps that were gated."""
+    return float(np.mean([(m.quality["gate"] > 0).mean() for m in runs[1:]]) * 100)
 
 
 def section_gate(acq, media, vs, draws: int) -> None:
     print("\n## The record gate (`MapOptions.gate`)\n")
     print(
         f"Each medium noise-free and {draws} noisy draws, mapped with the whole record (gate 0, the default) and "
-        "with each window's record ending gate W / c after the wave's peak passes its far edge. Two regions and "
+        "with each window's record ending gate W / c after the wave's peak passes its far edge; the 'change' "
+        f"rows gate (at {GATES[1]:g}) only the window positions that the learned prior's G0 profile shows a change "
+        "of the medium ahead of (`MapOptions.change_gate`), the others keep the whole record. Two regions and "
         "inclusions: the definitions of the tables above (mean over the noisy draws; noise-free in brackets). "
         "Uniform lines (the analytic 2D model on the same grid, not the heterogeneous solver): mean abs error "
         "of the valid windows, their mean reported std, the share of valid windows x parameters more than 3 "
-        "std off, and the median record a window keeps.\n"
+        "std off, and the median record a window keeps. Gated: the share of window positions gated (noisy "
+        "draws).\n"
     )
-    print("| medium | gate | near G0 / tau error | far G0 / tau error | far valid | median record |")
-    print("|---|---|---|---|---|---|")
+    print("| medium | gate | near G0 / tau error | far G0 / tau error | far valid | median record | gated |")
+    print("|---|---|---|---|---|---|---|")
     name = "two regions"
-    for gate in GATES:
-        runs = _gate_maps(acq, vs[name], draws, gate)
+    for label, mo in GATE_ROWS:
+        runs = _gate_maps(acq, vs[name], draws, mo)
         x = runs[0].x
         g, ta = media[name].sample(x, np.zeros_like(x))
         truth = {"G0": g, "tau": ta}
@@ -437,31 +455,34 @@ def section_gate(acq, media, vs, draws: int) -> None:
         e = np.array([region_errors(m, truth, near)[:2] + region_errors(m, truth, far) for m in runs])
         rec = np.median(runs[0].quality["t_end"]) * 1e3
         print(
-            f"| {name} | {gate:g} | {np.nanmean(e[1:, 0]):.1f} / {np.nanmean(e[1:, 1]):.1f} % "
+            f"| {name} | {label} | {np.nanmean(e[1:, 0]):.1f} / {np.nanmean(e[1:, 1]):.1f} % "
             f"({e[0, 0]:.1f} / {e[0, 1]:.1f}) | {np.nanmean(e[1:, 2]):.1f} / {np.nanmean(e[1:, 3]):.1f} % "
-            f"({e[0, 2]:.1f} / {e[0, 3]:.1f}) | {e[1:, 4].mean() * 100:.0f} % | {rec:.1f} ms |"
+            f"({e[0, 2]:.1f} / {e[0, 3]:.1f}) | {e[1:, 4].mean() * 100:.0f} % | {rec:.1f} ms | "
+            f"{_gated_share(runs):.0f} % |"
         )
-    print("\n| medium | gate | G0 contrast (true) | tau contrast (true) | valid |\n|---|---|---|---|---|")
+    print("\n| medium | gate | G0 contrast (true) | tau contrast (true) | valid | gated |\n|---|---|---|---|---|---|")
     for name in ("inclusion 3x", "inclusion 0.5x"):
         inside = media[name].regions[0]
-        for gate in GATES:
-            runs = _gate_maps(acq, vs[name], draws, gate)
+        for label, mo in GATE_ROWS:
+            runs = _gate_maps(acq, vs[name], draws, mo)
             c = np.array([[inclusion_contrast(m, m.params[n], m.window) for n in ("G0", "tau")] for m in runs])
             valid = np.mean([m.valid.mean() for m in runs[1:]]) * 100
             print(
-                f"| {name} | {gate:g} | {c[1:, 0].mean():.2f} ({c[0, 0]:.2f}; {inside.G0 / BACKGROUND[0]:.2f}) | "
-                f"{c[1:, 1].mean():.2f} ({c[0, 1]:.2f}; {inside.tau / BACKGROUND[1]:.2f}) | {valid:.0f} % |"
+                f"| {name} | {label} | {c[1:, 0].mean():.2f} ({c[0, 0]:.2f}; {inside.G0 / BACKGROUND[0]:.2f}) | "
+                f"{c[1:, 1].mean():.2f} ({c[0, 1]:.2f}; {inside.tau / BACKGROUND[1]:.2f}) | {valid:.0f} % | "
+                f"{_gated_share(runs):.0f} % |"
             )
     print(
-        "\n| uniform line | gate | G0 / tau error | reported std G0 / tau | > 3 std | valid | median record |"
-        "\n|---|---|---|---|---|---|---|"
+        "\n| uniform line | gate | G0 / tau error | reported std G0 / tau | > 3 std | valid | median record | gated |"
+        "\n|---|---|---|---|---|---|---|---|"
     )
     for G, tau in GATE_LINES:
         p = {"G0": torch.tensor([G], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
         v = tpm.simulate("kv", p, acq, dims=2)[0].numpy()
-        for gate in GATES:
+        for label, mo in GATE_ROWS:
             rows = []
-            for m in _gate_maps(acq, v, draws, gate)[1:]:
+            runs = _gate_maps(acq, v, draws, mo)
+            for m in runs[1:]:
                 ok = m.valid
                 err = [np.abs(m.params[n][ok] / T - 1).mean() * 100 for n, T in (("G0", G), ("tau", tau))]
                 sd = [np.mean(m.std[n][ok] / T) * 100 for n, T in (("G0", G), ("tau", tau))]
@@ -469,8 +490,8 @@ def section_gate(acq, media, vs, draws: int) -> None:
                 rows.append(err + sd + [np.mean(z > 3) * 100, ok.mean() * 100, np.median(m.quality["t_end"]) * 1e3])
             r = np.nanmean(np.array(rows), 0)
             print(
-                f"| {G / 1e3:g} kPa, {tau * 1e3:g} ms | {gate:g} | {r[0]:.2f} / {r[1]:.2f} % | {r[2]:.2f} / "
-                f"{r[3]:.2f} % | {r[4]:.1f} % | {r[5]:.0f} % | {r[6]:.1f} ms |"
+                f"| {G / 1e3:g} kPa, {tau * 1e3:g} ms | {label} | {r[0]:.2f} / {r[1]:.2f} % | {r[2]:.2f} / "
+                f"{r[3]:.2f} % | {r[4]:.1f} % | {r[5]:.0f} % | {r[6]:.1f} ms | {_gated_share(runs):.0f} % |"
             )
 
 
@@ -636,7 +657,7 @@ def figure(acq, media, vs, path: str) -> None:
     plot_map(m, path, truth=media["two regions"].profile(m.x))
 
 
-def section_speed(acq, vs, window: float, repeats: int = 3) -> None:
+def section_speed(acq, vs, window: float, repeats: int = 5) -> None:
     print("\n## Speed: 520 windows (26 along x, 20 depth strips)\n")
     v = vs["two regions"]
     vol = np.stack([noisy(v, 2000 + i) for i in range(20)])
@@ -646,7 +667,8 @@ def section_speed(acq, vs, window: float, repeats: int = 3) -> None:
     unlimited = MapOptions(speed_margin=0, gtol=1e-7)
     print(
         f"Wall and CPU time of `local_map` (W = {window * 1e3:.3g} mm, step {step * 1e3:.3g} mm), median of "
-        f"{repeats} runs with the slowest beside it (this machine's wall times vary by up to 1.5x between runs). "
+        f"{repeats} runs with the slowest beside it (this machine's wall times drift between runs: the reference "
+        "workload below is timed in the same run). "
         "The last row maps with the fit's own limits instead of the map's (`MapOptions(speed_margin=0, "
         "gtol=1e-7)`: waves up to the speed of the modulus' upper bound, L-BFGS to a gradient of 1e-7), "
         "and the last column is the largest relative difference of its G0, tau and their std from the "
@@ -685,6 +707,18 @@ def section_speed(acq, vs, window: float, repeats: int = 3) -> None:
         )
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\nPeak resident memory of the benchmark process so far: {rss:.0f} MiB.\n")
+    # a fixed workload timed in the same run, so runs on a machine whose speed drifts can be compared
+    p = {"G0": torch.full((64,), 2000.0, dtype=torch.float64), "tau": torch.full((64,), 5e-4, dtype=torch.float64)}
+    ref = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(16):
+            tpm.simulate("kv", p, acq, dims=2)
+        ref.append(time.perf_counter() - t0)
+    print(
+        f"Reference workload in the same run (16 x 64 Kelvin-Voigt simulations on the benchmark grid, float64): "
+        f"{np.median(ref):.2f} s median of {repeats}.\n"
+    )
 
 
 def _against_closed_form(medium: Medium, acq, h: float, ref, ref_peaks) -> tuple:

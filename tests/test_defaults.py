@@ -123,7 +123,7 @@ def test_reversed_arrays_fit_like_their_copies():
 
 def test_curvature_std_counts_one_residual_per_native_cell():
     from tpm_torch.fitting.problem import build_objective
-    from tpm_torch.fitting.uncertainty import independent_cells
+    from tpm_torch.fitting.uncertainty import curvature_std, independent_cells
 
     acq = Acquisition.paper()
     d = _data(acq, noise=(0.3, 0.007), G0=2000.0, tau=5e-4)
@@ -133,6 +133,18 @@ def test_curvature_std_counts_one_residual_per_native_cell():
     n_f, n_k = obj.terms[0].measured.f.numel(), obj.terms[0].measured.k.numel()
     assert float(independent_cells(obj)[0]) == pytest.approx(n_f * 150 / nft + n_k * 120 / nfx)
     assert float(independent_cells(obj)[0]) == pytest.approx((n_f + n_k) / 4, rel=0.02)
+    # residuals given for the end point (a fit's fitted peaks) give the std of the simulated ones,
+    # and sum to the loss there
+    u = obj.model.to_unconstrained({"G0": torch.tensor([2100.0]), "tau": torch.tensor([4.5e-4])}, obj.bounds)
+    r = obj.residuals(u.double())
+    # the same residuals from peaks simulated already (every row, or the rows asked for)
+    sims = {id(t): obj.simulated_peaks(t, u.double()[t.problem]) for t in obj.terms}
+    assert torch.equal(obj.residuals(u.double(), sims=sims), r)
+    assert torch.equal(obj.residuals(u.double(), rows=torch.tensor([0]), sims=sims), r)
+    assert float((r * r).sum()) == pytest.approx(float(obj.value(u.double(), torch.tensor([0]))), rel=1e-12)
+    own, given = curvature_std(obj, u.double()), curvature_std(obj, u.double(), r=r)
+    assert all(torch.equal(own[n], given[n]) for n in own) and all(bool(torch.isfinite(v).all()) for v in own.values())
+    assert not torch.equal(curvature_std(obj, u.double(), r=2 * r)["G0"], own["G0"])
 
 
 def test_push_sigma_z_line_is_the_line_push():

@@ -438,6 +438,12 @@ def test_the_gate_ends_each_record_gate_widths_after_the_far_edge_peak(line):
         read = t[e - 1] / (1 + 2.0 * 6e-3 / x[far])
         assert e == t.size or abs(read - peak) <= 1.5 * (t[1] - t[0])
     assert ends[0] < t.size and ends == sorted(ends)  # the record grows with the distance
+    # one gate per position: those positions' ends, the whole record where 0
+    mixed = [2.0 if i % 2 else 0.0 for i in range(len(starts))]
+    got = record_ends(line.v[None], x, t, starts, n, 6e-3, mixed)
+    assert got == [e if i % 2 else t.size for i, e in enumerate(ends)]
+    with pytest.raises(ValueError, match="gate gives 1 values for"):
+        record_ends(line.v[None], x, t, starts, n, 6e-3, [2.0])
     # eq. 24 noise moves the robust peak line, so each record's length, by less than 10 % (5 draws: 8 %)
     for seed in range(5, 10):
         g = torch.Generator().manual_seed(seed)
@@ -467,6 +473,59 @@ def test_a_gated_map_keeps_a_uniform_medium_and_drops_a_late_reflection():
         assert e_cut < 0.5 * e_whole and e_whole > 0.05, (name, e_whole, e_cut)
 
 
+def _prior(g0: list[float], rel: list[float], valid: list[bool]) -> dict:
+    g = np.asarray(g0, dtype=float)
+    return {"params": {"G0": g}, "std": {"G0": g * np.asarray(rel)}, "valid": np.asarray(valid)}
+
+
+def test_changes_ahead_reads_a_significant_change_of_the_prior_beyond_each_position():
+    from tpm_torch.maps import changes_ahead
+
+    flat = _prior([2000, 2040, 1980, 2100, 1950, 2030], [0.03] * 6, [True] * 6)
+    assert not changes_ahead(flat, 1, 6, 0.25).any()
+    step = _prior([2000, 2040, 1980, 4000, 6000, 6100], [0.03] * 6, [True] * 6)
+    np.testing.assert_array_equal(changes_ahead(step, 1, 6, 0.25), [True, True, True, True, False, False])
+    # 40 % above, but within 3 std of the positions' combined std (0.12 and 0.12): not a change
+    assert not changes_ahead(_prior([2000, 2800], [0.12, 0.12], [True, True]), 1, 2, 0.25).any()
+    # a position without a valid prior has none, and an invalid later one is not read
+    got = changes_ahead(_prior([2000, 2000, 6000, 2000], [0.03] * 4, [True, False, False, True]), 1, 4, 0.25)
+    assert not got.any()
+    # depth strips: the median of the valid strips at each position, its std over sqrt(strips)
+    two = _prior([2000, 2000, 6000, 2100, 2000, 2100], [0.03] * 6, [True, True, False, True, True, True])
+    np.testing.assert_array_equal(changes_ahead(two, 2, 3, 0.25), [False, False, False])
+    assert not changes_ahead(None, 1, 3, 0.25).any()
+
+
+def test_the_change_gate_cuts_the_records_before_a_change_and_keeps_a_uniform_medium(line):
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 73, 0.1e-3, 0.1e-3, 200)
+    x, t = np.asarray(acq.x), np.asarray(acq.t)
+
+    def sim(g0: float, tau: float, a) -> np.ndarray:
+        p = {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
+        return tpm.simulate("kv", p, a)[0].numpy()
+
+    # before 12 mm the 2 kPa wave with its reflection from an interface at 12 mm (image source),
+    # beyond it a 6 kPa medium's wave: the prior's profile rises ahead of the first windows
+    image = sim(G0, TAU, acq.replace(x=tuple(24e-3 - x[::-1])))[::-1]
+    v = np.where(x[:, None] < 12e-3, sim(G0, TAU, acq) - 0.27 * image, 0.5 * sim(6000.0, 3e-4, acq))
+    d = tpm.SWEData(v, x, t)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        whole, cut = local_map(d), local_map(d, map_options=MapOptions(change_gate=3.0))
+    assert whole.quality["gate"].max() == 0.0 and whole.quality["t_end"][0] == pytest.approx(t[-1])
+    assert cut.quality["gate"][0] == 3.0 and cut.quality["t_end"][0] < t[-1] - 2e-3
+    assert (cut.quality["gate"][cut.x > 12e-3] == 0).all()
+    for name, truth in (("G0", G0), ("tau", TAU)):
+        e_whole, e_cut = abs(whole.params[name][0] / truth - 1), abs(cut.params[name][0] / truth - 1)
+        assert e_whole > 0.05 and e_cut < 0.6 * e_whole, (name, e_whole, e_cut)
+    # no change in a uniform medium: no gate, the default map bit for bit
+    plain, auto = local_map(line), local_map(line, map_options=MapOptions(change_gate=3.0))
+    assert auto.quality["gate"].max() == 0.0
+    for name in ("G0", "tau"):
+        np.testing.assert_array_equal(auto.params[name], plain.params[name])
+        np.testing.assert_array_equal(auto.std[name], plain.std[name])
+
+
 def test_cli_map_gate(line, tmp_path, capsys):
     f = tmp_path / "v.npz"
     tpm.save(f, line)
@@ -475,3 +534,7 @@ def test_cli_map_gate(line, tmp_path, capsys):
     assert ends[0] < line.t[-1] - 1e-3 and ends[-1] == pytest.approx(line.t[-1])
     assert main(["map", str(f), "--gate", "-1"]) == 2
     assert "gate must be a finite number of window widths >= 0; got -1.0" in capsys.readouterr().err
+    assert main(["map", str(f), "--json", "--change-gate", "3", "--prior-only"]) == 0
+    assert json.loads(capsys.readouterr().out)["quality"]["gate"] == [0.0] * len(ends)
+    assert main(["map", str(f), "--change-gate", "nan"]) == 2
+    assert "change_gate must be a finite number of window widths >= 0; got nan" in capsys.readouterr().err

@@ -30,6 +30,20 @@ def test_plane_wave_lands_in_outward_quadrant(paper_acq):
     assert fk_spectrum(v_in, paper_acq)[2].max() < 0.15 * mag.max()
 
 
+def test_fk_power_is_the_squared_magnitude_of_the_f_major_transform(paper_acq):
+    from tpm_torch.peaks import fk_power, fk_transform
+
+    v = _plane_wave(paper_acq, 311.7, 1033.3, decay_t=4e-3)[None].repeat(3, 1, 1)
+    v = v + 0.1 * torch.randn(v.shape, generator=torch.Generator().manual_seed(3), dtype=v.dtype)
+    f, k, power = fk_power(v, paper_acq)
+    f_t, k_t, spec = fk_transform(v, paper_acq, f_major=True)
+    assert power.shape == tuple(spec.shape) and np.array_equal(f, f_t.numpy()) and np.allclose(k, k_t.numpy())
+    ref = (spec.abs() ** 2).numpy()
+    assert np.abs(power - ref).max() <= 1e-12 * ref.max()
+    # the plane wave's maximum on the same bin of both
+    assert np.argmax(power[0]) == int(torch.argmax(spec[0].abs()))
+
+
 def test_plane_wave_peaks_sub_bin(paper_acq):
     # off-bin wave: the parabola puts the peaks within a small fraction of a bin
     f0, k0 = 311.7, 1033.3

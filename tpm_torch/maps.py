@@ -12,7 +12,10 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   reaches the far edge 2 D / c after the incident peak, so the gate drops the late part of the
   reflections from nearby interfaces. The simulated window has the same record, so a uniform
   medium's noise-free estimate does not move; the gate trades the tail's information for it
-  (``docs/benchmarks/maps.md`` measures both sides).
+  (``docs/benchmarks/maps.md`` measures both sides). With ``change_gate`` > 0 only the window
+  positions that have a change of the medium ahead of them, as the learned prior's G0 profile
+  shows it (:func:`changes_ahead`), are gated (by ``change_gate``): where the prior sees no
+  change, the map is the whole-record map.
 * **Spectrum.** Short windows are zero-padded along x to a wavenumber step of ``dk`` (rad/m)
   before the f-k transform, so their peaks are read on a fine grid whatever W is.
 * **Ranges.** From the window's own outward-wave spectrum: ``f_range`` is the band where the ridge
@@ -56,8 +59,9 @@ from .fitting import FitOptions
 from .fitting.problem import OUTWARD_MIN
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
+from .map_record import changes_ahead, record_ends
 from .map_uncertainty import edge_term, noise_floor
-from .peaks import fk_spectrum, fk_transform, outward_fractions, refined_argmax
+from .peaks import fk_power, fk_spectrum, outward_fractions, refined_argmax
 from .rheology import get_model
 
 __all__ = [
@@ -67,6 +71,7 @@ __all__ = [
     "local_map",
     "noise_floor",
     "phase_velocity_map",
+    "changes_ahead",
     "record_ends",
     "window_starts",
     "window_ranges",
@@ -118,6 +123,14 @@ class MapOptions:
         from the push over the peak's time (:func:`record_ends`). The gate table of
         ``docs/benchmarks/maps.md`` gives what it gains beside an interface and what it costs in
         uniform media.
+    change_gate : float
+        The gate (in the units of ``gate``) of the window positions that have a change of the
+        medium ahead of them, from which reflections come back over them: where the learned
+        prior's G0 profile, beyond a position, differs from that position's by more than
+        ``change_level`` and by more than 3 of their combined std (:func:`changes_ahead`). 0:
+        ``gate`` everywhere. The other positions keep ``gate``; a prior-only map is not gated by it.
+    change_level : float
+        The relative change of the prior's G0 that counts as a change of the medium (0.25: 25 %).
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
         default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
@@ -136,6 +149,8 @@ class MapOptions:
     speed_margin: float = 2.0
     gtol: float = 1e-4
     gate: float = 0.0
+    change_gate: float = 0.0
+    change_level: float = 0.25
 
     def __post_init__(self) -> None:
         positive(self.window, "window", "m", upper=0.2)
@@ -146,7 +161,8 @@ class MapOptions:
             raise ValueError(f"level must be a share in (0, 1) of the ridge's peak; got {self.level!r}")
         positive(self.max_rel_std, "max_rel_std", "(a share of the estimate)", upper=100.0)
         positive(self.gtol, "gtol", "(a gradient of the squared objective)", upper=1.0)
-        for name in ("noise_pool", "edge_span", "gate"):
+        positive(self.change_level, "change_level", "(a relative change of G0)", upper=100.0)
+        for name in ("noise_pool", "edge_span", "gate", "change_gate"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
@@ -181,8 +197,8 @@ class MapResult:
         Per window: ``f_lo``, ``f_hi`` (Hz), ``k_lo``, ``k_hi`` (rad/m) of the refinement's ranges and
         ``objective`` (eq. 23 of its fit), ``independent_cells`` (its fit's independent residuals) and
         ``std_floor`` (the factor :func:`noise_floor` applied to its curvature std), all NaN
-        prior-only; ``n_lines``; ``t_end`` (s), the last time of the record it keeps
-        (:attr:`MapOptions.gate`).
+        prior-only; ``n_lines``; ``t_end`` (s), the last time of the record it keeps, and ``gate``,
+        the gate that set it (0: the whole record; :attr:`MapOptions.gate`, ``change_gate``).
     prior : dict
         The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
     time_s : float
@@ -246,39 +262,6 @@ def window_starts(nx: int, dx: float, window: float, step: float) -> tuple[int, 
     return n, list(range(0, nx - n + 1, s))
 
 
-def record_ends(
-    v: np.ndarray, x: np.ndarray, t: np.ndarray, starts: Sequence[int], n_lines: int, window: float, gate: float
-) -> list[int]:
-    """Samples of the record each window position keeps (:attr:`MapOptions.gate`) of v [nz, nx, nt]
-    on lines x and times t (s from the push start): up to ``gate`` W / c after the wave's peak
-    passes the window's far edge, c = x_far / t_peak. The peak time of each line is the maximum of
-    its envelope (analytic signal along t, summed over the strips); t_peak is the robust
-    (Theil-Sen) line through the window's peak times, read at the far edge, so that a noisy line
-    does not move the gate. The whole record where ``gate`` is 0 or the wave peaks at its start."""
-    nt = t.size
-    if gate <= 0:
-        return [nt] * len(starts)
-    from scipy.signal import hilbert
-    from scipy.stats import theilslopes
-
-    env = np.zeros(v.shape[-2:])
-    for strip in v:  # one strip at a time: the analytic signal of a whole volume can be large
-        env += np.abs(hilbert(strip, axis=-1))
-    peaks = t[np.argmax(env, axis=-1)]  # [nx]
-    out = []
-    for s in starts:
-        xs, ts = x[s : s + n_lines], peaks[s : s + n_lines]
-        slope, icpt, _, _ = theilslopes(ts, xs)
-        x_far = float(xs[-1])
-        t_peak = float(icpt + slope * x_far)
-        if not (t_peak > t[0] and x_far > 0 and np.isfinite(t_peak)):
-            out.append(nt)
-            continue
-        end = t_peak * (1.0 + gate * window / x_far)
-        out.append(int(min(nt, max(2, np.searchsorted(t, end, side="right")))))
-    return out
-
-
 def window_ranges(
     v: torch.Tensor, acq: Acquisition, level: float = 0.5
 ) -> tuple[tuple[float, float] | None, tuple[float, float] | None, str | None]:
@@ -290,11 +273,8 @@ def window_ranges(
 def _batch_ranges(v: torch.Tensor, acq: Acquisition, level: float, min_k_span: float | None = None) -> list[tuple]:
     """:func:`window_ranges` of windows v [B, nx, nt] on one acquisition (one f-k transform); a
     k(f) line must span ``min_k_span`` rad/m (default: 2 bins of ``acq``)."""
-    # f-major: the transform along x runs on the last axis (about half the time of one along x in place)
-    f, k, spec = fk_transform(v.to(torch.float64), acq, f_major=True)
-    f, k = f.numpy(), k.numpy()
+    f, k, power = fk_power(v.to(torch.float64), acq)
     span = 2 * float(k[1] - k[0]) if min_k_span is None else min_k_span
-    power = torch.addcmul(spec.real * spec.real, spec.imag, spec.imag).numpy()
     return [_ranges_of(f, k, m, level, span) for m in power]
 
 
@@ -382,14 +362,25 @@ def local_map(
     centres = np.array([data.x[s : s + n_lines].mean() for s in starts])
 
     # every (depth, window) is one problem, on its position's record (the depth strips share it)
-    ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, mo.gate)
-    items: list[SWEData] = []
-    reasons: list[list[str]] = []
-    for iz in range(nz):
-        for s, e in zip(starts, ends):
-            d = SWEData(v_all[iz, s : s + n_lines, :e], data.x[s : s + n_lines], data.t[:e], dict(data.meta))
-            items.append(d)
-            reasons.append([])
+    gates = np.full(nw, float(mo.gate))
+    ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, gates)
+
+    def windows() -> list[SWEData]:
+        return [
+            SWEData(v_all[iz, s : s + n_lines, :e], data.x[s : s + n_lines], data.t[:e], dict(data.meta))
+            for iz in range(nz)
+            for s, e in zip(starts, ends)
+        ]
+
+    items = windows()
+    reasons: list[list[str]] = [[] for _ in items]
+    prior = prior_estimates(rheo.name, items, opts)
+    if not mo.prior_only and mo.change_gate > 0:
+        ahead = changes_ahead(prior, nz, nw, mo.change_level)
+        if ahead.any():
+            gates = np.where(ahead, mo.change_gate, gates)
+            ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, gates)
+            items = windows()
     ranges: list[tuple | None] = [None] * (nz * nw)
     if not mo.prior_only:
         # one f-k transform per window position serves every depth strip; the ranges are read on
@@ -405,7 +396,6 @@ def local_map(
                     reasons[i].append(why)
         _check_outward(items, ranges, reasons, opts, nz, nw)
 
-    prior = prior_estimates(rheo.name, items, opts)
     B = len(items)
     est = {n: np.full(B, np.nan) for n in names}
     std = {n: np.full(B, np.nan) for n in names}
@@ -487,6 +477,7 @@ def local_map(
         "std_floor": floor,
         "n_lines": np.full(B, float(n_lines)),
         "t_end": np.tile([float(data.t[e - 1]) for e in ends], nz),
+        "gate": np.tile(gates, nz),
     }
     prior_out = {}
     if prior is not None:

@@ -201,6 +201,30 @@ def fk_transform(v: Tensor, acq: Acquisition, f_major: bool = False) -> tuple[Te
     return f, k, spec
 
 
+def fk_power(v: Tensor, acq: Acquisition) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """|V(k, f)|^2 of :func:`fk_transform` with ``f_major`` ([..., nf, nk], m^4) as NumPy arrays,
+    with f (Hz) and k (rad/m), for searches over the whole quadrant on the CPU: the temporal
+    transform by ``scipy.fft`` (on as many workers as torch has threads), the spatial one at the
+    k >= 0 bins alone as a product with the DFT matrix of the nx lines (the padded transform's other
+    bins are not formed). Its values equal :func:`fk_transform`'s to rounding (~1e-15 relative)."""
+    import scipy.fft
+
+    v = check_data(v, acq)
+    nfx, nft = acq.fft_shape
+    x = tapered(v, acq).detach().cpu().numpy()
+    spec_t = scipy.fft.rfft(x, n=nft, axis=-1, workers=max(1, torch.get_num_threads()))  # [..., nx, nf]
+    lines = np.arange(acq.nx)
+    dft = np.exp(2j * math.pi * np.outer(lines, np.arange(nfx // 2 + 1)) / nfx)  # e^{+i k x}, [nx, nk]
+    rows = np.ascontiguousarray(np.swapaxes(spec_t, -1, -2))  # [..., nf, nx]
+    spec = (rows.reshape(-1, acq.nx) @ dft).reshape(*rows.shape[:-1], dft.shape[1])  # one GEMM: [..., nf, nk]
+    power = spec.real * spec.real
+    power += spec.imag * spec.imag
+    power *= (acq.dx * acq.dt) ** 2
+    f = np.arange(nft // 2 + 1) / (nft * acq.dt)
+    k = np.arange(nfx // 2 + 1) * (2 * math.pi / (nfx * acq.dx))
+    return f, k, power
+
+
 def refined_argmax(mag: Tensor, lo: int) -> Tensor:
     """Sub-bin position (in bins) of the maximum along the last axis, searched over indices >= lo.
 

@@ -66,6 +66,14 @@ def register(sub, common) -> None:
         help="end each window's record this many W / c after the wave's peak passes its far edge (c: the mean "
         "speed from the push), dropping late reflections from interfaces beyond it (0: the whole record)",
     )
+    p.add_argument(
+        "--change-gate",
+        type=float,
+        default=None,
+        metavar="W",
+        help="the gate (as --gate) of the window positions that the learned prior's G0 profile shows a change of "
+        "the medium ahead of (reflections come back from it; 0, the default: --gate everywhere)",
+    )
     _add_push(p, unknown=True)
     _add_data(p)
     add_tracking_args(p)
@@ -131,6 +139,7 @@ def cmd_map(args) -> int:
         ("noise_pool", args.noise_pool),
         ("edge_span", args.edge_span),
         ("gate", args.gate),
+        ("change_gate", args.change_gate),
     )
     try:
         mo = MapOptions(**{k: v for k, v in given if v is not None})

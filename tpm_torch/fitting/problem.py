@@ -66,6 +66,7 @@ class Objective:
     def __init__(self, model: RheologyModel, bounds: dict, terms: list[Term], n_problems: int) -> None:
         self.model, self.bounds, self.terms, self.n = model, bounds, terms, n_problems
         self._copies: dict[int, Objective] = {}
+        self._entries: list[list[tuple[Term, int]]] | None = None
 
     def params(self, u: Tensor) -> dict[str, Tensor]:
         return self.model.from_unconstrained(u, self.bounds)
@@ -111,11 +112,15 @@ class Objective:
             (g,) = torch.autograd.grad(f.sum(), u)
         return f.detach(), g.detach()
 
-    def residuals(self, u: Tensor, rows: Tensor | None = None, coarse: bool = False) -> Tensor:
+    def residuals(
+        self, u: Tensor, rows: Tensor | None = None, coarse: bool = False, sims: dict | None = None
+    ) -> Tensor:
         """Residual vector r [B, N] with sum(r^2) = loss, at u [B, P] (B = every problem row).
 
         With ``rows``, only those problems are simulated (the others' residuals are zero);
-        ``coarse``: see :meth:`simulated_peaks`.
+        ``coarse``: see :meth:`simulated_peaks`; ``sims``: the simulated peaks of every term at u
+        already (``{id(term): TwinPeaks}``, all of its entries), which are then not simulated again
+        (``coarse`` does not apply to them).
         """
         parts = []
         for term in self.terms:
@@ -125,7 +130,10 @@ class Objective:
             full = u.new_zeros(self.n, n_res)
             if bool(sel.any()):
                 prob = term.problem[sel]
-                sim = self.simulated_peaks(term, u[prob], coarse)
+                if sims is not None:
+                    sim = sims[id(term)][sel]
+                else:
+                    sim = self.simulated_peaks(term, u[prob], coarse)
                 wf, wk = term.f_weight[sel], term.k_weight[sel]
                 rk = wf * (sim.k_of_f - m.k_of_f[sel]) / (wf * m.k_of_f[sel]).norm(dim=-1, keepdim=True)
                 rf = wk * (sim.f_of_k - m.f_of_k[sel]) / (wk * m.f_of_k[sel]).norm(dim=-1, keepdim=True)
@@ -154,7 +162,13 @@ class Objective:
 
     def entries(self, i: int) -> list[tuple[Term, int]]:
         """(term, entry index) of every dataset of problem ``i``, in dataset order."""
-        return [(t, int(j)) for t in self.terms for j in torch.nonzero(t.problem == i).flatten()]
+        if self._entries is None:
+            # one pass over the terms for every problem (a scan per problem is quadratic in B)
+            self._entries = [[] for _ in range(self.n)]
+            for t in self.terms:
+                for j, pi in enumerate(t.problem.tolist()):
+                    self._entries[pi].append((t, j))
+        return self._entries[i]
 
 
 def as_datasets(data: SWEData | Sequence[SWEData]) -> list[SWEData]:

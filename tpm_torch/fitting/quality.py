@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from torch import Tensor
 
 from ..peaks import TwinPeaks
@@ -34,17 +35,26 @@ POOR_OUTWARD = 0.6
 POOR_RIDGE = 3.0
 
 
+def _np(values: Tensor | np.ndarray) -> np.ndarray:
+    """A float64 NumPy copy of a peak curve (these checks run on a few dozen values per problem,
+    where NumPy's per-call cost is a small share of torch's)."""
+    if isinstance(values, Tensor):
+        values = values.detach().cpu().numpy()
+    return np.asarray(values, dtype=np.float64)
+
+
 def peak_jump_fraction(measured: Tensor, fitted: Tensor, bin_width: float) -> float:
     """Share of steps of a measured peak curve larger than 3x the fitted curve's largest step plus 2 bins.
 
     A coherent wave gives a smooth measured curve (no such jumps); noise gives peaks that jump
     between unrelated maxima.
     """
-    if measured.numel() < 2:
+    m, s = _np(measured), _np(fitted)
+    if m.size < 2:
         return 0.0
-    dm = measured.diff().abs()
-    limit = 3 * fitted.diff().abs().max() + 2 * bin_width
-    return float((dm > limit).double().mean())
+    dm = np.abs(np.diff(m))
+    limit = 3 * np.abs(np.diff(s)).max() + 2 * bin_width
+    return float((dm > limit).mean())
 
 
 def from_zero_fraction(measured: Tensor, bin_width: float) -> float:
@@ -55,11 +65,12 @@ def from_zero_fraction(measured: Tensor, bin_width: float) -> float:
     clipped) or 1 bin (a convex one, no offset), while a true peak on bin 1 lies strictly between
     them. Such "peaks" sit there over a wide range of media, so matching them determines little.
     """
-    if measured.numel() == 0 or not bin_width > 0:
+    m = _np(measured)
+    if m.size == 0 or not bin_width > 0:
         return 0.0
-    pos = measured / bin_width
-    hit = ((pos - 0.5).abs() < 1e-6) | ((pos - 1.0).abs() < 1e-6)
-    return float(hit.double().mean())
+    pos = m / bin_width
+    hit = (np.abs(pos - 0.5) < 1e-6) | (np.abs(pos - 1.0) < 1e-6)
+    return float(hit.mean())
 
 
 def ridge_mismatch(measured: TwinPeaks) -> float:
@@ -72,15 +83,16 @@ def ridge_mismatch(measured: TwinPeaks) -> float:
     """
 
     def gap(axis: Tensor, peaks: Tensor) -> float:
-        if axis.numel() == 0 or peaks.numel() == 0:
+        a, q = _np(axis), _np(peaks)
+        if a.size == 0 or q.size == 0:
             return 1.0
-        lo, hi = float(axis.min()), float(axis.max())
-        p_lo, p_hi = float(peaks.quantile(0.1)), float(peaks.quantile(0.9))
+        lo, hi = float(a.min()), float(a.max())
+        p_lo, p_hi = (float(v) for v in np.quantile(q, (0.1, 0.9)))
         if min(lo, hi, p_lo, p_hi) <= 0:
             return 1.0
         return max(1.0, lo / p_hi, p_lo / hi)
 
-    return max(gap(measured.k, measured.k_of_f.double()), gap(measured.f, measured.f_of_k.double()))
+    return max(gap(measured.k, measured.k_of_f), gap(measured.f, measured.f_of_k))
 
 
 def assess_quality(
@@ -128,4 +140,5 @@ def assess_quality(
 
 def _step(axis: Tensor) -> float:
     """FFT bin spacing along an axis of the peaks (``f`` for frequencies, ``k`` for wavenumbers)."""
-    return float(axis[1] - axis[0]) if axis.numel() > 1 else 0.0
+    a = _np(axis)
+    return float(a[1] - a[0]) if a.size > 1 else 0.0

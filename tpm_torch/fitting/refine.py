@@ -437,13 +437,20 @@ class Uncertainty(NamedTuple):
 
 
 def uncertainties(
-    sol: Solution, params: list[dict], *, problems: list[list[SWEData]], mdl: RheologyModel, options: FitOptions
+    sol: Solution,
+    params: list[dict],
+    *,
+    problems: list[list[SWEData]],
+    mdl: RheologyModel,
+    options: FitOptions,
+    residuals: Tensor | None = None,
 ) -> list[Uncertainty]:
-    """The curvature std of every end point and, with ``uncertainty="bootstrap"``, the refits of the
-    bootstrap's replicas (one batch of :func:`run` in chunks) summarised."""
+    """The curvature std of every end point (``residuals``: those at the end points, where known)
+    and, with ``uncertainty="bootstrap"``, the refits of the bootstrap's replicas (one batch of
+    :func:`run` in chunks) summarised."""
     if options.uncertainty not in ("curvature", "bootstrap"):
         return [Uncertainty({}, {}, "not computed", {}, {}) for _ in params]
-    std = curvature_std(sol.objective, sol.u)
+    std = curvature_std(sol.objective, sol.u, r=residuals)
     curv = [{k: float(v[i]) for k, v in std.items()} if std else {} for i in range(len(params))]
     note = CURVATURE_NOTE if std else "not computed"
     if options.uncertainty != "bootstrap":
@@ -478,7 +485,9 @@ def run(problems: list[list[SWEData]], model: str | RheologyModel, options: FitO
     as_dicts = lambda tensors: [{k: float(v[i]) for k, v in tensors.items()} for i in range(obj.n)]  # noqa: E731
     params = as_dicts(mdl.from_unconstrained(sol.u, obj.bounds))
     init_params = as_dicts(mdl.from_unconstrained(sol.x0, obj.bounds))
-    unc = uncertainties(sol, params, problems=problems, mdl=mdl, options=options)
+    with torch.no_grad():
+        residuals = obj.residuals(sol.u, sims=fitted)
+    unc = uncertainties(sol, params, problems=problems, mdl=mdl, options=options, residuals=residuals)
     time_s = (time.perf_counter() - t_start) / obj.n
     cells = independent_cells(obj)
     out = []

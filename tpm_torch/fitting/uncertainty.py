@@ -30,22 +30,21 @@ def independent_cells(obj: Objective) -> Tensor:
 
 
 @torch.no_grad()
-def curvature_std(obj: Objective, u: Tensor, h: float = 1e-3) -> dict[str, Tensor] | None:
+def curvature_std(obj: Objective, u: Tensor, h: float = 1e-3, r: Tensor | None = None) -> dict[str, Tensor] | None:
     """Per-parameter std [B] (SI) at u [B, P] (inf for a parameter the peaks do not determine), or
-    None when the normal matrix cannot be decomposed."""
+    None when the normal matrix cannot be decomposed; ``r``: the residuals [B, N] at u where known."""
     mdl, bnd = obj.model, obj.bounds
     params = mdl.from_unconstrained(u, bnd)
     theta = theta_of_u(mdl, bnd, u)
     b, p = theta.shape
-    # the end point and its 2P neighbours, all in one batch (row i * (2P + 1) + j: point j of row i)
-    step = torch.cat([torch.zeros(1, p, dtype=theta.dtype), h * torch.eye(p, dtype=theta.dtype)])
-    step = torch.cat([step, -step[1:]])  # [2P + 1, P]: 0, +h e_j, -h e_j
+    if r is None:
+        r = obj.residuals(u)
+    # the 2P neighbours in one batch (row i * 2P + j: neighbour j of row i)
+    step = h * torch.eye(p, dtype=theta.dtype)
+    step = torch.cat([step, -step])  # [2P, P]: +h e_j, -h e_j
     pts = u_of_theta(mdl, bnd, (theta[:, None, :] + step[None]).reshape(-1, p))
-    pts = pts.reshape(b, 2 * p + 1, p)
-    pts[:, 0] = u  # the end point as it is, not through the round trip of the coordinates
-    res = obj.expanded(2 * p + 1).residuals(pts.reshape(-1, p)).view(b, 2 * p + 1, -1)
-    r = res[:, 0]
-    jac = ((res[:, 1 : p + 1] - res[:, p + 1 :]) / (2 * h)).transpose(1, 2)  # [B, N, P]
+    res = obj.expanded(2 * p).residuals(pts).view(b, 2 * p, -1)
+    jac = ((res[:, :p] - res[:, p:]) / (2 * h)).transpose(1, 2)  # [B, N, P]
     # the peaks of a padded transform repeat each native cell's information over several bins, so
     # the residual variance is the sum of squares per independent residual, not per bin
     s2 = (r * r).sum(-1) / (independent_cells(obj) - p).clamp_min(1.0)
