@@ -565,6 +565,33 @@ def _layered_path_model(
     return np.fft.irfft(np.fft.rfft(v, n=n, axis=-1) * filt[None], n=n, axis=-1)[:, : t.size]
 
 
+class _Layered:
+    """A medium of two layers along x (``near`` up to ``x_c``, ``far`` beyond; (G0 Pa, tau s) each),
+    for :func:`_layered_path_model` (its ``profile`` and ``density`` only)."""
+
+    def __init__(self, near: tuple, far: tuple, x_c: float, density: float) -> None:
+        self.near, self.far, self.x_c, self.density = near, far, x_c, density
+
+    def profile(self, x: np.ndarray) -> dict:
+        x = np.asarray(x, dtype=float)
+        return {n: np.where(x < self.x_c, a, b) for n, a, b in zip(("G0", "tau"), self.near, self.far)}
+
+
+def _map_path(m, window: float) -> tuple[tuple, float]:
+    """The path a map gives a layered two-region medium: the near medium (median G0 and tau of its
+    valid windows centred more than W before the true interface) and the interface (where its
+    log G0 profile first crosses the mean of the two regions' median log G0, interpolated)."""
+    ok = m.valid
+    near = ok & (m.x < INTERFACE - window)
+    far = ok & (m.x > INTERFACE + window)
+    g1, t1 = float(np.median(m.params["G0"][near])), float(np.median(m.params["tau"][near]))
+    lg = np.log(m.params["G0"])
+    mid = 0.5 * (math.log(g1) + float(np.median(lg[far])))
+    j = int(np.flatnonzero(ok[:-1] & ok[1:] & (lg[:-1] < mid) & (lg[1:] >= mid))[0])
+    x_c = m.x[j] + (mid - lg[j]) / (lg[j + 1] - lg[j]) * (m.x[j + 1] - m.x[j])
+    return (g1, t1), float(x_c)
+
+
 def section_incoming(acq, media, vs) -> None:
     from scipy.optimize import minimize
 
@@ -584,21 +611,39 @@ def section_incoming(acq, media, vs) -> None:
         "map's push model but carry it through the path, taken as layered: the true medium up to the interface, "
         "the window's medium beyond; its lines at that R, its spectrum times the path's normal-incidence "
         "transmission, delay and loss in place of its own up to the interface (`_layered_path_model`; where the "
-        "medium is uniform, R = x and no filter: the map's own model), fitted likewise. Errors against the "
-        "medium at the window's centre.\n"
+        "medium is uniform, R = x and no filter: the map's own model), fitted likewise. The (path, near from the "
+        "map) columns take the near medium from the noise-free map with the change gate at 3 (median G0 and tau "
+        "of its valid windows centred more than W before the interface) and the true interface; the (path, "
+        "interface from the map) columns the true near medium and the interface where that map's log G0 profile "
+        "crosses the mean of its two regions' levels (`_map_path`). Errors against the medium at the window's "
+        "centre.\n"
     )
     x, t = np.asarray(acq.x), np.asarray(acq.t)
     opts = FitOptions.build().replace(dk=50.0, n_starts=1)
     print(
         "| medium | x (mm) | G0 error (map) | tau error (map) | G0 error (first line) | tau error (first line) | "
-        "G0 error (first line, R) | tau error (first line, R) | G0 error (path) | tau error (path) |"
+        "G0 error (first line, R) | tau error (first line, R) | G0 error (path) | tau error (path) | "
+        "G0 error (path, near from the map) | tau error (path, near from the map) | "
+        "G0 error (path, interface from the map) | tau error (path, interface from the map) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    far_tau: dict[str, list] = {"map": [], "path": [], "near": [], "interface": []}
     for name in ("uniform", "two regions"):
         v = vs[name]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             m = local_map(tpm.SWEData(v, x, t))
+            if name == "two regions":
+                gated = local_map(tpm.SWEData(v, x, t), map_options=MapOptions(change_gate=3.0))
+                near_map, x_c_map = _map_path(gated, m.window)
+                medium = media[name]
+                true_near = tuple(float(medium.profile(np.array([0.0]))[n][0]) for n in ("G0", "tau"))
+                true_far = tuple(float(medium.profile(np.array([x.max()]))[n][0]) for n in ("G0", "tau"))
+                paths = [
+                    medium,
+                    _Layered(near_map, true_far, INTERFACE, medium.density),
+                    _Layered(true_near, true_far, x_c_map, medium.density),
+                ]
         n_lines, starts = window_starts(x.size, float(x[1] - x[0]), m.window, m.step)
         truth = media[name].profile(m.x)
         for i, s0 in enumerate(starts):
@@ -626,27 +671,44 @@ def section_incoming(acq, media, vs) -> None:
                 fitted.append(np.exp(r.x))
             (g_fl, t_fl), (g_r, t_r) = fitted
             if name == "uniform":
-                g_p, t_p = m.params["G0"][i], m.params["tau"][i]  # R = x, no filter: the map's own model
+                # R = x, no filter: the map's own model
+                path_fits = [(m.params["G0"][i], m.params["tau"][i])] * 3
             else:
+                path_fits = []
+                for medium in paths:
 
-                def path_loss(p, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, medium=media[name]):
-                    vm = _layered_path_model(medium, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
-                    if not np.all(np.isfinite(vm)):
-                        return 1e3
-                    return float(objective(meas, tpm.twin_peaks(torch.from_numpy(np.ascontiguousarray(vm)), a, fr, kr)))
+                    def path_loss(p, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, medium=medium):
+                        vm = _layered_path_model(medium, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
+                        if not np.all(np.isfinite(vm)):
+                            return 1e3
+                        vm = torch.from_numpy(np.ascontiguousarray(vm))
+                        return float(objective(meas, tpm.twin_peaks(vm, a, fr, kr)))
 
-                r = minimize(path_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
-                g_p, t_p = np.exp(r.x)
+                    r = minimize(path_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+                    path_fits.append(tuple(np.exp(r.x)))
 
             def err(e: float, n: str, i: int = i, truth: dict = truth) -> float:
                 return (e / truth[n][i] - 1) * 100
 
+            paths_text = " | ".join(f"{err(g, 'G0'):+.1f} % | {err(tt, 'tau'):+.1f} %" for g, tt in path_fits)
             print(
                 f"| {name} | {m.x[i] * 1e3:.1f} | {err(m.params['G0'][i], 'G0'):+.1f} % | "
                 f"{err(m.params['tau'][i], 'tau'):+.1f} % | {err(g_fl, 'G0'):+.1f} % | {err(t_fl, 'tau'):+.1f} % | "
-                f"{err(g_r, 'G0'):+.1f} % | {err(t_r, 'tau'):+.1f} % | {err(g_p, 'G0'):+.1f} % | "
-                f"{err(t_p, 'tau'):+.1f} % |"
+                f"{err(g_r, 'G0'):+.1f} % | {err(t_r, 'tau'):+.1f} % | {paths_text} |"
             )
+            if name == "two regions":
+                far_tau["map"].append(abs(err(m.params["tau"][i], "tau")))
+                for key, (_, tt) in zip(("path", "near", "interface"), path_fits):
+                    far_tau[key].append(abs(err(tt, "tau")))
+    g1, t1 = near_map
+    print(
+        f"\nThe map's path: near medium {g1:.0f} Pa, {t1 * 1e3:.3f} ms "
+        f"({(g1 / true_near[0] - 1) * 100:+.1f} % / {(t1 / true_near[1] - 1) * 100:+.1f} %), interface at "
+        f"{x_c_map * 1e3:.2f} mm (true {INTERFACE * 1e3:.0f} mm). Mean abs tau error of the windows beyond the "
+        f"interface: {np.mean(far_tau['map']):.1f} % by the map, {np.mean(far_tau['path']):.1f} % with the true path, "
+        f"{np.mean(far_tau['near']):.1f} % with the map's near medium, {np.mean(far_tau['interface']):.1f} % with "
+        "the map's interface.\n"
+    )
 
 
 def figure(acq, media, vs, path: str) -> None:
