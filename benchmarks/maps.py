@@ -3,6 +3,7 @@
     python benchmarks/maps.py > docs/benchmarks/maps.md
     python benchmarks/maps.py --draws 2 --sections media    # a quick look
     python benchmarks/maps.py --sections tracked --tracked-draws 2   # the IQ section, fewer draws
+    python benchmarks/maps.py --sections paired     # the change gate against the whole record
 
 Media (:mod:`benchmarks.map_media`, simulated by :mod:`tpm_torch.heterogeneous`): uniform 2 kPa /
 0.5 ms; two regions across a flat interface at x = 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms); a cylindrical
@@ -495,6 +496,74 @@ def section_gate(acq, media, vs, draws: int) -> None:
             )
 
 
+def _paired(a, b) -> tuple[float, float, float, float]:
+    """(mean of a, mean of b, mean of b - a, its standard error) over the noisy draws (entries 1:)."""
+    a, b = np.asarray(a, dtype=float)[1:], np.asarray(b, dtype=float)[1:]
+    d = b - a
+    return float(a.mean()), float(b.mean()), float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
+
+
+def section_change_paired(acq, media, vs, draws: int, gate: float = 3.0) -> None:
+    print(f"\n## The change gate against the whole record, draw by draw (gate {gate:g}, {draws} noisy draws)\n")
+    print(
+        f"Each noisy draw mapped twice, with the whole record (the default) and with `MapOptions(change_gate="
+        f"{gate:g})`; the difference of each measure is taken draw by draw and its mean given with its standard "
+        "error (std of the differences over the square root of the draws), so the noise the two maps share "
+        "drops out. A measure of error (lower is better): the mean abs error of a region's valid windows "
+        "(windows centred more than W from the interface), the 10-90 % edge width of the draw's G0 profile "
+        "(valid windows), the abs error of an inclusion's contrast (the definition above). Verdict: 'gains' "
+        "or 'loses' where the difference is beyond 2 standard errors, else 'within noise'.\n"
+    )
+    print("| medium | measure | whole record | change gate | difference | verdict |\n|---|---|---|---|---|---|")
+    verdicts = []
+    for name in media:
+        runs = {
+            label: _gate_maps(acq, vs[name], draws, mo)
+            for label, mo in (("whole", MapOptions()), ("change", MapOptions(change_gate=gate)))
+        }
+        rows = []
+        if name == "uniform":
+            same = sum(
+                all(np.array_equal(a.params[n], b.params[n], equal_nan=True) for n in ("G0", "tau"))
+                for a, b in zip(runs["whole"][1:], runs["change"][1:])
+            )
+            print(f"| uniform | maps bit-identical | | | {same} of {draws} draws | - |")
+            continue
+        if name == "two regions":
+            for region, side in (("near", -1), ("far", +1)):
+                for j, n in enumerate(("G0", "tau")):
+                    vals = {
+                        k: [
+                            region_errors(m, media[name].profile(m.x), side * (m.x - INTERFACE) > m.window)[j]
+                            for m in rs
+                        ]
+                        for k, rs in runs.items()
+                    }
+                    rows.append((f"{region} {n} error (%)", *_paired(vals["whole"], vals["change"])))
+            widths = {
+                k: [edge_width(m.x, np.where(m.valid, m.params["G0"], np.nan), 2000.0, 6000.0) * 1e3 for m in rs]
+                for k, rs in runs.items()
+            }
+            rows.append(("edge width (mm)", *_paired(widths["whole"], widths["change"])))
+        else:
+            inside = media[name].regions[0]
+            for n, true in (("G0", inside.G0 / BACKGROUND[0]), ("tau", inside.tau / BACKGROUND[1])):
+                errs = {
+                    k: [abs(inclusion_contrast(m, m.params[n], m.window) - true) for m in rs] for k, rs in runs.items()
+                }
+                rows.append((f"{n} contrast error (true {true:.2f})", *_paired(errs["whole"], errs["change"])))
+        for label, a, b, d, se in rows:
+            verdict = "within noise" if abs(d) <= 2 * se else ("gains" if d < 0 else "loses")
+            verdicts.append((name, label, verdict))
+            print(f"| {name} | {label} | {a:.3f} | {b:.3f} | {d:+.3f} +- {se:.3f} | {verdict} |")
+    losses = [f"{name} {label}" for name, label, v in verdicts if v == "loses"]
+    gains = [f"{name} {label}" for name, label, v in verdicts if v == "gains"]
+    print(
+        f"\nThe change gate gains on {len(gains)} measures ({'; '.join(gains) or 'none'}) and loses on "
+        f"{len(losses)} ({'; '.join(losses) or 'none'}).\n"
+    )
+
+
 def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
     """The window's first line carried through a uniform Kelvin-Voigt medium to its other lines
     (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0), x_w the lines'
@@ -872,8 +941,8 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         nargs="+",
-        choices=("media", "windows", "gate", "incoming", "polish", "tracked", "speed", "solver"),
-        default=("media", "windows", "gate", "incoming", "polish", "tracked", "speed", "solver"),
+        choices=("media", "windows", "gate", "paired", "incoming", "polish", "tracked", "speed", "solver"),
+        default=("media", "windows", "gate", "paired", "incoming", "polish", "tracked", "speed", "solver"),
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     args = ap.parse_args()
@@ -896,6 +965,8 @@ def main() -> None:
         section_windows(acq, media, vs, max(2, args.draws // 3))
     if "gate" in args.sections:
         section_gate(acq, media, vs, args.draws)
+    if "paired" in args.sections:
+        section_change_paired(acq, media, vs, args.draws)
     if "incoming" in args.sections:
         section_incoming(acq, media, vs)
     if "polish" in args.sections:
