@@ -535,6 +535,8 @@ def test_cli_map_gate(line, tmp_path, capsys):
     assert main(["map", str(f), "--gate", "-1"]) == 2
     assert "gate must be a finite number of window widths >= 0; got -1.0" in capsys.readouterr().err
     assert main(["map", str(f), "--json", "--change-gate", "3", "--prior-only"]) == 0
-    assert json.loads(capsys.readouterr().out)["quality"]["gate"] == [0.0] * len(ends)
+    out = capsys.readouterr()
+    assert json.loads(out.out)["quality"]["gate"] == [0.0] * len(ends)
+    assert "change_gate 3 has no effect on a prior-only map" in out.err
     assert main(["map", str(f), "--change-gate", "nan"]) == 2
     assert "change_gate must be a finite number of window widths >= 0; got nan" in capsys.readouterr().err

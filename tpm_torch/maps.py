@@ -128,7 +128,8 @@ class MapOptions:
         medium ahead of them, from which reflections come back over them: where the learned
         prior's G0 profile, beyond a position, differs from that position's by more than
         ``change_level`` and by more than 3 of their combined std (:func:`changes_ahead`). 0:
-        ``gate`` everywhere. The other positions keep ``gate``; a prior-only map is not gated by it.
+        ``gate`` everywhere. The other positions keep ``gate``; a prior-only map is not gated by it
+        (a warning says so).
     change_level : float
         The relative change of the prior's G0 that counts as a change of the medium (0.25: 25 %).
     gtol : float
@@ -375,6 +376,12 @@ def local_map(
     items = windows()
     reasons: list[list[str]] = [[] for _ in items]
     prior = prior_estimates(rheo.name, items, opts)
+    if mo.prior_only and mo.change_gate > 0:
+        warnings.warn(
+            f"local map: change_gate {mo.change_gate:g} has no effect on a prior-only map (the prior's profile "
+            "that finds the changes is the map); gate applies to both",
+            stacklevel=2,
+        )
     if not mo.prior_only and mo.change_gate > 0:
         ahead = changes_ahead(prior, nz, nw, mo.change_level)
         if ahead.any():
