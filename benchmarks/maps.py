@@ -503,7 +503,7 @@ def _paired(a, b) -> tuple[float, float, float, float]:
     return float(a.mean()), float(b.mean()), float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
 
 
-def section_change_paired(acq, media, vs, draws: int, gate: float = 3.0) -> None:
+def section_change_paired(acq, media, vs, draws: int, gate: float = GATES[1]) -> None:
     print(f"\n## The change gate against the whole record, draw by draw (gate {gate:g}, {draws} noisy draws)\n")
     print(
         f"Each noisy draw mapped twice, with the whole record (the default) and with `MapOptions(change_gate="

@@ -376,13 +376,13 @@ def local_map(
     items = windows()
     reasons: list[list[str]] = [[] for _ in items]
     prior = prior_estimates(rheo.name, items, opts)
-    if mo.prior_only and mo.change_gate > 0:
+    if mo.change_gate > 0 and mo.prior_only:
         warnings.warn(
             f"local map: change_gate {mo.change_gate:g} has no effect on a prior-only map (the prior's profile "
             "that finds the changes is the map); gate applies to both",
             stacklevel=2,
         )
-    if not mo.prior_only and mo.change_gate > 0:
+    elif mo.change_gate > 0:
         ahead = changes_ahead(prior, nz, nw, mo.change_level)
         if ahead.any():
             gates = np.where(ahead, mo.change_gate, gates)
