@@ -785,7 +785,8 @@ def figure(acq, media, vs, path: str) -> None:
 
     d = tpm.SWEData(noisy(vs["two regions"], 1000), np.asarray(acq.x), np.asarray(acq.t))
     m = local_map(d)
-    plot_map(m, path, truth=media["two regions"].profile(m.x))
+    xs = np.linspace(m.x[0], m.x[-1], 1001)
+    plot_map(m, path, truth={"x": xs, **media["two regions"].profile(xs)})
 
 
 def section_speed(acq, vs, window: float, repeats: int = 5) -> None:

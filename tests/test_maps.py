@@ -119,6 +119,36 @@ def test_benchmark_two_region_medium_far_from_the_interface():
     assert m.valid[away].all() and err.mean() < 0.1 and err.max() < 0.15
 
 
+def test_plot_map_draws_the_truth_where_it_is_given(line):
+    # truth at the window centres: steps between them; with its own x: drawn on that grid, so a
+    # step of the medium shows where it lies, not halfway between two centres
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from tpm_torch.plots import plot_map
+
+    m = local_map(line, prior_only=True)
+    medium = Medium.two_regions(8e-3, (G0, TAU), (3 * G0, TAU / 2))
+
+    def truth_line(fig):
+        ax = fig.axes[0]
+        (ln,) = [ln for ln in ax.get_lines() if ln.get_label() == "truth"]
+        return ln
+
+    at_centres = truth_line(plot_map(m, truth=medium.profile(m.x)))
+    assert at_centres.get_drawstyle() == "steps-mid"
+    np.testing.assert_allclose(at_centres.get_xdata(), m.x * 1e3)
+    xs = np.linspace(m.x[0], m.x[-1], 401)
+    fine = truth_line(plot_map(m, truth={"x": xs, **medium.profile(xs)}))
+    assert fine.get_drawstyle() == "default"
+    xd, yd = np.asarray(fine.get_xdata()), np.asarray(fine.get_ydata())
+    np.testing.assert_allclose(xd, xs * 1e3)
+    # the G0 axis shows kPa: the step from 2 to 6 kPa sits at 8 mm within the grid's spacing
+    step = xd[np.flatnonzero(np.diff(yd) != 0)]
+    assert step.size == 1 and abs(step[0] - 8.0) <= 1.01 * (xs[1] - xs[0]) * 1e3
+    np.testing.assert_allclose(yd[[0, -1]], [G0 / 1e3, 3 * G0 / 1e3])
+
+
 def test_cli_map_json_out_and_plot(line, tmp_path, capsys):
     f = tmp_path / "v.npz"
     tpm.save(f, line)

@@ -301,8 +301,10 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
     One line: each parameter along x with one-sigma error bars; valid windows filled, invalid ones
     hollow and grey (their reasons are in the result). A volume: one image per parameter with a
     colour bar, invalid windows masked (hatched), beside the B-mode when ``bmode`` (``{"image":
-    dB [depth, lines], "z": m, "x": m}``) is given. ``truth``: ``{name: values at result.x}`` drawn
-    as a line on a profile. Returns the figure (written to ``out`` when given).
+    dB [depth, lines], "z": m, "x": m}``) is given. ``truth``: ``{name: values at result.x}``, drawn
+    as steps between the window centres, or ``{"x": positions (m), name: values there}``, drawn as
+    given (a fine grid shows a step where it lies), on a profile. Returns the figure (written to
+    ``out`` when given).
     """
     import matplotlib
 
@@ -315,13 +317,14 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
     units = get_model(result.model).units
     x_mm = np.asarray(result.x) * 1e3
     valid = np.asarray(result.valid)
+    truth_x, style = (np.asarray(truth["x"]) * 1e3, "default") if truth and "x" in truth else (x_mm, "steps-mid")
     if result.z is None:
         fig, axes = plt.subplots(len(names), 1, figsize=(6.5, 2.6 * len(names)), sharex=True, squeeze=False)
         for ax, n in zip(axes[:, 0], names):
             scale, unit = _DISPLAY.get(units[n], (1.0, units[n]))
             y, e = np.asarray(result.params[n]) * scale, np.asarray(result.std[n]) * scale
             if truth is not None and n in truth:
-                ax.plot(x_mm, np.asarray(truth[n]) * scale, "k-", lw=1, drawstyle="steps-mid", label="truth")
+                ax.plot(truth_x, np.asarray(truth[n]) * scale, "k-", lw=1, drawstyle=style, label="truth")
             ax.errorbar(x_mm[valid], y[valid], yerr=e[valid], fmt="o", color="C0", ms=4, capsize=2, label="valid")
             if (~valid).any():
                 ax.errorbar(
