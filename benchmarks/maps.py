@@ -568,17 +568,49 @@ def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, ta
     """The window's first line carried through a uniform Kelvin-Voigt medium to its other lines
     (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0), x_w the lines'
     distances from the wave's source), on the record's times."""
-    from scipy.special import hankel2e
-
     nt = v_w.shape[1]
     n = 4 * nt
     w = 2 * np.pi * np.fft.rfftfreq(n, dt)
+    ratio = _outgoing_ratio(_kv_wavenumber(w, g0, tau, rho), x_w)
+    return np.fft.irfft(np.fft.rfft(v_w[0], n=n)[None, :] * ratio, n=n, axis=-1)[:, :nt]
+
+
+def _kv_wavenumber(w: np.ndarray, g0: float, tau: float, rho: float) -> np.ndarray:
+    """k*(omega) of a Kelvin-Voigt medium (a tiny k at omega = 0, so the Hankel functions stay finite)."""
     k = w * np.sqrt(rho / (g0 * (1 + 1j * w * tau)))
     k[0] = 1e-12
-    ratio = hankel2e(0, k[None, :] * x_w[:, None]) / hankel2e(0, k * x_w[0])[None, :]
-    ratio *= np.exp(-1j * k[None, :] * (x_w - x_w[0])[:, None])
+    return k
+
+
+def _outgoing_ratio(k: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """H0(2)(k r) / H0(2)(k r[0]) [len(r), len(k)]: a 2D outgoing wave at the distances r from its
+    source, relative to the first (1 at omega = 0)."""
+    from scipy.special import hankel2e
+
+    ratio = hankel2e(0, k[None, :] * r[:, None]) / hankel2e(0, k * r[0])[None, :]
+    ratio *= np.exp(-1j * k[None, :] * (r - r[0])[:, None])
     ratio[:, 0] = 1.0
-    return np.fft.irfft(np.fft.rfft(v_w[0], n=n)[None, :] * ratio, n=n, axis=-1)[:, :nt]
+    return ratio
+
+
+def _geometry_model(x_w: np.ndarray, r_w: np.ndarray, t: np.ndarray, g0: float, tau: float, rho: float) -> np.ndarray:
+    """The map's push model with the wavefront of a source at the distances ``r_w`` instead of
+    ``x_w``: each line's spectrum times the ratio of the 2D outgoing waves at r_w and at x_w
+    (relative to the first line, :func:`_outgoing_ratio`), so its spectrum at the first line, which
+    the wave brings from the push, is the model's own; simulated on a record twice as long and cut."""
+    dt = float(t[1] - t[0])
+    a = tpm.Acquisition(
+        x=tuple(x_w),
+        t=tuple(t[0] + dt * np.arange(2 * t.size)),
+        density=rho,
+        max_wave_speed=max(5.0, 2 * math.sqrt(g0 / rho)),
+    )
+    p = {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
+    v = tpm.simulate("kv", p, a)[0].numpy()
+    n = 4 * t.size
+    k = _kv_wavenumber(2 * np.pi * np.fft.rfftfreq(n, dt), g0, tau, rho)
+    geometry = _outgoing_ratio(k, r_w) / _outgoing_ratio(k, x_w)
+    return np.fft.irfft(np.fft.rfft(v, n=n, axis=-1) * geometry, n=n, axis=-1)[:, : t.size]
 
 
 def _paraxial_distance(medium: Medium, x: np.ndarray) -> np.ndarray:
@@ -676,7 +708,10 @@ def section_incoming(acq, media, vs) -> None:
         "record's truncation is the data's), fitted by Nelder-Mead from the map's estimate; the (first line, "
         "R) columns carry the first line from the distance a layered medium gives its wavefront, R = (1/c(x)) "
         "int_0^x c ds (paraxial rays through the flat interface, c = sqrt(G0 / rho) of the true medium: R = x "
-        "where the medium is uniform, 12 mm c1 / c2 + (x - 12 mm) beyond the interface). The (path) columns keep the "
+        "where the medium is uniform, 12 mm c1 / c2 + (x - 12 mm) beyond the interface). The (map's model, R) "
+        "columns keep the map's push model and change only its wavefront: each line's spectrum times the ratio "
+        "of the 2D outgoing waves at R and at x (phase and modulus, relative to the first line; "
+        "`_geometry_model`), so the spectrum the model brings to the window is its own. The (path) columns keep the "
         "map's push model but carry it through the path, taken as layered: the true medium up to the interface, "
         "the window's medium beyond; its lines at that R, its spectrum times the path's normal-incidence "
         "transmission, delay and loss in place of its own up to the interface (`_layered_path_model`; where the "
@@ -691,12 +726,13 @@ def section_incoming(acq, media, vs) -> None:
     opts = FitOptions.build().replace(dk=50.0, n_starts=1)
     print(
         "| medium | x (mm) | G0 error (map) | tau error (map) | G0 error (first line) | tau error (first line) | "
-        "G0 error (first line, R) | tau error (first line, R) | G0 error (path) | tau error (path) | "
+        "G0 error (first line, R) | tau error (first line, R) | G0 error (map's model, R) | "
+        "tau error (map's model, R) | G0 error (path) | tau error (path) | "
         "G0 error (path, near from the map) | tau error (path, near from the map) | "
         "G0 error (path, interface from the map) | tau error (path, interface from the map) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    far_tau: dict[str, list] = {"map": [], "path": [], "near": [], "interface": []}
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    far_tau: dict[str, list] = {"map": [], "geometry": [], "path": [], "near": [], "interface": []}
     for name in ("uniform", "two regions"):
         v = vs[name]
         with warnings.catch_warnings():
@@ -741,9 +777,19 @@ def section_incoming(acq, media, vs) -> None:
             (g_fl, t_fl), (g_r, t_r) = fitted
             if name == "uniform":
                 # R = x, no filter: the map's own model
-                path_fits = [(m.params["G0"][i], m.params["tau"][i])] * 3
+                path_fits = [(m.params["G0"][i], m.params["tau"][i])] * 4
             else:
-                path_fits = []
+                r_w = _paraxial_distance(media[name], x_w)
+
+                def geometry_loss(p, x_w=x_w, r_w=r_w, a=a, fr=fr, kr=kr, meas=meas):
+                    vm = _geometry_model(x_w, r_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
+                    if not np.all(np.isfinite(vm)):
+                        return 1e3
+                    vm = torch.from_numpy(np.ascontiguousarray(vm))
+                    return float(objective(meas, tpm.twin_peaks(vm, a, fr, kr)))
+
+                r = minimize(geometry_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+                path_fits = [tuple(np.exp(r.x))]
                 for medium in paths:
 
                     def path_loss(p, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, medium=medium):
@@ -767,14 +813,15 @@ def section_incoming(acq, media, vs) -> None:
             )
             if name == "two regions":
                 far_tau["map"].append(abs(err(m.params["tau"][i], "tau")))
-                for key, (_, tt) in zip(("path", "near", "interface"), path_fits):
+                for key, (_, tt) in zip(("geometry", "path", "near", "interface"), path_fits):
                     far_tau[key].append(abs(err(tt, "tau")))
     g1, t1 = near_map
     print(
         f"\nThe map's path: near medium {g1:.0f} Pa, {t1 * 1e3:.3f} ms "
         f"({(g1 / true_near[0] - 1) * 100:+.1f} % / {(t1 / true_near[1] - 1) * 100:+.1f} %), interface at "
         f"{x_c_map * 1e3:.2f} mm (true {INTERFACE * 1e3:.0f} mm). Mean abs tau error of the windows beyond the "
-        f"interface: {np.mean(far_tau['map']):.1f} % by the map, {np.mean(far_tau['path']):.1f} % with the true path, "
+        f"interface: {np.mean(far_tau['map']):.1f} % by the map, {np.mean(far_tau['geometry']):.1f} % by the map's "
+        f"model with the wavefront at R, {np.mean(far_tau['path']):.1f} % with the true path, "
         f"{np.mean(far_tau['near']):.1f} % with the map's near medium, {np.mean(far_tau['interface']):.1f} % with "
         "the map's interface.\n"
     )
