@@ -613,6 +613,87 @@ def _geometry_model(x_w: np.ndarray, r_w: np.ndarray, t: np.ndarray, g0: float, 
     return np.fft.irfft(np.fft.rfft(v, n=n, axis=-1) * geometry, n=n, axis=-1)[:, : t.size]
 
 
+def _line_spectrum(v: np.ndarray, n: int) -> np.ndarray:
+    """The rms over lines of |rfft| of v [nx, nt] padded to n samples."""
+    return np.sqrt(np.mean(np.abs(np.fft.rfft(v, n=n, axis=-1)) ** 2, axis=0))
+
+
+def _spectrum_model(v_w: np.ndarray, x_w: np.ndarray, t: np.ndarray, g0: float, tau: float, rho: float) -> np.ndarray:
+    """The map's push model with the data's spectrum in place of its own: every line's spectrum times
+    the zero-phase gain that makes the model window's spectrum (:func:`_line_spectrum` of its record)
+    that of the measured window ``v_w``; simulated on a record twice as long, gained, and cut."""
+    dt, nt = float(t[1] - t[0]), t.size
+    a = tpm.Acquisition(
+        x=tuple(x_w),
+        t=tuple(t[0] + dt * np.arange(2 * nt)),
+        density=rho,
+        max_wave_speed=max(5.0, 2 * math.sqrt(g0 / rho)),
+    )
+    p = {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
+    v = tpm.simulate("kv", p, a)[0].numpy()
+    n = 4 * nt
+    own = _line_spectrum(v[:, :nt], n)
+    gain = _line_spectrum(v_w, n) / np.maximum(own, 1e-12 * own.max())
+    return np.fft.irfft(np.fft.rfft(v, n=n, axis=-1) * gain[None], n=n, axis=-1)[:, :nt]
+
+
+def _tau_doubled(loss, g0: float, tau: float) -> float:
+    """How much the objective rises when tau doubles at (g0, tau), G0 held: loss(g0, 2 tau) - loss(g0, tau)."""
+    return loss(np.log([g0, 2 * tau])) - loss(np.log([g0, tau]))
+
+
+def _spectrum_table(rows: list) -> None:
+    """The table of the windows in ``rows`` fitted by :func:`_spectrum_model` (noise-free)."""
+    from scipy.optimize import minimize
+
+    from tpm_torch.objective import objective
+
+    print(
+        "\nThe same windows fitted by the map's push model with the measured window's spectrum in place of its own "
+        "(each line's spectrum times the zero-phase gain that makes the model window's rms line spectrum the "
+        "measured one; `_spectrum_model`): what the twin peaks then read of tau comes from the window alone, "
+        "not from the spectrum the wave brings. Sensitivity: how much the objective rises when tau doubles "
+        "(G0 held) at each model's estimate.\n"
+    )
+    print(
+        "| medium | x (mm) | G0 error (map) | tau error (map) | G0 error (data's spectrum) | "
+        "tau error (data's spectrum) | objective rise, tau x2 (map) | objective rise, tau x2 (data's spectrum) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    tau_err: dict[str, list] = {}
+    rise_ratio: dict[str, list] = {}
+    for name, x_mm, t, v_w, x_w, a, fr, kr, meas, start, g_true, t_true in rows:
+
+        def map_loss(p, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, t=t):
+            q = {"G0": torch.tensor([math.exp(p[0])], dtype=torch.float64)}
+            q["tau"] = torch.tensor([math.exp(p[1])], dtype=torch.float64)
+            return float(objective(meas, tpm.twin_peaks(tpm.simulate("kv", q, a)[0], a, fr, kr)))
+
+        def spectrum_loss(p, v_w=v_w, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, t=t):
+            vm = _spectrum_model(v_w, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
+            if not np.all(np.isfinite(vm)):
+                return 1e3
+            return float(objective(meas, tpm.twin_peaks(torch.from_numpy(np.ascontiguousarray(vm)), a, fr, kr)))
+
+        r = minimize(spectrum_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+        (g_m, t_m), (g_s, t_s) = np.exp(start), np.exp(r.x)
+        rise_m, rise_s = _tau_doubled(map_loss, g_m, t_m), _tau_doubled(spectrum_loss, g_s, t_s)
+        tau_err.setdefault(name, []).append((t_s / t_true - 1) * 100)
+        rise_ratio.setdefault(name, []).append(rise_s / rise_m)
+        print(
+            f"| {name} | {x_mm:.1f} | {(g_m / g_true - 1) * 100:+.1f} % | {(t_m / t_true - 1) * 100:+.1f} % | "
+            f"{(g_s / g_true - 1) * 100:+.1f} % | {(t_s / t_true - 1) * 100:+.1f} % | {rise_m:.2e} | {rise_s:.2e} |"
+        )
+    u, f = np.asarray(tau_err["uniform"]), np.asarray(tau_err["two regions"])
+    print(
+        f"\nWith the data's spectrum, the uniform medium's windows read tau within {np.abs(u).max():.1f} % and the "
+        f"objective's rise for a doubled tau is {np.median(rise_ratio['uniform']):.2f} of the map model's (median): "
+        "the window's own structure carries part of what the twin peaks see of tau. Beyond the interface the "
+        f"same model reads tau {f.min():+.0f} % to {f.max():+.0f} % off: there, the structure of the window is "
+        "not that of a uniform medium's window.\n"
+    )
+
+
 def _paraxial_distance(medium: Medium, x: np.ndarray) -> np.ndarray:
     """Radius of the wavefront of a line source at x = 0 in the medium along the line y = 0, taken as
     layered (paraxial rays, c = sqrt(G0 / rho)): R(x) = (1/c(x)) int_0^x c(s) ds; x for a uniform medium."""
@@ -733,6 +814,7 @@ def section_incoming(acq, media, vs) -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     far_tau: dict[str, list] = {"map": [], "geometry": [], "path": [], "near": [], "interface": []}
+    spectrum_rows = []
     for name in ("uniform", "two regions"):
         v = vs[name]
         with warnings.catch_warnings():
@@ -767,6 +849,9 @@ def section_incoming(acq, media, vs) -> None:
                 return float(objective(meas, tpm.twin_peaks(torch.from_numpy(vm), a, fr, kr)))
 
             start = np.log([m.params["G0"][i], m.params["tau"][i]])
+            spectrum_rows.append(
+                (name, m.x[i] * 1e3, t, v_w, x_w, a, fr, kr, meas, start, truth["G0"][i], truth["tau"][i])
+            )
             fitted = []
             for r_w in (x_w, _paraxial_distance(media[name], x_w)):
                 if fitted and np.allclose(r_w, x_w, rtol=1e-12, atol=0.0):
@@ -823,8 +908,9 @@ def section_incoming(acq, media, vs) -> None:
         f"interface: {np.mean(far_tau['map']):.1f} % by the map, {np.mean(far_tau['geometry']):.1f} % by the map's "
         f"model with the wavefront at R, {np.mean(far_tau['path']):.1f} % with the true path, "
         f"{np.mean(far_tau['near']):.1f} % with the map's near medium, {np.mean(far_tau['interface']):.1f} % with "
-        "the map's interface.\n"
+        "the map's interface."
     )
+    _spectrum_table(spectrum_rows)
 
 
 def figure(acq, media, vs, path: str) -> None:
