@@ -774,6 +774,87 @@ def _map_path(m, window: float) -> tuple[tuple, float]:
     return (g1, t1), float(x_c)
 
 
+def _path_fit(medium, v_w: np.ndarray, x_w: np.ndarray, t: np.ndarray, ranges: tuple, start: np.ndarray) -> tuple:
+    """(G0, tau) of one window fitted by :func:`_layered_path_model` through ``medium`` (Nelder-Mead
+    from ``start``, log parameters), with the map's ranges ``(f_range, k_range)`` and processing."""
+    from scipy.optimize import minimize
+
+    from tpm_torch.fitting import FitOptions
+    from tpm_torch.objective import objective
+
+    a = FitOptions.build().replace(dk=50.0, n_starts=1).acquisition(tpm.SWEData(v_w, x_w, t))
+    fr, kr = ranges
+    meas = tpm.twin_peaks(torch.from_numpy(v_w), a, fr, kr)
+
+    def loss(p):
+        vm = _layered_path_model(medium, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
+        if not np.all(np.isfinite(vm)):
+            return 1e3
+        return float(objective(meas, tpm.twin_peaks(torch.from_numpy(np.ascontiguousarray(vm)), a, fr, kr)))
+
+    r = minimize(loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+    return tuple(np.exp(r.x))
+
+
+def section_path_noisy(acq, media, vs, draws: int, near_gate: float = 1.0) -> None:
+    from tpm_torch.maps import window_starts
+
+    print(f"\n## The path as the far windows' model, noisy draws (two regions, {draws} draws)\n")
+    print(
+        "The far windows of the two-region medium (centre more than W beyond the interface, valid in the "
+        "default map) fitted as in the (path) columns above, on noisy draws: by the map, by the layered path "
+        "model through the true medium, and through the path the maps themselves give (`_map_path`: the near "
+        f"medium from a map with the change gate at {near_gate:g}, `MapOptions(change_gate={near_gate:g})`: "
+        f"a gated window's record ends {near_gate:g} W / c after the wave's peak passes its far edge, and a "
+        "reflection from an interface D beyond that edge comes back 2 D / c after it; and the interface where "
+        "that map's log G0 profile crosses the mid level). Mean abs errors over each draw's far windows.\n"
+    )
+    print(
+        "| draw | far windows | G0 / tau error (map) | G0 / tau error (true path) | G0 / tau error (map's path) "
+        "| map's near medium: G0 / tau error | map's interface |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    x, t = np.asarray(acq.x), np.asarray(acq.t)
+    medium = media["two regions"]
+    true_near = tuple(float(medium.profile(np.array([0.0]))[n][0]) for n in ("G0", "tau"))
+    true_far = tuple(float(medium.profile(np.array([x.max()]))[n][0]) for n in ("G0", "tau"))
+    rows = []
+    for seed in range(1000, 1000 + draws):
+        d = tpm.SWEData(noisy(vs["two regions"], seed), x, t)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = local_map(d)
+            gated = local_map(d, map_options=MapOptions(change_gate=near_gate))
+        (g1, t1), x_c = _map_path(gated, m.window)
+        paths = (medium, _Layered((g1, t1), true_far, x_c, medium.density))
+        n_lines, starts = window_starts(x.size, float(x[1] - x[0]), m.window, m.step)
+        truth = medium.profile(m.x)
+        errs = []
+        for i, s0 in enumerate(starts):
+            if m.x[i] - INTERFACE <= m.window or not m.valid[i]:
+                continue
+            q = m.quality
+            ranges = ((q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i]))
+            start = np.log([m.params["G0"][i], m.params["tau"][i]])
+            fits = [tuple(np.exp(start))]
+            fits += [_path_fit(pm, d.v[s0 : s0 + n_lines], x[s0 : s0 + n_lines], t, ranges, start) for pm in paths]
+            errs.append([[abs(g / truth["G0"][i] - 1) * 100, abs(tt / truth["tau"][i] - 1) * 100] for g, tt in fits])
+        e = np.asarray(errs).mean(0)  # [3 fits, 2 parameters]
+        rows.append(e)
+        cells = " | ".join(f"{g:.1f} / {tt:.1f} %" for g, tt in e)
+        print(
+            f"| {seed} | {len(errs)} | {cells} | {(g1 / true_near[0] - 1) * 100:+.1f} / "
+            f"{(t1 / true_near[1] - 1) * 100:+.1f} % | {x_c * 1e3:.2f} mm |"
+        )
+    mean = np.mean(rows, 0)
+    print("| mean | | " + " | ".join(f"{g:.1f} / {tt:.1f} %" for g, tt in mean) + " | | |")
+    print(
+        f"\nOver {draws} draws the far windows' mean abs tau error is {mean[0, 1]:.1f} % by the map, "
+        f"{mean[1, 1]:.1f} % with the true path and {mean[2, 1]:.1f} % with the path from the maps' own "
+        "estimates.\n"
+    )
+
+
 def section_incoming(acq, media, vs) -> None:
     from scipy.optimize import minimize
 
@@ -1103,6 +1184,7 @@ def main() -> None:
         section_change_paired(acq, media, vs, args.draws)
     if "incoming" in args.sections:
         section_incoming(acq, media, vs)
+        section_path_noisy(acq, media, vs, args.draws)
     if "polish" in args.sections:
         section_polish(acq, media, vs, max(2, args.draws // 3))
     if "tracked" in args.sections:
