@@ -503,32 +503,41 @@ def _paired(a, b) -> tuple[float, float, float, float]:
     return float(a.mean()), float(b.mean()), float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
 
 
-def section_change_paired(acq, media, vs, draws: int, gate: float = GATES[1]) -> None:
-    print(f"\n## The change gate against the whole record, draw by draw (gate {gate:g}, {draws} noisy draws)\n")
+PAIRED_GATES = (1.0, 1.5, GATES[1])
+
+
+def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATES) -> None:
+    names = ", ".join(f"{g:g}" for g in gates[:-1]) + f" and {gates[-1]:g}"
+    print(f"\n## The change gate against the whole record, draw by draw (gates {names}, {draws} noisy draws)\n")
     print(
-        f"Each noisy draw mapped twice, with the whole record (the default) and with `MapOptions(change_gate="
-        f"{gate:g})`; the difference of each measure is taken draw by draw and its mean given with its standard "
-        "error (std of the differences over the square root of the draws), so the noise the two maps share "
+        "Each noisy draw mapped with the whole record (the default) and with `MapOptions(change_gate=G)` for each "
+        "G; the difference of each measure is taken draw by draw and its mean given with its standard "
+        "error (std of the differences over the square root of the draws), so the noise the maps share "
         "drops out. A measure of error (lower is better): the mean abs error of a region's valid windows "
         "(windows centred more than W from the interface), the 10-90 % edge width of the draw's G0 profile "
-        "(valid windows), the abs error of an inclusion's contrast (the definition above). Verdict: 'gains' "
-        "or 'loses' where the difference is beyond 2 standard errors, else 'within noise'.\n"
+        "(valid windows), the abs error of an inclusion's contrast (the definition above); the share of valid "
+        "windows (higher is better). Verdict: 'gains' or 'loses' where the difference is beyond 2 standard "
+        "errors, else 'within noise'.\n"
     )
-    print("| medium | measure | whole record | change gate | difference | verdict |\n|---|---|---|---|---|---|")
-    verdicts = []
+    head = " | ".join(f"gate {g:g} | difference | verdict" for g in gates)
+    print(f"| medium | measure | whole record | {head} |\n|---|---|---|" + "---|---|---|" * len(gates))
+    verdicts: dict[float, list] = {g: [] for g in gates}
+    trade: dict[str, list] = {}  # near tau error and edge width difference, gate by gate
     for name in media:
-        runs = {
-            label: _gate_maps(acq, vs[name], draws, mo)
-            for label, mo in (("whole", MapOptions()), ("change", MapOptions(change_gate=gate)))
-        }
-        rows = []
+        opts = [("whole", MapOptions())] + [(g, MapOptions(change_gate=g)) for g in gates]
+        runs = {label: _gate_maps(acq, vs[name], draws, mo) for label, mo in opts}
         if name == "uniform":
-            same = sum(
-                all(np.array_equal(a.params[n], b.params[n], equal_nan=True) for n in ("G0", "tau"))
-                for a, b in zip(runs["whole"][1:], runs["change"][1:])
-            )
-            print(f"| uniform | maps bit-identical | | | {same} of {draws} draws | - |")
+            same = [
+                sum(
+                    all(np.array_equal(a.params[n], b.params[n], equal_nan=True) for n in ("G0", "tau"))
+                    for a, b in zip(runs["whole"][1:], runs[g][1:])
+                )
+                for g in gates
+            ]
+            cells = " | ".join(f"| {k} of {draws} draws | -" for k in same)
+            print(f"| uniform | maps bit-identical | {cells} |")
             continue
+        rows = []  # (label, {run: [value per map]}, lower is better)
         if name == "two regions":
             for region, side in (("near", -1), ("far", +1)):
                 for j, n in enumerate(("G0", "tau")):
@@ -539,29 +548,55 @@ def section_change_paired(acq, media, vs, draws: int, gate: float = GATES[1]) ->
                         ]
                         for k, rs in runs.items()
                     }
-                    rows.append((f"{region} {n} error (%)", *_paired(vals["whole"], vals["change"])))
+                    rows.append((f"{region} {n} error (%)", vals, True))
             widths = {
                 k: [edge_width(m.x, np.where(m.valid, m.params["G0"], np.nan), 2000.0, 6000.0) * 1e3 for m in rs]
                 for k, rs in runs.items()
             }
-            rows.append(("edge width (mm)", *_paired(widths["whole"], widths["change"])))
+            rows.append(("edge width (mm)", widths, True))
         else:
             inside = media[name].regions[0]
             for n, true in (("G0", inside.G0 / BACKGROUND[0]), ("tau", inside.tau / BACKGROUND[1])):
                 errs = {
                     k: [abs(inclusion_contrast(m, m.params[n], m.window) - true) for m in rs] for k, rs in runs.items()
                 }
-                rows.append((f"{n} contrast error (true {true:.2f})", *_paired(errs["whole"], errs["change"])))
-        for label, a, b, d, se in rows:
-            verdict = "within noise" if abs(d) <= 2 * se else ("gains" if d < 0 else "loses")
-            verdicts.append((name, label, verdict))
-            print(f"| {name} | {label} | {a:.3f} | {b:.3f} | {d:+.3f} +- {se:.3f} | {verdict} |")
-    losses = [f"{name} {label}" for name, label, v in verdicts if v == "loses"]
-    gains = [f"{name} {label}" for name, label, v in verdicts if v == "gains"]
+                rows.append((f"{n} contrast error (true {true:.2f})", errs, True))
+        rows.append(("valid windows (%)", {k: [m.valid.mean() * 100 for m in rs] for k, rs in runs.items()}, False))
+        for label, vals, lower in rows:
+            cells = []
+            a = None
+            for g in gates:
+                a, b, d, se = _paired(vals["whole"], vals[g])
+                better = d < 0 if lower else d > 0
+                verdict = "within noise" if abs(d) <= 2 * se else ("gains" if better else "loses")
+                verdicts[g].append((name, label, verdict))
+                if name == "two regions" and label in ("near tau error (%)", "edge width (mm)"):
+                    trade.setdefault(label, []).append(b if label.startswith("near") else d)
+                cells.append(f"{b:.3f} | {d:+.3f} +- {se:.3f} | {verdict}")
+            print(f"| {name} | {label} | {a:.3f} | " + " | ".join(cells) + " |")
+    print()
+    tau_e, edge_d = trade["near tau error (%)"], trade["edge width (mm)"]
+    order = np.argsort(gates)
+    closer = bool(np.all(np.diff(np.asarray(tau_e)[order]) > 0))
+    wider = bool(np.all(np.diff(np.asarray(edge_d)[order]) < 0))
+    at = " / ".join(f"{g:g}" for g in gates)
     print(
-        f"\nThe change gate gains on {len(gains)} measures ({'; '.join(gains) or 'none'}) and loses on "
-        f"{len(losses)} ({'; '.join(losses) or 'none'}).\n"
+        f"Near tau error {' / '.join(f'{e:.2f}' for e in tau_e)} % and edge width "
+        f"{' / '.join(f'{e:+.2f}' for e in edge_d)} mm against the whole record at gates {at}: "
+        + (
+            "the shorter the gate, the closer the windows before the interface and the wider the edge."
+            if closer and wider
+            else "the two do not both move with the gate."
+        )
+        + "\n"
     )
+    for g in gates:
+        losses = [f"{name} {label}" for name, label, v in verdicts[g] if v == "loses"]
+        gains = [f"{name} {label}" for name, label, v in verdicts[g] if v == "gains"]
+        print(
+            f"The change gate at {g:g} gains on {len(gains)} measures ({'; '.join(gains) or 'none'}) and loses on "
+            f"{len(losses)} ({'; '.join(losses) or 'none'}).\n"
+        )
 
 
 def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
