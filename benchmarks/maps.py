@@ -794,6 +794,20 @@ class _Layered:
         return {n: np.where(x < self.x_c, a, b) for n, a, b in zip(("G0", "tau"), self.near, self.far)}
 
 
+class _MapProfile:
+    """A map's own estimates as the medium along the line (for :func:`_layered_path_model`): the
+    valid windows centred before ``upto`` (m), each standing for the medium nearest its centre."""
+
+    def __init__(self, m, upto: float, density: float) -> None:
+        ok = m.valid & (m.x < upto)
+        self.xc, self.density = m.x[ok], density
+        self.g0, self.tau = m.params["G0"][ok], m.params["tau"][ok]
+
+    def profile(self, x: np.ndarray) -> dict:
+        j = np.argmin(np.abs(np.asarray(x, dtype=float)[:, None] - self.xc[None]), axis=1)
+        return {"G0": self.g0[j], "tau": self.tau[j]}
+
+
 def _map_path(m, window: float) -> tuple[tuple, float]:
     """The path a map gives a layered two-region medium: the near medium (median G0 and tau of its
     valid windows centred more than W before the true interface) and the interface (where its
@@ -842,20 +856,24 @@ def section_path_noisy(acq, media, vs, draws: int, near_gate: float = 1.0) -> No
         f"medium from a map with the change gate at {near_gate:g}, `MapOptions(change_gate={near_gate:g})`: "
         f"a gated window's record ends {near_gate:g} W / c after the wave's peak passes its far edge, and a "
         "reflection from an interface D beyond that edge comes back 2 D / c after it; and the interface where "
-        "that map's log G0 profile crosses the mid level). Mean abs errors over each draw's far windows.\n"
+        "that map's log G0 profile crosses the mid level), and through that map's own profile (`_MapProfile`: "
+        "each of its valid windows centred before the window's first line stands for the medium nearest its "
+        "centre; no interface is looked for). Mean abs errors over each draw's far windows; the noise-free "
+        "field's row is not in the mean.\n"
     )
     print(
         "| draw | far windows | G0 / tau error (map) | G0 / tau error (true path) | G0 / tau error (map's path) "
-        "| map's near medium: G0 / tau error | map's interface |"
+        "| G0 / tau error (map's profile) | map's near medium: G0 / tau error | map's interface |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     x, t = np.asarray(acq.x), np.asarray(acq.t)
     medium = media["two regions"]
     true_near = tuple(float(medium.profile(np.array([0.0]))[n][0]) for n in ("G0", "tau"))
     true_far = tuple(float(medium.profile(np.array([x.max()]))[n][0]) for n in ("G0", "tau"))
     rows = []
-    for seed in range(1000, 1000 + draws):
-        d = tpm.SWEData(noisy(vs["two regions"], seed), x, t)
+    for seed in [None, *range(1000, 1000 + draws)]:
+        v = vs["two regions"] if seed is None else noisy(vs["two regions"], seed)
+        d = tpm.SWEData(v, x, t)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             m = local_map(d)
@@ -872,21 +890,25 @@ def section_path_noisy(acq, media, vs, draws: int, near_gate: float = 1.0) -> No
             ranges = ((q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i]))
             start = np.log([m.params["G0"][i], m.params["tau"][i]])
             fits = [tuple(np.exp(start))]
-            fits += [_path_fit(pm, d.v[s0 : s0 + n_lines], x[s0 : s0 + n_lines], t, ranges, start) for pm in paths]
+            own = _MapProfile(gated, float(x[s0]), medium.density)
+            fits += [
+                _path_fit(pm, d.v[s0 : s0 + n_lines], x[s0 : s0 + n_lines], t, ranges, start) for pm in (*paths, own)
+            ]
             errs.append([[abs(g / truth["G0"][i] - 1) * 100, abs(tt / truth["tau"][i] - 1) * 100] for g, tt in fits])
-        e = np.asarray(errs).mean(0)  # [3 fits, 2 parameters]
-        rows.append(e)
+        e = np.asarray(errs).mean(0)  # [4 fits, 2 parameters]
+        if seed is not None:
+            rows.append(e)
         cells = " | ".join(f"{g:.1f} / {tt:.1f} %" for g, tt in e)
         print(
-            f"| {seed} | {len(errs)} | {cells} | {(g1 / true_near[0] - 1) * 100:+.1f} / "
+            f"| {seed or 'noise-free'} | {len(errs)} | {cells} | {(g1 / true_near[0] - 1) * 100:+.1f} / "
             f"{(t1 / true_near[1] - 1) * 100:+.1f} % | {x_c * 1e3:.2f} mm |"
         )
     mean = np.mean(rows, 0)
-    print("| mean | | " + " | ".join(f"{g:.1f} / {tt:.1f} %" for g, tt in mean) + " | | |")
+    print(f"| mean of the {draws} noisy draws | | " + " | ".join(f"{g:.1f} / {tt:.1f} %" for g, tt in mean) + " | | |")
     print(
         f"\nOver {draws} draws the far windows' mean abs tau error is {mean[0, 1]:.1f} % by the map, "
-        f"{mean[1, 1]:.1f} % with the true path and {mean[2, 1]:.1f} % with the path from the maps' own "
-        "estimates.\n"
+        f"{mean[1, 1]:.1f} % with the true path, {mean[2, 1]:.1f} % with the path from the maps' own "
+        f"estimates and {mean[3, 1]:.1f} % through the change-gated map's own profile.\n"
     )
 
 
