@@ -679,7 +679,6 @@ def _tau_doubled(loss, g0: float, tau: float) -> float:
 
 def _spectrum_table(rows: list) -> None:
     """The table of the windows in ``rows`` fitted by :func:`_spectrum_model` (noise-free)."""
-    from scipy.optimize import minimize
 
     from tpm_torch.objective import objective
 
@@ -704,14 +703,9 @@ def _spectrum_table(rows: list) -> None:
             q["tau"] = torch.tensor([math.exp(p[1])], dtype=torch.float64)
             return float(objective(meas, tpm.twin_peaks(tpm.simulate("kv", q, a)[0], a, fr, kr)))
 
-        def spectrum_loss(p, v_w=v_w, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, t=t):
-            vm = _spectrum_model(v_w, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
-            if not np.all(np.isfinite(vm)):
-                return 1e3
-            return float(objective(meas, tpm.twin_peaks(torch.from_numpy(np.ascontiguousarray(vm)), a, fr, kr)))
-
-        r = minimize(spectrum_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
-        (g_m, t_m), (g_s, t_s) = np.exp(start), np.exp(r.x)
+        model = lambda g0, tau, v_w=v_w, x_w=x_w, a=a, t=t: _spectrum_model(v_w, x_w, t, g0, tau, a.density)  # noqa: E731
+        spectrum_loss = _window_loss(model, a, fr, kr, meas)
+        (g_m, t_m), (g_s, t_s) = np.exp(start), _nelder_mead(spectrum_loss, start)
         rise_m, rise_s = _tau_doubled(map_loss, g_m, t_m), _tau_doubled(spectrum_loss, g_s, t_s)
         tau_err.setdefault(name, []).append((t_s / t_true - 1) * 100)
         rise_ratio.setdefault(name, []).append(rise_s / rise_m)
@@ -823,26 +817,39 @@ def _map_path(m, window: float) -> tuple[tuple, float]:
     return (g1, t1), float(x_c)
 
 
-def _path_fit(medium, v_w: np.ndarray, x_w: np.ndarray, t: np.ndarray, ranges: tuple, start: np.ndarray) -> tuple:
-    """(G0, tau) of one window fitted by :func:`_layered_path_model` through ``medium`` (Nelder-Mead
-    from ``start``, log parameters), with the map's ranges ``(f_range, k_range)`` and processing."""
-    from scipy.optimize import minimize
-
-    from tpm_torch.fitting import FitOptions
+def _window_loss(model, a, fr, kr, meas):
+    """Eq. 23 between the measured peaks ``meas`` and those of ``model(G0, tau)`` (v [nx, nt] on the
+    window's acquisition ``a`` and ranges), as a function of the log parameters (1e3 where the model
+    is not finite)."""
     from tpm_torch.objective import objective
 
-    a = FitOptions.build().replace(dk=50.0, n_starts=1).acquisition(tpm.SWEData(v_w, x_w, t))
-    fr, kr = ranges
-    meas = tpm.twin_peaks(torch.from_numpy(v_w), a, fr, kr)
-
-    def loss(p):
-        vm = _layered_path_model(medium, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
+    def loss(p) -> float:
+        vm = model(math.exp(p[0]), math.exp(p[1]))
         if not np.all(np.isfinite(vm)):
             return 1e3
         return float(objective(meas, tpm.twin_peaks(torch.from_numpy(np.ascontiguousarray(vm)), a, fr, kr)))
 
+    return loss
+
+
+def _nelder_mead(loss, start: np.ndarray) -> tuple:
+    """(G0, tau) where Nelder-Mead from the log parameters ``start`` ends on ``loss``."""
+    from scipy.optimize import minimize
+
     r = minimize(loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
     return tuple(np.exp(r.x))
+
+
+def _path_fit(medium, v_w: np.ndarray, x_w: np.ndarray, t: np.ndarray, ranges: tuple, start: np.ndarray) -> tuple:
+    """(G0, tau) of one window fitted by :func:`_layered_path_model` through ``medium`` (Nelder-Mead
+    from ``start``, log parameters), with the map's ranges ``(f_range, k_range)`` and processing."""
+    from tpm_torch.fitting import FitOptions
+
+    a = FitOptions.build().replace(dk=50.0, n_starts=1).acquisition(tpm.SWEData(v_w, x_w, t))
+    fr, kr = ranges
+    meas = tpm.twin_peaks(torch.from_numpy(v_w), a, fr, kr)
+    model = lambda g0, tau: _layered_path_model(medium, x_w, t, g0, tau, a.density)  # noqa: E731
+    return _nelder_mead(_window_loss(model, a, fr, kr, meas), start)
 
 
 def section_path_noisy(acq, media, vs, draws: int, near_gate: float = 1.0) -> None:
@@ -913,11 +920,9 @@ def section_path_noisy(acq, media, vs, draws: int, near_gate: float = 1.0) -> No
 
 
 def section_incoming(acq, media, vs) -> None:
-    from scipy.optimize import minimize
 
     from tpm_torch.fitting import FitOptions
     from tpm_torch.maps import window_starts
-    from tpm_torch.objective import objective
 
     print("\n## The incoming wave as the model's source (noise-free)\n")
     print(
@@ -980,12 +985,6 @@ def section_incoming(acq, media, vs) -> None:
             fr, kr = (q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i])
             meas = tpm.twin_peaks(torch.from_numpy(v_w), a, fr, kr)
 
-            def loss(p, r_w, v_w=v_w, a=a, fr=fr, kr=kr, meas=meas):
-                vm = _first_line_model(v_w, r_w, float(t[1] - t[0]), math.exp(p[0]), math.exp(p[1]), a.density)
-                if not np.all(np.isfinite(vm)):
-                    return 1e3
-                return float(objective(meas, tpm.twin_peaks(torch.from_numpy(vm), a, fr, kr)))
-
             start = np.log([m.params["G0"][i], m.params["tau"][i]])
             spectrum_rows.append(
                 (name, m.x[i] * 1e3, t, v_w, x_w, a, fr, kr, meas, start, truth["G0"][i], truth["tau"][i])
@@ -995,8 +994,10 @@ def section_incoming(acq, media, vs) -> None:
                 if fitted and np.allclose(r_w, x_w, rtol=1e-12, atol=0.0):
                     fitted.append(fitted[0])  # a uniform medium: R = x, the same fit
                     continue
-                r = minimize(loss, start, args=(r_w,), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
-                fitted.append(np.exp(r.x))
+                model = lambda g0, tau, r_w=r_w, v_w=v_w, a=a: _first_line_model(  # noqa: E731
+                    v_w, r_w, float(t[1] - t[0]), g0, tau, a.density
+                )
+                fitted.append(_nelder_mead(_window_loss(model, a, fr, kr, meas), start))
             (g_fl, t_fl), (g_r, t_r) = fitted
             if name == "uniform":
                 # R = x, no filter: the map's own model
@@ -1004,26 +1005,15 @@ def section_incoming(acq, media, vs) -> None:
             else:
                 r_w = _paraxial_distance(media[name], x_w)
 
-                def geometry_loss(p, x_w=x_w, r_w=r_w, a=a, fr=fr, kr=kr, meas=meas):
-                    vm = _geometry_model(x_w, r_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
-                    if not np.all(np.isfinite(vm)):
-                        return 1e3
-                    vm = torch.from_numpy(np.ascontiguousarray(vm))
-                    return float(objective(meas, tpm.twin_peaks(vm, a, fr, kr)))
-
-                r = minimize(geometry_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
-                path_fits = [tuple(np.exp(r.x))]
+                model = lambda g0, tau, x_w=x_w, r_w=r_w, a=a: _geometry_model(  # noqa: E731
+                    x_w, r_w, t, g0, tau, a.density
+                )
+                path_fits = [_nelder_mead(_window_loss(model, a, fr, kr, meas), start)]
                 for medium in paths:
-
-                    def path_loss(p, x_w=x_w, a=a, fr=fr, kr=kr, meas=meas, medium=medium):
-                        vm = _layered_path_model(medium, x_w, t, math.exp(p[0]), math.exp(p[1]), a.density)
-                        if not np.all(np.isfinite(vm)):
-                            return 1e3
-                        vm = torch.from_numpy(np.ascontiguousarray(vm))
-                        return float(objective(meas, tpm.twin_peaks(vm, a, fr, kr)))
-
-                    r = minimize(path_loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
-                    path_fits.append(tuple(np.exp(r.x)))
+                    model = lambda g0, tau, x_w=x_w, a=a, medium=medium: _layered_path_model(  # noqa: E731
+                        medium, x_w, t, g0, tau, a.density
+                    )
+                    path_fits.append(_nelder_mead(_window_loss(model, a, fr, kr, meas), start))
 
             def err(e: float, n: str, i: int = i, truth: dict = truth) -> float:
                 return (e / truth[n][i] - 1) * 100
