@@ -1070,6 +1070,7 @@ def section_speed(acq, vs, window: float, repeats: int = 5) -> None:
     print("| mode | windows | wall time (median / slowest) | CPU time | valid | largest difference |")
     print("|---|---|---|---|---|---|")
     maps = {}
+    medians = {}
     for label, kw, n in (
         ("prior only", dict(prior_only=True), repeats),
         ("refined", {}, repeats),
@@ -1094,6 +1095,7 @@ def section_speed(acq, vs, window: float, repeats: int = 5) -> None:
                     worst = max(worst, float(np.max(np.abs(a[ok] / b[ok] - 1))))
             same = int((m.valid == ref.valid).sum())
             diff = f"{worst:.1e} (validity the same in {same} of {m.valid.size})"
+        medians[label] = float(np.median(walls))
         wall = f"{np.median(walls):.2f} s / {max(walls):.2f} s" if n > 1 else f"{walls[0]:.2f} s"
         print(
             f"| {label} | {m.valid.size} | {wall} | {np.median(cpus):.1f} s | {m.valid.mean() * 100:.0f} % | {diff} |"
@@ -1110,7 +1112,9 @@ def section_speed(acq, vs, window: float, repeats: int = 5) -> None:
         ref.append(time.perf_counter() - t0)
     print(
         f"Reference workload in the same run (16 x 64 Kelvin-Voigt simulations on the benchmark grid, float64): "
-        f"{np.median(ref):.2f} s median of {repeats}.\n"
+        f"{np.median(ref):.2f} s median of {repeats}. The refined map takes {medians['refined'] / np.median(ref):.1f} "
+        "times the reference workload's time: on a machine where that workload takes 0.64 s, about "
+        f"{medians['refined'] / np.median(ref) * 0.64:.1f} s.\n"
     )
 
 
