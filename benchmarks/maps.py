@@ -628,22 +628,29 @@ def _outgoing_ratio(k: np.ndarray, r: np.ndarray) -> np.ndarray:
     return ratio
 
 
-def _geometry_model(x_w: np.ndarray, r_w: np.ndarray, t: np.ndarray, g0: float, tau: float, rho: float) -> np.ndarray:
-    """The map's push model with the wavefront of a source at the distances ``r_w`` instead of
-    ``x_w``: each line's spectrum times the ratio of the 2D outgoing waves at r_w and at x_w
-    (relative to the first line, :func:`_outgoing_ratio`), so its spectrum at the first line, which
-    the wave brings from the push, is the model's own; simulated on a record twice as long and cut."""
+def _long_record(lines: np.ndarray, t: np.ndarray, g0: float, tau: float, rho: float) -> np.ndarray:
+    """v [nx, 2 nt] of the map's push model (2D Kelvin-Voigt, G0 ``g0``, tau ``tau``) at the
+    distances ``lines`` on a record twice as long as ``t``, for the models below that filter it in
+    frequency and cut it back to ``t``, so the record's end falls where the data's does."""
     dt = float(t[1] - t[0])
     a = tpm.Acquisition(
-        x=tuple(x_w),
+        x=tuple(lines),
         t=tuple(t[0] + dt * np.arange(2 * t.size)),
         density=rho,
         max_wave_speed=max(5.0, 2 * math.sqrt(g0 / rho)),
     )
     p = {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
-    v = tpm.simulate("kv", p, a)[0].numpy()
+    return tpm.simulate("kv", p, a)[0].numpy()
+
+
+def _geometry_model(x_w: np.ndarray, r_w: np.ndarray, t: np.ndarray, g0: float, tau: float, rho: float) -> np.ndarray:
+    """The map's push model with the wavefront of a source at the distances ``r_w`` instead of
+    ``x_w``: each line's spectrum times the ratio of the 2D outgoing waves at r_w and at x_w
+    (relative to the first line, :func:`_outgoing_ratio`), so its spectrum at the first line, which
+    the wave brings from the push, is the model's own; simulated on a record twice as long and cut."""
+    v = _long_record(x_w, t, g0, tau, rho)
     n = 4 * t.size
-    k = _kv_wavenumber(2 * np.pi * np.fft.rfftfreq(n, dt), g0, tau, rho)
+    k = _kv_wavenumber(2 * np.pi * np.fft.rfftfreq(n, float(t[1] - t[0])), g0, tau, rho)
     geometry = _outgoing_ratio(k, r_w) / _outgoing_ratio(k, x_w)
     return np.fft.irfft(np.fft.rfft(v, n=n, axis=-1) * geometry, n=n, axis=-1)[:, : t.size]
 
@@ -657,15 +664,8 @@ def _spectrum_model(v_w: np.ndarray, x_w: np.ndarray, t: np.ndarray, g0: float, 
     """The map's push model with the data's spectrum in place of its own: every line's spectrum times
     the zero-phase gain that makes the model window's spectrum (:func:`_line_spectrum` of its record)
     that of the measured window ``v_w``; simulated on a record twice as long, gained, and cut."""
-    dt, nt = float(t[1] - t[0]), t.size
-    a = tpm.Acquisition(
-        x=tuple(x_w),
-        t=tuple(t[0] + dt * np.arange(2 * nt)),
-        density=rho,
-        max_wave_speed=max(5.0, 2 * math.sqrt(g0 / rho)),
-    )
-    p = {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
-    v = tpm.simulate("kv", p, a)[0].numpy()
+    nt = t.size
+    v = _long_record(x_w, t, g0, tau, rho)
     n = 4 * nt
     own = _line_spectrum(v[:, :nt], n)
     gain = _line_spectrum(v_w, n) / np.maximum(own, 1e-12 * own.max())
@@ -751,18 +751,10 @@ def _layered_path_model(
     gs, ts = prof["G0"][: s.size], prof["tau"][: s.size]
     c, cw = np.sqrt(gs / rho), math.sqrt(g0 / rho)
     r_c = float(np.sum(0.5 * (c[1:] + c[:-1]) * np.diff(s))) / cw
-    nt_long = 2 * t.size
-    a = tpm.Acquisition(
-        x=tuple(r_c + (x_w - x_c)),
-        t=tuple(t[0] + dt * np.arange(nt_long)),
-        density=rho,
-        max_wave_speed=max(5.0, 2 * cw),
-    )
-    p = {"G0": torch.tensor([g0], dtype=torch.float64), "tau": torch.tensor([tau], dtype=torch.float64)}
-    v = tpm.simulate("kv", p, a)[0].numpy()
+    v = _long_record(r_c + (x_w - x_c), t, g0, tau, rho)
     if not changed.size:
         return v[:, : t.size]
-    n = 2 * nt_long
+    n = 4 * t.size
     w = 2 * np.pi * np.fft.rfftfreq(n, dt)
     w[0] = w[1] * 1e-6
     k = w[:, None] * np.sqrt(rho / (gs[None] * (1 + 1j * w[:, None] * ts[None])))  # [nw, ns]
