@@ -1042,6 +1042,44 @@ def figure(acq, media, vs, path: str) -> None:
     plot_map(m, path, truth={"x": xs, **media["two regions"].profile(xs)})
 
 
+VOLUME_DEPTHS = (17e-3, 23e-3, 6)
+
+
+def volume_figure(acq, media, path: str) -> None:
+    """The 3x inclusion imaged as IQ (40 dB, depths 16-24 mm) and mapped from the IQ file by the CLI,
+    as a user would: ``tpm map iq.npz --iq --depths 0.017 0.023 6 --plot PATH``."""
+    import tempfile
+
+    from tpm_torch.cli import main as cli
+    from tpm_torch.heterogeneous import displacement_field
+    from tpm_torch.iqio import save_iq
+    from tpm_torch.iqsim import simulate_iq
+
+    medium = media["inclusion 3x"]
+    line: dict = {}
+
+    def field(x, t, depths):
+        if "u" not in line:
+            line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
+        return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
+
+    iq, _ = simulate_iq(
+        "kv",
+        {"G0": medium.G0, "tau": medium.tau},
+        acq.replace(push_sigma_z=None),
+        field=field,
+        depth=(16e-3, 24e-3),
+        snr_db=40.0,
+        seed=3000,
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        f = save_iq(f"{tmp}/iq.npz", iq)
+        a, b, n = VOLUME_DEPTHS
+        rc = cli(["map", str(f), "--iq", "--depths", str(a), str(b), str(n), "--plot", path, "--force", "--quiet"])
+    if rc != 0:
+        raise SystemExit(f"tpm map exited with {rc}")
+
+
 def section_speed(acq, vs, window: float, repeats: int = 5) -> None:
     print("\n## Speed: 520 windows (26 along x, 20 depth strips)\n")
     v = vs["two regions"]
@@ -1203,14 +1241,18 @@ def main() -> None:
         default=("media", "windows", "gate", "paired", "incoming", "polish", "tracked", "speed", "solver"),
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
+    ap.add_argument("--volume-figure", metavar="PNG", help="only write the volume figure of docs/maps.md (from IQ)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     from tpm_torch.maps import DEFAULT_WINDOW
 
     window = args.window or DEFAULT_WINDOW
-    if args.figure:
+    if args.figure or args.volume_figure:
         acq, media, vs, _ = fields(verbose=False)
-        figure(acq, media, vs, args.figure)
+        if args.figure:
+            figure(acq, media, vs, args.figure)
+        if args.volume_figure:
+            volume_figure(acq, media, args.volume_figure)
         return
     print("# Local viscoelastic maps\n")
     print(machine_line() + "\n")
