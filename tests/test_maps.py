@@ -97,12 +97,23 @@ def test_a_two_region_medium_reads_stiffer_beyond_the_interface():
     acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 73, 0.1e-3, 0.1e-3, 120)
     medium = Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3))
     v = simulate_medium(medium, acq)[0].numpy()
-    m = local_map(tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t)), window=5e-3)
+    d = tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+    m = local_map(d, window=5e-3)
     near, far = m.x < 6.5e-3, (m.x > 13e-3) & m.valid
     assert near.sum() == 2 and far.sum() >= 2
     np.testing.assert_allclose(m.params["G0"][near], 2000.0, rtol=0.05)
     np.testing.assert_allclose(m.params["tau"][near], 0.5e-3, rtol=0.1)
     assert np.median(m.params["G0"][far]) > 1.4 * np.median(m.params["G0"][near])
+    # the first window's record holds the interface's reflection: the default ends it before the
+    # reflection arrives and refits it, closer to the near medium than on the whole record
+    whole = local_map(d, window=5e-3, map_options=MapOptions(change_gate=0))
+    assert m.quality["gate"][0] > 0 and m.quality["t_end"][0] < acq.t[-1] - 1e-3
+    assert whole.quality["gate"].max() == 0
+    for name, truth in (("G0", 2000.0), ("tau", 0.5e-3)):
+        e_map, e_whole = abs(m.params[name][0] / truth - 1), abs(whole.params[name][0] / truth - 1)
+        assert e_map < 0.6 * e_whole, (name, e_map, e_whole)
+    gated = m.quality["gate"] > 0
+    np.testing.assert_array_equal(m.params["G0"][~gated], whole.params["G0"][~gated])  # the others as they were
 
 
 @pytest.mark.slow
@@ -526,6 +537,58 @@ def test_changes_ahead_reads_a_significant_change_of_the_prior_beyond_each_posit
     assert not changes_ahead(None, 1, 3, 0.25).any()
 
 
+def test_change_positions_find_where_the_prior_crosses_halfway_to_the_level_ahead():
+    from tpm_torch.maps import change_positions
+
+    centres = 5e-3 + 1.5e-3 * np.arange(6)
+    step = _prior([2000, 2000, 2000, 4000, 8000, 8000], [0.03] * 6, [True] * 6)
+    ahead = np.array([True, True, True, True, False, False])
+    got = change_positions(step, 1, 6, centres, ahead)
+    # halfway in log G0 from 2000 to 8000 is 4000, reached at the fourth centre (9.5 mm); from
+    # 4000, halfway to 8000 is sqrt(2) * 4000, 0.5 of the way from 9.5 mm to 11 mm
+    np.testing.assert_allclose(got[:3], 9.5e-3, rtol=1e-12)
+    np.testing.assert_allclose(got[3], 10.25e-3, rtol=1e-12)
+    assert np.isnan(got[4:]).all()
+    # a softer region ahead, read the same way; an invalid later position is skipped
+    soft = _prior([2000, 2000, 1000, 500, 500], [0.03] * 5, [True, True, False, True, True])
+    got = change_positions(soft, 1, 5, centres[:5], np.array([True, False, False, False, False]))
+    np.testing.assert_allclose(got[0], 6.5e-3 + 0.5 * 3e-3, rtol=1e-12)  # log 1000 halfway, 6.5 -> 9.5 mm
+    assert np.isnan(change_positions(None, 1, 3, centres[:3], np.ones(3, bool))).all()
+
+
+def test_reflection_gates_end_the_record_when_the_reflection_reaches_the_far_edge():
+    from tpm_torch.maps import reflection_gates
+
+    far = np.array([8e-3, 9.5e-3, 11e-3, 12.5e-3])
+    change = np.full(4, 12e-3)
+    # 2 D / W: D = 4, 2.5, 1 mm beyond the far edge (W 6 mm), and the change inside the last window
+    np.testing.assert_allclose(reflection_gates(change, far, 6e-3), [8 / 6, 5 / 6, 2 / 6, 0.0], rtol=1e-12)
+    # less the reflection's rise (0.5 W / c); a gate shorter than the rise would cut the incident
+    # pulse's trailing half (D = 1 mm at W = 4 mm); no rise measured (NaN): not gated
+    lead = np.array([0.5, 0.5, 0.5, 0.5])
+    np.testing.assert_allclose(reflection_gates(change, far, 4e-3, lead), [1.5, 0.75, 0.0, 0.0], rtol=1e-12)
+    lead[0] = np.nan
+    np.testing.assert_allclose(reflection_gates(change, far, 4e-3, lead), [0.0, 0.75, 0.0, 0.0], rtol=1e-12)
+    assert (reflection_gates(np.full(4, np.nan), far, 6e-3) == 0).all()
+
+
+def test_pulse_leads_measure_the_rise_of_a_gaussian_envelope():
+    from tpm_torch.maps import pulse_leads
+
+    # a 300 Hz carrier under a Gaussian envelope of std s travelling at 2 m/s: the envelope rises
+    # from half its peak to its peak in s sqrt(2 ln 2); in W / c with c = 2 m/s and W = 6 mm
+    x = 2e-3 + 0.25e-3 * np.arange(41)
+    t = 1e-4 * np.arange(400)
+    s, c = 1.5e-3, 2.0
+    arrival = x[:, None] / c
+    v = np.exp(-0.5 * ((t[None] - arrival - 2e-3) / s) ** 2) * np.cos(2 * np.pi * 300 * (t[None] - arrival))
+    got = pulse_leads(v[None], x, t, [0, 8, 16], 25, 6e-3)
+    for g, s0 in zip(got, (0, 8, 16)):
+        x_far = x[s0 + 24]
+        c_eff = x_far / (x_far / c + 2e-3)  # the far edge's distance over its peak time
+        assert g == pytest.approx(s * np.sqrt(2 * np.log(2)) * c_eff / 6e-3, rel=0.08)
+
+
 def test_the_change_gate_cuts_the_records_before_a_change_and_keeps_a_uniform_medium(line):
     acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 73, 0.1e-3, 0.1e-3, 200)
     x, t = np.asarray(acq.x), np.asarray(acq.t)
@@ -541,7 +604,8 @@ def test_the_change_gate_cuts_the_records_before_a_change_and_keeps_a_uniform_me
     d = tpm.SWEData(v, x, t)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        whole, cut = local_map(d), local_map(d, map_options=MapOptions(change_gate=3.0))
+        whole = local_map(d, map_options=MapOptions(change_gate=0))
+        cut = local_map(d, map_options=MapOptions(change_gate=3.0))
     assert whole.quality["gate"].max() == 0.0 and whole.quality["t_end"][0] == pytest.approx(t[-1])
     assert cut.quality["gate"][0] == 3.0 and cut.quality["t_end"][0] < t[-1] - 2e-3
     assert (cut.quality["gate"][cut.x > 12e-3] == 0).all()
@@ -570,3 +634,10 @@ def test_cli_map_gate(line, tmp_path, capsys):
     assert "change_gate 3 has no effect on a prior-only map" in out.err
     assert main(["map", str(f), "--change-gate", "nan"]) == 2
     assert "change_gate must be a finite number of window widths >= 0; got nan" in capsys.readouterr().err
+    assert main(["map", str(f), "--json", "--change-gate", "reflection", "--prior-only"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["quality"]["gate"] == [0.0] * len(ends) and "change_gate" not in out.err
+    assert main(["map", str(f), "--change-gate", "mirror"]) == 2
+    assert "expected 'reflection' or a number of window widths; got 'mirror'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="change_gate must be 'reflection' or a finite number"):
+        MapOptions(change_gate="reflect")

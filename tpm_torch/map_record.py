@@ -1,7 +1,8 @@
 """Which part of the record each window position of a local map keeps: the record gate (the
 record up to a number of window widths over the wave's speed after its peak passes the window's far
-edge) and the positions with a change of the medium ahead of them (:func:`tpm_torch.maps.local_map`
-gates those with ``MapOptions.change_gate``)."""
+edge), the positions with a change of the medium ahead of them and where that change lies
+(:func:`tpm_torch.maps.local_map` gates those with ``MapOptions.change_gate``: by default up to
+the time the change's reflection reaches the window)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,28 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["changes_ahead", "record_ends"]
+__all__ = ["change_positions", "changes_ahead", "pulse_leads", "record_ends", "reflection_gates"]
+
+
+def _envelope(v: np.ndarray) -> np.ndarray:
+    """The envelope [nx, nt] of v [nz, nx, nt]: |analytic signal| along t, summed over the strips."""
+    from scipy.signal import hilbert
+
+    env = np.zeros(v.shape[-2:])
+    for strip in v:  # one strip at a time: the analytic signal of a whole volume can be large
+        env += np.abs(hilbert(strip, axis=-1))
+    return env
+
+
+def _far_peak(peaks: np.ndarray, x: np.ndarray, s: int, n_lines: int) -> tuple[float, float]:
+    """(x_far, t_peak) of the window of ``n_lines`` from line ``s``: the robust (Theil-Sen) line through
+    its lines' peak times, read at its far edge."""
+    from scipy.stats import theilslopes
+
+    xs, ts = x[s : s + n_lines], peaks[s : s + n_lines]
+    slope, icpt, _, _ = theilslopes(ts, xs)
+    x_far = float(xs[-1])
+    return x_far, float(icpt + slope * x_far)
 
 
 def record_ends(
@@ -35,22 +57,13 @@ def record_ends(
         raise ValueError(f"gate gives {len(gates)} values for {len(starts)} window positions")
     if max(gates, default=0.0) <= 0:
         return [nt] * len(starts)
-    from scipy.signal import hilbert
-    from scipy.stats import theilslopes
-
-    env = np.zeros(v.shape[-2:])
-    for strip in v:  # one strip at a time: the analytic signal of a whole volume can be large
-        env += np.abs(hilbert(strip, axis=-1))
-    peaks = t[np.argmax(env, axis=-1)]  # [nx]
+    peaks = t[np.argmax(_envelope(v), axis=-1)]  # [nx]
     out = []
     for s, gate in zip(starts, gates):
         if gate <= 0:
             out.append(nt)
             continue
-        xs, ts = x[s : s + n_lines], peaks[s : s + n_lines]
-        slope, icpt, _, _ = theilslopes(ts, xs)
-        x_far = float(xs[-1])
-        t_peak = float(icpt + slope * x_far)
+        x_far, t_peak = _far_peak(peaks, x, s, n_lines)
         if not (t_peak > t[0] and x_far > 0 and np.isfinite(t_peak)):
             out.append(nt)
             continue
@@ -59,17 +72,34 @@ def record_ends(
     return out
 
 
-def changes_ahead(prior: dict | None, nz: int, nw: int, level: float) -> np.ndarray:
-    """Which window positions [nw] have a change of the medium ahead of them (further from the
-    push), read from the learned prior's estimates (:func:`tpm_torch.map_fit.prior_estimates`, one
-    per window, depth-major): at each position the median log G0 of its strips whose prior is
-    valid, with the std of log G0 (the prior's relative std, over the square root of those
-    strips); a position has a change ahead where a later position's value differs from its own by
-    more than log(1 + ``level``) and by more than 3 of their combined std. Positions without a
-    valid prior have none."""
-    out = np.zeros(nw, dtype=bool)
-    if prior is None:
-        return out
+def pulse_leads(
+    v: np.ndarray, x: np.ndarray, t: np.ndarray, starts: Sequence[int], n_lines: int, window: float
+) -> np.ndarray:
+    """How long the wave's envelope rises before its peak at each window position [nw], in W / c
+    (c = x_far / t_peak as in :func:`record_ends`): the median over the window's lines of the time
+    from the envelope's last half-peak level before its peak to the peak. A reflection's leading
+    half arrives that much before its peak. NaN where the wave peaks at the record's start."""
+    env = _envelope(v)
+    top = np.argmax(env, axis=-1)
+    peaks = t[top]
+    rise = np.full(x.size, np.nan)
+    for i, (e, j) in enumerate(zip(env, top)):
+        below = np.flatnonzero(e[:j] < 0.5 * e[j])
+        if below.size:
+            rise[i] = t[j] - t[below[-1]]
+    out = np.full(len(starts), np.nan)
+    for iw, s in enumerate(starts):
+        x_far, t_peak = _far_peak(peaks, x, s, n_lines)
+        r = rise[s : s + n_lines]
+        if t_peak > t[0] and x_far > 0 and np.isfinite(t_peak) and np.isfinite(r).any():
+            out[iw] = float(np.nanmedian(r)) * (x_far / t_peak) / window
+    return out
+
+
+def _prior_profile(prior: dict, nz: int, nw: int) -> tuple[np.ndarray, np.ndarray]:
+    """(log G0, its std) [nw] of a profile of estimates (:func:`changes_ahead`) at each window
+    position: the median log G0 of its strips whose estimate is valid, and the relative std (median
+    over those strips) over the square root of their number; NaN where no strip is valid."""
     valid = prior["valid"].reshape(nz, nw)
     g = prior["params"]["G0"].reshape(nz, nw)
     with np.errstate(divide="ignore", invalid="ignore"):  # a NaN or zero estimate is not valid below
@@ -80,6 +110,21 @@ def changes_ahead(prior: dict | None, nz: int, nw: int, level: float) -> np.ndar
         if ok.any():
             logs[iw] = np.median(np.log(g[ok, iw]))
             sds[iw] = np.median(rel[ok, iw]) / math.sqrt(int(ok.sum()))
+    return logs, sds
+
+
+def changes_ahead(prior: dict | None, nz: int, nw: int, level: float) -> np.ndarray:
+    """Which window positions [nw] have a change of the medium ahead of them (further from the
+    push), read from a profile of estimates: the learned prior's (:func:`tpm_torch.map_fit.prior_estimates`)
+    or a refined map's, one per window, depth-major (``params``, ``std`` and ``valid``): at each
+    position the median log G0 of its strips whose estimate is valid, with the std of log G0 (the
+    relative std, over the square root of those strips); a position has a change ahead where a
+    later position's value differs from its own by more than log(1 + ``level``) and by more than
+    3 of their combined std. Positions without a valid estimate have none."""
+    out = np.zeros(nw, dtype=bool)
+    if prior is None:
+        return out
+    logs, sds = _prior_profile(prior, nz, nw)
     for iw in range(nw):
         if not np.isfinite(logs[iw]):
             continue
@@ -88,3 +133,46 @@ def changes_ahead(prior: dict | None, nz: int, nw: int, level: float) -> np.ndar
         sd = np.hypot(sds[iw + 1 :][later], sds[iw])
         out[iw] = bool(np.any((diff > math.log1p(level)) & (diff > 3 * sd)))
     return out
+
+
+def change_positions(prior: dict | None, nz: int, nw: int, centres: np.ndarray, ahead: np.ndarray) -> np.ndarray:
+    """Where the change ahead of each position ``ahead`` [nw] (bool, :func:`changes_ahead`) lies, m
+    [nw] (NaN elsewhere): on the profile's log G0 (one value per position, as in
+    :func:`changes_ahead`; its window centres ``centres``, m), the first point beyond the position
+    where the profile crosses halfway from the position's own value to the later value that
+    differs most from it (linear between window centres)."""
+    out = np.full(nw, np.nan)
+    if prior is None or not np.any(ahead):
+        return out
+    logs, _ = _prior_profile(prior, nz, nw)
+    for iw in np.flatnonzero(ahead):
+        later = iw + 1 + np.flatnonzero(np.isfinite(logs[iw + 1 :]))
+        if not np.isfinite(logs[iw]) or later.size == 0:
+            continue
+        far = later[np.argmax(np.abs(logs[later] - logs[iw]))]
+        mid = 0.5 * (logs[iw] + logs[far])
+        prev = iw
+        for k in later[later <= far]:
+            if (logs[k] - mid) * (logs[prev] - mid) <= 0:  # the profile reaches halfway between prev and k
+                w = (mid - logs[prev]) / (logs[k] - logs[prev])
+                out[iw] = centres[prev] + w * (centres[k] - centres[prev])
+                break
+            prev = k
+    return out
+
+
+def reflection_gates(
+    change_x: np.ndarray, far_edges: np.ndarray, window: float, lead: np.ndarray | float = 0.0
+) -> np.ndarray:
+    """The gate [nw] (in window widths over the wave's speed, as :func:`record_ends` takes it) that
+    ends each position's record when the reflection from the change at ``change_x`` (m; NaN: none)
+    reaches its far edge ``far_edges`` (m). A reflection from a distance D beyond the far edge
+    peaks there 2 D / c after the incident peak, and its leading half arrives ``lead`` (W / c,
+    :func:`pulse_leads`: the pulse's rise) before that: a gate of 2 D / W - lead. The incident
+    pulse's trailing half lasts about as long as its rise, so a gate below ``lead`` would cut the
+    incident wave itself (the two overlap at the far edge: the change is too close, or inside the
+    window); such positions, and those without a measured rise (NaN), are not gated (0)."""
+    lead = np.broadcast_to(np.asarray(lead, dtype=float), np.shape(far_edges))
+    gate = 2.0 * (np.asarray(change_x, dtype=float) - np.asarray(far_edges, dtype=float)) / window - lead
+    keep = np.isfinite(gate) & np.isfinite(lead) & (gate > 0) & (gate >= lead)
+    return np.where(keep, gate, 0.0)

@@ -12,10 +12,15 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   reaches the far edge 2 D / c after the incident peak, so the gate drops the late part of the
   reflections from nearby interfaces. The simulated window has the same record, so a uniform
   medium's noise-free estimate does not move; the gate trades the tail's information for it
-  (``docs/benchmarks/maps.md`` measures both sides). With ``change_gate`` > 0 only the window
-  positions that have a change of the medium ahead of them, as the learned prior's G0 profile
-  shows it (:func:`changes_ahead`), are gated (by ``change_gate``): where the prior sees no
-  change, the map is the whole-record map.
+  (``docs/benchmarks/maps.md`` measures both sides). By default (``change_gate="reflection"``)
+  the refined map then reads its own G0 profile: where the medium changes ahead of a window
+  position (:func:`changes_ahead`, :func:`change_positions`), that change's reflection reaches
+  the window's far edge 2 D / c after the incident peak, its leading half earlier by the pulse's
+  rise (:func:`pulse_leads`); a position whose record holds it, with at least W / c after the
+  peak before it arrives, is gated there (:func:`reflection_gates`) and refitted. Where the map
+  shows no change, nothing is refitted and the map is the ``gate`` map bit for bit. A number
+  ``change_gate`` instead gates, before the fit, every position that the learned prior's G0
+  profile shows a change ahead of, by that many W / c.
 * **Spectrum.** Short windows are zero-padded along x to a wavenumber step of ``dk`` (rad/m)
   before the f-k transform, so their peaks are read on a fine grid whatever W is.
 * **Ranges.** From the window's own outward-wave spectrum: ``f_range`` is the band where the ridge
@@ -59,7 +64,7 @@ from .fitting import FitOptions
 from .fitting.problem import OUTWARD_MIN
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
-from .map_record import changes_ahead, record_ends
+from .map_record import change_positions, changes_ahead, pulse_leads, record_ends, reflection_gates
 from .map_uncertainty import edge_term, noise_floor
 from .peaks import fk_power, fk_spectrum, outward_fractions, refined_argmax
 from .rheology import get_model
@@ -71,8 +76,11 @@ __all__ = [
     "local_map",
     "noise_floor",
     "phase_velocity_map",
+    "pulse_leads",
+    "change_positions",
     "changes_ahead",
     "record_ends",
+    "reflection_gates",
     "window_starts",
     "window_ranges",
 ]
@@ -123,13 +131,21 @@ class MapOptions:
         from the push over the peak's time (:func:`record_ends`). The gate table of
         ``docs/benchmarks/maps.md`` gives what it gains beside an interface and what it costs in
         uniform media.
-    change_gate : float
-        The gate (in the units of ``gate``) of the window positions that have a change of the
-        medium ahead of them, from which reflections come back over them: where the learned
-        prior's G0 profile, beyond a position, differs from that position's by more than
-        ``change_level`` and by more than 3 of their combined std (:func:`changes_ahead`). 0:
-        ``gate`` everywhere. The other positions keep ``gate``; a prior-only map is not gated by it
-        (a warning says so).
+    change_gate : float or "reflection"
+        The gate of the window positions that have a change of the medium ahead of them, from
+        which reflections come back over them: where a G0 profile, beyond a position, differs from
+        that position's by more than ``change_level`` and by more than 3 of their combined std
+        (:func:`changes_ahead`). ``"reflection"`` (default): the profile is the refined map's own
+        (its verified fits, the median over the depth strips); the change lies where that profile
+        crosses halfway to the level ahead that differs most (:func:`change_positions`), D beyond
+        the window's far edge, and the position's record ends when the change's reflection
+        reaches that edge, 2 D / c after the incident peak less the pulse's rise
+        (:func:`pulse_leads`): a gate of 2 D / W less the rise, in W / c. Positions where that is
+        below 1 keep ``gate`` (:func:`reflection_gates`); the gated ones are fitted again on their
+        gated records. A number: that gate (in the units of ``gate``), before the fit, at every
+        position that the learned prior's profile shows a change ahead of. 0: ``gate``
+        everywhere. A prior-only map is not gated by it (a warning says so where a number is
+        given).
     change_level : float
         The relative change of the prior's G0 that counts as a change of the medium (0.25: 25 %).
     gtol : float
@@ -150,7 +166,7 @@ class MapOptions:
     speed_margin: float = 2.0
     gtol: float = 1e-4
     gate: float = 0.0
-    change_gate: float = 0.0
+    change_gate: float | str = "reflection"
     change_level: float = 0.25
 
     def __post_init__(self) -> None:
@@ -163,8 +179,14 @@ class MapOptions:
         positive(self.max_rel_std, "max_rel_std", "(a share of the estimate)", upper=100.0)
         positive(self.gtol, "gtol", "(a gradient of the squared objective)", upper=1.0)
         positive(self.change_level, "change_level", "(a relative change of G0)", upper=100.0)
+        if isinstance(self.change_gate, str) and self.change_gate != "reflection":
+            raise ValueError(
+                f"change_gate must be 'reflection' or a finite number of window widths >= 0; got {self.change_gate!r}"
+            )
         for name in ("noise_pool", "edge_span", "gate", "change_gate"):
             value = getattr(self, name)
+            if name == "change_gate" and value == "reflection":
+                continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
         m = self.speed_margin
@@ -376,34 +398,23 @@ def local_map(
     items = windows()
     reasons: list[list[str]] = [[] for _ in items]
     prior = prior_estimates(rheo.name, items, opts)
-    if mo.change_gate > 0 and mo.prior_only:
-        warnings.warn(
-            f"local map: change_gate {mo.change_gate:g} has no effect on a prior-only map (the prior's profile "
-            "that finds the changes is the map); gate applies to both",
-            stacklevel=2,
-        )
-    elif mo.change_gate > 0:
-        ahead = changes_ahead(prior, nz, nw, mo.change_level)
-        if ahead.any():
-            gates = np.where(ahead, mo.change_gate, gates)
-            ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, gates)
-            items = windows()
-    ranges: list[tuple | None] = [None] * (nz * nw)
-    if not mo.prior_only:
-        # one f-k transform per window position serves every depth strip; the ranges are read on
-        # half the fit's padding in k (a band's limits need no finer grid), at half the cost
-        for iw, s in enumerate(starts):
-            acq = opts.acquisition(items[iw], index=0).replace(dk=2 * mo.dk)
-            v_w = torch.from_numpy(np.ascontiguousarray(v_all[:, s : s + n_lines, : ends[iw]]))
-            got = _batch_ranges(v_w, acq, mo.level, min_k_span=2 * mo.dk)
-            for iz, (fr, kr, why) in enumerate(got):
-                i = iz * nw + iw
-                ranges[i] = (fr, kr) if why is None else None
-                if why is not None:
-                    reasons[i].append(why)
-        _check_outward(items, ranges, reasons, opts, nz, nw)
+    by_reflection = mo.change_gate == "reflection"
+    if not by_reflection and mo.change_gate > 0:
+        if mo.prior_only:
+            warnings.warn(
+                f"local map: change_gate {mo.change_gate:g} has no effect on a prior-only map (the prior's "
+                "profile that finds the changes is the map); gate applies to both",
+                stacklevel=2,
+            )
+        else:
+            ahead = changes_ahead(prior, nz, nw, mo.change_level)
+            if ahead.any():
+                gates = np.where(ahead, float(mo.change_gate), gates)
+                ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, gates)
+                items = windows()
 
     B = len(items)
+    ranges: list[tuple | None] = [None] * B
     est = {n: np.full(B, np.nan) for n in names}
     std = {n: np.full(B, np.nan) for n in names}
     objective = np.full(B, np.nan)
@@ -412,6 +423,52 @@ def local_map(
     floor = np.full(B, np.nan)
     xs = np.tile(centres, nz)
     zs = np.zeros(B) if depths is None else np.repeat(depths, nw)
+
+    def fit_positions(positions: Sequence[int], init: list[dict] | None) -> None:
+        """Ranges, direction check and the batched refinement of every strip at ``positions``."""
+        rows = [iz * nw + iw for iz in range(nz) for iw in positions]
+        for i in rows:
+            reasons[i], ranges[i], pooled[i] = [], None, False
+            objective[i] = cells[i] = math.nan
+            for n in names:
+                est[n][i] = std[n][i] = math.nan
+        # one f-k transform per window position serves every depth strip; the ranges are read on
+        # half the fit's padding in k (a band's limits need no finer grid), at half the cost
+        for iw in positions:
+            s = starts[iw]
+            acq = opts.acquisition(items[iw], index=0).replace(dk=2 * mo.dk)
+            v_w = torch.from_numpy(np.ascontiguousarray(v_all[:, s : s + n_lines, : ends[iw]]))
+            got = _batch_ranges(v_w, acq, mo.level, min_k_span=2 * mo.dk)
+            for iz, (fr, kr, why) in enumerate(got):
+                i = iz * nw + iw
+                ranges[i] = (fr, kr) if why is None else None
+                if why is not None:
+                    reasons[i].append(why)
+        _check_outward(items, ranges, reasons, opts, nz, nw, positions=None if len(positions) == nw else positions)
+        todo = [i for i in rows if ranges[i] is not None]
+        if not todo:
+            return
+        results = refine_windows(
+            [items[i] for i in todo],
+            [ranges[i] for i in todo],
+            [init[i] for i in todo] if init is not None else "grid",
+            rheo,
+            opts,
+            prior=prior,
+            margin=mo.speed_margin,
+        )
+        for i, r in zip(todo, results):
+            for n in names:
+                est[n][i], std[n][i] = r.params[n], r.std.get(n, math.nan)
+            objective[i] = r.fun
+            cells[i] = r.quality.get("independent_cells", math.nan)
+            if not r.success:
+                reasons[i].append(f"fit {r.status}")
+            elif r.quality.get("poor"):
+                reasons[i].append("poor fit: " + "; ".join(r.quality.get("notes", [])))
+            else:
+                pooled[i] = True
+
     if mo.prior_only:
         if prior is None:
             raise ValueError(f"no learned prior for model {rheo.name!r}: a prior-only map needs one")
@@ -423,33 +480,37 @@ def local_map(
         method = "prior"
     else:
         method = "refined"
-        todo = [i for i in range(B) if ranges[i] is not None]
-        starts_ = prior_starts(prior, names, nz, nw)
-        if todo:
-            results = refine_windows(
-                [items[i] for i in todo],
-                [ranges[i] for i in todo],
-                [starts_[i] for i in todo] if starts_ is not None else "grid",
-                rheo,
-                opts,
-                prior=prior,
-                margin=mo.speed_margin,
-            )
-            for i, r in zip(todo, results):
-                for n in names:
-                    est[n][i], std[n][i] = r.params[n], r.std.get(n, math.nan)
-                objective[i] = r.fun
-                cells[i] = r.quality.get("independent_cells", math.nan)
-                if not r.success:
-                    reasons[i].append(f"fit {r.status}")
-                elif r.quality.get("poor"):
-                    reasons[i].append("poor fit: " + "; ".join(r.quality.get("notes", [])))
-                else:
-                    pooled[i] = True
-            if opts.uncertainty == "curvature":
-                floor = noise_floor(objective, cells, len(names), pooled, x=xs, z=zs, radius=mo.noise_pool * mo.window)
-                for n in names:
-                    std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
+        fit_positions(range(nw), prior_starts(prior, names, nz, nw))
+        if by_reflection and "G0" in names:
+            # the map's own profile says where the medium changes ahead of each position; the
+            # positions whose record holds that change's reflection are gated before it and refitted
+            profile = {"params": {"G0": est["G0"]}, "std": {"G0": std["G0"]}, "valid": pooled}
+            ahead = changes_ahead(profile, nz, nw, mo.change_level)
+            if ahead.any():
+                far_edges = np.array([data.x[s + n_lines - 1] for s in starts])
+                lead = pulse_leads(v_all, data.x, data.t, starts, n_lines, mo.window)
+                at = change_positions(profile, nz, nw, centres, ahead)
+                timed = reflection_gates(at, far_edges, mo.window, lead)
+                changed = np.where(ahead & (timed > 0), timed, gates)
+                redo = [int(iw) for iw in np.flatnonzero(changed != gates)]
+                if redo:
+                    gates = changed
+                    ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, gates)
+                    items = windows()
+                    fallback = prior_starts(prior, names, nz, nw)
+                    init = [
+                        {n: float(est[n][i]) for n in names}
+                        if pooled[i]
+                        else (fallback[i] if fallback is not None else {n: float(est[n][i]) for n in names})
+                        for i in range(B)
+                    ]
+                    if fallback is None and not all(np.isfinite(list(d.values())).all() for d in init):
+                        init = None
+                    fit_positions(redo, init)
+        if opts.uncertainty == "curvature" and np.isfinite(objective).any():
+            floor = noise_floor(objective, cells, len(names), pooled, x=xs, z=zs, radius=mo.noise_pool * mo.window)
+            for n in names:
+                std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
     std_noise = std
     if method == "refined" and mo.edge_span > 0:
         span = mo.edge_span * mo.window
@@ -512,14 +573,21 @@ def local_map(
 
 
 def _check_outward(
-    items: list[SWEData], ranges: list, reasons: list[list[str]], opts: FitOptions, nz: int, nw: int
+    items: list[SWEData],
+    ranges: list,
+    reasons: list[list[str]],
+    opts: FitOptions,
+    nz: int,
+    nw: int,
+    positions: Sequence[int] | None = None,
 ) -> None:
     """Windows whose band carries more energy towards the push than away from it (an incoming wave,
     such as a reflection, dominates) are not fitted; where that holds for most windows the data
     are refused as mirrored (the fit's own guard, :data:`OUTWARD_MIN`). The depth strips of one
-    window position share one transform."""
+    window position share one transform. ``positions``: only those window positions (a refit of a
+    few; the mirrored-data guard then does not apply)."""
     checked, inward = 0, 0
-    for iw in range(nw):
+    for iw in range(nw) if positions is None else positions:
         rows = [iz * nw + iw for iz in range(nz) if ranges[iz * nw + iw] is not None]
         if not rows:
             continue
@@ -535,7 +603,7 @@ def _check_outward(
                     f"more energy towards the push than away in {r[0][0]:.0f}-{r[0][1]:.0f} Hz (outward share "
                     f"{share:.2f} < {OUTWARD_MIN}): an incoming wave dominates"
                 )
-    if checked and inward > checked / 2:
+    if positions is None and checked and inward > checked / 2:
         raise ValueError(
             f"{inward} of {checked} windows carry more spectral energy towards the push (-x) than away from it: "
             "data mirrored the wrong way, or x counted towards the push? Reverse v along x"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
@@ -68,11 +69,12 @@ def register(sub, common) -> None:
     )
     p.add_argument(
         "--change-gate",
-        type=float,
+        type=_change_gate,
         default=None,
-        metavar="W",
-        help="the gate (as --gate) of the window positions that the learned prior's G0 profile shows a change of "
-        "the medium ahead of (reflections come back from it; 0, the default: --gate everywhere)",
+        metavar="W|reflection",
+        help="the gate of the window positions that the learned prior's G0 profile shows a change of the medium "
+        "ahead of (reflections come back from it): 'reflection' (the default) ends each record when the "
+        "change's reflection reaches the window, a number gates them as --gate, 0: --gate everywhere",
     )
     _add_push(p, unknown=True)
     _add_data(p)
@@ -117,6 +119,16 @@ def _volume(args):
     z = [0.5 * (a + b) for a, b in strips]
     meta = dict(lines[0].meta, z=z)
     return SWEData(np.stack([d.v for d in lines]), lines[0].x, lines[0].t, meta), bmode
+
+
+def _change_gate(text: str) -> float | str:
+    """--change-gate: 'reflection' or a number (MapOptions checks its range)."""
+    if text.strip().lower() == "reflection":
+        return "reflection"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'reflection' or a number of window widths; got {text!r}") from None
 
 
 def cmd_map(args) -> int:
