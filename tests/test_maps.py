@@ -637,7 +637,9 @@ def test_cli_map_gate(line, tmp_path, capsys):
     assert main(["map", str(f), "--json", "--change-gate", "reflection", "--prior-only"]) == 0
     out = capsys.readouterr()
     assert json.loads(out.out)["quality"]["gate"] == [0.0] * len(ends) and "change_gate" not in out.err
-    assert main(["map", str(f), "--change-gate", "mirror"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["map", str(f), "--change-gate", "mirror"])
+    assert exc.value.code == 2
     assert "expected 'reflection' or a number of window widths; got 'mirror'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="change_gate must be 'reflection' or a finite number"):
         MapOptions(change_gate="reflect")
