@@ -36,15 +36,33 @@ def media() -> dict[str, Medium]:
     }
 
 
+def more_media() -> dict[str, Medium]:
+    """Media beyond the targets' (``--sections more``): other interfaces, contrasts and inclusions,
+    with the first change of the medium along the line (m) of each."""
+    return {
+        "2 -> 8 kPa at 14 mm": Medium.two_regions(14e-3, BACKGROUND, (8000.0, 0.3e-3)),
+        "4 -> 1.5 kPa at 12 mm": Medium.two_regions(12e-3, (4000.0, 0.3e-3), (1500.0, 0.8e-3)),
+        "2 -> 4 kPa at 16 mm": Medium.two_regions(16e-3, BACKGROUND, (4000.0, 0.5e-3)),
+        "3x inclusion r 2.5 mm at 12 mm": Medium.inclusion(12e-3, 2.5e-3, (6000.0, 0.3e-3), BACKGROUND),
+        "0.5x inclusion r 4 mm at 18 mm": Medium.inclusion(18e-3, 4e-3, (1000.0, 0.8e-3), BACKGROUND),
+    }
+
+
+#: where each of :func:`more_media` first changes along the line, m
+MORE_FIRST_CHANGE = (14e-3, 12e-3, 16e-3, 9.5e-3, 14e-3)
+
+
 def _key(acq: tpm.Acquisition, ms: dict[str, Medium]) -> str:
     text = json.dumps([acq.describe(), [repr(m) for m in ms.values()], tpm.__version__], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def fields(verbose: bool = True) -> tuple[tpm.Acquisition, dict[str, Medium], dict[str, np.ndarray], dict]:
+def fields(
+    verbose: bool = True, more: bool = False
+) -> tuple[tpm.Acquisition, dict[str, Medium], dict[str, np.ndarray], dict]:
     """(acquisition, media, noise-free v [nx, nt] per medium, solver facts), from the cache when it
-    holds this acquisition and these media."""
-    acq, ms = acquisition(), media()
+    holds this acquisition and these media (``more``: :func:`more_media` instead)."""
+    acq, ms = acquisition(), more_media() if more else media()
     path = CACHE / f"map_fields_{_key(acq, ms)}.npz"
     if path.exists():
         z = np.load(path, allow_pickle=False)

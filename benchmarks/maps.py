@@ -3,7 +3,8 @@
     python benchmarks/maps.py > docs/benchmarks/maps.md
     python benchmarks/maps.py --draws 2 --sections media    # a quick look
     python benchmarks/maps.py --sections tracked --tracked-draws 2   # the IQ section, fewer draws
-    python benchmarks/maps.py --sections paired     # the change gate against the whole record
+    python benchmarks/maps.py --sections paired     # the change gates against the whole record
+    python benchmarks/maps.py --sections more       # the reflection gate on more media
 
 Media (:mod:`benchmarks.map_media`, simulated by :mod:`tpm_torch.heterogeneous`): uniform 2 kPa /
 0.5 ms; two regions across a flat interface at x = 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms); a cylindrical
@@ -334,9 +335,10 @@ def section_tracked(acq, media, draws: int) -> None:
     print(
         "The media's displacement (`tpm_torch.heterogeneous.displacement_field`, a line push) imaged as IQ "
         "(`simulate_iq(field=...)`: 7.6 MHz, 60 % bandwidth, 8 um peak, depths 19-21 mm around a 20 mm focus, "
-        "echo SNR 40 dB), tracked with the default settings (`track`), mapped with the defaults (and the two "
-        f"regions also with the record gate at {GATES[1]:g}; both media with the change gate at {GATES[1]:g}, "
-        "`MapOptions.change_gate`). Same definitions as above.\n"
+        "echo SNR 40 dB), tracked with the default settings (`track`), mapped with the defaults (the reflection "
+        "gate, `MapOptions.change_gate='reflection'`), with the whole record (`change_gate=0`), with the change "
+        f"gate at {GATES[1]:g} and, for the two regions, with the record gate at {GATES[1]:g}. Same definitions "
+        "as above.\n"
     )
     print("| medium | valid | near G0 / tau error | far G0 / tau error | G0 contrast (true) |\n|---|---|---|---|---|")
     W = 6e-3
@@ -349,7 +351,7 @@ def section_tracked(acq, media, draws: int) -> None:
                 line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
             return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
 
-        maps, gated, changed = [], [], []
+        maps, whole, gated, changed = [], [], [], []
         for seed in range(draws):
             iq, _ = simulate_iq(
                 "kv",
@@ -364,12 +366,13 @@ def section_tracked(acq, media, draws: int) -> None:
                 warnings.simplefilter("ignore")
                 tracked = track(iq)
                 maps.append(local_map(tracked))
+                whole.append(local_map(tracked, map_options=MapOptions(change_gate=0)))
                 changed.append(local_map(tracked, map_options=MapOptions(change_gate=GATES[1])))
                 if name == "two regions":
-                    gated.append(local_map(tracked, map_options=MapOptions(gate=GATES[1])))
-        rows = [(name, maps), (f"{name}, change gate {GATES[1]:g}", changed)]
+                    gated.append(local_map(tracked, map_options=MapOptions(gate=GATES[1], change_gate=0)))
+        rows = [(name, maps), (f"{name}, whole record", whole), (f"{name}, change gate {GATES[1]:g}", changed)]
         if name == "two regions":
-            rows.insert(1, (f"{name}, gate {GATES[1]:g}", gated))
+            rows.insert(2, (f"{name}, gate {GATES[1]:g}", gated))
             for label, runs in rows:
                 valid = np.mean([m.valid.mean() for m in runs])
                 cells = []
@@ -414,7 +417,10 @@ def section_polish(acq, media, vs, draws: int) -> None:
 GATES = (0.0, 3.0, 4.0)
 #: the gate column's rows: every window gated by each of GATES, then the change gate (only the
 #: positions with a change ahead of them gated, at GATES[1])
-GATE_ROWS = tuple((f"{g:g}", MapOptions(gate=g)) for g in GATES) + (
+GATE_ROWS = (
+    ("0", MapOptions(change_gate=0)),
+    ("reflection (default)", MapOptions()),
+    *((f"{g:g}", MapOptions(gate=g, change_gate=0)) for g in GATES[1:]),
     (f"change, {GATES[1]:g}", MapOptions(change_gate=GATES[1])),
 )
 GATE_LINES = ((2000.0, 0.5e-3), (8000.0, 0.5e-3), (20000.0, 0.3e-3), (2000.0, 2e-3), (5000.0, 1e-3))
@@ -434,8 +440,10 @@ def _gated_share(runs) -> float:
 def section_gate(acq, media, vs, draws: int) -> None:
     print("\n## The record gate (`MapOptions.gate`)\n")
     print(
-        f"Each medium noise-free and {draws} noisy draws, mapped with the whole record (gate 0, the default) and "
-        "with each window's record ending gate W / c after the wave's peak passes its far edge; the 'change' "
+        f"Each medium noise-free and {draws} noisy draws, mapped with the whole record (gate 0, `change_gate=0`), "
+        "with the default (the reflection gate: the positions whose record holds the reflection of a change that "
+        "the refined map's profile shows ahead, gated where it arrives and refitted, `change_gate='reflection'`) "
+        "and with each window's record ending gate W / c after the wave's peak passes its far edge; the 'change' "
         f"rows gate (at {GATES[1]:g}) only the window positions that the learned prior's G0 profile shows a change "
         "of the medium ahead of (`MapOptions.change_gate`), the others keep the whole record. Two regions and "
         "inclusions: the definitions of the tables above (mean over the noisy draws; noise-free in brackets). "
@@ -503,28 +511,42 @@ def _paired(a, b) -> tuple[float, float, float, float]:
     return float(a.mean()), float(b.mean()), float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
 
 
-PAIRED_GATES = (1.0, 1.5, GATES[1])
+PAIRED_GATES = ("reflection", 1.5, GATES[1])
+
+
+def _gate_name(g) -> str:
+    """A column's name in the draw-by-draw table."""
+    return "reflection gate (default)" if g == "reflection" else f"change gate {g:g}"
+
+
+def _window_errors(m, truth: dict, sel: np.ndarray, n: str) -> float:
+    """Mean abs error (%) of parameter ``n`` over the valid windows ``sel`` (NaN where none)."""
+    ok = sel & m.valid
+    return float(np.abs(m.params[n][ok] / truth[n][ok] - 1).mean() * 100) if ok.any() else math.nan
 
 
 def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATES) -> None:
-    names = ", ".join(f"{g:g}" for g in gates[:-1]) + f" and {gates[-1]:g}"
-    print(f"\n## The change gate against the whole record, draw by draw (gates {names}, {draws} noisy draws)\n")
+    print(f"\n## The change gates against the whole record, draw by draw ({draws} noisy draws)\n")
     print(
-        "Each noisy draw mapped with the whole record (the default) and with `MapOptions(change_gate=G)` for each "
-        "G; the difference of each measure is taken draw by draw and its mean given with its standard "
-        "error (std of the differences over the square root of the draws), so the noise the maps share "
-        "drops out. A measure of error (lower is better): the mean abs error of a region's valid windows "
-        "(windows centred more than W from the interface), the 10-90 % edge width of the draw's G0 profile "
-        "(valid windows), the abs error of an inclusion's contrast (the definition above); the share of valid "
-        "windows (higher is better). Verdict: 'gains' or 'loses' where the difference is beyond 2 standard "
-        "errors, else 'within noise'.\n"
+        "Each noisy draw mapped with the whole record (`MapOptions(change_gate=0)`), with the default reflection "
+        "gate (`change_gate='reflection'`: the refined map's G0 profile locates the change ahead of each window "
+        "position, and a position whose record holds that change's reflection, after the incident pulse's "
+        "trailing half, is gated where the reflection arrives and refitted) and with the prior-based change gate "
+        "at fixed gates (`change_gate=G`); the difference of each measure is taken draw by draw and its mean "
+        "given with its standard error (std of the differences over the square root of the draws), so the noise "
+        "the maps share drops out. A measure of error (lower is better): the mean abs error of a region's valid "
+        "windows (windows centred more than W from the interface), the 10-90 % edge width of the draw's G0 "
+        "profile (valid windows), the abs error of an inclusion's contrast (the definition above), the mean abs "
+        "error of the valid background windows the contrast divides by (centre more than R + W/2 from the "
+        "inclusion's) and of the windows it divides (centre within 1.5 mm of the inclusion's); the share of "
+        "valid windows (higher is better). Verdict: 'gains' or 'loses' where the difference is beyond 2 "
+        "standard errors, else 'within noise'.\n"
     )
-    head = " | ".join(f"gate {g:g} | difference | verdict" for g in gates)
+    head = " | ".join(f"{_gate_name(g)} | difference | verdict" for g in gates)
     print(f"| medium | measure | whole record | {head} |\n|---|---|---|" + "---|---|---|" * len(gates))
-    verdicts: dict[float, list] = {g: [] for g in gates}
-    trade: dict[str, list] = {}  # near tau error and edge width difference, gate by gate
+    verdicts: dict = {g: [] for g in gates}
     for name in media:
-        opts = [("whole", MapOptions())] + [(g, MapOptions(change_gate=g)) for g in gates]
+        opts = [("whole", MapOptions(change_gate=0))] + [(g, MapOptions(change_gate=g)) for g in gates]
         runs = {label: _gate_maps(acq, vs[name], draws, mo) for label, mo in opts}
         if name == "uniform":
             same = [
@@ -538,14 +560,12 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
             print(f"| uniform | maps bit-identical | {cells} |")
             continue
         rows = []  # (label, {run: [value per map]}, lower is better)
+        medium = media[name]
         if name == "two regions":
             for region, side in (("near", -1), ("far", +1)):
                 for j, n in enumerate(("G0", "tau")):
                     vals = {
-                        k: [
-                            region_errors(m, media[name].profile(m.x), side * (m.x - INTERFACE) > m.window)[j]
-                            for m in rs
-                        ]
+                        k: [region_errors(m, medium.profile(m.x), side * (m.x - INTERFACE) > m.window)[j] for m in rs]
                         for k, rs in runs.items()
                     }
                     rows.append((f"{region} {n} error (%)", vals, True))
@@ -555,12 +575,21 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
             }
             rows.append(("edge width (mm)", widths, True))
         else:
-            inside = media[name].regions[0]
+            inside = medium.regions[0]
             for n, true in (("G0", inside.G0 / BACKGROUND[0]), ("tau", inside.tau / BACKGROUND[1])):
                 errs = {
                     k: [abs(inclusion_contrast(m, m.params[n], m.window) - true) for m in rs] for k, rs in runs.items()
                 }
                 rows.append((f"{n} contrast error (true {true:.2f})", errs, True))
+            for where, pick in (
+                ("background", lambda m: np.abs(m.x - CENTRE) > RADIUS + m.window / 2),
+                ("inside", lambda m: np.abs(m.x - CENTRE) <= 1.5e-3),
+            ):
+                for n in ("G0", "tau"):
+                    errs = {
+                        k: [_window_errors(m, medium.profile(m.x), pick(m), n) for m in rs] for k, rs in runs.items()
+                    }
+                    rows.append((f"{where} windows' {n} error (%)", errs, True))
         rows.append(("valid windows (%)", {k: [m.valid.mean() * 100 for m in rs] for k, rs in runs.items()}, False))
         for label, vals, lower in rows:
             cells = []
@@ -570,33 +599,68 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
                 better = d < 0 if lower else d > 0
                 verdict = "within noise" if abs(d) <= 2 * se else ("gains" if better else "loses")
                 verdicts[g].append((name, label, verdict))
-                if name == "two regions" and label in ("near tau error (%)", "edge width (mm)"):
-                    trade.setdefault(label, []).append(b if label.startswith("near") else d)
                 cells.append(f"{b:.3f} | {d:+.3f} +- {se:.3f} | {verdict}")
             print(f"| {name} | {label} | {a:.3f} | " + " | ".join(cells) + " |")
     print()
-    tau_e, edge_d = trade["near tau error (%)"], trade["edge width (mm)"]
-    order = np.argsort(gates)
-    closer = bool(np.all(np.diff(np.asarray(tau_e)[order]) > 0))
-    wider = bool(np.all(np.diff(np.asarray(edge_d)[order]) < 0))
-    at = " / ".join(f"{g:g}" for g in gates)
-    print(
-        f"Near tau error {' / '.join(f'{e:.2f}' for e in tau_e)} % and edge width "
-        f"{' / '.join(f'{e:+.2f}' for e in edge_d)} mm against the whole record at gates {at}: "
-        + (
-            "the shorter the gate, the closer the windows before the interface and the wider the edge."
-            if closer and wider
-            else "the two do not both move with the gate."
-        )
-        + "\n"
-    )
     for g in gates:
         losses = [f"{name} {label}" for name, label, v in verdicts[g] if v == "loses"]
         gains = [f"{name} {label}" for name, label, v in verdicts[g] if v == "gains"]
         print(
-            f"The change gate at {g:g} gains on {len(gains)} measures ({'; '.join(gains) or 'none'}) and loses on "
+            f"The {_gate_name(g)} gains on {len(gains)} measures ({'; '.join(gains) or 'none'}) and loses on "
             f"{len(losses)} ({'; '.join(losses) or 'none'}).\n"
         )
+
+
+def section_more(draws: int) -> None:
+    from map_media import MORE_FIRST_CHANGE, fields
+
+    acq, media, vs, _ = fields(verbose=False, more=True)
+    print(f"\n## The reflection gate on more media (noise-free and {draws} noisy draws)\n")
+    print(
+        "Media beyond the targets' (`benchmarks.map_media.more_media`, same lines, record and noise), mapped with "
+        "the whole record (`change_gate=0`) and with the default reflection gate, draw by draw as above. Near: "
+        "the valid windows centred more than W before the medium's first change along the line; all: every "
+        "valid window, against the medium at its centre. Gated: the window positions the default gated in the "
+        "noise-free map.\n"
+    )
+    print(
+        "| medium | gated (noise-free) | measure | whole record | reflection gate | difference | verdict | "
+        "noise-free: whole record | noise-free: reflection gate |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    tally = {"gains": 0, "loses": 0, "within noise": 0}
+    for (name, medium), first in zip(media.items(), MORE_FIRST_CHANGE):
+        opts = (("whole", MapOptions(change_gate=0)), ("r", MapOptions()))
+        runs = {k: _gate_maps(acq, vs[name], draws, mo) for k, mo in opts}
+        ref = runs["r"][0]
+        gated = ", ".join(f"{x * 1e3:.1f}" for x, g in zip(ref.x, ref.quality["gate"]) if g > 0) or "none"
+        for label, sel in (
+            ("near", lambda m, first=first: m.x < first - m.window),
+            ("all", lambda m: np.ones(m.x.size, bool)),
+        ):
+            for n in ("G0", "tau"):
+                vals = {k: [_window_errors(m, medium.profile(m.x), sel(m), n) for m in rs] for k, rs in runs.items()}
+                if not np.isfinite(vals["whole"]).any():
+                    continue
+                a, b, d, se = _paired(vals["whole"], vals["r"])
+                verdict = "within noise" if abs(d) <= 2 * se else ("gains" if d < 0 else "loses")
+                tally[verdict] += 1
+                print(
+                    f"| {name} | {gated} mm | {label} {n} error (%) | {a:.2f} | {b:.2f} | {d:+.2f} +- {se:.2f} | "
+                    f"{verdict} | {vals['whole'][0]:.2f} | {vals['r'][0]:.2f} |"
+                )
+        vals = {k: [m.valid.mean() * 100 for m in rs] for k, rs in runs.items()}
+        a, b, d, se = _paired(vals["whole"], vals["r"])
+        verdict = "within noise" if abs(d) <= 2 * se else ("gains" if d > 0 else "loses")
+        tally[verdict] += 1
+        print(
+            f"| {name} | {gated} mm | valid windows (%) | {a:.1f} | {b:.1f} | {d:+.1f} +- {se:.1f} | {verdict} | "
+            f"{vals['whole'][0]:.1f} | {vals['r'][0]:.1f} |"
+        )
+    print(
+        f"\nOver these media the reflection gate gains on {tally['gains']} measures, loses on {tally['loses']} and "
+        f"is within noise on {tally['within noise']}.\n"
+    )
 
 
 def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
@@ -1237,8 +1301,8 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         nargs="+",
-        choices=("media", "windows", "gate", "paired", "incoming", "polish", "tracked", "speed", "solver"),
-        default=("media", "windows", "gate", "paired", "incoming", "polish", "tracked", "speed", "solver"),
+        choices=("media", "windows", "gate", "paired", "more", "incoming", "polish", "tracked", "speed", "solver"),
+        default=("media", "windows", "gate", "paired", "more", "incoming", "polish", "tracked", "speed", "solver"),
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     ap.add_argument("--volume-figure", metavar="PNG", help="only write the volume figure of docs/maps.md (from IQ)")
@@ -1267,6 +1331,8 @@ def main() -> None:
         section_gate(acq, media, vs, args.draws)
     if "paired" in args.sections:
         section_change_paired(acq, media, vs, args.draws)
+    if "more" in args.sections:
+        section_more(args.draws)
     if "incoming" in args.sections:
         section_incoming(acq, media, vs)
         section_path_noisy(acq, media, vs, args.draws)
