@@ -2,8 +2,9 @@
 
 Each window of ``window`` (W, m) of consecutive lines, stepped by ``step`` along x (and, for a
 velocity volume v[nz, nx, nt], at every depth strip), is an acquisition of its own: it starts at its
-own distance from the push, keeps the whole record in time, and is processed like any acquisition
-(the measured and the simulated window alike). The model of each window is a uniform medium: the
+own distance from the push, keeps the whole record in time (or the part before a reflection
+comes back over it: below), and is processed like any acquisition (the measured and the simulated
+window alike). The model of each window is a uniform medium: the
 estimate is the medium that, uniform, would give that window's twin peaks.
 
 * **Record.** Each window keeps the whole record, or with ``gate`` > 0 the record up to
@@ -126,9 +127,10 @@ class MapOptions:
         limit for every window (also where ``FitOptions.max_wave_speed`` is set or no prior is
         valid).
     gate : float
-        0 (default): every window keeps the whole record. Otherwise each window position's record
-        ends ``gate`` W / c after the wave's peak passes its far edge, c = that edge's distance
-        from the push over the peak's time (:func:`record_ends`). The gate table of
+        0 (default): every window keeps the whole record (but for ``change_gate``). Otherwise
+        each window position's record ends ``gate`` W / c after the wave's peak passes its far
+        edge, c = that edge's distance from the push over the peak's time (:func:`record_ends`).
+        The gate table of
         ``docs/benchmarks/maps.md`` gives what it gains beside an interface and what it costs in
         uniform media.
     change_gate : float or "reflection"
