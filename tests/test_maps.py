@@ -556,6 +556,17 @@ def test_change_positions_find_where_the_prior_crosses_halfway_to_the_level_ahea
     assert np.isnan(change_positions(None, 1, 3, centres[:3], np.ones(3, bool))).all()
 
 
+def test_uniform_before_asks_for_a_uniform_medium_from_the_push_to_the_window():
+    from tpm_torch.maps import uniform_before
+
+    prof = _prior([2000, 2100, 1950, 4000, 8000, 2000], [0.03] * 6, [True] * 6)
+    # the reflection timing needs the speed from the push; past the first change it is not the window's
+    np.testing.assert_array_equal(uniform_before(prof, 1, 6, 0.25), [True, True, True, False, False, False])
+    skip = _prior([2000, 9000, 2100, 2050], [0.03] * 4, [True, False, True, False])
+    np.testing.assert_array_equal(uniform_before(skip, 1, 4, 0.25), [True, False, True, False])
+    assert not uniform_before(None, 1, 3, 0.25).any()
+
+
 def test_reflection_gates_end_the_record_when_the_reflection_reaches_the_far_edge():
     from tpm_torch.maps import reflection_gates
 

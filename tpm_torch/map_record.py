@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["change_positions", "changes_ahead", "pulse_leads", "record_ends", "reflection_gates"]
+__all__ = ["change_positions", "changes_ahead", "pulse_leads", "record_ends", "reflection_gates", "uniform_before"]
 
 
 def _envelope(v: np.ndarray) -> np.ndarray:
@@ -132,6 +132,23 @@ def changes_ahead(prior: dict | None, nz: int, nw: int, level: float) -> np.ndar
         diff = np.abs(logs[iw + 1 :][later] - logs[iw])
         sd = np.hypot(sds[iw + 1 :][later], sds[iw])
         out[iw] = bool(np.any((diff > math.log1p(level)) & (diff > 3 * sd)))
+    return out
+
+
+def uniform_before(profile: dict | None, nz: int, nw: int, level: float) -> np.ndarray:
+    """Which window positions [nw] sit in a medium that the profile (:func:`changes_ahead`) shows
+    uniform from the push to them: every earlier position with a valid estimate, and the position
+    itself, lies within log(1 + ``level``) of its log G0. Only there does the wave reach the window,
+    and a reflection come back to it, at the speed that the wave's arrival times give. False where
+    the position has no valid estimate."""
+    out = np.zeros(nw, dtype=bool)
+    if profile is None:
+        return out
+    logs, _ = _prior_profile(profile, nz, nw)
+    for iw in range(nw):
+        if np.isfinite(logs[iw]):
+            before = logs[: iw + 1][np.isfinite(logs[: iw + 1])]
+            out[iw] = bool(np.all(np.abs(before - logs[iw]) <= math.log1p(level)))
     return out
 
 

@@ -65,7 +65,14 @@ from .fitting import FitOptions
 from .fitting.problem import OUTWARD_MIN
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
-from .map_record import change_positions, changes_ahead, pulse_leads, record_ends, reflection_gates
+from .map_record import (
+    change_positions,
+    changes_ahead,
+    pulse_leads,
+    record_ends,
+    reflection_gates,
+    uniform_before,
+)
 from .map_uncertainty import edge_term, noise_floor
 from .peaks import fk_power, fk_spectrum, outward_fractions, refined_argmax
 from .rheology import get_model
@@ -82,6 +89,7 @@ __all__ = [
     "changes_ahead",
     "record_ends",
     "reflection_gates",
+    "uniform_before",
     "window_starts",
     "window_ranges",
 ]
@@ -488,6 +496,7 @@ def local_map(
             # positions whose record holds that change's reflection are gated before it and refitted
             profile = {"params": {"G0": est["G0"]}, "std": {"G0": std["G0"]}, "valid": pooled}
             ahead = changes_ahead(profile, nz, nw, mo.change_level)
+            ahead &= uniform_before(profile, nz, nw, mo.change_level)
             if ahead.any():
                 far_edges = np.array([data.x[s + n_lines - 1] for s in starts])
                 lead = pulse_leads(v_all, data.x, data.t, starts, n_lines, mo.window)
