@@ -15,7 +15,8 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   medium's noise-free estimate does not move; the gate trades the tail's information for it
   (``docs/benchmarks/maps.md`` measures both sides). By default (``change_gate="reflection"``)
   the refined map then reads its own G0 profile: where the medium changes ahead of a window
-  position (:func:`changes_ahead`, :func:`change_positions`), that change's reflection reaches
+  position that sits in a medium uniform from the push (:func:`changes_ahead`,
+  :func:`uniform_before`, :func:`change_positions`), that change's reflection reaches
   the window's far edge 2 D / c after the incident peak, its leading half earlier by the pulse's
   rise (:func:`pulse_leads`); a position whose record holds it, with at least W / c after the
   peak before it arrives, is gated there (:func:`reflection_gates`) and refitted. Where the map
@@ -146,18 +147,20 @@ class MapOptions:
         which reflections come back over them: where a G0 profile, beyond a position, differs from
         that position's by more than ``change_level`` and by more than 3 of their combined std
         (:func:`changes_ahead`). ``"reflection"`` (default): the profile is the refined map's own
-        (its verified fits, the median over the depth strips); the change lies where that profile
-        crosses halfway to the level ahead that differs most (:func:`change_positions`), D beyond
-        the window's far edge, and the position's record ends when the change's reflection
-        reaches that edge, 2 D / c after the incident peak less the pulse's rise
-        (:func:`pulse_leads`): a gate of 2 D / W less the rise, in W / c. Positions where that is
-        below 1 keep ``gate`` (:func:`reflection_gates`); the gated ones are fitted again on their
-        gated records. A number: that gate (in the units of ``gate``), before the fit, at every
-        position that the learned prior's profile shows a change ahead of. 0: ``gate``
-        everywhere. A prior-only map is not gated by it (a warning says so where a number is
-        given).
+        (its verified fits, the median over the depth strips), and only positions that it shows
+        in a medium uniform from the push to them are gated (:func:`uniform_before`). The change
+        lies where the profile crosses halfway to the level ahead that differs most
+        (:func:`change_positions`), D beyond the window's far edge; the record ends when the
+        change's reflection reaches that edge, 2 D / c after the incident peak less the pulse's
+        rise (:func:`pulse_leads`): a gate of 2 D / W less the rise, in W / c. Positions where
+        that is shorter than the rise (the reflection overlaps the incident wave) keep ``gate``
+        (:func:`reflection_gates`); the gated ones are fitted again on their gated records. A
+        number: that gate (in the units of ``gate``), before the fit, at every position that the
+        learned prior's profile shows a change ahead of. 0: ``gate`` everywhere. A prior-only map
+        is not gated by it (a warning says so where a number is given).
     change_level : float
-        The relative change of the prior's G0 that counts as a change of the medium (0.25: 25 %).
+        The relative change of G0 (the refined map's, or the prior's for a numeric
+        ``change_gate``) that counts as a change of the medium (0.25: 25 %).
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
         default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
