@@ -572,14 +572,16 @@ def test_reflection_gates_end_the_record_when_the_reflection_reaches_the_far_edg
 
     far = np.array([8e-3, 9.5e-3, 11e-3, 12.5e-3])
     change = np.full(4, 12e-3)
-    # 2 D / W: D = 4, 2.5, 1 mm beyond the far edge (W 6 mm), and the change inside the last window
-    np.testing.assert_allclose(reflection_gates(change, far, 6e-3), [8 / 6, 5 / 6, 2 / 6, 0.0], rtol=1e-12)
-    # less the reflection's rise (0.5 W / c); a gate shorter than the rise would cut the incident
-    # pulse's trailing half (D = 1 mm at W = 4 mm); no rise measured (NaN): not gated
-    lead = np.array([0.5, 0.5, 0.5, 0.5])
-    np.testing.assert_allclose(reflection_gates(change, far, 4e-3, lead), [1.5, 0.75, 0.0, 0.0], rtol=1e-12)
-    lead[0] = np.nan
-    np.testing.assert_allclose(reflection_gates(change, far, 4e-3, lead), [0.0, 0.75, 0.0, 0.0], rtol=1e-12)
+    # 2 D / W: D = 4, 2.5, 1 mm beyond the far edge (W 6 mm), and the change inside the last window;
+    # a gate under one window transit (W / c) is not set
+    np.testing.assert_allclose(reflection_gates(change, far, 6e-3), [8 / 6, 0.0, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(reflection_gates(change, far, 2e-3), [4.0, 2.5, 1.0, 0.0], rtol=1e-12)
+    # less the reflection's rise; nor under the rise itself, which the incident pulse's trailing
+    # half lasts; no rise measured (NaN): not gated
+    lead = np.array([1.2, 1.2, 0.5, 0.5])
+    np.testing.assert_allclose(reflection_gates(change, far, 2e-3, lead), [2.8, 1.3, 0.0, 0.0], rtol=1e-12)
+    lead = np.array([np.nan, 1.4, 0.5, 0.5])
+    np.testing.assert_allclose(reflection_gates(change, far, 2e-3, lead), [0.0, 0.0, 0.0, 0.0], atol=0)
     assert (reflection_gates(np.full(4, np.nan), far, 6e-3) == 0).all()
 
 

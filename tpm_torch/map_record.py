@@ -185,11 +185,13 @@ def reflection_gates(
     ends each position's record when the reflection from the change at ``change_x`` (m; NaN: none)
     reaches its far edge ``far_edges`` (m). A reflection from a distance D beyond the far edge
     peaks there 2 D / c after the incident peak, and its leading half arrives ``lead`` (W / c,
-    :func:`pulse_leads`: the pulse's rise) before that: a gate of 2 D / W - lead. The incident
-    pulse's trailing half lasts about as long as its rise, so a gate below ``lead`` would cut the
-    incident wave itself (the two overlap at the far edge: the change is too close, or inside the
-    window); such positions, and those without a measured rise (NaN), are not gated (0)."""
+    :func:`pulse_leads`: the pulse's rise) before that: a gate of 2 D / W - lead. A position is
+    gated only where that leaves, after the incident peak passes the far edge, at least the
+    incident pulse's trailing half (about as long as its rise) and at least the wave's own transit
+    across the window (1); elsewhere the reflection overlaps the incident wave (the change is too
+    close, or inside the window) and the position, like one without a measured rise (NaN), is not
+    gated (0)."""
     lead = np.broadcast_to(np.asarray(lead, dtype=float), np.shape(far_edges))
     gate = 2.0 * (np.asarray(change_x, dtype=float) - np.asarray(far_edges, dtype=float)) / window - lead
-    keep = np.isfinite(gate) & np.isfinite(lead) & (gate > 0) & (gate >= lead)
+    keep = np.isfinite(gate) & np.isfinite(lead) & (gate >= np.maximum(lead, 1.0))
     return np.where(keep, gate, 0.0)

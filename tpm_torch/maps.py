@@ -153,8 +153,9 @@ class MapOptions:
         (:func:`change_positions`), D beyond the window's far edge; the record ends when the
         change's reflection reaches that edge, 2 D / c after the incident peak less the pulse's
         rise (:func:`pulse_leads`): a gate of 2 D / W less the rise, in W / c. Positions where
-        that is shorter than the rise (the reflection overlaps the incident wave) keep ``gate``
-        (:func:`reflection_gates`); the gated ones are fitted again on their gated records. A
+        that is shorter than the rise or than 1 (the reflection overlaps the incident wave) keep
+        ``gate`` (:func:`reflection_gates`); the gated ones are fitted again on their gated
+        records. A
         number: that gate (in the units of ``gate``), before the fit, at every position that the
         learned prior's profile shows a change ahead of. 0: ``gate`` everywhere. A prior-only map
         is not gated by it (a warning says so where a number is given).
