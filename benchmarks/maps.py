@@ -545,6 +545,7 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
     head = " | ".join(f"{_gate_name(g)} | difference | verdict" for g in gates)
     print(f"| medium | measure | whole record | {head} |\n|---|---|---|" + "---|---|---|" * len(gates))
     verdicts: dict = {g: [] for g in gates}
+    contrast_parts: dict = {}
     for name in media:
         opts = [("whole", MapOptions(change_gate=0))] + [(g, MapOptions(change_gate=g)) for g in gates]
         runs = {label: _gate_maps(acq, vs[name], draws, mo) for label, mo in opts}
@@ -599,9 +600,29 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
                 better = d < 0 if lower else d > 0
                 verdict = "within noise" if abs(d) <= 2 * se else ("gains" if better else "loses")
                 verdicts[g].append((name, label, verdict))
+                if name != "two regions":
+                    unchanged = bool(np.array_equal(vals["whole"][1:], vals[g][1:], equal_nan=True))
+                    contrast_parts.setdefault((g, name), {})[label] = (verdict, unchanged)
                 cells.append(f"{b:.3f} | {d:+.3f} +- {se:.3f} | {verdict}")
             print(f"| {name} | {label} | {a:.3f} | " + " | ".join(cells) + " |")
     print()
+    # where a gate loses on a contrast: do the windows it divides lose, or only the ratio?
+    for (g, name), parts in contrast_parts.items():
+        lost = [lab for lab, (v, _) in parts.items() if "contrast" in lab and v == "loses"]
+        if not lost:
+            continue
+        inside_same = all(u for lab, (_, u) in parts.items() if lab.startswith("inside"))
+        background = [parts[lab][0] for lab in parts if lab.startswith("background")]
+        print(
+            f"The {_gate_name(g)} loses on the {name}'s {' and '.join(lab.split(' error')[0] for lab in lost)}: "
+            + ("its inside windows are the whole record's in every draw" if inside_same else "its inside windows move")
+            + f"; its background windows' G0 / tau errors: {' / '.join(background)}"
+            + (
+                ". The contrast's error grows because the background windows no longer err as the inside ones do.\n"
+                if inside_same and "loses" not in background and "gains" in background
+                else ".\n"
+            )
+        )
     for g in gates:
         losses = [f"{name} {label}" for name, label, v in verdicts[g] if v == "loses"]
         gains = [f"{name} {label}" for name, label, v in verdicts[g] if v == "gains"]
