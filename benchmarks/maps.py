@@ -326,9 +326,33 @@ def section_windows(acq, media, vs, draws: int) -> None:
         )
 
 
-def section_tracked(acq, media, draws: int) -> None:
+def _medium_iq(acq, medium, depth: tuple[float, float], seed: int, line: dict | None = None):
+    """Synthetic IQ (7.6 MHz, 40 dB echo SNR, 20 mm focus) of a medium's line-push displacement
+    (:func:`tpm_torch.heterogeneous.displacement_field`, the same at every depth); ``line`` keeps
+    the displacement between calls for one medium."""
     from tpm_torch.heterogeneous import displacement_field
     from tpm_torch.iqsim import simulate_iq
+
+    line = {} if line is None else line
+
+    def field(x, t, depths):
+        if "u" not in line:
+            line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
+        return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
+
+    iq, _ = simulate_iq(
+        "kv",
+        {"G0": medium.G0, "tau": medium.tau},
+        acq.replace(push_sigma_z=None),
+        field=field,
+        depth=depth,
+        snr_db=40.0,
+        seed=seed,
+    )
+    return iq
+
+
+def section_tracked(acq, media, draws: int) -> None:
     from tpm_torch.tracking import track
 
     print(f"\n## Tracked synthetic IQ at 40 dB ({draws} draw{'s' if draws != 1 else ''} of speckle and noise)\n")
@@ -344,24 +368,10 @@ def section_tracked(acq, media, draws: int) -> None:
     W = 6e-3
     for name in ("two regions", "inclusion 3x"):
         medium = media[name]
-        line: dict = {}
-
-        def field(x, t, depths, medium=medium, line=line):
-            if "u" not in line:
-                line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
-            return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
-
         maps, whole, gated, changed = [], [], [], []
+        line: dict = {}
         for seed in range(draws):
-            iq, _ = simulate_iq(
-                "kv",
-                {"G0": medium.G0, "tau": medium.tau},
-                acq.replace(push_sigma_z=None),
-                field=field,
-                depth=(19e-3, 21e-3),
-                snr_db=40.0,
-                seed=3000 + seed,
-            )
+            iq = _medium_iq(acq, medium, (19e-3, 21e-3), 3000 + seed, line)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 tracked = track(iq)
@@ -1136,27 +1146,9 @@ def volume_figure(acq, media, path: str) -> None:
     import tempfile
 
     from tpm_torch.cli import main as cli
-    from tpm_torch.heterogeneous import displacement_field
     from tpm_torch.iqio import save_iq
-    from tpm_torch.iqsim import simulate_iq
 
-    medium = media["inclusion 3x"]
-    line: dict = {}
-
-    def field(x, t, depths):
-        if "u" not in line:
-            line["u"] = displacement_field(medium, x, t, np.zeros(1))[:, 0]
-        return np.broadcast_to(line["u"][:, None, :], (t.size, depths.size, x.size)).copy()
-
-    iq, _ = simulate_iq(
-        "kv",
-        {"G0": medium.G0, "tau": medium.tau},
-        acq.replace(push_sigma_z=None),
-        field=field,
-        depth=(16e-3, 24e-3),
-        snr_db=40.0,
-        seed=3000,
-    )
+    iq = _medium_iq(acq, media["inclusion 3x"], (16e-3, 24e-3), 3000)
     with tempfile.TemporaryDirectory() as tmp:
         f = save_iq(f"{tmp}/iq.npz", iq)
         a, b, n = VOLUME_DEPTHS
