@@ -116,6 +116,18 @@ def test_a_two_region_medium_reads_stiffer_beyond_the_interface():
     np.testing.assert_array_equal(m.params["G0"][~gated], whole.params["G0"][~gated])  # the others as they were
 
 
+def test_cli_map_says_which_records_end_before_a_reflection(tmp_path, capsys):
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 73, 0.1e-3, 0.1e-3, 120)
+    v = simulate_medium(Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3)), acq)[0].numpy()
+    f = tmp_path / "v.npz"
+    tpm.save(f, tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t)))
+    assert main(["map", str(f), "--window", "0.005", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "records end before a reflection arrives (gate, W / c) at window centres 4.5 mm (" in out
+    assert main(["map", str(f), "--window", "0.005", "--quiet", "--change-gate", "0", "--gate", "3"]) == 0
+    assert "every record ends 3 W / c after the wave's peak passes the window's far edge" in capsys.readouterr().out
+
+
 @pytest.mark.slow
 def test_benchmark_two_region_medium_far_from_the_interface():
     # the benchmark's medium (2 -> 6 kPa at 12 mm, 20 ms), noise-free: windows more than W from

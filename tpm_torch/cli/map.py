@@ -188,6 +188,14 @@ def _table(result) -> str:
     names = list(result.params)
     w, s = result.window * 1e3, result.step * 1e3
     rows = [f"local {result.model} map ({result.method}), window {w:.3g} mm, step {s:.3g} mm"]
+    gate = np.asarray(result.quality.get("gate", []), dtype=float)
+    gate = gate if gate.ndim < 2 else gate[0]  # one gate per window position, shared by the strips
+    if gate.size and np.nanmax(gate) > 0:
+        if np.all(gate == gate[0]):
+            rows.append(f"every record ends {gate[0]:.3g} W / c after the wave's peak passes the window's far edge")
+        else:
+            where = ", ".join(f"{x * 1e3:.1f} mm ({g:.2f})" for x, g in zip(result.x, gate) if g > 0)
+            rows.append(f"records end before a reflection arrives (gate, W / c) at window centres {where}")
     if result.z is not None:
         v = np.asarray(result.valid)
         rows.append(f"{v.shape[0]} depth strips x {v.shape[1]} windows; {int(v.sum())} valid")
