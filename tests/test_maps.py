@@ -240,7 +240,7 @@ def test_windows_dominated_by_an_incoming_wave_are_flagged_and_mirrored_data_ref
     """A window whose band carries more energy towards the push than away is not fitted (its reason
     says why) instead of stopping the whole map; most windows so are mirrored data, refused."""
     from tpm_torch.fitting import FitOptions
-    from tpm_torch.maps import _check_outward
+    from tpm_torch.map_windows import check_outward
 
     n = 25
     out = tpm.SWEData(line.v[:n], line.x[:n], line.t)
@@ -250,7 +250,7 @@ def test_windows_dominated_by_an_incoming_wave_are_flagged_and_mirrored_data_ref
     opts = FitOptions(dk=50.0)
     items, ranges, reasons = [out, inward, out], [band, band, band], [[], [], []]
     # three depth strips of one window position: one transform for all of them
-    _check_outward(items, ranges, reasons, opts, nz=3, nw=1)
+    check_outward(items, ranges, reasons, opts, nz=3, nw=1)
     assert ranges[0] == band and ranges[2] == band and not reasons[0]
     assert ranges[1] is None and "incoming wave dominates" in reasons[1][0]
     share = float(reasons[1][0].split("outward share ")[1].split()[0])
@@ -265,7 +265,7 @@ def test_windows_dominated_by_an_incoming_wave_are_flagged_and_mirrored_data_ref
     np.testing.assert_allclose(outward_fractions(both, acq, bands).numpy(), alone, rtol=1e-12)
     assert alone[0] != alone[2]  # the bands differ, and so do the shares
     with pytest.raises(ValueError, match="2 of 3 windows .* mirrored"):
-        _check_outward([inward, inward, out], [band] * 3, [[], [], []], opts, nz=1, nw=3)
+        check_outward([inward, inward, out], [band] * 3, [[], [], []], opts, nz=1, nw=3)
     # the fit's own guard, and its switch for data known to travel outwards
     with pytest.raises(ValueError, match="towards the push"):
         tpm.fit(inward, f_range=band[0], k_range=band[1], dk=50.0)
