@@ -11,10 +11,18 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["change_positions", "changes_ahead", "pulse_leads", "record_ends", "reflection_gates", "uniform_before"]
+__all__ = [
+    "change_positions",
+    "changes_ahead",
+    "envelope",
+    "pulse_leads",
+    "record_ends",
+    "reflection_gates",
+    "uniform_before",
+]
 
 
-def _envelope(v: np.ndarray) -> np.ndarray:
+def envelope(v: np.ndarray) -> np.ndarray:
     """The envelope [nx, nt] of v [nz, nx, nt]: |analytic signal| along t, summed over the strips."""
     from scipy.signal import hilbert
 
@@ -43,6 +51,7 @@ def record_ends(
     n_lines: int,
     window: float,
     gate: float | Sequence[float],
+    env: np.ndarray | None = None,
 ) -> list[int]:
     """Samples of the record each window position keeps (:attr:`MapOptions.gate`) of v [nz, nx, nt]
     on lines x and times t (s from the push start): up to ``gate`` W / c after the wave's peak
@@ -50,14 +59,15 @@ def record_ends(
     The peak time of each line is the maximum of its envelope (analytic signal along t, summed
     over the strips); t_peak is the robust (Theil-Sen) line through the window's peak times, read
     at the far edge, so that a noisy line does not move the gate. The whole record where the gate
-    is 0 or the wave peaks at its start."""
+    is 0 or the wave peaks at its start. ``env``: that envelope [nx, nt], where the caller has it
+    (:func:`envelope`)."""
     nt = t.size
     gates = [float(gate)] * len(starts) if np.ndim(gate) == 0 else [float(g) for g in gate]
     if len(gates) != len(starts):
         raise ValueError(f"gate gives {len(gates)} values for {len(starts)} window positions")
     if max(gates, default=0.0) <= 0:
         return [nt] * len(starts)
-    peaks = t[np.argmax(_envelope(v), axis=-1)]  # [nx]
+    peaks = t[np.argmax(envelope(v) if env is None else env, axis=-1)]  # [nx]
     out = []
     for s, gate in zip(starts, gates):
         if gate <= 0:
@@ -73,13 +83,20 @@ def record_ends(
 
 
 def pulse_leads(
-    v: np.ndarray, x: np.ndarray, t: np.ndarray, starts: Sequence[int], n_lines: int, window: float
+    v: np.ndarray,
+    x: np.ndarray,
+    t: np.ndarray,
+    starts: Sequence[int],
+    n_lines: int,
+    window: float,
+    env: np.ndarray | None = None,
 ) -> np.ndarray:
     """How long the wave's envelope rises before its peak at each window position [nw], in W / c
     (c = x_far / t_peak as in :func:`record_ends`): the median over the window's lines of the time
     from the envelope's last half-peak level before its peak to the peak. A reflection's leading
-    half arrives that much before its peak. NaN where the wave peaks at the record's start."""
-    env = _envelope(v)
+    half arrives that much before its peak. NaN where the wave peaks at the record's start.
+    ``env``: the envelope of v (:func:`envelope`), where the caller has it."""
+    env = envelope(v) if env is None else env
     top = np.argmax(env, axis=-1)
     peaks = t[top]
     rise = np.full(x.size, np.nan)
@@ -96,7 +113,7 @@ def pulse_leads(
     return out
 
 
-def _prior_profile(prior: dict, nz: int, nw: int) -> tuple[np.ndarray, np.ndarray]:
+def _profile_logs(prior: dict, nz: int, nw: int) -> tuple[np.ndarray, np.ndarray]:
     """(log G0, its std) [nw] of a profile of estimates (:func:`changes_ahead`) at each window
     position: the median log G0 of its strips whose estimate is valid, and the relative std (median
     over those strips) over the square root of their number; NaN where no strip is valid."""
@@ -124,7 +141,7 @@ def changes_ahead(prior: dict | None, nz: int, nw: int, level: float) -> np.ndar
     out = np.zeros(nw, dtype=bool)
     if prior is None:
         return out
-    logs, sds = _prior_profile(prior, nz, nw)
+    logs, sds = _profile_logs(prior, nz, nw)
     for iw in range(nw):
         if not np.isfinite(logs[iw]):
             continue
@@ -144,7 +161,7 @@ def uniform_before(profile: dict | None, nz: int, nw: int, level: float) -> np.n
     out = np.zeros(nw, dtype=bool)
     if profile is None:
         return out
-    logs, _ = _prior_profile(profile, nz, nw)
+    logs, _ = _profile_logs(profile, nz, nw)
     for iw in range(nw):
         if np.isfinite(logs[iw]):
             before = logs[: iw + 1][np.isfinite(logs[: iw + 1])]
@@ -161,7 +178,7 @@ def change_positions(prior: dict | None, nz: int, nw: int, centres: np.ndarray, 
     out = np.full(nw, np.nan)
     if prior is None or not np.any(ahead):
         return out
-    logs, _ = _prior_profile(prior, nz, nw)
+    logs, _ = _profile_logs(prior, nz, nw)
     for iw in np.flatnonzero(ahead):
         later = iw + 1 + np.flatnonzero(np.isfinite(logs[iw + 1 :]))
         if not np.isfinite(logs[iw]) or later.size == 0:

@@ -68,6 +68,7 @@ from .map_fit import prior_estimates, prior_starts, refine_windows
 from .map_record import (
     change_positions,
     changes_ahead,
+    envelope,
     pulse_leads,
     record_ends,
     reflection_gates,
@@ -154,10 +155,9 @@ class MapOptions:
         rise (:func:`pulse_leads`): a gate of 2 D / W less the rise, in W / c. Positions where
         that is shorter than the rise or than 1 (the reflection overlaps the incident wave) keep
         ``gate`` (:func:`reflection_gates`); the gated ones are fitted again on their gated
-        records. A
-        number: that gate (in the units of ``gate``), before the fit, at every position that the
-        learned prior's profile shows a change ahead of. 0: ``gate`` everywhere. A prior-only map
-        is not gated by it (a warning says so where a number is given).
+        records. A number: that gate (in the units of ``gate``), before the fit, at every position
+        that the learned prior's profile shows a change ahead of. 0: ``gate`` everywhere. A
+        prior-only map is not gated by it (a warning says so where a number is given).
     change_level : float
         The relative change of G0 (the refined map's, or the prior's for a numeric
         ``change_gate``) that counts as a change of the medium (0.25: 25 %).
@@ -433,7 +433,8 @@ def local_map(
         method = "prior"
     else:
         method = "refined"
-        fit_positions(range(nw), prior_starts(prior, names, nz, nw))
+        first_starts = prior_starts(prior, names, nz, nw)
+        fit_positions(range(nw), first_starts)
         if by_reflection and "G0" in names:
             # the map's own profile says where the medium changes ahead of each position; the
             # positions whose record holds that change's reflection are gated before it and refitted
@@ -442,23 +443,24 @@ def local_map(
             ahead &= uniform_before(profile, nz, nw, mo.change_level)
             if ahead.any():
                 far_edges = np.array([data.x[s + n_lines - 1] for s in starts])
-                lead = pulse_leads(v_all, data.x, data.t, starts, n_lines, mo.window)
+                env = envelope(v_all)  # the pulses' rise and the gated records' ends read one envelope
+                lead = pulse_leads(v_all, data.x, data.t, starts, n_lines, mo.window, env=env)
                 at = change_positions(profile, nz, nw, centres, ahead)
                 timed = reflection_gates(at, far_edges, mo.window, lead)
                 changed = np.where(ahead & (timed > 0), timed, gates)
                 redo = [int(iw) for iw in np.flatnonzero(changed != gates)]
                 if redo:
                     gates = changed
-                    ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, gates)
+                    ends = record_ends(v_all, data.x, data.t, starts, n_lines, mo.window, gates, env=env)
                     items = windows()
-                    fallback = prior_starts(prior, names, nz, nw)
+                    # each refit starts from its first fit where that was verified, else as that fit did
                     init = [
                         {n: float(est[n][i]) for n in names}
                         if pooled[i]
-                        else (fallback[i] if fallback is not None else {n: float(est[n][i]) for n in names})
+                        else (first_starts[i] if first_starts is not None else {n: float(est[n][i]) for n in names})
                         for i in range(B)
                     ]
-                    if fallback is None and not all(np.isfinite(list(d.values())).all() for d in init):
+                    if first_starts is None and not all(np.isfinite(list(d.values())).all() for d in init):
                         init = None
                     fit_positions(redo, init)
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
