@@ -529,10 +529,12 @@ def _gate_name(g) -> str:
     return "reflection gate (default)" if g == "reflection" else f"change gate {g:g}"
 
 
-def _window_errors(m, truth: dict, sel: np.ndarray, n: str) -> float:
-    """Mean abs error (%) of parameter ``n`` over the valid windows ``sel`` (NaN where none)."""
-    ok = sel & m.valid
-    return float(np.abs(m.params[n][ok] / truth[n][ok] - 1).mean() * 100) if ok.any() else math.nan
+def _verdict(d: float, se: float, lower: bool = True) -> str:
+    """'gains' or 'loses' where a paired difference ``d`` lies beyond 2 standard errors (``lower``:
+    a lower value is better), else 'within noise'."""
+    if abs(d) <= 2 * se:
+        return "within noise"
+    return "gains" if (d < 0) == lower else "loses"
 
 
 def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATES) -> None:
@@ -596,9 +598,9 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
                 ("background", lambda m: np.abs(m.x - CENTRE) > RADIUS + m.window / 2),
                 ("inside", lambda m: np.abs(m.x - CENTRE) <= 1.5e-3),
             ):
-                for n in ("G0", "tau"):
+                for j, n in enumerate(("G0", "tau")):
                     errs = {
-                        k: [_window_errors(m, medium.profile(m.x), pick(m), n) for m in rs] for k, rs in runs.items()
+                        k: [region_errors(m, medium.profile(m.x), pick(m))[j] for m in rs] for k, rs in runs.items()
                     }
                     rows.append((f"{where} windows' {n} error (%)", errs, True))
         rows.append(("valid windows (%)", {k: [m.valid.mean() * 100 for m in rs] for k, rs in runs.items()}, False))
@@ -607,8 +609,7 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
             a = None
             for g in gates:
                 a, b, d, se = _paired(vals["whole"], vals[g])
-                better = d < 0 if lower else d > 0
-                verdict = "within noise" if abs(d) <= 2 * se else ("gains" if better else "loses")
+                verdict = _verdict(d, se, lower)
                 verdicts[g].append((name, label, verdict))
                 if name != "two regions":
                     unchanged = bool(np.array_equal(vals["whole"][1:], vals[g][1:], equal_nan=True))
@@ -669,12 +670,12 @@ def section_more(draws: int) -> None:
             ("near", lambda m, first=first: m.x < first - m.window),
             ("all", lambda m: np.ones(m.x.size, bool)),
         ):
-            for n in ("G0", "tau"):
-                vals = {k: [_window_errors(m, medium.profile(m.x), sel(m), n) for m in rs] for k, rs in runs.items()}
+            for j, n in enumerate(("G0", "tau")):
+                vals = {k: [region_errors(m, medium.profile(m.x), sel(m))[j] for m in rs] for k, rs in runs.items()}
                 if not np.isfinite(vals["whole"]).any():
                     continue
                 a, b, d, se = _paired(vals["whole"], vals["r"])
-                verdict = "within noise" if abs(d) <= 2 * se else ("gains" if d < 0 else "loses")
+                verdict = _verdict(d, se)
                 tally[verdict] += 1
                 print(
                     f"| {name} | {gated} mm | {label} {n} error (%) | {a:.2f} | {b:.2f} | {d:+.2f} +- {se:.2f} | "
@@ -682,7 +683,7 @@ def section_more(draws: int) -> None:
                 )
         vals = {k: [m.valid.mean() * 100 for m in rs] for k, rs in runs.items()}
         a, b, d, se = _paired(vals["whole"], vals["r"])
-        verdict = "within noise" if abs(d) <= 2 * se else ("gains" if d > 0 else "loses")
+        verdict = _verdict(d, se, lower=False)
         tally[verdict] += 1
         print(
             f"| {name} | {gated} mm | valid windows (%) | {a:.1f} | {b:.1f} | {d:+.1f} +- {se:.1f} | {verdict} | "
