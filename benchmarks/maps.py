@@ -644,7 +644,7 @@ def section_change_paired(acq, media, vs, draws: int, gates: tuple = PAIRED_GATE
 
 
 def section_more(draws: int) -> None:
-    from map_media import MORE_FIRST_CHANGE, fields
+    from map_media import MORE_FIRST_CHANGE
 
     acq, media, vs, _ = fields(verbose=False, more=True)
     print(f"\n## The reflection gate on more media (noise-free and {draws} noisy draws)\n")
