@@ -75,6 +75,7 @@ from .kelvin_voigt import (
     kv_modal_velocity,
     time_blocks,
 )
+from .layered import two_layer_velocity
 from .modal import ModalParts
 from .quadrature import MAX_MODAL_ELEMENTS, Quadrature, gl_nodes, radial_kernel, wavenumber_grid
 from .simulator import Simulator, get_simulator, simulate
@@ -94,6 +95,7 @@ __all__ = [
     "time_blocks",
     "Simulator",
     "simulate",
+    "two_layer_velocity",
     "get_simulator",
     "endpoint_weights",
     "kv_modal_blocks",
