@@ -71,6 +71,7 @@ def two_layer_velocity(
     interface: Tensor | float,
     acquisition: Acquisition,
     nodes: tuple[int, int] = LAYERED_NODES,
+    lines: Tensor | None = None,
 ) -> Tensor:
     """Particle velocity v [B, nx, nt] of the 2D line push in two half-spaces.
 
@@ -86,6 +87,8 @@ def two_layer_velocity(
         Lines, times, density and the push (``push_duration``, ``push_sigma``); a 2D push only.
     nodes : (int, int)
         Gauss-Legendre nodes of the propagating and the evanescent parts of the k_y integral.
+    lines : Tensor [B, nx], optional
+        Each row's own line positions, m, in place of ``acquisition.x`` (windows along one line).
 
     Returns
     -------
@@ -104,14 +107,15 @@ def two_layer_velocity(
     d = torch.as_tensor(interface, dtype=dtype).reshape(-1)
     if not bool(torch.isfinite(d).all()) or bool((d <= 0).any()):
         raise ValueError(f"interface must be a finite distance > 0 (m); got {d.tolist()}")
-    if min(acq.x) < PUSH_CLEARANCE * acq.push_sigma:
+    x = torch.as_tensor(np.asarray(acq.x), dtype=dtype)[None] if lines is None else lines.to(dtype)
+    if float(x.min()) < PUSH_CLEARANCE * acq.push_sigma:
         raise ValueError(
             f"two_layer_velocity needs lines beyond the push (x >= {PUSH_CLEARANCE:g} push_sigma = "
             f"{PUSH_CLEARANCE * acq.push_sigma * 1e3:g} mm, where each plane wave leaves the whole push); got x from "
-            f"{min(acq.x) * 1e3:g} mm"
+            f"{float(x.min()) * 1e3:g} mm"
         )
-    b = max([d.numel()] + [v.numel() for v in (*p_far.values(), *p_near.values())])
-    x = torch.as_tensor(np.asarray(acq.x), dtype=dtype)
+    b = max([d.numel(), x.shape[0]] + [v.numel() for v in (*p_far.values(), *p_near.values())])
+    x = x.expand(b, -1)
     t = np.asarray(acq.t)
     nt, dt = t.size, float(t[1] - t[0])
     n = next_fast_len(int(math.ceil(PERIOD_FACTOR * nt)))
@@ -145,8 +149,8 @@ def two_layer_velocity(
     trans = 2 * z1 / (z1 + z2)
     w = jac / kx1  # [B, nf, nq]
     dd = d_col[..., None].to(kx1.dtype)  # [B, 1, 1]
-    beyond = x[None, :] >= d_col  # [B, nx]
-    xs = x.to(kx1.dtype)[None, :, None, None]  # [1, nx, 1, 1]
+    beyond = x >= d_col  # [B, nx]
+    xs = x.to(kx1.dtype)[:, :, None, None]  # [B, nx, 1, 1]
     # far lines: T exp(-i kx1 d - i kx2 (x - d)); near lines: exp(-i kx1 x) + R exp(-i kx1 (2d - x))
     parts = []
     if bool(beyond.any()):
