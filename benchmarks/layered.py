@@ -10,7 +10,6 @@ The two-region medium of ``docs/benchmarks/maps.md`` (2 -> 6 kPa, 0.5 -> 0.3 ms 
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 import warnings
@@ -63,7 +62,8 @@ def section_solver(acq, v) -> None:
     far_only = tpm.simulate("kv", kv(*FAR), a)[0]
     print("\n## Against the FD solver's two-region field\n")
     print(
-        "Relative L2 of each model's field against the solver's (`tpm_torch.heterogeneous`), by side of the interface.\n"
+        "Relative L2 of each model's field against the solver's (`tpm_torch.heterogeneous`), "
+        "by side of the interface.\n"
     )
     print("| lines | two half-spaces | near medium alone (uniform) | far medium alone (uniform) |")
     print("|---|---|---|---|")
@@ -144,7 +144,8 @@ def section_far(acq, v) -> None:
     amp = mean["near tau +5 %"][1] / 5.0
     print(
         f"\nThrough the true path the far windows read G0 and tau within {mean['true path'][0]:.1f} / "
-        f"{mean['true path'][1]:.1f} % (mean abs; the map's uniform model: {mean['map'][0]:.1f} / {mean['map'][1]:.1f} %). "
+        f"{mean['true path'][1]:.1f} % (mean abs; the map's uniform model: {mean['map'][0]:.1f} / "
+        f"{mean['map'][1]:.1f} %). "
         f"A near tau 5 % off moves the far tau by {mean['near tau +5 %'][1]:.1f} % on average ({amp:.1f} times the "
         f"near error), a near G0 5 % off by {mean['near G0 +5 %'][1]:.1f} %, an interface 0.5 mm off by "
         f"{mean['interface +0.5 mm'][1]:.1f} %: the far windows' tau is only as good as the path's.\n"
