@@ -42,11 +42,13 @@ from ..rheology import RheologyModel, get_model
 __all__ = ["two_layer_velocity", "LAYERED_NODES"]
 
 #: Gauss-Legendre nodes of the propagating and the evanescent parts of the k_y integral
-LAYERED_NODES = (48, 32)
+LAYERED_NODES = (24, 16)
 #: decay exp(-EVANESCENT_DECAY) at the interface where the evanescent nodes end
 EVANESCENT_DECAY = 40.0
 #: lines from this many push_sigma on: there each plane wave has left the whole Gaussian push
 PUSH_CLEARANCE = 4.0
+#: the spectrum's bins above the last where its bound is this share of its peak are zero
+BAND_FLOOR = 1e-10
 #: wrap-around damping of the complex frequency grid over one period, and the period / record
 WRAP_DAMPING, PERIOD_FACTOR = 1e4, 2.0
 
@@ -56,6 +58,25 @@ def _as_batch(params: Mapping[str, Tensor | float], names: tuple[str, ...], dtyp
     if missing:
         raise KeyError(f"parameters {missing} missing; the model needs {list(names)}")
     return {n: torch.as_tensor(params[n], dtype=dtype).reshape(-1) for n in names}
+
+
+def _band(rheo, far: dict, near: dict, omega: Tensor, x: Tensor, d: Tensor, acq: Acquisition) -> int:
+    """The frequency bins that carry the field: up to the last one where a bound on every line's
+    spectrum (the push's spectrum, attenuated along the least damping path to the nearest line) is
+    above :data:`BAND_FLOOR` of its peak."""
+    with torch.no_grad():
+        rho = acq.density
+        near_m = rheo.complex_modulus(omega, {k: v.detach().reshape(-1, 1) for k, v in near.items()})
+        far_m = rheo.complex_modulus(omega, {k: v.detach().reshape(-1, 1) for k, v in far.items()})
+        im1 = (omega * torch.sqrt(rho / near_m)).imag  # <= 0: the decay per metre
+        im2 = (omega * torch.sqrt(rho / far_m)).imag
+        x0, dd = float(x.min()), float(d.min())
+        loss = im1 * min(x0, dd) + torch.maximum(im1, im2) * max(0.0, x0 - dd)
+        push = (1 - torch.exp(-1j * omega * acq.push_duration)).abs() / near_m.abs()
+        push = push * torch.exp(-(acq.push_sigma**2) * (rho * omega**2 / near_m).real / 2)
+        bound = (push * torch.exp(loss)).amax(0)
+        keep = torch.nonzero(bound >= BAND_FLOOR * bound.max()).flatten()
+    return int(keep.max()) + 1 if keep.numel() else omega.numel()
 
 
 def _kx(k2: Tensor, ky: Tensor) -> Tensor:
@@ -120,7 +141,8 @@ def two_layer_velocity(
     nt, dt = t.size, float(t[1] - t[0])
     n = next_fast_len(int(math.ceil(PERIOD_FACTOR * nt)))
     gamma = math.log(WRAP_DAMPING) / (n * dt)
-    omega = 2 * math.pi * torch.fft.rfftfreq(n, dt, dtype=dtype) - 1j * gamma  # [nf]
+    omega_all = 2 * math.pi * torch.fft.rfftfreq(n, dt, dtype=dtype) - 1j * gamma  # [n // 2 + 1]
+    omega = omega_all[: _band(rheo, p_far, p_near, omega_all, x, d, acq)]
     rho = acq.density
 
     def column(p: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -164,6 +186,6 @@ def two_layer_velocity(
     sigma, duration = acq.push_sigma, acq.push_duration
     source = (1 - torch.exp(-1j * omega * duration)) / g1 * sigma**2 * torch.exp(-(sigma**2) * k1sq / 2)
     spectrum = -1j * source[:, None, :] * integral * torch.exp(1j * omega * float(t[0]))
-    v = torch.fft.irfft(spectrum, n=n, dim=-1)[..., :nt]
+    v = torch.fft.irfft(spectrum, n=n, dim=-1)[..., :nt]  # the bins above the band are zero
     undamp = torch.exp(gamma * torch.as_tensor(t - t[0], dtype=dtype))
     return v * undamp / dt
