@@ -5,6 +5,7 @@
     python benchmarks/maps.py --sections tracked --tracked-draws 2   # the IQ section, fewer draws
     python benchmarks/maps.py --sections paired     # the change gates against the whole record
     python benchmarks/maps.py --sections more       # the reflection gate on more media
+    python benchmarks/maps.py --sections path       # the layered path against the uniform model
 
 Media (:mod:`benchmarks.map_media`, simulated by :mod:`tpm_torch.heterogeneous`): uniform 2 kPa /
 0.5 ms; two regions across a flat interface at x = 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms); a cylindrical
@@ -695,6 +696,128 @@ def section_more(draws: int) -> None:
     )
 
 
+def _timed_maps(acq, v: np.ndarray, draws: int, mo: MapOptions) -> tuple[list, float]:
+    """The maps of :func:`_gate_maps` and their mean wall time, s."""
+    t0 = time.perf_counter()
+    runs = _gate_maps(acq, v, draws, mo)
+    return runs, (time.perf_counter() - t0) / len(runs)
+
+
+def _beyond_3_std(runs, medium: Medium, sel) -> float:
+    """Share (%) of the noisy draws' valid windows x parameters at ``sel`` more than 3 reported std off."""
+    z = []
+    for m in runs[1:]:
+        truth = medium.profile(m.x)
+        ok = m.valid & sel(m)
+        for n in ("G0", "tau"):
+            z.extend(np.abs(m.params[n][ok] - truth[n][ok]) / m.std[n][ok])
+    return float(np.mean(np.asarray(z) > 3) * 100) if z else math.nan
+
+
+def section_path(draws: int) -> None:
+    from map_media import MORE_FIRST_CHANGE
+
+    print(f"\n## The layered path against the uniform model, draw by draw (noise-free and {draws} noisy draws)\n")
+    print(
+        "Each medium mapped with the defaults (every window uniform from the push) and with "
+        "`MapOptions(path='layered')` (the windows beyond a change refitted by two half-spaces, "
+        "`tpm_torch.map_path`), draw by draw as above (lower is better but for the valid share). The two regions' "
+        "and the inclusions' measures are those of the tables above; for the media of the previous section, near: "
+        "the valid windows centred more than W before the first change, beyond: those centred more than W beyond "
+        "it, all: every valid window. Beyond 3 std: the share of the valid windows x parameters (pooled over the "
+        "noisy draws) more than 3 reported std off the truth. Refitted: the window positions the noise-free map "
+        "refitted; time: the mean wall time of one map.\n"
+    )
+    print(
+        "| medium | refitted (noise-free) | measure | uniform | layered | difference | verdict | "
+        "noise-free: uniform | noise-free: layered |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    tally = {"gains": [], "loses": [], "within noise": []}
+    times = {"uniform": [], "layered": []}
+    main = fields(verbose=False)
+    more = fields(verbose=False, more=True)
+    cases = [(main[0], name, main[1][name], main[2][name], INTERFACE) for name in main[1]]
+    cases += [(more[0], n, more[1][n], more[2][n], first) for n, first in zip(more[1], MORE_FIRST_CHANGE)]
+    for acq, name, medium, v, first in cases:
+        runs, t_u = _timed_maps(acq, v, draws, MapOptions())
+        lay, t_l = _timed_maps(acq, v, draws, MapOptions(path="layered"))
+        times["uniform"].append(t_u)
+        times["layered"].append(t_l)
+        runs = {"u": runs, "l": lay}
+        refit = ", ".join(f"{x * 1e3:.1f}" for x, d in zip(lay[0].x, lay[0].quality["interface"]) if np.isfinite(d))
+        refit = (refit or "none") + (" mm" if refit else "")
+        rows = []
+        if name.startswith("inclusion"):
+            inside = medium.regions[0]
+            for n, true in (("G0", inside.G0 / BACKGROUND[0]), ("tau", inside.tau / BACKGROUND[1])):
+                rows.append(
+                    (
+                        f"{n} contrast error (true {true:.2f})",
+                        {
+                            k: [abs(inclusion_contrast(m, m.params[n], m.window) - true) for m in rs]
+                            for k, rs in runs.items()
+                        },
+                        True,
+                    )
+                )
+            sels = (
+                ("background", lambda m: np.abs(m.x - CENTRE) > RADIUS + m.window / 2),
+                ("inside", lambda m: np.abs(m.x - CENTRE) <= 1.5e-3),
+            )
+        else:
+            sels = (
+                ("near", lambda m, first=first: m.x < first - m.window),
+                ("beyond", lambda m, first=first: m.x > first + m.window),
+                ("all", lambda m: np.ones(m.x.size, bool)),
+            )
+        for where, sel in sels:
+            for j, n in enumerate(("G0", "tau")):
+                vals = {k: [region_errors(m, medium.profile(m.x), sel(m))[j] for m in rs] for k, rs in runs.items()}
+                if np.isfinite(vals["u"]).any() or np.isfinite(vals["l"]).any():
+                    rows.append((f"{where} {n} error (%)", vals, True))
+        if name == "two regions":
+            rows.append(
+                (
+                    "edge width (mm)",
+                    {
+                        k: [
+                            edge_width(m.x, np.where(m.valid, m.params["G0"], np.nan), 2000.0, 6000.0) * 1e3 for m in rs
+                        ]
+                        for k, rs in runs.items()
+                    },
+                    True,
+                )
+            )
+        rows.append(("valid windows (%)", {k: [m.valid.mean() * 100 for m in rs] for k, rs in runs.items()}, False))
+        for label, vals, lower in rows:
+            a, b, d, se = _paired(vals["u"], vals["l"])
+            if not (math.isfinite(d) and math.isfinite(se)):
+                continue
+            verdict = "same" if np.array_equal(vals["u"], vals["l"], equal_nan=True) else _verdict(d, se, lower)
+            if verdict != "same":
+                tally[verdict].append(f"{name} {label}")
+            print(
+                f"| {name} | {refit} | {label} | {a:.2f} | {b:.2f} | {d:+.2f} +- {se:.2f} | {verdict} | "
+                f"{vals['u'][0]:.2f} | {vals['l'][0]:.2f} |"
+            )
+        beyond = (
+            (lambda m: np.abs(m.x - CENTRE) <= RADIUS + m.window / 2)
+            if name.startswith("inclusion")
+            else (lambda m, first=first: m.x > first + m.window)
+        )
+        z_u, z_l = (_beyond_3_std(runs[k], medium, beyond) for k in ("u", "l"))
+        where = "near the inclusion" if name.startswith("inclusion") else "beyond"
+        print(f"| {name} | {refit} | beyond 3 std, {where} (%) | {z_u:.1f} | {z_l:.1f} | | | | |")
+    print(
+        f"\nThe layered path gains on {len(tally['gains'])} measures ({'; '.join(tally['gains']) or 'none'}), "
+        f"loses on {len(tally['loses'])} ({'; '.join(tally['loses']) or 'none'}) and is within noise on "
+        f"{len(tally['within noise'])}; where it refits nothing the maps are the same. One map takes "
+        f"{np.mean(times['uniform']):.1f} s with the uniform model and {np.mean(times['layered']):.1f} s with the "
+        f"layered path (mean over these media's maps; {np.max(times['layered']):.1f} s at most).\n"
+    )
+
+
 def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
     """The window's first line carried through a uniform Kelvin-Voigt medium to its other lines
     (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0), x_w the lines'
@@ -1315,8 +1438,32 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         nargs="+",
-        choices=("media", "windows", "gate", "paired", "more", "incoming", "polish", "tracked", "speed", "solver"),
-        default=("media", "windows", "gate", "paired", "more", "incoming", "polish", "tracked", "speed", "solver"),
+        choices=(
+            "media",
+            "windows",
+            "gate",
+            "paired",
+            "more",
+            "path",
+            "incoming",
+            "polish",
+            "tracked",
+            "speed",
+            "solver",
+        ),
+        default=(
+            "media",
+            "windows",
+            "gate",
+            "paired",
+            "more",
+            "path",
+            "incoming",
+            "polish",
+            "tracked",
+            "speed",
+            "solver",
+        ),
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     ap.add_argument("--volume-figure", metavar="PNG", help="only write the volume figure of docs/maps.md (from IQ)")
@@ -1347,6 +1494,8 @@ def main() -> None:
         section_change_paired(acq, media, vs, args.draws)
     if "more" in args.sections:
         section_more(args.draws)
+    if "path" in args.sections:
+        section_path(args.draws)
     if "incoming" in args.sections:
         section_incoming(acq, media, vs)
         section_path_noisy(acq, media, vs, args.draws)

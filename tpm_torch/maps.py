@@ -65,6 +65,7 @@ from .acquisition import Acquisition, positive
 from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
+from .map_path import layered_refit
 from .map_record import (
     change_positions,
     changes_ahead,
@@ -161,6 +162,18 @@ class MapOptions:
     change_level : float
         The relative change of G0 (the refined map's, or the prior's for a numeric
         ``change_gate``) that counts as a change of the medium (0.25: 25 %).
+    path : {"uniform", "layered"}
+        The model of the windows beyond a change. ``"uniform"`` (default): every window is an
+        acquisition in a medium uniform from the push. ``"layered"``: where the refined map shows
+        the medium uniform from the push up to a change (the positions :func:`uniform_before`
+        passes, with a change ahead, located by :func:`change_positions`), each depth strip's
+        windows entirely beyond that change are refitted by two half-spaces
+        (:func:`tpm_torch.map_path.layered_refit`): the near medium and the interface from the
+        windows before the change (their reflection modelled), then each far window's own medium,
+        its std taking in the path's. A refit is kept where it matches the window's peaks at least
+        as well as the uniform model (eq. 23) and the window lies before any second change. 2D
+        pushes only; ``quality["interface"]`` holds the interface of each refitted window (NaN
+        elsewhere).
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
         default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
@@ -181,6 +194,7 @@ class MapOptions:
     gate: float = 0.0
     change_gate: float | str = "reflection"
     change_level: float = 0.25
+    path: str = "uniform"
 
     def __post_init__(self) -> None:
         positive(self.window, "window", "m", upper=0.2)
@@ -202,6 +216,8 @@ class MapOptions:
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
+        if self.path not in ("uniform", "layered"):
+            raise ValueError(f"path must be 'uniform' or 'layered'; got {self.path!r}")
         m = self.speed_margin
         if not (isinstance(m, (int, float)) and math.isfinite(m) and (m == 0 or m >= 1)):
             raise ValueError(f"speed_margin must be 0 (the limit of the bounds) or a factor >= 1; got {m!r}")
@@ -422,6 +438,47 @@ def local_map(
             else:
                 pooled[i] = True
 
+    interface_used = np.full(B, np.nan)
+
+    def layered_positions(starts: np.ndarray, n_lines: int, ends: np.ndarray) -> None:
+        """The windows beyond the first change refitted by two half-spaces (``MapOptions.path``)."""
+        profile = {"params": {"G0": est["G0"]}, "std": {"G0": std["G0"]}, "valid": pooled}
+        ahead = changes_ahead(profile, nz, nw, mo.change_level) & uniform_before(profile, nz, nw, mo.change_level)
+        if not ahead.any():
+            return
+        near_pos = np.flatnonzero(ahead)
+        x_c = float(change_positions(profile, nz, nw, centres, ahead)[near_pos[-1]])
+        last = np.array([data.x[s + n_lines - 1] for s in starts])
+        first = np.array([data.x[s] for s in starts])
+        for iz in range(nz):
+            row = iz * nw
+            before = [iw for iw in near_pos if last[iw] < x_c and pooled[row + iw]]
+            beyond = [iw for iw in range(nw) if first[iw] >= x_c and np.isfinite(est[names[0]][row + iw])]
+            if not before or not beyond:
+                continue
+            got = layered_refit(
+                items[row : row + nw],
+                ranges[row : row + nw],
+                before,
+                beyond,
+                [{n: float(est[n][row + iw]) for n in names} for iw in range(nw)],
+                x_c,
+                mo.window,
+                rheo,
+                opts,
+                mo.change_level,
+            )
+            if got is None:
+                continue
+            for j, iw in enumerate(got["kept"]):
+                i = row + iw
+                if not got["objective"][j] <= objective[i]:
+                    continue  # two half-spaces match this window's peaks no better than a uniform medium
+                for n in names:
+                    est[n][i], std[n][i] = got["params"][n][j], got["std"][n][j]
+                objective[i], cells[i] = got["objective"][j], got["cells"][j]
+                interface_used[i] = got["interface"]
+
     if mo.prior_only:
         if prior is None:
             raise ValueError(f"no learned prior for model {rheo.name!r}: a prior-only map needs one")
@@ -463,8 +520,16 @@ def local_map(
                     if first_starts is None and not all(np.isfinite(list(d.values())).all() for d in init):
                         init = None
                     fit_positions(redo, init)
+        if mo.path == "layered" and "G0" in names and opts.push_length(0) is None:
+            layered_positions(starts, n_lines, ends)
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
-            floor = noise_floor(objective, cells, len(names), pooled, x=xs, z=zs, radius=mo.noise_pool * mo.window)
+            # windows pool the residual variance of the windows fitted by the same model
+            layered = np.isfinite(interface_used)
+            radius = mo.noise_pool * mo.window
+            floor = noise_floor(objective, cells, len(names), pooled & ~layered, x=xs, z=zs, radius=radius)
+            if layered.any():
+                own = noise_floor(objective, cells, len(names), pooled & layered, x=xs, z=zs, radius=radius)
+                floor = np.where(layered, own, floor)
             for n in names:
                 std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
     std_noise = std
@@ -502,6 +567,7 @@ def local_map(
         "n_lines": np.full(B, float(n_lines)),
         "t_end": np.tile([float(data.t[e - 1]) for e in ends], nz),
         "gate": np.tile(gates, nz),
+        "interface": interface_used,
     }
     prior_out = {}
     if prior is not None:

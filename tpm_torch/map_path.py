@@ -1,0 +1,271 @@
+"""The layered path of a map's far windows: refits beyond a change by two half-spaces.
+
+A window beyond a change of the medium sees a wave that crossed the change: its spectrum carries
+the near medium's delay and loss, which a uniform model from the push ascribes to the window's own
+medium. :func:`layered_refit` refits one depth strip's windows by
+:func:`tpm_torch.forward.layered.two_layer_velocity` in two stages:
+
+1. the near medium, shared by the windows that lie entirely before the change (their incident and
+   reflected waves modelled, the interface and the far medium held at the map's);
+2. each far window's own medium and the interface, shared by the strip's far windows, the near
+   medium held.
+
+The far windows' std takes in the interface's uncertainty (the joint covariance of stage 2) and
+the near medium's (stage 1's covariance carried through the far windows' sensitivity to it), since
+what a far window reads of tau moves about 3.6 times as much as the near medium's tau
+(``docs/benchmarks/layered.md``). A refitted window whose G0 departs from the median of the
+refitted windows before it by more than the map's change level lies beyond a second change, which
+two half-spaces do not hold: it and the windows after it keep their first fit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .forward.layered import two_layer_velocity
+from .io import SWEData
+from .objective import objective
+from .peaks import twin_peaks
+
+__all__ = ["layered_refit", "LBFGS_ITERATIONS"]
+
+#: L-BFGS iterations of each stage
+LBFGS_ITERATIONS = 40
+#: central-difference step of the std, in the log parameters and in the interface (m)
+H_LOG, H_INTERFACE = 1e-3, 1e-5
+F64 = torch.float64
+
+
+class _Window:
+    """One window: its data's peaks on its own acquisition and ranges."""
+
+    def __init__(self, item: SWEData, ranges: tuple, opts: Any, n_params: int) -> None:
+        fr, kr = ranges
+        self.acq = opts.processed(opts.acquisition(item), fr, kr, n_params)
+        self.ranges, self.nt = (fr, kr), item.t.size
+        self.x = torch.as_tensor(np.asarray(item.x), dtype=F64)
+        self.meas = twin_peaks(torch.as_tensor(np.asarray(item.v), dtype=F64), self.acq, fr, kr)
+        nfx, nft = self.acq.fft_shape
+        self.cells = float(self.meas.f.numel() * (self.acq.nt / nft) + self.meas.k.numel() * (self.acq.nx / nfx))
+
+    def residuals(self, v: Tensor) -> Tensor:
+        """Relative peak residuals [N] of the model record ``v``: their sum of squares is eq. 23 squared."""
+        sim = twin_peaks(v, self.acq, *self.ranges)
+        rk = (sim.k_of_f - self.meas.k_of_f) / self.meas.k_of_f.norm()
+        rf = (sim.f_of_k - self.meas.f_of_k) / self.meas.f_of_k.norm()
+        return torch.cat([rk, rf])
+
+    def loss(self, v: Tensor) -> Tensor:
+        return objective(self.meas, twin_peaks(v, self.acq, *self.ranges), squared=True).reshape(())
+
+
+class _Problem:
+    """The two-half-space records of a set of windows (one batched call on the longest record)."""
+
+    def __init__(self, rheo: Any, wins: list[_Window], acq_full: Any) -> None:
+        self.rheo, self.wins, self.acq = rheo, wins, acq_full
+        self.lines = torch.stack([w.x for w in wins])
+
+    def fields(self, far: dict, near: dict, d: Tensor) -> list[Tensor]:
+        b = len(self.wins)
+        far = {n: v.reshape(-1).expand(b) if v.numel() == 1 else v for n, v in far.items()}
+        v = two_layer_velocity(self.rheo, far, near, d.reshape(1).expand(b), self.acq, lines=self.lines)
+        return [v[j, :, : w.nt] for j, w in enumerate(self.wins)]
+
+    def losses(self, far: dict, near: dict, d: Tensor) -> Tensor:
+        return torch.stack([w.loss(f) for w, f in zip(self.wins, self.fields(far, near, d))])
+
+    def residuals(self, far: dict, near: dict, d: Tensor) -> list[Tensor]:
+        return [w.residuals(f) for w, f in zip(self.wins, self.fields(far, near, d))]
+
+
+def _minimise(loss, u0: Tensor) -> tuple[Tensor, float, float]:
+    """u at the end of L-BFGS from ``u0`` on ``loss`` (strong Wolfe), the loss there and at the start."""
+    u = u0.clone().requires_grad_(True)
+    with torch.no_grad():
+        start = float(loss(u))
+    opt = torch.optim.LBFGS([u], lr=1.0, max_iter=LBFGS_ITERATIONS, line_search_fn="strong_wolfe")
+
+    def closure() -> Tensor:
+        opt.zero_grad()
+        total = loss(u)
+        total.backward()
+        return total
+
+    if math.isfinite(start):
+        opt.step(closure)
+    with torch.no_grad():
+        end = float(loss(u))
+    return u.detach(), end, start
+
+
+def _log_step(rheo: Any, p: dict, name: str, h: float) -> dict:
+    """``p`` with parameter ``name`` moved by h in its log (or by h where it is not a log parameter)."""
+    out = dict(p)
+    out[name] = p[name] * math.exp(h) if rheo.parameter(name).log else p[name] + h
+    return out
+
+
+def layered_refit(
+    items: list[SWEData],
+    ranges: list[tuple | None],
+    near_positions: Sequence[int],
+    far_positions: Sequence[int],
+    init: list[dict[str, float]],
+    interface: float,
+    window: float,
+    rheo: Any,
+    opts: Any,
+    level: float,
+) -> dict[str, Any] | None:
+    """Refit one strip's windows ``far_positions`` by two half-spaces (module docstring).
+
+    ``items``, ``ranges`` and ``init`` (the first fit's estimates) are indexed by position;
+    ``interface`` (m) is the map's estimate of the change, and the fitted one stays within
+    ``window`` / 2 of it and before the first far window's first line.
+
+    Returns None where the refit cannot be done (no windows, a fit that does not lower its
+    objective, a non-finite field), else ``params`` and ``std`` (dicts of lists over ``kept``, the
+    positions refitted), ``objective`` (eq. 23), ``cells``, ``interface`` (m) and ``near``.
+    """
+    names, p = rheo.names, len(rheo.names)
+    near_rows = [q for q in near_positions if ranges[q] is not None]
+    far_rows = [q for q in far_positions if ranges[q] is not None]
+    if not near_rows or not far_rows:
+        return None
+    bounds = rheo.bounds(opts.bounds)
+    longest = max(near_rows + far_rows, key=lambda q: items[q].t.size)
+    acq_full = opts.acquisition(items[longest])
+    nears = _Problem(rheo, [_Window(items[q], ranges[q], opts, p) for q in near_rows], acq_full)
+    fars = _Problem(rheo, [_Window(items[q], ranges[q], opts, p) for q in far_rows], acq_full)
+    lo = interface - window / 2
+    hi = min(interface + window / 2, float(min(w.x[0] for w in fars.wins)))
+    if not hi > lo or not lo > 0:
+        return None
+
+    def tensor(values: dict[str, float]) -> dict[str, Tensor]:
+        return {n: torch.tensor([values[n]], dtype=F64) for n in names}
+
+    far_median = tensor({n: float(np.median([init[q][n] for q in far_rows])) for n in names})
+    near_start = tensor({n: float(np.median([init[q][n] for q in near_rows])) for n in names})
+
+    s0 = math.log((interface - lo) / (hi - interface)) if lo < interface < hi else 0.0
+
+    def place(s: Tensor) -> Tensor:
+        return lo + (hi - lo) * torch.sigmoid(s)
+
+    # stage 1: the near medium, shared by the windows before the change, and the interface (the
+    # reflection's delay in their records)
+    def near_loss(u: Tensor) -> Tensor:
+        return nears.losses(far_median, rheo.from_unconstrained(u[:p].reshape(1, p), bounds), place(u[p:])).sum()
+
+    u1 = torch.cat([rheo.to_unconstrained(near_start, bounds).reshape(-1), torch.tensor([s0], dtype=F64)])
+    u_near, end1, start1 = _minimise(near_loss, u1)
+    if not (math.isfinite(end1) and end1 <= start1):
+        return None
+    near = {n: v.detach() for n, v in rheo.from_unconstrained(u_near[:p].reshape(1, p), bounds).items()}
+    d = place(u_near[p:]).detach()
+
+    # stage 2: each far window's medium, the near medium and the interface held
+    nf = len(far_rows)
+
+    def far_loss(u: Tensor) -> Tensor:
+        return fars.losses(rheo.from_unconstrained(u.reshape(nf, p), bounds), near, d).sum()
+
+    u0 = rheo.to_unconstrained({n: torch.tensor([init[q][n] for q in far_rows], dtype=F64) for n in names}, bounds)
+    u_far, end2, start2 = _minimise(far_loss, u0.reshape(-1))
+    if not (math.isfinite(end2) and end2 <= start2):
+        return None
+    with torch.no_grad():
+        far = rheo.from_unconstrained(u_far.reshape(nf, p), bounds)
+        final = fars.losses(far, near, d)
+        std = _far_std(rheo, nears, fars, far, near, d, far_median)
+    values = {n: far[n].tolist() for n in names}
+    g = np.asarray(values[names[0]])
+    kept = nf
+    for j in range(1, nf):
+        if abs(g[j] / float(np.median(g[:j])) - 1) > level:
+            kept = j
+            break
+    return {
+        "params": {n: v[:kept] for n, v in values.items()},
+        "std": {n: v[:kept] for n, v in std.items()},
+        "objective": np.sqrt(final.numpy())[:kept].tolist(),
+        "cells": [w.cells for w in fars.wins[:kept]],
+        "kept": far_rows[:kept],
+        "interface": float(d),
+        "near": {n: float(v) for n, v in near.items()},
+    }
+
+
+def _far_std(rheo, nears: _Problem, fars: _Problem, far: dict, near: dict, d: Tensor, far_median: dict) -> dict:
+    """Per far window, the std of each parameter: the Gauss-Newton covariance of its residuals in
+    its log parameters (its residual variance per independent cell, as the fit's curvature std),
+    plus the path's covariance (stage 1's: the near medium and the interface, over the near
+    windows) carried through the window's sensitivity to the path."""
+    names, p = rheo.names, len(rheo.names)
+    base = fars.residuals(far, near, d)
+    path = _path_steps(rheo, near, d)
+    j_own = [
+        _diff(
+            fars.residuals(_log_step(rheo, far, n, H_LOG), near, d),
+            fars.residuals(_log_step(rheo, far, n, -H_LOG), near, d),
+            H_LOG,
+        )
+        for n in names
+    ]
+    j_path = [_diff(fars.residuals(far, *plus), fars.residuals(far, *minus), h) for plus, minus, h in path]
+    cov_path = _path_covariance(rheo, nears, near, d, far_median)
+    out: dict[str, list] = {n: [] for n in names}
+    for j, (w, r) in enumerate(zip(fars.wins, base)):
+        a = torch.stack([j_own[i][j] for i in range(p)], -1)  # [N, P]
+        b = torch.stack([col[j] for col in j_path], -1)  # [N, P + 1]
+        s2 = float((r * r).sum()) / max(w.cells - p, 1.0)
+        cov = _inverse(a.T @ a) * s2
+        sens = -_inverse(a.T @ a) @ (a.T @ b)  # d theta / d path, [P, P + 1]
+        var = torch.diagonal(cov) + torch.diagonal(sens @ cov_path @ sens.T)
+        for i, n in enumerate(names):
+            v = float(var[i])
+            sd = math.sqrt(max(v, 0.0)) if math.isfinite(v) else math.inf
+            out[n].append(sd * float(far[n][j]) if rheo.parameter(n).log else sd)
+    return out
+
+
+def _diff(plus: list[Tensor], minus: list[Tensor], h: float) -> list[Tensor]:
+    return [(a - b) / (2 * h) for a, b in zip(plus, minus)]
+
+
+def _path_steps(rheo, near: dict, d: Tensor) -> list[tuple]:
+    """((near, d) + step, (near, d) - step, h) for each path parameter: the near medium's log
+    parameters, then the interface."""
+    steps = [((_log_step(rheo, near, n, H_LOG), d), (_log_step(rheo, near, n, -H_LOG), d), H_LOG) for n in rheo.names]
+    return steps + [((near, d + H_INTERFACE), (near, d - H_INTERFACE), H_INTERFACE)]
+
+
+def _path_covariance(rheo, nears: _Problem, near: dict, d: Tensor, far_median: dict) -> Tensor:
+    """Covariance [P + 1, P + 1] of the path (the near medium's log parameters, the interface) from
+    stage 1: Gauss-Newton over the near windows, their pooled residual variance per independent cell."""
+    p = len(rheo.names)
+    base = torch.cat(nears.residuals(far_median, near, d))
+    cols = [
+        torch.cat(_diff(nears.residuals(far_median, *plus), nears.residuals(far_median, *minus), h))
+        for plus, minus, h in _path_steps(rheo, near, d)
+    ]
+    jac = torch.stack(cols, -1)
+    dof = max(sum(w.cells for w in nears.wins) - (p + 1), 1.0)
+    return _inverse(jac.T @ jac) * float((base * base).sum()) / dof
+
+
+def _inverse(m: Tensor) -> Tensor:
+    """Inverse of a symmetric normal matrix; inf where it is singular (a direction the peaks do not see)."""
+    try:
+        out = torch.linalg.inv(m)
+    except RuntimeError:
+        return torch.full_like(m, math.inf)
+    return out if bool(torch.isfinite(out).all()) else torch.full_like(m, math.inf)
