@@ -668,3 +668,58 @@ def test_cli_map_gate(line, tmp_path, capsys):
     assert "expected 'reflection' or a number of window widths; got 'mirror'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="change_gate must be 'reflection' or a finite number"):
         MapOptions(change_gate="reflect")
+
+
+def test_changed_run_is_the_medium_beyond_the_change_until_it_returns():
+    from tpm_torch.map_path import changed_run
+
+    first = np.arange(10) * 1e-3 + 2e-3  # first lines 2..11 mm
+    step = np.log([2000, 2000, 2000, 2300, 2400, 4500, 5000, 5500, 5800, 6000.0])
+    # beyond the change at 5 mm: from the first window more than 25 % from the near medium, to the end
+    assert changed_run(step, first, 5e-3, 2, 0.25) == [5, 6, 7, 8, 9]
+    # a window short of the change (a uniform model reads it low) is passed over, not a stop
+    step[5] = np.log(2300.0)
+    assert changed_run(step, first, 5e-3, 2, 0.25) == [6, 7, 8, 9]
+    # an inclusion: the medium returns, and the run stops at the first window back
+    inclusion = np.log([2000, 2000, 2000, 2300, 2400, 5000, 5500, 2400, 2100, 2000.0])
+    assert changed_run(inclusion, first, 5e-3, 2, 0.25) == [5, 6]
+    # a softer medium ahead counts the other way; a NaN is passed over
+    soft = np.log([4000, 4000, 4000, 3500, 3400, 1600, np.nan, 1500, 1500, 1500.0])
+    assert changed_run(soft, first, 5e-3, 2, 0.25) == [5, 7, 8, 9]
+
+
+def test_the_layered_path_reads_the_far_medium_of_two_half_spaces():
+    # the FD solver's field (an independent route), 2 -> 4.5 kPa at 10 mm: the windows beyond the
+    # change refitted through the path the map finds read the far medium closer than the uniform model
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 89, 0.1e-3, 0.1e-3, 150)
+    medium = Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3))
+    v = simulate_medium(medium, acq)[0].numpy()
+    d = tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = local_map(d, window=5e-3)
+        lay = local_map(d, window=5e-3, map_options=MapOptions(path="layered"))
+    refit = np.isfinite(lay.quality["interface"])
+    assert refit.sum() >= 2 and np.isnan(m.quality["interface"]).all()
+    np.testing.assert_allclose(lay.quality["interface"][refit], 10e-3, atol=0.8e-3)  # 10.6 mm
+    for name, truth, tol in (("G0", 4500.0, 0.01), ("tau", 0.4e-3, 0.06)):  # 0.4 % and 5 % at most
+        e_lay = np.abs(lay.params[name][refit] / truth - 1)
+        e_uni = np.abs(m.params[name][refit] / truth - 1)
+        assert e_lay.max() < tol and e_lay.mean() < 0.5 * e_uni.mean(), (name, e_lay, e_uni)
+    assert lay.valid[refit].all()
+    # the windows not refitted are the default map's, bit for bit
+    np.testing.assert_array_equal(lay.params["G0"][~refit], m.params["G0"][~refit])
+    with pytest.raises(ValueError, match="path must be"):
+        MapOptions(path="curved")
+
+
+def test_cli_map_path_layered_names_the_refitted_windows(tmp_path, capsys):
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 89, 0.1e-3, 0.1e-3, 150)
+    v = simulate_medium(Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3)), acq)[0].numpy()
+    f = tmp_path / "v.npz"
+    tpm.save(f, tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t)))
+    assert main(["map", str(f), "--window", "0.005", "--quiet", "--path", "layered"]) == 0
+    assert "windows refitted by two half-spaces (interface at" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:  # a usage error: argparse's one line on stderr, status 2
+        main(["map", str(f), "--path", "curved"])
+    assert exc.value.code == 2 and "invalid choice: 'curved'" in capsys.readouterr().err

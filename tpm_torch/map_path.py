@@ -7,11 +7,13 @@ medium. :func:`layered_refit` refits one depth strip's windows by
 
 1. the near medium, shared by the windows that lie entirely before the change (their incident and
    reflected waves modelled, the interface and the far medium held at the map's);
-2. each far window's own medium and the interface, shared by the strip's far windows, the near
-   medium held.
+2. each far window's own medium, the near medium and the interface held.
 
-The far windows' std takes in the interface's uncertainty (the joint covariance of stage 2) and
-the near medium's (stage 1's covariance carried through the far windows' sensitivity to it), since
+The far windows are those in the changed medium (:func:`changed_run`): a medium that returns
+beyond the change (an inclusion's far side) is not a half-space, and its windows keep their fit.
+
+The far windows' std takes in the path's uncertainty: the interface's and
+the near medium's (stage 1's covariance carried through the far windows' sensitivity to them), since
 what a far window reads of tau moves about 3.6 times as much as the near medium's tau
 (``docs/benchmarks/layered.md``). A refitted window whose G0 departs from the median of the
 refitted windows before it by more than the map's change level lies beyond a second change, which
@@ -33,7 +35,7 @@ from .io import SWEData
 from .objective import objective
 from .peaks import twin_peaks
 
-__all__ = ["layered_refit", "LBFGS_ITERATIONS"]
+__all__ = ["layered_refit", "changed_run", "LBFGS_ITERATIONS"]
 
 #: L-BFGS iterations of each stage
 LBFGS_ITERATIONS = 40
@@ -110,6 +112,29 @@ def _log_step(rheo: Any, p: dict, name: str, h: float) -> dict:
     out = dict(p)
     out[name] = p[name] * math.exp(h) if rheo.parameter(name).log else p[name] + h
     return out
+
+
+def changed_run(logs: np.ndarray, first_lines: np.ndarray, change: float, near: int, level: float) -> list[int]:
+    """The window positions in the changed medium: of the positions whose first line lies beyond
+    ``change`` (m), those whose profile value (``logs``, log G0 per position, NaN where none is
+    valid) departs from the near position ``near``'s by more than log(1 + ``level``), in the
+    direction of the most different value ahead of it; from the first such position (those before
+    it, which a uniform model reads short of the change, are not in it) to the last before one back
+    within that level of the near value (an inclusion's far side, where the medium returns).
+    Positions without a value are passed over."""
+    later = near + 1 + np.flatnonzero(np.isfinite(logs[near + 1 :]))
+    if not np.isfinite(logs[near]) or later.size == 0:
+        return []
+    sign = np.sign(logs[later[np.argmax(np.abs(logs[later] - logs[near]))]] - logs[near])
+    run: list[int] = []
+    for iw in range(near + 1, logs.size):
+        if first_lines[iw] < change or not np.isfinite(logs[iw]):
+            continue
+        if sign * (logs[iw] - logs[near]) > math.log1p(level):
+            run.append(iw)
+        elif run:
+            break
+    return run
 
 
 def layered_refit(

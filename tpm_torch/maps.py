@@ -65,8 +65,9 @@ from .acquisition import Acquisition, positive
 from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
-from .map_path import layered_refit
+from .map_path import changed_run, layered_refit
 from .map_record import (
+    _profile_logs,
     change_positions,
     changes_ahead,
     envelope,
@@ -450,10 +451,11 @@ def local_map(
         x_c = float(change_positions(profile, nz, nw, centres, ahead)[near_pos[-1]])
         last = np.array([data.x[s + n_lines - 1] for s in starts])
         first = np.array([data.x[s] for s in starts])
+        run = changed_run(_profile_logs(profile, nz, nw)[0], first, x_c, int(near_pos[-1]), mo.change_level)
         for iz in range(nz):
             row = iz * nw
             before = [iw for iw in near_pos if last[iw] < x_c and pooled[row + iw]]
-            beyond = [iw for iw in range(nw) if first[iw] >= x_c and np.isfinite(est[names[0]][row + iw])]
+            beyond = [iw for iw in run if np.isfinite(est[names[0]][row + iw])]
             if not before or not beyond:
                 continue
             got = layered_refit(

@@ -76,6 +76,14 @@ def register(sub, common) -> None:
         "ahead of (reflections come back from it): 'reflection' (the default) ends each record when the "
         "change's reflection reaches the window, a number gates them as --gate, 0: --gate everywhere",
     )
+    p.add_argument(
+        "--path",
+        choices=("uniform", "layered"),
+        default=None,
+        help="the model of the windows beyond a change: 'uniform' (the default: every window uniform from the "
+        "push) or 'layered' (the windows in the changed medium refitted by two half-spaces through the near "
+        "medium and the interface the map finds; a 2D push only)",
+    )
     _add_push(p, unknown=True)
     _add_data(p)
     add_tracking_args(p)
@@ -152,6 +160,7 @@ def cmd_map(args) -> int:
         ("edge_span", args.edge_span),
         ("gate", args.gate),
         ("change_gate", args.change_gate),
+        ("path", args.path),
     )
     try:
         mo = MapOptions(**{k: v for k, v in given if v is not None})
@@ -196,6 +205,14 @@ def _table(result) -> str:
         else:
             where = ", ".join(f"{x * 1e3:.1f} mm ({g:.2f})" for x, g in zip(result.x, gate) if g > 0)
             rows.append(f"records end before a reflection arrives (gate, W / c) at window centres {where}")
+    face = np.asarray(result.quality.get("interface", []), dtype=float)
+    if face.size and np.isfinite(face).any():
+        flat = face.reshape(-1, face.shape[-1]) if face.ndim > 1 else face[None]
+        where = ", ".join(f"{x * 1e3:.1f}" for x, f in zip(result.x, np.isfinite(flat).any(0)) if f)
+        rows.append(
+            f"windows refitted by two half-spaces (interface at {np.nanmedian(face) * 1e3:.2f} mm) at window "
+            f"centres {where} mm"
+        )
     if result.z is not None:
         v = np.asarray(result.valid)
         rows.append(f"{v.shape[0]} depth strips x {v.shape[1]} windows; {int(v.sum())} valid")
