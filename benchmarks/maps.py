@@ -39,6 +39,7 @@ from tpm_torch.maps import MapOptions, local_map, phase_velocity_map  # noqa: E4
 INTERFACE = 12e-3
 CENTRE, RADIUS = 15e-3, 3e-3
 PV_FREQUENCY = 100.0
+SECTIONS = ("media", "windows", "gate", "paired", "more", "path", "incoming", "polish", "tracked", "speed", "solver")
 
 
 def noisy(v: np.ndarray, seed: int) -> np.ndarray:
@@ -1438,32 +1439,8 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         nargs="+",
-        choices=(
-            "media",
-            "windows",
-            "gate",
-            "paired",
-            "more",
-            "path",
-            "incoming",
-            "polish",
-            "tracked",
-            "speed",
-            "solver",
-        ),
-        default=(
-            "media",
-            "windows",
-            "gate",
-            "paired",
-            "more",
-            "path",
-            "incoming",
-            "polish",
-            "tracked",
-            "speed",
-            "solver",
-        ),
+        choices=SECTIONS,
+        default=SECTIONS,
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     ap.add_argument("--volume-figure", metavar="PNG", help="only write the volume figure of docs/maps.md (from IQ)")

@@ -688,17 +688,21 @@ def test_changed_run_is_the_medium_beyond_the_change_until_it_returns():
     assert changed_run(soft, first, 5e-3, 2, 0.25) == [5, 7, 8, 9]
 
 
-def test_the_layered_path_reads_the_far_medium_of_two_half_spaces():
-    # the FD solver's field (an independent route), 2 -> 4.5 kPa at 10 mm: the windows beyond the
-    # change refitted through the path the map finds read the far medium closer than the uniform model
+@pytest.fixture(scope="module")
+def half_spaces():
+    # the FD solver's field (an independent route), 2 -> 4.5 kPa at 10 mm, lines 2-24 mm, 15 ms
     acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 89, 0.1e-3, 0.1e-3, 150)
-    medium = Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3))
-    v = simulate_medium(medium, acq)[0].numpy()
-    d = tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+    v = simulate_medium(Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3)), acq)[0].numpy()
+    return tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+
+
+def test_the_layered_path_reads_the_far_medium_of_two_half_spaces(half_spaces):
+    # the windows beyond the change refitted through the path the map finds read the far medium
+    # closer than the uniform model
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        m = local_map(d, window=5e-3)
-        lay = local_map(d, window=5e-3, map_options=MapOptions(path="layered"))
+        m = local_map(half_spaces, window=5e-3)
+        lay = local_map(half_spaces, window=5e-3, map_options=MapOptions(path="layered"))
     refit = np.isfinite(lay.quality["interface"])
     assert refit.sum() >= 2 and np.isnan(m.quality["interface"]).all()
     np.testing.assert_allclose(lay.quality["interface"][refit], 10e-3, atol=0.8e-3)  # 10.6 mm
@@ -713,11 +717,9 @@ def test_the_layered_path_reads_the_far_medium_of_two_half_spaces():
         MapOptions(path="curved")
 
 
-def test_cli_map_path_layered_names_the_refitted_windows(tmp_path, capsys):
-    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 89, 0.1e-3, 0.1e-3, 150)
-    v = simulate_medium(Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3)), acq)[0].numpy()
+def test_cli_map_path_layered_names_the_refitted_windows(half_spaces, tmp_path, capsys):
     f = tmp_path / "v.npz"
-    tpm.save(f, tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t)))
+    tpm.save(f, half_spaces)
     assert main(["map", str(f), "--window", "0.005", "--quiet", "--path", "layered"]) == 0
     assert "windows refitted by two half-spaces (interface at" in capsys.readouterr().out
     with pytest.raises(SystemExit) as exc:  # a usage error: argparse's one line on stderr, status 2
