@@ -715,6 +715,21 @@ def _beyond_3_std(runs, medium: Medium, sel) -> float:
     return float(np.mean(np.asarray(z) > 3) * 100) if z else math.nan
 
 
+def _spread_ratio(runs, layered, n: str) -> float:
+    """Median over the window positions refitted in at least half of the ``layered`` maps' noisy
+    draws of the spread (std over those draws) of ``runs``' valid estimates of ``n`` over their mean
+    reported std (1 for a calibrated std)."""
+    refit = np.array([np.isfinite(m.quality["interface"]) for m in layered[1:]])
+    est = np.array([np.where(m.valid, m.params[n], np.nan) for m in runs[1:]])
+    sd = np.array([np.where(m.valid, m.std[n], np.nan) for m in runs[1:]])
+    ratios = []
+    for j in np.flatnonzero(refit.sum(0) * 2 >= refit.shape[0]):
+        ok = refit[:, j] & np.isfinite(est[:, j])
+        if ok.sum() >= 3:
+            ratios.append(np.std(est[ok, j], ddof=1) / np.mean(sd[ok, j]))
+    return float(np.median(ratios)) if ratios else math.nan
+
+
 def section_path(draws: int) -> None:
     from map_media import MORE_FIRST_CHANGE
 
@@ -726,8 +741,10 @@ def section_path(draws: int) -> None:
         "and the inclusions' measures are those of the tables above; for the media of the previous section, near: "
         "the valid windows centred more than W before the first change, beyond: those centred more than W beyond "
         "it, all: every valid window. Beyond 3 std: the share of the valid windows x parameters (pooled over the "
-        "noisy draws) more than 3 reported std off the truth. Refitted: the window positions the noise-free map "
-        "refitted; time: the mean wall time of one map.\n"
+        "noisy draws) more than 3 reported std off the truth; spread / reported std: at the window positions "
+        "refitted in at least half of the noisy draws, the std over those draws of the valid estimates over their "
+        "mean reported std (median over the positions; 1 for a calibrated std). Refitted: the window positions the "
+        "noise-free map refitted; time: the mean wall time of one map.\n"
     )
     print(
         "| medium | refitted (noise-free) | measure | uniform | layered | difference | verdict | "
@@ -810,6 +827,11 @@ def section_path(draws: int) -> None:
         z_u, z_l = (_beyond_3_std(runs[k], medium, beyond) for k in ("u", "l"))
         where = "near the inclusion" if name.startswith("inclusion") else "beyond"
         print(f"| {name} | {refit} | beyond 3 std, {where} (%) | {z_u:.1f} | {z_l:.1f} | | | | |")
+        for n in ("G0", "tau"):
+            r_u, r_l = _spread_ratio(runs["u"], lay, n), _spread_ratio(runs["l"], lay, n)
+            if math.isfinite(r_l):
+                label = f"refitted windows: {n} spread / reported std"
+                print(f"| {name} | {refit} | {label} | {r_u:.2f} | {r_l:.2f} | | | | |")
     print(
         f"\nThe layered path gains on {len(tally['gains'])} measures ({'; '.join(tally['gains']) or 'none'}), "
         f"loses on {len(tally['loses'])} ({'; '.join(tally['loses']) or 'none'}) and is within noise on "
