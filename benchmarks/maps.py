@@ -363,14 +363,14 @@ def section_tracked(acq, media, draws: int) -> None:
         "(`simulate_iq(field=...)`: 7.6 MHz, 60 % bandwidth, 8 um peak, depths 19-21 mm around a 20 mm focus, "
         "echo SNR 40 dB), tracked with the default settings (`track`), mapped with the defaults (the reflection "
         "gate, `MapOptions.change_gate='reflection'`), with the whole record (`change_gate=0`), with the change "
-        f"gate at {GATES[1]:g} and, for the two regions, with the record gate at {GATES[1]:g}. Same definitions "
-        "as above.\n"
+        f"gate at {GATES[1]:g}, with the layered path (`MapOptions(path='layered')`) and, for the two regions, "
+        f"with the record gate at {GATES[1]:g}. Same definitions as above.\n"
     )
     print("| medium | valid | near G0 / tau error | far G0 / tau error | G0 contrast (true) |\n|---|---|---|---|---|")
     W = 6e-3
     for name in ("two regions", "inclusion 3x"):
         medium = media[name]
-        maps, whole, gated, changed = [], [], [], []
+        maps, whole, gated, changed, layered = [], [], [], [], []
         line: dict = {}
         for seed in range(draws):
             iq = _medium_iq(acq, medium, (19e-3, 21e-3), 3000 + seed, line)
@@ -380,9 +380,11 @@ def section_tracked(acq, media, draws: int) -> None:
                 maps.append(local_map(tracked))
                 whole.append(local_map(tracked, map_options=MapOptions(change_gate=0)))
                 changed.append(local_map(tracked, map_options=MapOptions(change_gate=GATES[1])))
+                layered.append(local_map(tracked, map_options=MapOptions(path="layered")))
                 if name == "two regions":
                     gated.append(local_map(tracked, map_options=MapOptions(gate=GATES[1], change_gate=0)))
         rows = [(name, maps), (f"{name}, whole record", whole), (f"{name}, change gate {GATES[1]:g}", changed)]
+        rows.append((f"{name}, layered path", layered))
         if name == "two regions":
             rows.insert(2, (f"{name}, gate {GATES[1]:g}", gated))
             for label, runs in rows:
