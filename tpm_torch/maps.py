@@ -525,13 +525,13 @@ def local_map(
         if mo.path == "layered" and "G0" in names and opts.push_length(0) is None:
             layered_positions(starts, n_lines, ends)
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
-            # windows pool the residual variance of the windows fitted by the same model
+            # the uniform model's windows pool the residual variance among themselves; a refit by two
+            # half-spaces keeps its own std (its curvature and the path's already exceed the spread of
+            # its estimates over noise draws: docs/benchmarks/maps.md, the layered path)
             layered = np.isfinite(interface_used)
             radius = mo.noise_pool * mo.window
             floor = noise_floor(objective, cells, len(names), pooled & ~layered, x=xs, z=zs, radius=radius)
-            if layered.any():
-                own = noise_floor(objective, cells, len(names), pooled & layered, x=xs, z=zs, radius=radius)
-                floor = np.where(layered, own, floor)
+            floor = np.where(layered, 1.0, floor)
             for n in names:
                 std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
     std_noise = std
