@@ -5,19 +5,19 @@ the near medium's delay and loss, which a uniform model from the push ascribes t
 medium. :func:`layered_refit` refits one depth strip's windows by
 :func:`tpm_torch.forward.layered.two_layer_velocity` in two stages:
 
-1. the near medium, shared by the windows that lie entirely before the change (their incident and
-   reflected waves modelled, the interface and the far medium held at the map's);
+1. the near medium and the interface, from the windows that lie entirely before the change (their
+   incident and reflected waves modelled; the far medium held at the far windows' median first fit);
 2. each far window's own medium, the near medium and the interface held.
 
 The far windows are those in the changed medium (:func:`changed_run`): a medium that returns
 beyond the change (an inclusion's far side) is not a half-space, and its windows keep their fit.
 
-The far windows' std takes in the path's uncertainty: the interface's and
-the near medium's (stage 1's covariance carried through the far windows' sensitivity to them), since
-what a far window reads of tau moves about 3.6 times as much as the near medium's tau
-(``docs/benchmarks/layered.md``). A refitted window whose G0 departs from the median of the
-refitted windows before it by more than the map's change level lies beyond a second change, which
-two half-spaces do not hold: it and the windows after it keep their first fit.
+The far windows' std takes in the path's uncertainty, the near medium's and the interface's
+(stage 1's covariance carried through the far windows' sensitivity to them): what a far window
+reads of tau moves several times as much as the near medium's tau (``docs/benchmarks/layered.md``).
+A refitted window whose G0 departs from the median of the refitted windows before it by more than
+the map's change level lies beyond a second change, which two half-spaces do not hold: it and the
+windows after it keep their first fit.
 """
 
 from __future__ import annotations
