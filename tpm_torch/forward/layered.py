@@ -60,14 +60,13 @@ def _as_batch(params: Mapping[str, Tensor | float], names: tuple[str, ...], dtyp
     return {n: torch.as_tensor(params[n], dtype=dtype).reshape(-1) for n in names}
 
 
-def _band(rheo, far: dict, near: dict, omega: Tensor, x: Tensor, d: Tensor, acq: Acquisition) -> int:
+def _band(near_m: Tensor, far_m: Tensor, omega: Tensor, x: Tensor, d: Tensor, acq: Acquisition) -> int:
     """The frequency bins that carry the field: up to the last one where a bound on every line's
     spectrum (the push's spectrum, attenuated along the least damping path to the nearest line) is
-    above :data:`BAND_FLOOR` of its peak."""
+    above :data:`BAND_FLOOR` of its peak. ``near_m``, ``far_m``: the two moduli [B, nf] on ``omega``."""
     with torch.no_grad():
         rho = acq.density
-        near_m = rheo.complex_modulus(omega, {k: v.detach().reshape(-1, 1) for k, v in near.items()})
-        far_m = rheo.complex_modulus(omega, {k: v.detach().reshape(-1, 1) for k, v in far.items()})
+        near_m, far_m = near_m.detach(), far_m.detach()
         im1 = (omega * torch.sqrt(rho / near_m)).imag  # <= 0: the decay per metre
         im2 = (omega * torch.sqrt(rho / far_m)).imag
         x0, dd = float(x.min()), float(d.min())
@@ -142,14 +141,17 @@ def two_layer_velocity(
     n = next_fast_len(int(math.ceil(PERIOD_FACTOR * nt)))
     gamma = math.log(WRAP_DAMPING) / (n * dt)
     omega_all = 2 * math.pi * torch.fft.rfftfreq(n, dt, dtype=dtype) - 1j * gamma  # [n // 2 + 1]
-    omega = omega_all[: _band(rheo, p_far, p_near, omega_all, x, d, acq)]
     rho = acq.density
 
     def column(p: dict[str, Tensor]) -> dict[str, Tensor]:
         return {k: v.reshape(-1, 1) for k, v in p.items()}
 
-    g1 = rheo.complex_modulus(omega, column(p_near)).expand(b, -1)  # [B, nf]
-    g2 = rheo.complex_modulus(omega, column(p_far)).expand(b, -1)
+    g1_all = rheo.complex_modulus(omega_all, column(p_near))
+    g2_all = rheo.complex_modulus(omega_all, column(p_far))
+    nf = _band(g1_all, g2_all, omega_all, x, d, acq)
+    omega = omega_all[:nf]
+    g1 = g1_all[:, :nf].expand(b, -1)  # [B, nf]
+    g2 = g2_all[:, :nf].expand(b, -1)
     k1sq, k2sq = rho * omega**2 / g1, rho * omega**2 / g2
     # nodes: ky = |k1| sin(theta) on [0, pi/2], |k1| cosh(eta) on [0, eta_max]
     scale = torch.sqrt(k1sq.abs()).detach()  # [B, nf]
