@@ -32,10 +32,11 @@ from torch import Tensor
 
 from .forward.layered import two_layer_velocity
 from .io import SWEData
+from .map_record import profile_logs, uniform_changes
 from .objective import objective
 from .peaks import twin_peaks
 
-__all__ = ["layered_refit", "changed_run", "LBFGS_ITERATIONS"]
+__all__ = ["layered_fits", "layered_refit", "changed_run", "LBFGS_ITERATIONS"]
 
 #: L-BFGS iterations of each stage
 LBFGS_ITERATIONS = 40
@@ -114,6 +115,58 @@ def _log_step(rheo: Any, p: dict, name: str, h: float) -> dict:
     return out
 
 
+def layered_fits(
+    items: list[SWEData],
+    ranges: list[tuple | None],
+    est: dict[str, np.ndarray],
+    profile: dict,
+    *,
+    x: np.ndarray,
+    starts: Sequence[int],
+    n_lines: int,
+    centres: np.ndarray,
+    shape: tuple[int, int],
+    rheo: Any,
+    opts: Any,
+    window: float,
+    level: float,
+) -> list[tuple[int, dict[str, Any]]]:
+    """(window, fit) for every window of a map (``items``, ``ranges`` and the first fit's ``est``,
+    depth-major over ``shape`` = (strips, positions)) that two half-spaces refit: where the map's G0
+    ``profile`` (as :func:`tpm_torch.map_record.changes_ahead` reads it) shows the medium uniform
+    from the push up to a change, each strip's windows in the changed medium (:func:`changed_run`)
+    refitted by :func:`layered_refit` through the windows entirely before the change. ``fit``:
+    ``params`` and ``std`` (dicts of floats), ``objective`` (eq. 23), ``cells`` and ``interface`` (m)."""
+    nz, nw = shape
+    ahead, at = uniform_changes(profile, nz, nw, centres, level)
+    if not ahead.any():
+        return []
+    names, pooled = rheo.names, profile["valid"]
+    near_pos = np.flatnonzero(ahead)
+    x_c = float(at[near_pos[-1]])
+    last = np.array([x[s + n_lines - 1] for s in starts])
+    first = np.array([x[s] for s in starts])
+    run = changed_run(profile_logs(profile, nz, nw)[0], first, x_c, int(near_pos[-1]), level)
+    out = []
+    for iz in range(nz):
+        row = iz * nw
+        before = [iw for iw in near_pos if last[iw] < x_c and pooled[row + iw]]
+        beyond = [iw for iw in run if np.isfinite(est[names[0]][row + iw])]
+        if not before or not beyond:
+            continue
+        init = [{n: float(est[n][row + iw]) for n in names} for iw in range(nw)]
+        got = layered_refit(
+            items[row : row + nw], ranges[row : row + nw], before, beyond, init, x_c, window, rheo, opts, level
+        )
+        if got is None:
+            continue
+        for j, iw in enumerate(got["kept"]):
+            fit = {k: {n: got[k][n][j] for n in names} for k in ("params", "std")}
+            fit.update(objective=got["objective"][j], cells=got["cells"][j], interface=got["interface"])
+            out.append((row + iw, fit))
+    return out
+
+
 def changed_run(logs: np.ndarray, first_lines: np.ndarray, change: float, near: int, level: float) -> list[int]:
     """The window positions in the changed medium: of the positions whose first line lies beyond
     ``change`` (m), those whose profile value (``logs``, log G0 per position, NaN where none is
@@ -157,7 +210,7 @@ def layered_refit(
 
     Returns None where the refit cannot be done (no windows, a fit that does not lower its
     objective, a non-finite field), else ``params`` and ``std`` (dicts of lists over ``kept``, the
-    positions refitted), ``objective`` (eq. 23), ``cells``, ``interface`` (m) and ``near``.
+    positions refitted), ``objective`` (eq. 23), ``cells`` and ``interface`` (m).
     """
     names, p = rheo.names, len(rheo.names)
     near_rows = [q for q in near_positions if ranges[q] is not None]
@@ -225,7 +278,6 @@ def layered_refit(
         "cells": [w.cells for w in fars.wins[:kept]],
         "kept": far_rows[:kept],
         "interface": float(d),
-        "near": {n: float(v) for n, v in near.items()},
     }
 
 

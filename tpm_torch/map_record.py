@@ -15,10 +15,12 @@ __all__ = [
     "change_positions",
     "changes_ahead",
     "envelope",
+    "profile_logs",
     "pulse_leads",
     "record_ends",
     "reflection_gates",
     "uniform_before",
+    "uniform_changes",
 ]
 
 
@@ -32,15 +34,17 @@ def envelope(v: np.ndarray) -> np.ndarray:
     return env
 
 
-def _far_peak(peaks: np.ndarray, x: np.ndarray, s: int, n_lines: int) -> tuple[float, float]:
+def _far_peak(peaks: np.ndarray, x: np.ndarray, t: np.ndarray, s: int, n_lines: int) -> tuple[float, float] | None:
     """(x_far, t_peak) of the window of ``n_lines`` from line ``s``: the robust (Theil-Sen) line through
-    its lines' peak times, read at its far edge."""
+    its lines' peak times, read at its far edge; None where the wave peaks at the record's start
+    (t_peak <= t[0]) or the line is not finite, so no speed x_far / t_peak can be read."""
     from scipy.stats import theilslopes
 
     xs, ts = x[s : s + n_lines], peaks[s : s + n_lines]
     slope, icpt, _, _ = theilslopes(ts, xs)
     x_far = float(xs[-1])
-    return x_far, float(icpt + slope * x_far)
+    t_peak = float(icpt + slope * x_far)
+    return (x_far, t_peak) if t_peak > t[0] and x_far > 0 and np.isfinite(t_peak) else None
 
 
 def record_ends(
@@ -73,10 +77,11 @@ def record_ends(
         if gate <= 0:
             out.append(nt)
             continue
-        x_far, t_peak = _far_peak(peaks, x, s, n_lines)
-        if not (t_peak > t[0] and x_far > 0 and np.isfinite(t_peak)):
+        far = _far_peak(peaks, x, t, s, n_lines)
+        if far is None:
             out.append(nt)
             continue
+        x_far, t_peak = far
         end = t_peak * (1.0 + gate * window / x_far)
         out.append(int(min(nt, max(2, np.searchsorted(t, end, side="right")))))
     return out
@@ -106,14 +111,14 @@ def pulse_leads(
             rise[i] = t[j] - t[below[-1]]
     out = np.full(len(starts), np.nan)
     for iw, s in enumerate(starts):
-        x_far, t_peak = _far_peak(peaks, x, s, n_lines)
+        far = _far_peak(peaks, x, t, s, n_lines)
         r = rise[s : s + n_lines]
-        if t_peak > t[0] and x_far > 0 and np.isfinite(t_peak) and np.isfinite(r).any():
-            out[iw] = float(np.nanmedian(r)) * (x_far / t_peak) / window
+        if far is not None and np.isfinite(r).any():
+            out[iw] = float(np.nanmedian(r)) * (far[0] / far[1]) / window
     return out
 
 
-def _profile_logs(prior: dict, nz: int, nw: int) -> tuple[np.ndarray, np.ndarray]:
+def profile_logs(prior: dict, nz: int, nw: int) -> tuple[np.ndarray, np.ndarray]:
     """(log G0, its std) [nw] of a profile of estimates (:func:`changes_ahead`) at each window
     position: the median log G0 of its strips whose estimate is valid, and the relative std (median
     over those strips) over the square root of their number; NaN where no strip is valid."""
@@ -141,7 +146,7 @@ def changes_ahead(prior: dict | None, nz: int, nw: int, level: float) -> np.ndar
     out = np.zeros(nw, dtype=bool)
     if prior is None:
         return out
-    logs, sds = _profile_logs(prior, nz, nw)
+    logs, sds = profile_logs(prior, nz, nw)
     for iw in range(nw):
         if not np.isfinite(logs[iw]):
             continue
@@ -161,7 +166,7 @@ def uniform_before(profile: dict | None, nz: int, nw: int, level: float) -> np.n
     out = np.zeros(nw, dtype=bool)
     if profile is None:
         return out
-    logs, _ = _profile_logs(profile, nz, nw)
+    logs, _ = profile_logs(profile, nz, nw)
     for iw in range(nw):
         if np.isfinite(logs[iw]):
             before = logs[: iw + 1][np.isfinite(logs[: iw + 1])]
@@ -178,7 +183,7 @@ def change_positions(prior: dict | None, nz: int, nw: int, centres: np.ndarray, 
     out = np.full(nw, np.nan)
     if prior is None or not np.any(ahead):
         return out
-    logs, _ = _profile_logs(prior, nz, nw)
+    logs, _ = profile_logs(prior, nz, nw)
     for iw in np.flatnonzero(ahead):
         later = iw + 1 + np.flatnonzero(np.isfinite(logs[iw + 1 :]))
         if not np.isfinite(logs[iw]) or later.size == 0:
@@ -193,6 +198,16 @@ def change_positions(prior: dict | None, nz: int, nw: int, centres: np.ndarray, 
                 break
             prev = k
     return out
+
+
+def uniform_changes(
+    profile: dict, nz: int, nw: int, centres: np.ndarray, level: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(ahead, change_x) [nw]: the positions that the profile shows in a medium uniform from the
+    push with a change ahead of them (:func:`changes_ahead` and :func:`uniform_before`), and where
+    that change lies, m (:func:`change_positions`; NaN elsewhere)."""
+    ahead = changes_ahead(profile, nz, nw, level) & uniform_before(profile, nz, nw, level)
+    return ahead, change_positions(profile, nz, nw, centres, ahead)
 
 
 def reflection_gates(

@@ -14,8 +14,10 @@ from .fitting.problem import OUTWARD_MIN
 from .io import SWEData
 from .peaks import fk_power, outward_fractions
 
-__all__ = ["MIN_LINES", "check_outward", "window_ranges", "window_starts"]
+__all__ = ["DEFAULT_WINDOW", "MIN_LINES", "check_outward", "window_ranges", "window_starts"]
 
+#: the window width W of a local map by default, m
+DEFAULT_WINDOW = 6e-3
 MIN_LINES = 8
 
 

@@ -61,13 +61,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from .acquisition import Acquisition, positive
+from .acquisition import positive
 from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
-from .map_path import changed_run, layered_refit
+from .map_path import layered_fits
+from .map_phase import phase_velocity_map
 from .map_record import (
-    _profile_logs,
     change_positions,
     changes_ahead,
     envelope,
@@ -75,10 +75,10 @@ from .map_record import (
     record_ends,
     reflection_gates,
     uniform_before,
+    uniform_changes,
 )
 from .map_uncertainty import edge_term, noise_floor
-from .map_windows import batch_ranges, check_outward, window_ranges, window_starts
-from .peaks import fk_spectrum, refined_argmax
+from .map_windows import DEFAULT_WINDOW, batch_ranges, check_outward, window_ranges, window_starts
 from .rheology import get_model
 
 __all__ = [
@@ -97,8 +97,6 @@ __all__ = [
     "window_starts",
     "window_ranges",
 ]
-
-DEFAULT_WINDOW = 6e-3
 
 
 @dataclass(frozen=True)
@@ -441,46 +439,6 @@ def local_map(
 
     interface_used = np.full(B, np.nan)
 
-    def layered_positions(starts: np.ndarray, n_lines: int, ends: np.ndarray) -> None:
-        """The windows beyond the first change refitted by two half-spaces (``MapOptions.path``)."""
-        profile = {"params": {"G0": est["G0"]}, "std": {"G0": std["G0"]}, "valid": pooled}
-        ahead = changes_ahead(profile, nz, nw, mo.change_level) & uniform_before(profile, nz, nw, mo.change_level)
-        if not ahead.any():
-            return
-        near_pos = np.flatnonzero(ahead)
-        x_c = float(change_positions(profile, nz, nw, centres, ahead)[near_pos[-1]])
-        last = np.array([data.x[s + n_lines - 1] for s in starts])
-        first = np.array([data.x[s] for s in starts])
-        run = changed_run(_profile_logs(profile, nz, nw)[0], first, x_c, int(near_pos[-1]), mo.change_level)
-        for iz in range(nz):
-            row = iz * nw
-            before = [iw for iw in near_pos if last[iw] < x_c and pooled[row + iw]]
-            beyond = [iw for iw in run if np.isfinite(est[names[0]][row + iw])]
-            if not before or not beyond:
-                continue
-            got = layered_refit(
-                items[row : row + nw],
-                ranges[row : row + nw],
-                before,
-                beyond,
-                [{n: float(est[n][row + iw]) for n in names} for iw in range(nw)],
-                x_c,
-                mo.window,
-                rheo,
-                opts,
-                mo.change_level,
-            )
-            if got is None:
-                continue
-            for j, iw in enumerate(got["kept"]):
-                i = row + iw
-                if not got["objective"][j] <= objective[i]:
-                    continue  # two half-spaces match this window's peaks no better than a uniform medium
-                for n in names:
-                    est[n][i], std[n][i] = got["params"][n][j], got["std"][n][j]
-                objective[i], cells[i] = got["objective"][j], got["cells"][j]
-                interface_used[i] = got["interface"]
-
     if mo.prior_only:
         if prior is None:
             raise ValueError(f"no learned prior for model {rheo.name!r}: a prior-only map needs one")
@@ -494,17 +452,16 @@ def local_map(
         method = "refined"
         first_starts = prior_starts(prior, names, nz, nw)
         fit_positions(range(nw), first_starts)
+        # the refined map's own G0 profile (its arrays, which the refits below update in place)
+        profile = {"params": {"G0": est["G0"]}, "std": {"G0": std["G0"]}, "valid": pooled} if "G0" in names else None
         if by_reflection and "G0" in names:
             # the map's own profile says where the medium changes ahead of each position; the
             # positions whose record holds that change's reflection are gated before it and refitted
-            profile = {"params": {"G0": est["G0"]}, "std": {"G0": std["G0"]}, "valid": pooled}
-            ahead = changes_ahead(profile, nz, nw, mo.change_level)
-            ahead &= uniform_before(profile, nz, nw, mo.change_level)
+            ahead, at = uniform_changes(profile, nz, nw, centres, mo.change_level)
             if ahead.any():
                 far_edges = np.array([data.x[s + n_lines - 1] for s in starts])
                 env = envelope(v_all)  # the pulses' rise and the gated records' ends read one envelope
                 lead = pulse_leads(v_all, data.x, data.t, starts, n_lines, mo.window, env=env)
-                at = change_positions(profile, nz, nw, centres, ahead)
                 timed = reflection_gates(at, far_edges, mo.window, lead)
                 changed = np.where(ahead & (timed > 0), timed, gates)
                 redo = [int(iw) for iw in np.flatnonzero(changed != gates)]
@@ -523,7 +480,27 @@ def local_map(
                         init = None
                     fit_positions(redo, init)
         if mo.path == "layered" and "G0" in names and opts.push_length(0) is None:
-            layered_positions(starts, n_lines, ends)
+            fits = layered_fits(
+                items,
+                ranges,
+                est,
+                profile,
+                x=data.x,
+                starts=starts,
+                n_lines=n_lines,
+                centres=centres,
+                shape=(nz, nw),
+                rheo=rheo,
+                opts=opts,
+                window=mo.window,
+                level=mo.change_level,
+            )
+            for i, fit in fits:
+                if not fit["objective"] <= objective[i]:
+                    continue  # two half-spaces match this window's peaks no better than a uniform medium
+                for n in names:
+                    est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
+                objective[i], cells[i], interface_used[i] = fit["objective"], fit["cells"], fit["interface"]
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
             # the uniform model's windows pool the residual variance among themselves; a refit by two
             # half-spaces keeps its own std (its curvature and the path's already exceed the spread of
@@ -594,36 +571,3 @@ def local_map(
         prior=prior_out,
         time_s=time.perf_counter() - t_start,
     )
-
-
-def phase_velocity_map(
-    data: SWEData,
-    frequency: float,
-    *,
-    window: float = DEFAULT_WINDOW,
-    step: float | None = None,
-    dk: float = 50.0,
-    density: float = 1000.0,
-) -> dict[str, np.ndarray]:
-    """The local phase-velocity map of the same windows: for each window, the k of the 2D-FT peak
-    (outward quadrant, zero-padded to ``dk`` rad/m, 3-point parabola) at the bin nearest
-    ``frequency`` (Hz), c = 2 pi f / k, and the storage modulus of an elastic reading, rho c^2 (Pa).
-
-    Returns ``{"x": centres (m), "c": m/s, "G": Pa}`` for a line v [nx, nt] (rows per strip for
-    [nz, nx, nt]).
-    """
-    positive(frequency, "frequency", "Hz", upper=1e5)
-    v_all = np.asarray(data.v)
-    v_all = v_all[None] if v_all.ndim == 2 else v_all.reshape(-1, *v_all.shape[-2:])
-    dx = float(data.x[1] - data.x[0])
-    n, starts = window_starts(data.x.size, dx, window, step if step is not None else window / 4)
-    acq = Acquisition(x=tuple(data.x[:n]), t=tuple(data.t), dk=dk, density=density)
-    wins = np.stack([v_all[:, s : s + n] for s in starts], 1)  # [nz, nw, n, nt]
-    f, k, mag = fk_spectrum(torch.from_numpy(np.ascontiguousarray(wins)), acq)
-    j = int(np.argmin(np.abs(f.numpy() - frequency)))
-    k_peak = refined_argmax(mag[..., j], lo=1).numpy() * float(k[1] - k[0])  # over k > 0
-    speed = 2 * math.pi * float(f[j]) / k_peak
-    out = {"x": np.array([data.x[s : s + n].mean() for s in starts]), "c": speed, "G": density * speed**2}
-    if np.asarray(data.v).ndim == 2:
-        out["c"], out["G"] = out["c"][0], out["G"][0]
-    return out
