@@ -21,7 +21,7 @@ from machine import machine_line
 from scipy.optimize import minimize
 
 sys.path.insert(0, str(Path(__file__).parent))
-from map_media import fields  # noqa: E402
+from map_media import far_windows, fields  # noqa: E402
 
 import tpm_torch as tpm  # noqa: E402
 from tpm_torch.fitting import FitOptions  # noqa: E402
@@ -124,12 +124,7 @@ def section_far(acq, v) -> None:
     print("| x (mm) | map: G0 / tau error | " + " | ".join(f"{k}: G0 / tau error" for k in paths) + " |")
     print("|---|---|" + "---|" * len(paths))
     errs: dict[str, list] = {k: [] for k in ("map", *paths)}
-    for i, s0 in enumerate(starts):
-        if m.x[i] - INTERFACE <= m.window or not m.valid[i]:
-            continue
-        q = m.quality
-        ranges = ((q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i]))
-        start = np.log([m.params["G0"][i], m.params["tau"][i]])
+    for i, s0, ranges, start in far_windows(m, starts, INTERFACE):
         row = {"map": tuple(np.exp(start))}
         for k, (near, d) in paths.items():
             row[k] = fit_far(v[s0 : s0 + n_lines], x[s0 : s0 + n_lines], t, ranges, start, near, d)

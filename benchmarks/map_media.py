@@ -88,3 +88,15 @@ def fields(
 
 if __name__ == "__main__":
     fields()
+
+
+def far_windows(m, starts, interface: float):
+    """(index, first line, (f_range, k_range), log (G0, tau)) of each valid window of the map ``m``
+    (windows from ``starts``) whose centre lies more than W beyond ``interface`` (m): the far windows
+    the benchmarks refit, on the map's own ranges and from its estimate."""
+    q = m.quality
+    for i, s0 in enumerate(starts):
+        if m.x[i] - interface <= m.window or not m.valid[i]:
+            continue
+        ranges = ((q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i]))
+        yield i, s0, ranges, np.log([m.params["G0"][i], m.params["tau"][i]])

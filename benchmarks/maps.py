@@ -30,7 +30,7 @@ import torch
 from machine import machine_line
 
 sys.path.insert(0, str(Path(__file__).parent))
-from map_media import BACKGROUND, fields  # noqa: E402
+from map_media import BACKGROUND, far_windows, fields  # noqa: E402
 
 import tpm_torch as tpm  # noqa: E402
 from tpm_torch.heterogeneous import Medium, default_step, interface_coefficients, simulate_medium, solver_grid  # noqa: E402
@@ -1126,12 +1126,7 @@ def section_path_noisy(acq, media, vs, draws: int, near_gate: float = 1.0) -> No
         n_lines, starts = window_starts(x.size, float(x[1] - x[0]), m.window, m.step)
         truth = medium.profile(m.x)
         errs = []
-        for i, s0 in enumerate(starts):
-            if m.x[i] - INTERFACE <= m.window or not m.valid[i]:
-                continue
-            q = m.quality
-            ranges = ((q["f_lo"][i], q["f_hi"][i]), (q["k_lo"][i], q["k_hi"][i]))
-            start = np.log([m.params["G0"][i], m.params["tau"][i]])
+        for i, s0, ranges, start in far_windows(m, starts, INTERFACE):
             fits = [tuple(np.exp(start))]
             own = _MapProfile(gated, float(x[s0]), medium.density)
             fits += [
