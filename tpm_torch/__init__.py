@@ -7,7 +7,7 @@ t = 0 at the push start, data layout v[..., nx, nt].
 from ._version import __version__ as __version__
 from .acquisition import Acquisition
 from .fitting import FitOptions, FitResult, fit, fit_batch, landscape
-from .forward import Simulator, simulate, two_layer_velocity
+from .forward import Simulator, inclusion_velocity, simulate, two_layer_velocity
 from .io import SWEData, load, save
 from .maps import MapOptions, MapResult, local_map
 from .memory import retain_freed_memory
@@ -45,5 +45,6 @@ __all__ = [
     "save",
     "simulate",
     "two_layer_velocity",
+    "inclusion_velocity",
     "twin_peaks",
 ]

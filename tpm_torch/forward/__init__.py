@@ -66,6 +66,7 @@ from __future__ import annotations
 
 from .endpoint import ENDPOINT_TERMS, endpoint_correction, endpoint_series, endpoint_weights, kv_moments, push_integrals
 from .frequency import FrequencyPlan
+from .inclusion import inclusion_velocity
 from .kelvin_voigt import (
     TimeBlocks,
     damped_pair,
@@ -96,6 +97,7 @@ __all__ = [
     "Simulator",
     "simulate",
     "two_layer_velocity",
+    "inclusion_velocity",
     "get_simulator",
     "endpoint_weights",
     "kv_modal_blocks",

@@ -137,10 +137,7 @@ def two_layer_velocity(
     b = max([d.numel(), x.shape[0]] + [v.numel() for v in (*p_far.values(), *p_near.values())])
     x = x.expand(b, -1)
     t = np.asarray(acq.t)
-    nt, dt = t.size, float(t[1] - t[0])
-    n = next_fast_len(int(math.ceil(PERIOD_FACTOR * nt)))
-    gamma = math.log(WRAP_DAMPING) / (n * dt)
-    omega_all = 2 * math.pi * torch.fft.rfftfreq(n, dt, dtype=dtype) - 1j * gamma  # [n // 2 + 1]
+    n, gamma, omega_all = frequency_grid(t)
     rho = acq.density
 
     def column(p: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -188,6 +185,23 @@ def two_layer_velocity(
     sigma, duration = acq.push_sigma, acq.push_duration
     source = (1 - torch.exp(-1j * omega * duration)) / g1 * sigma**2 * torch.exp(-(sigma**2) * k1sq / 2)
     spectrum = -1j * source[:, None, :] * integral * torch.exp(1j * omega * float(t[0]))
-    v = torch.fft.irfft(spectrum, n=n, dim=-1)[..., :nt]  # the bins above the band are zero
-    undamp = torch.exp(gamma * torch.as_tensor(t - t[0], dtype=dtype))
+    return record_from_spectrum(spectrum, n, gamma, t)
+
+
+def frequency_grid(t: np.ndarray) -> tuple[int, float, Tensor]:
+    """(n, gamma, omega - i gamma [n // 2 + 1]) for the times ``t``: a period of
+    :data:`PERIOD_FACTOR` records (n samples) whose wrap-around the damping gamma (1/s) takes down
+    by :data:`WRAP_DAMPING`."""
+    nt, dt = t.size, float(t[1] - t[0])
+    n = next_fast_len(int(math.ceil(PERIOD_FACTOR * nt)))
+    gamma = math.log(WRAP_DAMPING) / (n * dt)
+    return n, gamma, 2 * math.pi * torch.fft.rfftfreq(n, dt, dtype=torch.float64) - 1j * gamma
+
+
+def record_from_spectrum(spectrum: Tensor, n: int, gamma: float, t: np.ndarray) -> Tensor:
+    """The record [..., nt] at ``t`` of a spectrum [..., nf] on :func:`frequency_grid`'s first nf
+    bins (those above are zero), the damping undone."""
+    dt = float(t[1] - t[0])
+    v = torch.fft.irfft(spectrum, n=n, dim=-1)[..., : t.size]
+    undamp = torch.exp(gamma * torch.as_tensor(t - t[0], dtype=torch.float64))
     return v * undamp / dt
