@@ -117,3 +117,16 @@ def test_more_orders_change_nothing(monkeypatch):
     monkeypatch.setattr(inc, "EXTRA_ORDERS", 60)
     more = inclusion_velocity(*args)[0]
     assert float((more - base).norm() / base.norm()) < 1e-10
+
+
+def test_the_interior_orders_match_scipy():
+    import scipy.special as sp
+
+    from tpm_torch.forward.inclusion import _bessel_j_orders
+
+    # backward recurrence from scipy's two top orders; near z = 0 (a line at the centre) scipy's own
+    z = np.array([0.0, 1e-18, 0.05 - 0.001j, 1 - 0.05j, 10 - 0.5j, 25 - 1j, 0.3 - 0.3j, -90j])
+    got = _bessel_j_orders(z, 60)
+    ref = sp.jv(np.arange(61)[:, None], z[None])
+    assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max()
+    assert np.all(np.abs(got - ref) <= 1e-12 * np.abs(ref) + 1e-300)

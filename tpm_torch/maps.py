@@ -65,6 +65,7 @@ from .acquisition import positive
 from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
+from .map_inclusion import inclusion_fits
 from .map_path import layered_fits
 from .map_phase import phase_velocity_map
 from .map_record import (
@@ -161,7 +162,7 @@ class MapOptions:
     change_level : float
         The relative change of G0 (the refined map's, or the prior's for a numeric
         ``change_gate``) that counts as a change of the medium (0.25: 25 %).
-    path : {"uniform", "layered"}
+    path : {"uniform", "layered", "inclusion"}
         The model of the windows beyond a change. ``"uniform"`` (default): every window is an
         acquisition in a medium uniform from the push. ``"layered"``: where the refined map shows
         the medium uniform from the push up to a change (the positions :func:`uniform_before`
@@ -172,7 +173,15 @@ class MapOptions:
         its std taking in the path's. A refit is kept where it matches the window's peaks at least
         as well as the uniform model (eq. 23) and the window lies before any second change. 2D
         pushes only; ``quality["interface"]`` holds the interface of each refitted window (NaN
-        elsewhere).
+        elsewhere). ``"inclusion"``: where a strip's refined profile departs from the medium
+        uniform from the push and returns within the line, the disc's centre, radius and medium
+        are fitted by the inclusion's exact field (:func:`tpm_torch.map_inclusion.inclusion_refit`,
+        the background held at the windows before the change), then each window centred inside
+        the disc its own medium, its std taking in the background's and the geometry's; kept where
+        eq. 23 is no larger than the uniform model's. 2D pushes only; ``quality["disc_centre"]``,
+        ``quality["disc_radius"]`` (m) and ``quality["disc_G0"]``, ``quality["disc_tau"]`` (each
+        of the model's parameters: the disc's medium of the joint fit), each with its ``_std``,
+        hold the disc of each refitted window (NaN elsewhere).
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
         default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
@@ -215,8 +224,8 @@ class MapOptions:
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
-        if self.path not in ("uniform", "layered"):
-            raise ValueError(f"path must be 'uniform' or 'layered'; got {self.path!r}")
+        if self.path not in ("uniform", "layered", "inclusion"):
+            raise ValueError(f"path must be 'uniform', 'layered' or 'inclusion'; got {self.path!r}")
         m = self.speed_margin
         if not (isinstance(m, (int, float)) and math.isfinite(m) and (m == 0 or m >= 1)):
             raise ValueError(f"speed_margin must be 0 (the limit of the bounds) or a factor >= 1; got {m!r}")
@@ -438,6 +447,9 @@ def local_map(
                 pooled[i] = True
 
     interface_used = np.full(B, np.nan)
+    disc_used = np.full((B, 2), np.nan)
+    disc_fit = {f"disc_{n}": np.full(B, np.nan) for n in (*names, "centre", "radius")}
+    disc_fit.update({f"{k}_std": np.full(B, np.nan) for k in list(disc_fit)})
 
     if mo.prior_only:
         if prior is None:
@@ -501,11 +513,38 @@ def local_map(
                 for n in names:
                     est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
                 objective[i], cells[i], interface_used[i] = fit["objective"], fit["cells"], fit["interface"]
+        if mo.path == "inclusion" and "G0" in names and opts.push_length(0) is None:
+            fits = inclusion_fits(
+                items,
+                ranges,
+                est,
+                std,
+                profile,
+                x=data.x,
+                starts=starts,
+                n_lines=n_lines,
+                centres=centres,
+                shape=(nz, nw),
+                rheo=rheo,
+                opts=opts,
+                window=mo.window,
+                level=mo.change_level,
+            )
+            for i, fit in fits:
+                if not fit["objective"] <= objective[i]:
+                    continue  # the disc's field matches this window's peaks no better than a uniform medium
+                for n in names:
+                    est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
+                objective[i], cells[i] = fit["objective"], fit["cells"]
+                disc_used[i] = fit["centre"], fit["radius"]
+                for n in (*names, "centre", "radius"):
+                    value = fit["disc"][n] if n in names else fit[n]
+                    disc_fit[f"disc_{n}"][i], disc_fit[f"disc_{n}_std"][i] = value, fit["disc_std"][n]
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
             # the uniform model's windows pool the residual variance among themselves; a refit by two
             # half-spaces keeps its own std (its curvature and the path's already exceed the spread of
             # its estimates over noise draws: docs/benchmarks/maps.md, the layered path)
-            layered = np.isfinite(interface_used)
+            layered = np.isfinite(interface_used) | np.isfinite(disc_used[:, 0])
             radius = mo.noise_pool * mo.window
             floor = noise_floor(objective, cells, len(names), pooled & ~layered, x=xs, z=zs, radius=radius)
             floor = np.where(layered, 1.0, floor)
@@ -514,7 +553,17 @@ def local_map(
     std_noise = std
     if method == "refined" and mo.edge_span > 0:
         span = mo.edge_span * mo.window
-        std = {n: np.hypot(s, edge_term(est[n], s, pooled, x=xs, z=zs, span=span)) for n, s in std_noise.items()}
+        disc = np.isfinite(disc_used[:, 0])
+
+        def edges(n: str, s: np.ndarray) -> np.ndarray:
+            e = edge_term(est[n], s, pooled, x=xs, z=zs, span=span)
+            if disc.any():
+                # a window refitted by the disc's field stands for the disc's medium: its
+                # variation is that of its fellow refits, not the uniform windows' across the edge
+                e = np.where(disc, edge_term(est[n], s, pooled & disc, x=xs, z=zs, span=span), e)
+            return e
+
+        std = {n: np.hypot(s, edges(n, s)) for n, s in std_noise.items()}
     for i in range(B):
         for n in names:
             e, s = est[n][i], std[n][i]
@@ -547,6 +596,7 @@ def local_map(
         "t_end": np.tile([float(data.t[e - 1]) for e in ends], nz),
         "gate": np.tile(gates, nz),
         "interface": interface_used,
+        **disc_fit,
     }
     prior_out = {}
     if prior is not None:

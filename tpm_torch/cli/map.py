@@ -78,11 +78,12 @@ def register(sub, common) -> None:
     )
     p.add_argument(
         "--path",
-        choices=("uniform", "layered"),
+        choices=("uniform", "layered", "inclusion"),
         default=None,
         help="the model of the windows beyond a change: 'uniform' (the default: every window uniform from the "
-        "push) or 'layered' (the windows in the changed medium refitted by two half-spaces through the near "
-        "medium and the interface the map finds; a 2D push only)",
+        "push), 'layered' (the windows in the changed medium refitted by two half-spaces through the near "
+        "medium and the interface the map finds) or 'inclusion' (where the medium changes and returns, a disc "
+        "fitted by its exact field and the windows inside it refitted); a 2D push only",
     )
     _add_push(p, unknown=True)
     _add_data(p)
@@ -212,6 +213,21 @@ def _table(result) -> str:
         rows.append(
             f"windows refitted by two half-spaces (interface at {np.nanmedian(face) * 1e3:.2f} mm) at window "
             f"centres {where} mm"
+        )
+    centre = np.asarray(result.quality.get("disc_centre", []), dtype=float)
+    if centre.size and np.isfinite(centre).any():
+        flat = centre.reshape(-1, centre.shape[-1]) if centre.ndim > 1 else centre[None]
+        where = ", ".join(f"{x * 1e3:.1f}" for x, f in zip(result.x, np.isfinite(flat).any(0)) if f)
+        q = result.quality
+
+        def disc(n: str, scale: float = 1.0) -> str:
+            i = np.flatnonzero(np.isfinite(np.ravel(q[f"disc_{n}"])))[0]
+            return f"{np.ravel(q[f'disc_{n}'])[i] * scale:.4g} +- {np.ravel(q[f'disc_{n}_std'])[i] * scale:.2g}"
+
+        medium = ", ".join(f"{n} {disc(n)}" for n in names)
+        rows.append(
+            f"disc fitted by its exact field: centre {disc('centre', 1e3)} mm, radius {disc('radius', 1e3)} mm, "
+            f"{medium}; windows refitted inside it at window centres {where} mm"
         )
     if result.z is not None:
         v = np.asarray(result.valid)

@@ -51,17 +51,25 @@ def _orders(n_max: int, k1: np.ndarray, k2: np.ndarray, a: float, c: float, g1: 
     n = np.arange(n_max + 1)[:, None]
     eps = np.where(n == 0, 1.0, 2.0)
     z1, z2 = k1[None] * a, k2[None] * a
-    an = eps * (-1.0) ** n * sp.hankel2(n, k1[None] * c)
-    j1, dj1 = sp.jv(n, z1), sp.jvp(n, z1)
-    j2, dj2 = sp.jv(n, z2), sp.jvp(n, z2)
-    h1, dh1 = sp.hankel2(n, z1), sp.h2vp(n, z1)
+    an = eps * (-1.0) ** n * _hankel_orders(k1 * c, n_max)
+    j1, dj1 = _with_derivative(sp.jv(np.arange(n_max + 2)[:, None], z1), z1)
+    j2, dj2 = _with_derivative(sp.jv(np.arange(n_max + 2)[:, None], z2), z2)
+    h1, dh1 = _with_derivative(_hankel_orders(k1 * a, n_max + 1), z1)
     t1, t2 = (g1 * k1)[None], (g2 * k2)[None]
-    den = t1 * dh1 * j2 - t2 * h1 * dj2
     with np.errstate(all="ignore"):
+        den = t1 * dh1 * j2 - t2 * h1 * dj2
         s = -an * (t1 * dj1 * j2 - t2 * j1 * dj2) / den
         q = -2j / (math.pi * a) * an * g1[None] / den
     # an order far beyond |k| a over- or underflows where its part is below double precision
     return np.where(np.isfinite(s), s, 0), np.where(np.isfinite(q), q, 0)
+
+
+def _with_derivative(f: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(f_n, f_n') for n = 0..N from a cylinder function's orders 0..N + 1 at z:
+    f_n' = (n / z) f_n - f_{n+1}."""
+    n = np.arange(f.shape[0] - 1)[:, None]
+    with np.errstate(all="ignore"):
+        return f[:-1], (n / z) * f[:-1] - f[1:]
 
 
 def _hankel_orders(z: np.ndarray, n_max: int) -> np.ndarray:
@@ -73,6 +81,23 @@ def _hankel_orders(z: np.ndarray, n_max: int) -> np.ndarray:
         out[1] = sp.hankel2(1, z)
     for n in range(1, n_max):
         out[n + 1] = (2 * n / z) * out[n] - out[n - 1]
+    return out
+
+
+def _bessel_j_orders(z: np.ndarray, top: int) -> np.ndarray:
+    """J_n(z) [N + 1, ...] for n = 0..N (N = ``top``) by the backward recurrence
+    J_{n-1} = (2n / z) J_n - J_{n+1} from scipy's J_N and J_{N-1} (stable downwards: J is the
+    minimal solution as n grows); where those underflow (z near 0), scipy's J_n directly."""
+    out = np.empty((top + 1,) + z.shape, dtype=complex)
+    out[top] = sp.jv(top, z)
+    if top >= 1:
+        out[top - 1] = sp.jv(top - 1, z)
+    direct = (np.abs(out[top]) < 1e-280) | (np.abs(out[max(top - 1, 0)]) < 1e-280)
+    zs = np.where(direct, 1.0, z)
+    for n in range(top - 1, 0, -1):
+        out[n - 1] = (2 * n / zs) * out[n] - out[n + 1]
+    if direct.any():
+        out[:, direct] = sp.jv(np.arange(top + 1)[:, None], z[direct][None])
     return out
 
 
@@ -163,10 +188,11 @@ def inclusion_velocity(
             if out.any():
                 z = k1[None] * r_c[out, None]
                 field[out] = sp.hankel2(0, k1[None] * x[out, None]) + _series(s, _hankel_orders(z, n_max), sign[out])
-            if inner.any():
-                orders = np.arange(n_max + 1)[:, None, None]
-                j_in = sp.jv(orders, k2[None, None] * r_c[None, inner, None])
-                field[inner] = _series(q, j_in, sign[inner])
+            for line in np.flatnonzero(inner):
+                # past |k2| rho the interior terms fall as (rho / c)^n: a line near the centre needs few
+                top = min(n_max, int(math.ceil(np.abs(k2).max() * r_c[line])) + EXTRA_ORDERS)
+                j_in = _bessel_j_orders(k2 * r_c[line], top)
+                field[line] = _series(q[: top + 1], j_in[:, None], sign[line : line + 1])[0]
         spectra[i] = amp[None] * field
     spectrum = torch.as_tensor(spectra) * torch.exp(1j * omega_all[:nf] * float(t[0]))
     return record_from_spectrum(spectrum, n, gamma, t)

@@ -1,0 +1,324 @@
+"""The inclusion path of a map: refits of the windows inside a disc by the inclusion's exact field.
+
+A window inside an inclusion sees a wave that crossed the background and the disc's near edge, and
+that the disc's sides diffract: a uniform model from the push ascribes all of it to the window's
+own medium (the maps benchmark's soft inclusion reads 0.76 of the background where it is 0.5, and
+its tau contrast comes out below 1 where it is 1.6). Where a depth strip's refined profile shows a
+change of the medium that returns within the line (a departure from the near medium by more than
+the map's change level, then a window back within it), :func:`inclusion_refit` fits that strip by
+:func:`tpm_torch.forward.inclusion.inclusion_velocity` in two stages:
+
+1. the disc (its centre, radius and medium) from the windows around it, the background held at the
+   median of the windows entirely before the change (Nelder-Mead in the log parameters and mm);
+2. each window centred inside the fitted disc: its own medium as the disc's, the geometry and the
+   background held.
+
+A window's std is its Gauss-Newton std (the residual variance pooled over the strip's refitted
+windows: a window of a few independent cells cannot estimate its own) plus the path's covariance,
+the background's (its windows' std over their number) and the geometry's (stage 1's Gauss-Newton),
+carried through the window's sensitivity to them. A refit is kept where its eq. 23 is no larger
+than the uniform fit's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+
+from .forward.inclusion import inclusion_velocity
+from .forward.layered import PUSH_CLEARANCE
+from .io import SWEData
+from .map_path import _Window
+from .map_record import uniform_changes
+
+__all__ = ["inclusion_fits", "inclusion_refit", "returning_run"]
+
+#: Nelder-Mead's tolerances: in the log parameters and mm (stage 1, stage 2), and eq. 23 squared
+XATOL, FATOL = 1e-3, 1e-10
+#: the most evaluations of stage 1's search
+MAX_EVALUATIONS = 600
+#: the largest radius the fit takes, in window widths, and the smallest, m
+MAX_RADIUS, MIN_RADIUS = 1.5, 0.25e-3
+#: central-difference steps of the std: the log parameters and mm
+H_LOG, H_MM = 1e-3, 1e-2
+F64 = torch.float64
+
+
+def returning_run(logs: np.ndarray, near: int, level: float) -> tuple[list[int], int] | None:
+    """(the positions that depart from the near position ``near``'s log G0 by more than
+    log(1 + ``level``), the first position after them back within that level), or None where the
+    departure does not return (a change that lasts, the layered path's) or there is none.
+    Positions without a value (NaN) are passed over."""
+    if not np.isfinite(logs[near]):
+        return None
+    run: list[int] = []
+    for iw in range(near + 1, logs.size):
+        if not np.isfinite(logs[iw]):
+            continue
+        if abs(logs[iw] - logs[near]) > math.log1p(level):
+            if run and np.sign(logs[iw] - logs[near]) != np.sign(logs[run[0]] - logs[near]):
+                return None  # a departure to the other side: not one disc
+            run.append(iw)
+        elif run:
+            return run, iw
+    return None
+
+
+class _Strip:
+    """The inclusion records of a set of windows of one strip (one call on their lines' union)."""
+
+    def __init__(self, rheo: Any, wins: list[_Window], acq_full: Any, background: dict[str, float]) -> None:
+        self.rheo, self.wins, self.acq, self.background = rheo, wins, acq_full, background
+        xs = np.unique(np.concatenate([w.x.numpy() for w in wins]))
+        self.lines = xs
+        self.rows = [np.searchsorted(xs, w.x.numpy()) for w in wins]
+
+    def fields(self, inside: dict[str, float], centre: float, radius: float, background: dict | None = None):
+        bg = self.background if background is None else background
+        v = inclusion_velocity(self.rheo, inside, bg, centre, radius, self.acq, lines=self.lines)[0]
+        return [v[r][:, : w.nt] for w, r in zip(self.wins, self.rows)]
+
+    def losses(self, *args, **kw) -> np.ndarray:
+        return np.array([float(w.loss(f)) for w, f in zip(self.wins, self.fields(*args, **kw))])
+
+    def residuals(self, *args, **kw) -> list[torch.Tensor]:
+        return [w.residuals(f) for w, f in zip(self.wins, self.fields(*args, **kw))]
+
+
+def _decode(rheo: Any, u: np.ndarray) -> tuple[dict[str, float], float, float]:
+    """(inside parameters, centre m, radius m) of the search vector: the log parameters (raw where
+    a parameter is not a log one), then centre and radius in mm."""
+    p = len(rheo.names)
+    inside = {n: float(math.exp(u[i]) if rheo.parameter(n).log else u[i]) for i, n in enumerate(rheo.names)}
+    return inside, float(u[p]) * 1e-3, float(u[p + 1]) * 1e-3
+
+
+def _encode(rheo: Any, inside: dict[str, float]) -> list[float]:
+    return [math.log(inside[n]) if rheo.parameter(n).log else inside[n] for n in rheo.names]
+
+
+def inclusion_refit(
+    items: list[SWEData],
+    ranges: list[tuple | None],
+    background_positions: Sequence[int],
+    disc_positions: Sequence[int],
+    init: list[dict[str, float]],
+    std_init: list[dict[str, float]],
+    centres: np.ndarray,
+    guess: tuple[float, float],
+    window: float,
+    rheo: Any,
+    opts: Any,
+) -> dict[str, Any] | None:
+    """Refit one strip around a disc (module docstring).
+
+    ``items``, ``ranges``, ``init`` and ``std_init`` (the first fit's estimates and std) and
+    ``centres`` (m) are indexed by position; ``background_positions`` are the windows entirely
+    before the change, ``disc_positions`` those stage 1 fits; ``guess`` = (centre, radius), m.
+
+    Returns None where the refit cannot be done, else ``kept`` (the positions refitted),
+    ``params`` and ``std`` (dicts of lists over ``kept``), ``objective`` (eq. 23), ``cells``,
+    ``centre`` and ``radius`` (m).
+    """
+    names, p = rheo.names, len(rheo.names)
+    rows = [q for q in disc_positions if ranges[q] is not None]
+    if not rows or not background_positions:
+        return None
+    bounds = rheo.bounds(opts.bounds)
+    background = {n: float(np.median([init[q][n] for q in background_positions])) for n in names}
+    longest = max(rows, key=lambda q: items[q].t.size)
+    acq_full = opts.acquisition(items[longest])
+    wins = [_Window(items[q], ranges[q], opts, p) for q in rows]
+    strip = _Strip(rheo, wins, acq_full, background)
+    clear = PUSH_CLEARANCE * acq_full.push_sigma
+
+    def admissible(inside: dict, c: float, a: float) -> bool:
+        inside_ok = all(bounds[n][0] <= inside[n] <= bounds[n][1] for n in names)
+        return inside_ok and MIN_RADIUS <= a <= MAX_RADIUS * window and c - a >= clear
+
+    def loss1(u: np.ndarray) -> float:
+        inside, c, a = _decode(rheo, u)
+        if not admissible(inside, c, a):
+            return math.inf
+        return float(strip.losses(inside, c, a).sum())
+
+    c0, a0 = guess
+    inner = [q for q in rows if abs(centres[q] - c0) < a0] or rows
+    start_inside = {n: float(np.median([init[q][n] for q in inner])) for n in names}
+    u0 = np.array(_encode(rheo, start_inside) + [c0 * 1e3, a0 * 1e3])
+    first = loss1(u0)
+    if not math.isfinite(first):
+        return None
+    r = minimize(loss1, u0, method="Nelder-Mead", options={"xatol": XATOL, "fatol": FATOL, "maxfev": MAX_EVALUATIONS})
+    if not (math.isfinite(r.fun) and r.fun <= first):
+        return None
+    disc, c, a = _decode(rheo, r.x)
+    # stage 2: the windows centred inside the disc, each its own medium as the disc's
+    inside_rows = [j for j, q in enumerate(rows) if abs(centres[q] - c) < a]
+    if not inside_rows:
+        return None
+    fits = []
+    for j in inside_rows:
+        one = _Strip(rheo, [wins[j]], acq_full, background)
+
+        def loss2(u: np.ndarray, one=one) -> float:
+            inside = _decode(rheo, np.concatenate([u, [c * 1e3, a * 1e3]]))[0]
+            return float(one.losses(inside, c, a)[0]) if admissible(inside, c, a) else math.inf
+
+        opt = {"xatol": XATOL, "fatol": FATOL}
+        r2 = minimize(loss2, np.array(_encode(rheo, disc)), method="Nelder-Mead", options=opt)
+        fits.append((j, _decode(rheo, np.concatenate([r2.x, [c * 1e3, a * 1e3]]))[0], float(r2.fun)))
+    std, disc_std = _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init)
+    kept = [rows[j] for j, _, _ in fits]
+    return {
+        "kept": kept,
+        "params": {n: [own[n] for _, own, _ in fits] for n in names},
+        "std": std,
+        "objective": [math.sqrt(max(f, 0.0)) for _, _, f in fits],
+        "cells": [wins[j].cells for j, _, _ in fits],
+        "centre": c,
+        "radius": a,
+        "disc": disc,
+        "disc_std": disc_std,
+    }
+
+
+def _step(rheo: Any, p: dict[str, float], name: str, h: float) -> dict[str, float]:
+    out = dict(p)
+    out[name] = p[name] * math.exp(h) if rheo.parameter(name).log else p[name] + h
+    return out
+
+
+def _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init) -> tuple[dict, dict]:
+    """Each refitted window's std (module docstring), and the std of stage 1's disc (its medium's,
+    its centre's and its radius's, m: stage 1's Gauss-Newton, the background held)."""
+    names, p = rheo.names, len(rheo.names)
+    hm = H_MM * 1e-3
+    # stage 1's Gauss-Newton covariance of the geometry (c, a), the disc's medium free with it
+    base1 = torch.cat(strip.residuals(disc, c, a))
+
+    def col1(plus, minus, h):
+        return (torch.cat(strip.residuals(*plus)) - torch.cat(strip.residuals(*minus))) / (2 * h)
+
+    cols = [col1((_step(rheo, disc, n, H_LOG), c, a), (_step(rheo, disc, n, -H_LOG), c, a), H_LOG) for n in names]
+    cols += [col1((disc, c + hm, a), (disc, c - hm, a), hm), col1((disc, c, a + hm), (disc, c, a - hm), hm)]
+    jac = torch.stack(cols, -1)
+    dof = max(sum(w.cells for w in strip.wins) - (p + 2), 1.0)
+    cov1 = _inverse(jac.T @ jac) * float((base1 * base1).sum()) / dof
+    # the path: the background's (log) parameters, their windows' median std over the square root
+    # of their number, then the geometry (c, a) from stage 1
+    nb = len(background_positions)
+    bg_var = []
+    for n in names:
+        sd = float(np.median([std_init[q][n] for q in background_positions]))
+        bg_var.append((sd / abs(background[n]) if rheo.parameter(n).log else sd) ** 2 / nb)
+    cov_path = torch.zeros(p + 2, p + 2, dtype=F64)
+    cov_path[:p, :p] = torch.diag(torch.tensor(bg_var, dtype=F64))
+    cov_path[p:, p:] = cov1[p:, p:]
+    own_res = []
+    for j, own, _ in fits:
+        one = _Strip(rheo, [wins[j]], strip.acq, background)
+        own_res.append((one, own, one.residuals(own, c, a)[0]))
+    s2 = sum(float((r * r).sum()) for _, _, r in own_res) / sum(max(wins[j].cells - p, 1.0) for j, _, _ in fits)
+    out: dict[str, list] = {n: [] for n in names}
+    for one, own, _ in own_res:
+
+        def res(inside=own, cc=c, aa=a, bg=background, one=one):
+            return one.residuals(inside, cc, aa, bg)[0]
+
+        a_cols = [(res(_step(rheo, own, n, H_LOG)) - res(_step(rheo, own, n, -H_LOG))) / (2 * H_LOG) for n in names]
+        b_cols = [
+            (res(bg=_step(rheo, background, n, H_LOG)) - res(bg=_step(rheo, background, n, -H_LOG))) / (2 * H_LOG)
+            for n in names
+        ]
+        b_cols += [(res(cc=c + hm) - res(cc=c - hm)) / (2 * hm), (res(aa=a + hm) - res(aa=a - hm)) / (2 * hm)]
+        am, bm = torch.stack(a_cols, -1), torch.stack(b_cols, -1)
+        inv = _inverse(am.T @ am)
+        sens = -inv @ (am.T @ bm)  # d own / d path: the background's (log) parameters, then c, a in m
+        var = torch.diagonal(inv) * s2 + torch.diagonal(sens @ cov_path @ sens.T)
+        for i, n in enumerate(names):
+            v = float(var[i])
+            sd = math.sqrt(max(v, 0.0)) if math.isfinite(v) else math.inf
+            out[n].append(sd * own[n] if rheo.parameter(n).log else sd)
+    disc_std = {}
+    for i, n in enumerate(names):
+        v = float(cov1[i, i])
+        sd = math.sqrt(max(v, 0.0)) if math.isfinite(v) else math.inf
+        disc_std[n] = sd * disc[n] if rheo.parameter(n).log else sd
+    disc_std["centre"], disc_std["radius"] = (math.sqrt(max(float(cov1[p + i, p + i]), 0.0)) for i in range(2))
+    return out, disc_std
+
+
+def _inverse(m: torch.Tensor) -> torch.Tensor:
+    try:
+        out = torch.linalg.inv(m)
+    except RuntimeError:
+        return torch.full_like(m, math.inf)
+    return out if bool(torch.isfinite(out).all()) else torch.full_like(m, math.inf)
+
+
+def inclusion_fits(
+    items: list[SWEData],
+    ranges: list[tuple | None],
+    est: dict[str, np.ndarray],
+    std: dict[str, np.ndarray],
+    profile: dict,
+    *,
+    x: np.ndarray,
+    starts: Sequence[int],
+    n_lines: int,
+    centres: np.ndarray,
+    shape: tuple[int, int],
+    rheo: Any,
+    opts: Any,
+    window: float,
+    level: float,
+) -> list[tuple[int, dict[str, Any]]]:
+    """(window, fit) for every window of a map that the inclusion path refits (module docstring);
+    ``fit``: ``params`` and ``std`` (dicts of floats), ``objective`` (eq. 23), ``cells``,
+    ``centre`` and ``radius`` (m), ``disc`` (stage 1's medium of the disc, a dict of floats) and
+    ``disc_std`` (its std, and the centre's and radius's, m)."""
+    nz, nw = shape
+    ahead, at = uniform_changes(profile, nz, nw, centres, level)
+    if not ahead.any():
+        return []
+    names, pooled = rheo.names, profile["valid"]
+    near_pos = np.flatnonzero(ahead)
+    x_c = float(at[near_pos[-1]])
+    last = np.array([x[s + n_lines - 1] for s in starts])
+    step = float(centres[1] - centres[0]) if nw > 1 else window
+    out = []
+    for iz in range(nz):
+        row = iz * nw
+        g = est["G0"][row : row + nw]
+        ok = pooled[row : row + nw] & np.isfinite(g) & (g > 0)
+        logs = np.where(ok, np.log(np.where(ok, g, 1.0)), np.nan)
+        before = [iw for iw in near_pos if last[iw] < x_c and ok[iw]]
+        if not before:
+            continue
+        found = returning_run(logs, int(near_pos[-1]), level)
+        if found is None:
+            continue
+        run, back = found
+        excess = np.abs(logs[run] - logs[near_pos[-1]])
+        c0 = float(np.sum(centres[run] * excess) / np.sum(excess))
+        a0 = max(0.5 * (centres[run[-1]] - centres[run[0]] + step), MIN_RADIUS * 4)
+        disc = list(range(int(near_pos[-1]) + 1, min(back + 2, nw)))
+        init = [{n: float(est[n][row + iw]) for n in names} for iw in range(nw)]
+        sd = [{n: float(std[n][row + iw]) for n in names} for iw in range(nw)]
+        got = inclusion_refit(
+            items[row : row + nw], ranges[row : row + nw], before, disc, init, sd, centres, (c0, a0), window, rheo, opts
+        )
+        if got is None:
+            continue
+        for j, iw in enumerate(got["kept"]):
+            fit = {k: {n: got[k][n][j] for n in names} for k in ("params", "std")}
+            fit.update(objective=got["objective"][j], cells=got["cells"][j], centre=got["centre"], radius=got["radius"])
+            fit.update(disc=got["disc"], disc_std=got["disc_std"])
+            out.append((row + iw, fit))
+    return out
