@@ -39,7 +39,20 @@ from tpm_torch.maps import MapOptions, local_map, phase_velocity_map  # noqa: E4
 INTERFACE = 12e-3
 CENTRE, RADIUS = 15e-3, 3e-3
 PV_FREQUENCY = 100.0
-SECTIONS = ("media", "windows", "gate", "paired", "more", "path", "incoming", "polish", "tracked", "speed", "solver")
+SECTIONS = (
+    "media",
+    "windows",
+    "gate",
+    "paired",
+    "more",
+    "path",
+    "disc",
+    "incoming",
+    "polish",
+    "tracked",
+    "speed",
+    "solver",
+)
 
 
 def noisy(v: np.ndarray, seed: int) -> np.ndarray:
@@ -71,12 +84,12 @@ def region_errors(m, truth: dict, sel: np.ndarray) -> tuple[float, float, float]
     return eg, et, ok.sum() / max(sel.sum(), 1)
 
 
-def inclusion_contrast(m, values: np.ndarray, window: float) -> float:
+def inclusion_contrast(m, values: np.ndarray, window: float, centre: float = CENTRE, radius: float = RADIUS) -> float:
     """Mean of ``values`` over the valid windows centred within 1.5 mm of the inclusion's centre over
     that of the valid background windows clear of it (centre more than R + W/2 away); NaN where
     either set is empty."""
-    inside = (np.abs(m.x - CENTRE) <= 1.5e-3) & m.valid
-    outside = (np.abs(m.x - CENTRE) > RADIUS + window / 2) & m.valid
+    inside = (np.abs(m.x - centre) <= 1.5e-3) & m.valid
+    outside = (np.abs(m.x - centre) > radius + window / 2) & m.valid
     if not inside.any() or not outside.any():
         return math.nan
     return values[inside].mean() / values[outside].mean()
@@ -843,6 +856,127 @@ def section_path(draws: int) -> None:
     )
 
 
+def section_disc(draws: int) -> None:
+    print(f"\n## The inclusion path against the uniform model, draw by draw (noise-free and {draws} noisy draws)\n")
+    print(
+        "Each medium mapped with the defaults and with `MapOptions(path='inclusion')` (where a strip's profile "
+        "departs from the near medium and returns, a disc fitted by its exact field and the windows centred inside "
+        "it refitted, `tpm_torch.map_inclusion`), draw by draw as above (lower is better but for the valid share). "
+        "Inclusions: the contrast of the tables above about each inclusion's own centre and radius (valid windows "
+        "centred within 1.5 mm of its centre over the valid ones centred more than R + W/2 from it), the mean abs "
+        "error of those inside and background windows, and the share of the valid windows x parameters centred "
+        "within R + W/2 of the centre more than 3 reported std off the truth (pooled over the noisy draws). Other "
+        "media: every valid window against the medium at its centre. Refitted: the window positions the noise-free "
+        "map refitted; time: the mean wall time of one map.\n"
+    )
+    print(
+        "| medium | refitted (noise-free) | measure | uniform | inclusion path | difference | verdict | "
+        "noise-free: uniform | noise-free: inclusion path |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    tally: dict[str, list] = {"gains": [], "loses": [], "within noise": []}
+    times: dict[str, list] = {"uniform": [], "inclusion": []}
+    discs = []
+    main, more = fields(verbose=False), fields(verbose=False, more=True)
+    cases = [(main[0], n, main[1][n], main[2][n]) for n in main[1]]
+    cases += [(more[0], n, more[1][n], more[2][n]) for n in more[1]]
+    for acq, name, medium, v in cases:
+        uni, t_u = _timed_maps(acq, v, draws, MapOptions())
+        inc, t_i = _timed_maps(acq, v, draws, MapOptions(path="inclusion"))
+        times["uniform"].append(t_u)
+        times["inclusion"].append(t_i)
+        runs = {"u": uni, "l": inc}
+        refit = ", ".join(f"{x * 1e3:.1f}" for x, c in zip(inc[0].x, inc[0].quality["disc_centre"]) if np.isfinite(c))
+        refit = (refit or "none") + (" mm" if refit else "")
+        disc = next((r for r in medium.regions if r.shape == "disc"), None)
+        rows = []
+        if disc is not None:
+            for n, true in (("G0", disc.G0 / medium.G0), ("tau", disc.tau / medium.tau)):
+                vals = {
+                    k: [abs(inclusion_contrast(m, m.params[n], m.window, disc.x0, disc.radius) - true) for m in rs]
+                    for k, rs in runs.items()
+                }
+                rows.append((f"{n} contrast error (true {true:.2f})", vals, True))
+            sels = (
+                ("background", lambda m, d=disc: np.abs(m.x - d.x0) > d.radius + m.window / 2),
+                ("inside", lambda m, d=disc: np.abs(m.x - d.x0) <= 1.5e-3),
+            )
+            discs.append((name, disc, medium, inc))
+        else:
+            sels = (("all", lambda m: np.ones(m.x.size, bool)),)
+        for where, sel in sels:
+            for j, n in enumerate(("G0", "tau")):
+                vals = {k: [region_errors(m, medium.profile(m.x), sel(m))[j] for m in rs] for k, rs in runs.items()}
+                if np.isfinite(vals["u"]).any() or np.isfinite(vals["l"]).any():
+                    rows.append((f"{where} {n} error (%)", vals, True))
+        rows.append(("valid windows (%)", {k: [m.valid.mean() * 100 for m in rs] for k, rs in runs.items()}, False))
+        for label, vals, lower in rows:
+            # a measure undefined in a draw (no valid window inside) leaves that draw out of both
+            both = np.isfinite(vals["u"]) & np.isfinite(vals["l"])
+            both[0] = True
+            if both[1:].sum() < 2:
+                print(f"| {name} | {refit} | {label} | - | - | defined in {int(both[1:].sum())} draws | | | |")
+                continue
+            if not both.all():
+                label = f"{label}, the {int(both[1:].sum())} draws where both are defined"
+                vals = {k: np.asarray(v, dtype=float)[both] for k, v in vals.items()}
+            a, b, d, se = _paired(vals["u"], vals["l"])
+            verdict = "same" if np.array_equal(vals["u"], vals["l"], equal_nan=True) else _verdict(d, se, lower)
+            if verdict != "same":
+                tally[verdict].append(f"{name} {label}")
+            print(
+                f"| {name} | {refit} | {label} | {a:.2f} | {b:.2f} | {d:+.2f} +- {se:.2f} | {verdict} | "
+                f"{vals['u'][0]:.2f} | {vals['l'][0]:.2f} |"
+            )
+        if disc is not None:
+            near = lambda m, d=disc: np.abs(m.x - d.x0) <= d.radius + m.window / 2  # noqa: E731
+            z_u, z_l = (_beyond_3_std(runs[k], medium, near) for k in ("u", "l"))
+            print(f"| {name} | {refit} | beyond 3 std, near the inclusion (%) | {z_u:.1f} | {z_l:.1f} | | | | |")
+    print(
+        f"\nThe inclusion path gains on {len(tally['gains'])} measures ({'; '.join(tally['gains']) or 'none'}), "
+        f"loses on {len(tally['loses'])} ({'; '.join(tally['loses']) or 'none'}) and is within noise on "
+        f"{len(tally['within noise'])}; where it refits nothing the maps are the same. One map takes "
+        f"{np.mean(times['uniform']):.1f} s with the uniform model and {np.mean(times['inclusion']):.1f} s with the "
+        f"inclusion path (mean over these media's maps; {np.max(times['inclusion']):.1f} s at most).\n"
+    )
+    print(
+        "The disc each map fitted (stage 1, `quality['disc_centre']`, `['disc_radius']`, `['disc_G0']`, "
+        "`['disc_tau']` and their `_std`): mean over the noisy draws of the error and of its abs over the reported "
+        "std (a calibrated std: about 0.8), the mean abs error in brackets; the fitted disc's contrast is its medium "
+        "over the background's true one.\n"
+    )
+    print(
+        "| medium | maps with a disc | centre error (mm) | radius error (mm) | disc G0 / tau error | "
+        "abs error / std: centre, radius, G0, tau | G0 / tau contrast of the fitted disc (true) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for name, disc, medium, inc in discs:
+        got = []
+        for m in inc[1:]:
+            q = m.quality
+            i = np.flatnonzero(np.isfinite(q["disc_centre"]))
+            if i.size:
+                got.append([q[f"disc_{k}"][i[0]] for k in ("centre", "radius", "G0", "tau")])
+                got[-1] += [q[f"disc_{k}_std"][i[0]] for k in ("centre", "radius", "G0", "tau")]
+        if not got:
+            print(f"| {name} | 0 of {len(inc) - 1} | - | - | - | - | - |")
+            continue
+        g = np.array(got)
+        truth = np.array([disc.x0, disc.radius, disc.G0, disc.tau])
+        err = g[:, :4] - truth
+        z = np.abs(err) / g[:, 4:]
+        rel = err[:, 2:] / truth[2:] * 100
+        geo = " | ".join(f"{err[:, j].mean() * 1e3:+.2f} ({np.abs(err[:, j]).mean() * 1e3:.2f})" for j in (0, 1))
+        print(
+            f"| {name} | {len(got)} of {len(inc) - 1} | {geo} | "
+            f"{rel[:, 0].mean():+.1f} / {rel[:, 1].mean():+.1f} % ({np.abs(rel[:, 0]).mean():.1f} / "
+            f"{np.abs(rel[:, 1]).mean():.1f}) | "
+            + ", ".join(f"{v:.2f}" for v in z.mean(0))
+            + f" | {g[:, 2].mean() / medium.G0:.2f} / {g[:, 3].mean() / medium.tau:.2f} "
+            f"({disc.G0 / medium.G0:.2f} / {disc.tau / medium.tau:.2f}) |"
+        )
+
+
 def _first_line_model(v_w: np.ndarray, x_w: np.ndarray, dt: float, g0: float, tau: float, rho: float) -> np.ndarray:
     """The window's first line carried through a uniform Kelvin-Voigt medium to its other lines
     (2D outgoing waves: the ratio of Hankel functions H0(2)(k x) / H0(2)(k x0), x_w the lines'
@@ -1492,6 +1626,8 @@ def main() -> None:
         section_more(args.draws)
     if "path" in args.sections:
         section_path(args.draws)
+    if "disc" in args.sections:
+        section_disc(args.draws)
     if "incoming" in args.sections:
         section_incoming(acq, media, vs)
         section_path_noisy(acq, media, vs, args.draws)

@@ -725,3 +725,68 @@ def test_cli_map_path_layered_names_the_refitted_windows(half_spaces, tmp_path, 
     with pytest.raises(SystemExit) as exc:  # a usage error: argparse's one line on stderr, status 2
         main(["map", str(f), "--path", "curved"])
     assert exc.value.code == 2 and "invalid choice: 'curved'" in capsys.readouterr().err
+
+
+def test_a_returning_run_is_a_disc_and_a_lasting_one_is_not():
+    from tpm_torch.map_inclusion import returning_run
+
+    logs = np.log([2000, 2000, 2000, 1700, 1400, 1300, np.nan, 1450, 1900, 2000.0])
+    assert returning_run(logs, 2, 0.25) == ([4, 5, 7], 8)  # 1700 is within 25 %; the NaN is passed over
+    assert returning_run(np.log([2000, 2000, 2000, 5000, 6000, 6000.0]), 2, 0.25) is None  # it lasts
+    assert returning_run(np.log([2000, 2000, 2000, 5000, 1000, 2000.0]), 2, 0.25) is None  # both sides
+    assert returning_run(np.log([2000, 2000, 2000, 2100, 1900.0]), 2, 0.25) is None  # no departure
+
+
+@pytest.fixture(scope="module")
+def soft_disc():
+    # the FD solver's field (an independent route): a 1 kPa, 0.8 ms disc of radius 2.5 mm centred
+    # 11 mm from the push in 2 kPa / 0.5 ms; lines 2-22 mm, 15 ms
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 81, 0.1e-3, 0.1e-3, 150)
+    medium = Medium.inclusion(11e-3, 2.5e-3, (1000.0, 0.8e-3), (2000.0, 0.5e-3))
+    v = simulate_medium(medium, acq)[0].numpy()
+    return tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+
+
+def test_the_inclusion_path_finds_the_disc_and_reads_its_medium(soft_disc, half_spaces):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = local_map(soft_disc, window=5e-3)
+        inc = local_map(soft_disc, window=5e-3, map_options=MapOptions(path="inclusion"))
+    q = inc.quality
+    refit = np.isfinite(q["disc_centre"])
+    assert refit.sum() >= 2 and np.isnan(m.quality["disc_centre"]).all()
+    assert np.all(np.abs(inc.x[refit] - 11e-3) < 2.5e-3)  # the windows centred inside the disc
+    i = np.flatnonzero(refit)[0]
+    np.testing.assert_allclose([q["disc_centre"][i], q["disc_radius"][i]], [11e-3, 2.5e-3], atol=0.15e-3)
+    np.testing.assert_allclose([q["disc_G0"][i], q["disc_tau"][i]], [1000.0, 0.8e-3], rtol=0.1)
+    for name, truth, tol in (("G0", 1000.0, 0.04), ("tau", 0.8e-3, 0.1)):  # 1.8 % and 5.1 % at most
+        e_inc = np.abs(inc.params[name][refit] / truth - 1)
+        e_uni = np.abs(m.params[name][refit] / truth - 1)
+        assert e_inc.max() < tol and e_inc.mean() < 0.5 * e_uni.mean(), (name, e_inc, e_uni)
+    assert inc.valid[refit].all()
+    assert np.all(inc.std["G0"][refit] < 0.2 * inc.params["G0"][refit])
+    np.testing.assert_array_equal(inc.params["G0"][~refit], m.params["G0"][~refit])
+    # the profile figure draws the fitted disc: its medium across its extent
+    from tpm_torch.plots import plot_map
+
+    fig = plot_map(inc)
+    line_ = next(ln for ln in fig.axes[0].get_lines() if ln.get_label() == "fitted disc")
+    ends = (q["disc_centre"][i] + np.array([-1, 1]) * q["disc_radius"][i]) * 1e3  # mm
+    np.testing.assert_allclose(line_.get_xdata(), ends)
+    np.testing.assert_allclose(line_.get_ydata(), q["disc_G0"][i] / 1e3)  # kPa
+    # a change that lasts (two half-spaces) is not a disc: nothing is refitted, the map is the default's
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        two = local_map(half_spaces, window=5e-3, map_options=MapOptions(path="inclusion"))
+        ref = local_map(half_spaces, window=5e-3)
+    assert np.isnan(two.quality["disc_centre"]).all()
+    np.testing.assert_array_equal(two.params["tau"], ref.params["tau"])
+    np.testing.assert_array_equal(two.std["tau"], ref.std["tau"])
+
+
+def test_cli_map_path_inclusion_names_the_disc(soft_disc, tmp_path, capsys):
+    f = tmp_path / "v.npz"
+    tpm.save(f, soft_disc)
+    assert main(["map", str(f), "--window", "0.005", "--quiet", "--path", "inclusion"]) == 0
+    out = capsys.readouterr().out
+    assert "disc fitted by its exact field: centre 1" in out and "windows refitted inside it at" in out

@@ -2,11 +2,12 @@
 
 A window inside an inclusion sees a wave that crossed the background and the disc's near edge, and
 that the disc's sides diffract: a uniform model from the push ascribes all of it to the window's
-own medium (the maps benchmark's soft inclusion reads 0.76 of the background where it is 0.5, and
-its tau contrast comes out below 1 where it is 1.6). Where a depth strip's refined profile shows a
-change of the medium that returns within the line (a departure from the near medium by more than
-the map's change level, then a window back within it), :func:`inclusion_refit` fits that strip by
-:func:`tpm_torch.forward.inclusion.inclusion_velocity` in two stages:
+own medium (it reads the maps benchmark's soft inclusion stiffer than it is, and both inclusions'
+tau contrast on the wrong side of 1: ``docs/benchmarks/inclusion.md``). Where a depth strip's
+refined profile shows a change of the medium that returns within the line (a departure from the
+near medium by more than the map's change level, then a window back within it),
+:func:`inclusion_refit` fits that strip by :func:`tpm_torch.forward.inclusion.inclusion_velocity`
+in two stages:
 
 1. the disc (its centre, radius and medium) from the windows around it, the background held at the
    median of the windows entirely before the change (Nelder-Mead in the log parameters and mm);
@@ -15,9 +16,10 @@ the map's change level, then a window back within it), :func:`inclusion_refit` f
 
 A window's std is its Gauss-Newton std (the residual variance pooled over the strip's refitted
 windows: a window of a few independent cells cannot estimate its own) plus the path's covariance,
-the background's (its windows' std over their number) and the geometry's (stage 1's Gauss-Newton),
-carried through the window's sensitivity to them. A refit is kept where its eq. 23 is no larger
-than the uniform fit's.
+the background's (its windows' median std over the square root of their number) and the geometry's
+(stage 1's Gauss-Newton, its windows' overlap counted: a line in k windows enters their sum k
+times), carried through the window's sensitivity to them. A refit is kept where its eq. 23 is no
+larger than the uniform fit's.
 """
 
 from __future__ import annotations
@@ -33,8 +35,7 @@ from scipy.optimize import minimize
 from .forward.inclusion import inclusion_velocity
 from .forward.layered import PUSH_CLEARANCE
 from .io import SWEData
-from .map_path import _Window
-from .map_record import uniform_changes
+from .map_path import _Window, near_change
 
 __all__ = ["inclusion_fits", "inclusion_refit", "returning_run"]
 
@@ -123,7 +124,7 @@ def inclusion_refit(
 
     Returns None where the refit cannot be done, else ``kept`` (the positions refitted),
     ``params`` and ``std`` (dicts of lists over ``kept``), ``objective`` (eq. 23), ``cells``,
-    ``centre`` and ``radius`` (m).
+    ``centre`` and ``radius`` (m), ``disc`` (stage 1's medium of the disc) and ``disc_std``.
     """
     names, p = rheo.names, len(rheo.names)
     rows = [q for q in disc_positions if ranges[q] is not None]
@@ -209,7 +210,9 @@ def _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, 
     cols += [col1((disc, c + hm, a), (disc, c - hm, a), hm), col1((disc, c, a + hm), (disc, c, a - hm), hm)]
     jac = torch.stack(cols, -1)
     dof = max(sum(w.cells for w in strip.wins) - (p + 2), 1.0)
-    cov1 = _inverse(jac.T @ jac) * float((base1 * base1).sum()) / dof
+    # the windows overlap: each line enters as many of them as cover it, its data counted once
+    overlap = sum(w.x.numel() for w in strip.wins) / strip.lines.size
+    cov1 = _inverse(jac.T @ jac) * float((base1 * base1).sum()) / dof * overlap
     # the path: the background's (log) parameters, their windows' median std over the square root
     # of their number, then the geometry (c, a) from stage 1
     nb = len(background_positions)
@@ -284,12 +287,11 @@ def inclusion_fits(
     ``centre`` and ``radius`` (m), ``disc`` (stage 1's medium of the disc, a dict of floats) and
     ``disc_std`` (its std, and the centre's and radius's, m)."""
     nz, nw = shape
-    ahead, at = uniform_changes(profile, nz, nw, centres, level)
-    if not ahead.any():
+    found = near_change(profile, shape, centres, level)
+    if found is None:
         return []
     names, pooled = rheo.names, profile["valid"]
-    near_pos = np.flatnonzero(ahead)
-    x_c = float(at[near_pos[-1]])
+    near_pos, x_c = found
     last = np.array([x[s + n_lines - 1] for s in starts])
     step = float(centres[1] - centres[0]) if nw > 1 else window
     out = []

@@ -36,7 +36,7 @@ from .map_record import profile_logs, uniform_changes
 from .objective import objective
 from .peaks import twin_peaks
 
-__all__ = ["layered_fits", "layered_refit", "changed_run", "LBFGS_ITERATIONS"]
+__all__ = ["layered_fits", "layered_refit", "changed_run", "near_change", "LBFGS_ITERATIONS"]
 
 #: L-BFGS iterations of each stage
 LBFGS_ITERATIONS = 40
@@ -138,12 +138,11 @@ def layered_fits(
     refitted by :func:`layered_refit` through the windows entirely before the change. ``fit``:
     ``params`` and ``std`` (dicts of floats), ``objective`` (eq. 23), ``cells`` and ``interface`` (m)."""
     nz, nw = shape
-    ahead, at = uniform_changes(profile, nz, nw, centres, level)
-    if not ahead.any():
+    found = near_change(profile, shape, centres, level)
+    if found is None:
         return []
     names, pooled = rheo.names, profile["valid"]
-    near_pos = np.flatnonzero(ahead)
-    x_c = float(at[near_pos[-1]])
+    near_pos, x_c = found
     last = np.array([x[s + n_lines - 1] for s in starts])
     first = np.array([x[s] for s in starts])
     run = changed_run(profile_logs(profile, nz, nw)[0], first, x_c, int(near_pos[-1]), level)
@@ -165,6 +164,17 @@ def layered_fits(
             fit.update(objective=got["objective"][j], cells=got["cells"][j], interface=got["interface"])
             out.append((row + iw, fit))
     return out
+
+
+def near_change(profile: dict, shape: tuple[int, int], centres: np.ndarray, level: float):
+    """(the positions the map's G0 ``profile`` shows uniform from the push with a change ahead, the
+    change's x, m: :func:`tpm_torch.map_record.uniform_changes` at the last of them), or None
+    where there are none."""
+    ahead, at = uniform_changes(profile, *shape, centres, level)
+    if not ahead.any():
+        return None
+    near_pos = np.flatnonzero(ahead)
+    return near_pos, float(at[near_pos[-1]])
 
 
 def changed_run(logs: np.ndarray, first_lines: np.ndarray, change: float, near: int, level: float) -> list[int]:

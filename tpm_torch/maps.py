@@ -491,51 +491,31 @@ def local_map(
                     if first_starts is None and not all(np.isfinite(list(d.values())).all() for d in init):
                         init = None
                     fit_positions(redo, init)
-        if mo.path == "layered" and "G0" in names and opts.push_length(0) is None:
-            fits = layered_fits(
-                items,
-                ranges,
-                est,
-                profile,
-                x=data.x,
-                starts=starts,
-                n_lines=n_lines,
-                centres=centres,
-                shape=(nz, nw),
-                rheo=rheo,
-                opts=opts,
-                window=mo.window,
-                level=mo.change_level,
-            )
+        if mo.path != "uniform" and "G0" in names and opts.push_length(0) is None:
+            where = {
+                "x": data.x,
+                "starts": starts,
+                "n_lines": n_lines,
+                "centres": centres,
+                "shape": (nz, nw),
+                "rheo": rheo,
+                "opts": opts,
+                "window": mo.window,
+                "level": mo.change_level,
+            }
+            if mo.path == "layered":
+                fits = layered_fits(items, ranges, est, profile, **where)
+            else:
+                fits = inclusion_fits(items, ranges, est, std, profile, **where)
             for i, fit in fits:
                 if not fit["objective"] <= objective[i]:
-                    continue  # two half-spaces match this window's peaks no better than a uniform medium
-                for n in names:
-                    est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
-                objective[i], cells[i], interface_used[i] = fit["objective"], fit["cells"], fit["interface"]
-        if mo.path == "inclusion" and "G0" in names and opts.push_length(0) is None:
-            fits = inclusion_fits(
-                items,
-                ranges,
-                est,
-                std,
-                profile,
-                x=data.x,
-                starts=starts,
-                n_lines=n_lines,
-                centres=centres,
-                shape=(nz, nw),
-                rheo=rheo,
-                opts=opts,
-                window=mo.window,
-                level=mo.change_level,
-            )
-            for i, fit in fits:
-                if not fit["objective"] <= objective[i]:
-                    continue  # the disc's field matches this window's peaks no better than a uniform medium
+                    continue  # the path's model matches this window's peaks no better than a uniform medium
                 for n in names:
                     est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
                 objective[i], cells[i] = fit["objective"], fit["cells"]
+                if mo.path == "layered":
+                    interface_used[i] = fit["interface"]
+                    continue
                 disc_used[i] = fit["centre"], fit["radius"]
                 for n in (*names, "centre", "radius"):
                     value = fit["disc"][n] if n in names else fit[n]

@@ -320,11 +320,21 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
     truth_x, style = (np.asarray(truth["x"]) * 1e3, "default") if truth and "x" in truth else (x_mm, "steps-mid")
     if result.z is None:
         fig, axes = plt.subplots(len(names), 1, figsize=(6.5, 2.6 * len(names)), sharex=True, squeeze=False)
+        q = result.quality
+        disc = np.flatnonzero(np.isfinite(np.asarray(q.get("disc_centre", np.full(x_mm.size, np.nan)))))
         for ax, n in zip(axes[:, 0], names):
             scale, unit = _DISPLAY.get(units[n], (1.0, units[n]))
             y, e = np.asarray(result.params[n]) * scale, np.asarray(result.std[n]) * scale
             if truth is not None and n in truth:
                 ax.plot(truth_x, np.asarray(truth[n]) * scale, "k-", lw=1, drawstyle=style, label="truth")
+            if disc.size:  # the inclusion path's disc: its extent and its medium with one sigma
+                i = disc[0]
+                c, a = q["disc_centre"][i] * 1e3, q["disc_radius"][i] * 1e3
+                lo, hi = c - a, c + a
+                m, sd = q[f"disc_{n}"][i] * scale, q[f"disc_{n}_std"][i] * scale
+                ax.axvspan(lo, hi, color="C1", alpha=0.12, lw=0)
+                ax.fill_between([lo, hi], m - sd, m + sd, color="C1", alpha=0.25, lw=0)
+                ax.plot([lo, hi], [m, m], color="C1", lw=1.5, label="fitted disc")
             ax.errorbar(x_mm[valid], y[valid], yerr=e[valid], fmt="o", color="C0", ms=4, capsize=2, label="valid")
             if (~valid).any():
                 ax.errorbar(
