@@ -50,6 +50,7 @@ SECTIONS = (
     "incoming",
     "polish",
     "tracked",
+    "tracked-disc",
     "speed",
     "solver",
 )
@@ -413,6 +414,52 @@ def section_tracked(acq, media, draws: int) -> None:
                 valid = np.mean([m.valid.mean() for m in runs])
                 cg = [inclusion_contrast(m, m.params["G0"], W) for m in runs]
                 print(f"| {label} | {valid * 100:.0f} % | - | - | {fmt(np.nanmean(cg), '.2f')} ({true:.2f}) |")
+
+
+def section_tracked_disc(acq, media, draws: int) -> None:
+    from tpm_torch.tracking import track
+
+    print(f"\n## The inclusion path on tracked synthetic IQ at 40 dB ({draws} draws of speckle and noise)\n")
+    print(
+        "The inclusions imaged and tracked as in the previous section (same seeds), mapped with the defaults and "
+        "with `MapOptions(path='inclusion')`: the share of valid windows, the window contrast of the tables above "
+        "(mean over the draws where it is defined, their number in brackets) and the fitted disc's (its medium over "
+        "the background's true one; mean over the draws that fitted one) with its centre and radius.\n"
+    )
+    print("| medium | map | valid | window G0 / tau contrast | fitted disc: G0 / tau contrast | centre / radius (mm) |")
+    print("|---|---|---|---|---|---|")
+    for name in ("inclusion 3x", "inclusion 0.5x"):
+        medium = media[name]
+        disc = medium.regions[0]
+        runs: dict[str, list] = {"defaults": [], "inclusion path": []}
+        line: dict = {}
+        for seed in range(draws):
+            iq = _medium_iq(acq, medium, (19e-3, 21e-3), 3000 + seed, line)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                tracked = track(iq)
+                runs["defaults"].append(local_map(tracked))
+                runs["inclusion path"].append(local_map(tracked, map_options=MapOptions(path="inclusion")))
+        truth = f"{disc.G0 / medium.G0:.2f} / {disc.tau / medium.tau:.2f}"
+        for label, ms in runs.items():
+            valid = np.mean([m.valid.mean() for m in ms]) * 100
+            con = [[inclusion_contrast(m, m.params[n], m.window) for m in ms] for n in ("G0", "tau")]
+            ok = np.isfinite(con[0]) & np.isfinite(con[1])
+            window = f"{np.mean(np.asarray(con[0])[ok]):.2f} / {np.mean(np.asarray(con[1])[ok]):.2f} ({ok.sum()})"
+            fitted = [
+                [m.quality[f"disc_{k}"][i[0]] for k in ("G0", "tau", "centre", "radius")]
+                for m in ms
+                if (i := np.flatnonzero(np.isfinite(m.quality["disc_centre"]))).size
+            ]
+            if fitted:
+                f = np.mean(fitted, 0)
+                disc_cells = (
+                    f"{f[0] / medium.G0:.2f} / {f[1] / medium.tau:.2f} ({len(fitted)})",
+                    f"{f[2] * 1e3:.2f} / {f[3] * 1e3:.2f}",
+                )
+            else:
+                disc_cells = ("-", "-")
+            print(f"| {name} (true {truth}) | {label} | {valid:.0f} % | {window} | {disc_cells[0]} | {disc_cells[1]} |")
 
 
 def section_polish(acq, media, vs, draws: int) -> None:
@@ -1635,6 +1682,8 @@ def main() -> None:
         section_polish(acq, media, vs, max(2, args.draws // 3))
     if "tracked" in args.sections:
         section_tracked(acq, media, args.tracked_draws)
+    if "tracked-disc" in args.sections:
+        section_tracked_disc(acq, media, args.tracked_draws)
     if "speed" in args.sections:
         section_speed(acq, vs, window)
     if "solver" in args.sections:
