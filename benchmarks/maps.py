@@ -47,6 +47,7 @@ SECTIONS = (
     "more",
     "path",
     "disc",
+    "auto",
     "incoming",
     "polish",
     "tracked",
@@ -903,12 +904,17 @@ def section_path(draws: int) -> None:
     )
 
 
-def section_disc(draws: int) -> None:
-    print(f"\n## The inclusion path against the uniform model, draw by draw (noise-free and {draws} noisy draws)\n")
+def section_disc(draws: int, path: str = "inclusion") -> None:
+    title = {"inclusion": "inclusion path", "auto": "auto path"}[path]
+    what = {
+        "inclusion": "where a strip's profile departs from the near medium and returns, a disc fitted by its exact "
+        "field and the windows centred inside it refitted, `tpm_torch.map_inclusion`",
+        "auto": "each depth strip the inclusion path where it finds a disc, else the layered path",
+    }[path]
+    print(f"\n## The {title} against the uniform model, draw by draw (noise-free and {draws} noisy draws)\n")
     print(
-        "Each medium mapped with the defaults and with `MapOptions(path='inclusion')` (where a strip's profile "
-        "departs from the near medium and returns, a disc fitted by its exact field and the windows centred inside "
-        "it refitted, `tpm_torch.map_inclusion`), draw by draw as above (lower is better but for the valid share). "
+        f"Each medium mapped with the defaults and with `MapOptions(path='{path}')` ({what}), draw by draw as above "
+        "(lower is better but for the valid share). "
         "Inclusions: the contrast of the tables above about each inclusion's own centre and radius (valid windows "
         "centred within 1.5 mm of its centre over the valid ones centred more than R + W/2 from it), the mean abs "
         "error of those inside and background windows, and the share of the valid windows x parameters centred "
@@ -917,23 +923,28 @@ def section_disc(draws: int) -> None:
         "map refitted; time: the mean wall time of one map.\n"
     )
     print(
-        "| medium | refitted (noise-free) | measure | uniform | inclusion path | difference | verdict | "
-        "noise-free: uniform | noise-free: inclusion path |"
+        f"| medium | refitted (noise-free) | measure | uniform | {title} | difference | verdict | "
+        f"noise-free: uniform | noise-free: {title} |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
     tally: dict[str, list] = {"gains": [], "loses": [], "within noise": []}
-    times: dict[str, list] = {"uniform": [], "inclusion": []}
+    times: dict[str, list] = {"uniform": [], path: []}
     discs = []
     main, more = fields(verbose=False), fields(verbose=False, more=True)
     cases = [(main[0], n, main[1][n], main[2][n]) for n in main[1]]
     cases += [(more[0], n, more[1][n], more[2][n]) for n in more[1]]
     for acq, name, medium, v in cases:
         uni, t_u = _timed_maps(acq, v, draws, MapOptions())
-        inc, t_i = _timed_maps(acq, v, draws, MapOptions(path="inclusion"))
+        inc, t_i = _timed_maps(acq, v, draws, MapOptions(path=path))
         times["uniform"].append(t_u)
-        times["inclusion"].append(t_i)
+        times[path].append(t_i)
         runs = {"u": uni, "l": inc}
-        refit = ", ".join(f"{x * 1e3:.1f}" for x, c in zip(inc[0].x, inc[0].quality["disc_centre"]) if np.isfinite(c))
+        q0 = inc[0].quality
+        refit = ", ".join(
+            f"{x * 1e3:.1f}"
+            for x, c, d in zip(inc[0].x, q0["disc_centre"], q0["interface"])
+            if np.isfinite(c) or np.isfinite(d)
+        )
         refit = (refit or "none") + (" mm" if refit else "")
         disc = next((r for r in medium.regions if r.shape == "disc"), None)
         rows = []
@@ -980,11 +991,11 @@ def section_disc(draws: int) -> None:
             z_u, z_l = (_beyond_3_std(runs[k], medium, near) for k in ("u", "l"))
             print(f"| {name} | {refit} | beyond 3 std, near the inclusion (%) | {z_u:.1f} | {z_l:.1f} | | | | |")
     print(
-        f"\nThe inclusion path gains on {len(tally['gains'])} measures ({'; '.join(tally['gains']) or 'none'}), "
+        f"\nThe {title} gains on {len(tally['gains'])} measures ({'; '.join(tally['gains']) or 'none'}), "
         f"loses on {len(tally['loses'])} ({'; '.join(tally['loses']) or 'none'}) and is within noise on "
         f"{len(tally['within noise'])}; where it refits nothing the maps are the same. One map takes "
-        f"{np.mean(times['uniform']):.1f} s with the uniform model and {np.mean(times['inclusion']):.1f} s with the "
-        f"inclusion path (mean over these media's maps; {np.max(times['inclusion']):.1f} s at most).\n"
+        f"{np.mean(times['uniform']):.1f} s with the uniform model and {np.mean(times[path]):.1f} s with the "
+        f"{title} (mean over these media's maps; {np.max(times[path]):.1f} s at most).\n"
     )
     print(
         "The disc each map fitted (stage 1, `quality['disc_centre']`, `['disc_radius']`, `['disc_G0']`, "
@@ -1675,6 +1686,8 @@ def main() -> None:
         section_path(args.draws)
     if "disc" in args.sections:
         section_disc(args.draws)
+    if "auto" in args.sections:
+        section_disc(args.draws, "auto")
     if "incoming" in args.sections:
         section_incoming(acq, media, vs)
         section_path_noisy(acq, media, vs, args.draws)

@@ -784,6 +784,22 @@ def test_the_inclusion_path_finds_the_disc_and_reads_its_medium(soft_disc, half_
     np.testing.assert_array_equal(two.std["tau"], ref.std["tau"])
 
 
+@pytest.mark.slow
+def test_the_auto_path_takes_the_disc_where_it_finds_one_and_two_half_spaces_elsewhere(soft_disc, half_spaces):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for data, path in ((soft_disc, "inclusion"), (half_spaces, "layered")):
+            auto = local_map(data, window=5e-3, map_options=MapOptions(path="auto"))
+            one = local_map(data, window=5e-3, map_options=MapOptions(path=path))
+            for n in ("G0", "tau"):
+                np.testing.assert_array_equal(auto.params[n], one.params[n])
+                np.testing.assert_array_equal(auto.std[n], one.std[n])
+            for k in ("interface", "disc_centre"):
+                np.testing.assert_array_equal(auto.quality[k], one.quality[k])
+            refit = np.isfinite(auto.quality["disc_centre" if path == "inclusion" else "interface"])
+            assert refit.sum() >= 2
+
+
 def test_cli_map_path_inclusion_names_the_disc(soft_disc, tmp_path, capsys):
     f = tmp_path / "v.npz"
     tpm.save(f, soft_disc)

@@ -162,7 +162,7 @@ class MapOptions:
     change_level : float
         The relative change of G0 (the refined map's, or the prior's for a numeric
         ``change_gate``) that counts as a change of the medium (0.25: 25 %).
-    path : {"uniform", "layered", "inclusion"}
+    path : {"uniform", "layered", "inclusion", "auto"}
         The model of the windows beyond a change. ``"uniform"`` (default): every window is an
         acquisition in a medium uniform from the push. ``"layered"``: where the refined map shows
         the medium uniform from the push up to a change (the positions :func:`uniform_before`
@@ -181,7 +181,8 @@ class MapOptions:
         eq. 23 is no larger than the uniform model's. 2D pushes only; ``quality["disc_centre"]``,
         ``quality["disc_radius"]`` (m) and ``quality["disc_G0"]``, ``quality["disc_tau"]`` (each
         of the model's parameters: the disc's medium of the joint fit), each with its ``_std``,
-        hold the disc of each refitted window (NaN elsewhere).
+        hold the disc of each refitted window (NaN elsewhere). ``"auto"``: each depth strip where
+        the inclusion path finds a disc takes its refits, the others the layered path's.
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
         default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
@@ -224,8 +225,8 @@ class MapOptions:
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number of window widths >= 0; got {value!r}")
-        if self.path not in ("uniform", "layered", "inclusion"):
-            raise ValueError(f"path must be 'uniform', 'layered' or 'inclusion'; got {self.path!r}")
+        if self.path not in ("uniform", "layered", "inclusion", "auto"):
+            raise ValueError(f"path must be 'uniform', 'layered', 'inclusion' or 'auto'; got {self.path!r}")
         m = self.speed_margin
         if not (isinstance(m, (int, float)) and math.isfinite(m) and (m == 0 or m >= 1)):
             raise ValueError(f"speed_margin must be 0 (the limit of the bounds) or a factor >= 1; got {m!r}")
@@ -503,17 +504,19 @@ def local_map(
                 "window": mo.window,
                 "level": mo.change_level,
             }
-            if mo.path == "layered":
-                fits = layered_fits(items, ranges, est, profile, **where)
-            else:
-                fits = inclusion_fits(items, ranges, est, std, profile, **where)
+            # both read the first fits: each is computed before either is applied
+            discs = inclusion_fits(items, ranges, est, std, profile, **where) if mo.path != "layered" else []
+            halves = layered_fits(items, ranges, est, profile, **where) if mo.path != "inclusion" else []
+            with_disc = {i // nw for i, _ in discs}
+            # "auto": a strip where a disc was found takes the disc's refits, the others two half-spaces'
+            fits = discs + [(i, f) for i, f in halves if i // nw not in with_disc]
             for i, fit in fits:
                 if not fit["objective"] <= objective[i]:
                     continue  # the path's model matches this window's peaks no better than a uniform medium
                 for n in names:
                     est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
                 objective[i], cells[i] = fit["objective"], fit["cells"]
-                if mo.path == "layered":
+                if "interface" in fit:
                     interface_used[i] = fit["interface"]
                     continue
                 disc_used[i] = fit["centre"], fit["radius"]
