@@ -130,3 +130,15 @@ def test_the_interior_orders_match_scipy():
     ref = sp.jv(np.arange(61)[:, None], z[None])
     assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max()
     assert np.all(np.abs(got - ref) <= 1e-12 * np.abs(ref) + 1e-300)
+
+
+def test_the_hankel_orders_match_scipy():
+    import scipy.special as sp
+
+    from tpm_torch.forward.inclusion import _hankel_orders
+
+    # forward recurrence: stable for H(2) (its Neumann part grows with the order)
+    z = np.array([0.5 - 0.01j, 1 - 0.05j, 10 - 0.5j, 33 - 2j, 0.3 - 0.3j, 5 - 40j])
+    got = _hankel_orders(z, 60)
+    ref = sp.hankel2(np.arange(61)[:, None], z[None])
+    assert np.all(np.abs(got - ref) <= 1e-12 * np.abs(ref))  # 4e-14
