@@ -35,9 +35,10 @@ from scipy.optimize import minimize
 from .forward.inclusion import inclusion_velocity
 from .forward.layered import PUSH_CLEARANCE
 from .io import SWEData
-from .map_path import _Window, near_change
+from .map_path import _inverse, _Window, layered_fits, near_change
+from .map_path import _log_step as _step
 
-__all__ = ["inclusion_fits", "inclusion_refit", "returning_run"]
+__all__ = ["inclusion_fits", "inclusion_refit", "path_fits", "returning_run"]
 
 #: Nelder-Mead's tolerances: in the log parameters and mm (stage 1, stage 2), and eq. 23 squared
 XATOL, FATOL = 1e-3, 1e-10
@@ -189,12 +190,6 @@ def inclusion_refit(
     }
 
 
-def _step(rheo: Any, p: dict[str, float], name: str, h: float) -> dict[str, float]:
-    out = dict(p)
-    out[name] = p[name] * math.exp(h) if rheo.parameter(name).log else p[name] + h
-    return out
-
-
 def _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init) -> tuple[dict, dict]:
     """Each refitted window's std (module docstring), and the std of stage 1's disc (its medium's,
     its centre's and its radius's, m: stage 1's Gauss-Newton, the background held)."""
@@ -257,14 +252,6 @@ def _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, 
     return out, disc_std
 
 
-def _inverse(m: torch.Tensor) -> torch.Tensor:
-    try:
-        out = torch.linalg.inv(m)
-    except RuntimeError:
-        return torch.full_like(m, math.inf)
-    return out if bool(torch.isfinite(out).all()) else torch.full_like(m, math.inf)
-
-
 def inclusion_fits(
     items: list[SWEData],
     ranges: list[tuple | None],
@@ -324,3 +311,15 @@ def inclusion_fits(
             fit.update(disc=got["disc"], disc_std=got["disc_std"])
             out.append((row + iw, fit))
     return out
+
+
+def path_fits(path: str, items, ranges, est, std, profile, **where) -> list[tuple[int, dict[str, Any]]]:
+    """(window, fit) of a map's path (``MapOptions.path``: "layered", "inclusion" or "auto"):
+    :func:`tpm_torch.map_path.layered_fits`, :func:`inclusion_fits`, or per depth strip the
+    inclusion path's fits where it finds a disc and the layered path's elsewhere. Both read the
+    first fits, each computed before either is applied; a layered fit has an ``interface``."""
+    discs = inclusion_fits(items, ranges, est, std, profile, **where) if path != "layered" else []
+    halves = layered_fits(items, ranges, est, profile, **where) if path != "inclusion" else []
+    nw = where["shape"][1]
+    with_disc = {i // nw for i, _ in discs}
+    return discs + [(i, f) for i, f in halves if i // nw not in with_disc]

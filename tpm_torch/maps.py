@@ -65,8 +65,7 @@ from .acquisition import positive
 from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
-from .map_inclusion import inclusion_fits
-from .map_path import layered_fits
+from .map_inclusion import path_fits
 from .map_phase import phase_velocity_map
 from .map_record import (
     change_positions,
@@ -448,7 +447,6 @@ def local_map(
                 pooled[i] = True
 
     interface_used = np.full(B, np.nan)
-    disc_used = np.full((B, 2), np.nan)
     disc_fit = {f"disc_{n}": np.full(B, np.nan) for n in (*names, "centre", "radius")}
     disc_fit.update({f"{k}_std": np.full(B, np.nan) for k in list(disc_fit)})
 
@@ -504,13 +502,7 @@ def local_map(
                 "window": mo.window,
                 "level": mo.change_level,
             }
-            # both read the first fits: each is computed before either is applied
-            discs = inclusion_fits(items, ranges, est, std, profile, **where) if mo.path != "layered" else []
-            halves = layered_fits(items, ranges, est, profile, **where) if mo.path != "inclusion" else []
-            with_disc = {i // nw for i, _ in discs}
-            # "auto": a strip where a disc was found takes the disc's refits, the others two half-spaces'
-            fits = discs + [(i, f) for i, f in halves if i // nw not in with_disc]
-            for i, fit in fits:
+            for i, fit in path_fits(mo.path, items, ranges, est, std, profile, **where):
                 if not fit["objective"] <= objective[i]:
                     continue  # the path's model matches this window's peaks no better than a uniform medium
                 for n in names:
@@ -519,24 +511,23 @@ def local_map(
                 if "interface" in fit:
                     interface_used[i] = fit["interface"]
                     continue
-                disc_used[i] = fit["centre"], fit["radius"]
                 for n in (*names, "centre", "radius"):
                     value = fit["disc"][n] if n in names else fit[n]
                     disc_fit[f"disc_{n}"][i], disc_fit[f"disc_{n}_std"][i] = value, fit["disc_std"][n]
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
-            # the uniform model's windows pool the residual variance among themselves; a refit by two
-            # half-spaces keeps its own std (its curvature and the path's already exceed the spread of
-            # its estimates over noise draws: docs/benchmarks/maps.md, the layered path)
-            layered = np.isfinite(interface_used) | np.isfinite(disc_used[:, 0])
+            # the uniform model's windows pool the residual variance among themselves; a path's refit
+            # keeps its own std (its curvature and the path's: docs/benchmarks/maps.md, the paths'
+            # spread / reported std)
+            refit = np.isfinite(interface_used) | np.isfinite(disc_fit["disc_centre"])
             radius = mo.noise_pool * mo.window
-            floor = noise_floor(objective, cells, len(names), pooled & ~layered, x=xs, z=zs, radius=radius)
-            floor = np.where(layered, 1.0, floor)
+            floor = noise_floor(objective, cells, len(names), pooled & ~refit, x=xs, z=zs, radius=radius)
+            floor = np.where(refit, 1.0, floor)
             for n in names:
                 std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
     std_noise = std
     if method == "refined" and mo.edge_span > 0:
         span = mo.edge_span * mo.window
-        disc = np.isfinite(disc_used[:, 0])
+        disc = np.isfinite(disc_fit["disc_centre"])
 
         def edges(n: str, s: np.ndarray) -> np.ndarray:
             e = edge_term(est[n], s, pooled, x=xs, z=zs, span=span)
