@@ -142,3 +142,24 @@ def test_the_hankel_orders_match_scipy():
     got = _hankel_orders(z, 60)
     ref = sp.hankel2(np.arange(61)[:, None], z[None])
     assert np.all(np.abs(got - ref) <= 1e-12 * np.abs(ref))  # 4e-14
+
+
+def test_the_hankel_series_is_the_sum_over_the_orders():
+    from tpm_torch.forward.inclusion import _hankel_orders, _hankel_series, _series
+
+    # one order at a time gives the sum over all orders held together, the terms that overflow
+    # (H_n of a small argument at a high order against a zero coefficient) left out alike
+    rng = np.random.default_rng(3)
+    z = np.array([[0.05 - 0.001j, 2 - 0.1j, 30 - 1j], [0.3 - 0.3j, 8 - 0.2j, 12 - 3j]])
+    n_max = 200
+    scale = np.arange(1.0, n_max + 2)[:, None] ** -40
+    coef = (rng.normal(size=(n_max + 1, 3)) + 1j * rng.normal(size=(n_max + 1, 3))) * scale
+    coef[150:] = 0
+    sign = np.array([[1.0], [-1.0]])
+    with np.errstate(all="ignore"):
+        orders = _hankel_orders(z, n_max)
+        ref = _series(coef, orders, sign)
+        got = _hankel_series(coef, z, sign)
+    assert not np.isfinite(orders).all()  # the overflow the masking is for
+    assert np.all(np.isfinite(got))
+    assert np.array_equal(got, ref)

@@ -50,11 +50,11 @@ def _orders(n_max: int, k1: np.ndarray, k2: np.ndarray, a: float, c: float, g1: 
     """(s_n, q_n) [N + 1, nf] over a_n / A, for the orders 0..N on each frequency."""
     n = np.arange(n_max + 1)[:, None]
     eps = np.where(n == 0, 1.0, 2.0)
-    z1, z2 = k1[None] * a, k2[None] * a
+    z1, z2 = k1 * a, k2 * a
     an = eps * (-1.0) ** n * _hankel_orders(k1 * c, n_max)
-    j1, dj1 = _with_derivative(sp.jv(np.arange(n_max + 2)[:, None], z1), z1)
-    j2, dj2 = _with_derivative(sp.jv(np.arange(n_max + 2)[:, None], z2), z2)
-    h1, dh1 = _with_derivative(_hankel_orders(k1 * a, n_max + 1), z1)
+    j1, dj1 = _with_derivative(_bessel_j_orders(z1, n_max + 1), z1)
+    j2, dj2 = _with_derivative(_bessel_j_orders(z2, n_max + 1), z2)
+    h1, dh1 = _with_derivative(_hankel_orders(z1, n_max + 1), z1)
     t1, t2 = (g1 * k1)[None], (g2 * k2)[None]
     with np.errstate(all="ignore"):
         den = t1 * dh1 * j2 - t2 * h1 * dj2
@@ -106,6 +106,27 @@ def _series(coef: np.ndarray, funcs: np.ndarray, sign: np.ndarray) -> np.ndarray
     over- or underflow (coefficients of 0 against a huge function) left out."""
     terms = coef[:, None] * funcs * sign[None] ** np.arange(coef.shape[0])[:, None, None]
     return np.where(np.isfinite(terms), terms, 0).sum(0)
+
+
+def _hankel_series(coef: np.ndarray, z: np.ndarray, sign: np.ndarray) -> np.ndarray:
+    """sum_n coef_n [N + 1, nf] H_n(2)(z [nl, nf]) sign^n [nl, 1] (as :func:`_series`), the orders
+    taken one at a time by :func:`_hankel_orders`' recurrence rather than held together."""
+    h_prev, h = sp.hankel2(0, z), sp.hankel2(1, z)
+    total = _finite(coef[0] * h_prev)
+    power = np.ones_like(sign)
+    for n in range(1, coef.shape[0]):
+        if n > 1:
+            h_prev, h = h, (2 * (n - 1) / z) * h - h_prev
+        power = power * sign
+        total += _finite(coef[n] * h * power)
+    return total
+
+
+def _finite(a: np.ndarray) -> np.ndarray:
+    """``a`` with its non-finite entries (a term that over- or underflows) set to 0, in place."""
+    if not np.isfinite(a).all():
+        a[~np.isfinite(a)] = 0
+    return a
 
 
 def inclusion_velocity(
@@ -187,12 +208,12 @@ def inclusion_velocity(
         with np.errstate(all="ignore"):
             if out.any():
                 z = k1[None] * r_c[out, None]
-                field[out] = sp.hankel2(0, k1[None] * x[out, None]) + _series(s, _hankel_orders(z, n_max), sign[out])
-            for line in np.flatnonzero(inner):
-                # past |k2| rho the interior terms fall as (rho / c)^n: a line near the centre needs few
-                top = min(n_max, int(math.ceil(np.abs(k2).max() * r_c[line])) + EXTRA_ORDERS)
-                j_in = _bessel_j_orders(k2 * r_c[line], top)
-                field[line] = _series(q[: top + 1], j_in[:, None], sign[line : line + 1])[0]
+                field[out] = sp.hankel2(0, k1[None] * x[out, None]) + _hankel_series(s, z, sign[out])
+            if inner.any():
+                # past |k2| rho the interior terms fall as (rho / c)^n: lines near the centre need few
+                top = min(n_max, int(math.ceil(np.abs(k2).max() * r_c[inner].max())) + EXTRA_ORDERS)
+                j_in = _bessel_j_orders(k2[None] * r_c[inner, None], top)
+                field[inner] = _series(q[: top + 1], j_in, sign[inner])
         spectra[i] = amp[None] * field
     spectrum = torch.as_tensor(spectra) * torch.exp(1j * omega_all[:nf] * float(t[0]))
     return record_from_spectrum(spectrum, n, gamma, t)
