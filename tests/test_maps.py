@@ -727,6 +727,26 @@ def test_cli_map_path_layered_names_the_refitted_windows(half_spaces, tmp_path, 
     assert exc.value.code == 2 and "invalid choice: 'curved'" in capsys.readouterr().err
 
 
+def test_a_path_is_refused_where_its_model_is_not_the_maps(line, tmp_path, capsys):
+    # the paths' models are 2D line pushes: a finite push, known or to be estimated, is refused, not
+    # mapped by the uniform model alone; a prior-only map says that it refits nothing
+    for path in ("layered", "inclusion", "auto"):
+        for push in ({"push_sigma_z": 1e-3, "dims": 3}, {"push_sigma_z": "unknown"}):
+            with pytest.raises(ValueError, match=f"path '{path}' models a 2D line push; got a finite push"):
+                local_map(line, map_options=MapOptions(path=path), **push)
+    with pytest.warns(UserWarning, match="path 'layered' has no effect on a prior-only map"):
+        m = local_map(line, map_options=MapOptions(path="layered", prior_only=True))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the prior's windows outside its domain, said in test_prior_only_...
+        plain = local_map(line, prior_only=True)
+    np.testing.assert_array_equal(m.params["G0"], plain.params["G0"])
+    f = tmp_path / "v.npz"
+    tpm.save(f, line)
+    assert main(["map", str(f), "--path", "layered", "--push-sigma-z", "0.001", "--dims", "3"]) != 0
+    err = capsys.readouterr().err
+    assert "models a 2D line push" in err and "Traceback" not in err
+
+
 def test_a_returning_run_is_a_disc_and_a_lasting_one_is_not():
     from tpm_torch.map_inclusion import returning_run
 

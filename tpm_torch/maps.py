@@ -181,7 +181,9 @@ class MapOptions:
         ``quality["disc_radius"]`` (m) and ``quality["disc_G0"]``, ``quality["disc_tau"]`` (each
         of the model's parameters: the disc's medium of the joint fit), each with its ``_std``,
         hold the disc of each refitted window (NaN elsewhere). ``"auto"``: each depth strip where
-        the inclusion path finds a disc takes its refits, the others the layered path's.
+        the inclusion path finds a disc takes its refits, the others the layered path's. Every
+        path but ``"uniform"`` needs a 2D line push and a model with G0 (``ValueError`` otherwise);
+        on a prior-only map it has no effect (a warning says so).
     gtol : float
         The window fits' L-BFGS gradient tolerance (:class:`tpm_torch.FitOptions`; the fit's own
         default is 1e-7). The speed table of ``docs/benchmarks/maps.md`` gives the time the map's
@@ -346,6 +348,19 @@ def local_map(
     opts = FitOptions.build(options, **settings).replace(dk=mo.dk, n_starts=1, polish=mo.polish, gtol=mo.gtol)
     rheo = get_model(model)
     names = rheo.names
+    if mo.path != "uniform":
+        # the paths' models (two half-spaces, the disc's exact field) are 2D line pushes in G0's profile
+        if opts.dims != 2 or opts.push_sigma_z is not None:
+            raise ValueError(
+                f"path {mo.path!r} models a 2D line push; got a finite push (push_sigma_z {opts.push_sigma_z!r})"
+            )
+        if "G0" not in names:
+            raise ValueError(f"path {mo.path!r} follows the map's G0 profile; model {rheo.name!r} has {list(names)}")
+        if mo.prior_only:
+            warnings.warn(
+                f"local map: path {mo.path!r} has no effect on a prior-only map (the paths refit refined windows)",
+                stacklevel=2,
+            )
     v_all = np.asarray(data.v)
     if v_all.ndim == 2:
         v_all, depths = v_all[None], None
@@ -490,7 +505,7 @@ def local_map(
                     if first_starts is None and not all(np.isfinite(list(d.values())).all() for d in init):
                         init = None
                     fit_positions(redo, init)
-        if mo.path != "uniform" and "G0" in names and opts.push_length(0) is None:
+        if mo.path != "uniform":
             where = {
                 "x": data.x,
                 "starts": starts,

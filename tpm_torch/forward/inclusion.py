@@ -22,7 +22,8 @@ disc (c - a >= 4 sigma). The orders run to |k| a + 30 over the band: past |k| a 
 (a / c)^n. The time record comes from the same complex frequency grid as
 :func:`tpm_torch.forward.layered.two_layer_velocity` (the record's truncation is the data's).
 
-The Bessel functions of complex argument are scipy's (AMOS): the model is a reference field for
+The Bessel functions of complex argument are scipy's (AMOS) at two orders, the others by their
+recurrences (H upwards, J downwards: each stable that way); the model is a reference field for
 validation and fitting by differences, not differentiable by autograd.
 """
 
