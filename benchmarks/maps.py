@@ -908,7 +908,7 @@ def section_disc(draws: int, path: str = "inclusion") -> None:
     title = {"inclusion": "inclusion path", "auto": "auto path"}[path]
     what = {
         "inclusion": "where a strip's profile departs from the near medium and returns, a disc fitted by its exact "
-        "field and the windows centred inside it refitted, `tpm_torch.map_inclusion`",
+        "field and the windows whose lines reach into it refitted, `tpm_torch.map_inclusion`",
         "auto": "each depth strip the inclusion path where it finds a disc, else the layered path",
     }[path]
     print(f"\n## The {title} against the uniform model, draw by draw (noise-free and {draws} noisy draws)\n")
@@ -917,10 +917,11 @@ def section_disc(draws: int, path: str = "inclusion") -> None:
         "(lower is better but for the valid share). "
         "Inclusions: the contrast of the tables above about each inclusion's own centre and radius (valid windows "
         "centred within 1.5 mm of its centre over the valid ones centred more than R + W/2 from it), the mean abs "
-        "error of those inside and background windows, and the share of the valid windows x parameters centred "
-        "within R + W/2 of the centre more than 3 reported std off the truth (pooled over the noisy draws). Other "
-        "media: every valid window against the medium at its centre. Refitted: the window positions the noise-free "
-        "map refitted; time: the mean wall time of one map.\n"
+        "error of those inside and background windows and of the edge windows (centred outside the disc, within "
+        "R + W/2 of its centre: their truth is the background), and the share of the valid windows x parameters "
+        "centred within R + W/2 of the centre more than 3 reported std off the truth (pooled over the noisy draws). "
+        "Other media: every valid window against the medium at its centre. Refitted: the window positions the "
+        "noise-free map refitted; time: the mean wall time of one map.\n"
     )
     print(
         f"| medium | refitted (noise-free) | measure | uniform | {title} | difference | verdict | "
@@ -957,6 +958,10 @@ def section_disc(draws: int, path: str = "inclusion") -> None:
                 rows.append((f"{n} contrast error (true {true:.2f})", vals, True))
             sels = (
                 ("background", lambda m, d=disc: np.abs(m.x - d.x0) > d.radius + m.window / 2),
+                (
+                    "edge",
+                    lambda m, d=disc: (np.abs(m.x - d.x0) > d.radius) & (np.abs(m.x - d.x0) <= d.radius + m.window / 2),
+                ),
                 ("inside", lambda m, d=disc: np.abs(m.x - d.x0) <= 1.5e-3),
             )
             discs.append((name, disc, medium, inc))

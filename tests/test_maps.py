@@ -775,14 +775,20 @@ def test_the_inclusion_path_finds_the_disc_and_reads_its_medium(soft_disc, half_
     q = inc.quality
     refit = np.isfinite(q["disc_centre"])
     assert refit.sum() >= 2 and np.isnan(m.quality["disc_centre"]).all()
-    assert np.all(np.abs(inc.x[refit] - 11e-3) < 2.5e-3)  # the windows centred inside the disc
+    # the windows whose lines reach into the disc: centred inside it, or outside and across its edge
+    assert np.all(np.abs(inc.x[refit] - 11e-3) < 2.5e-3 + 2.5e-3)
+    inside = refit & (np.abs(inc.x - 11e-3) < 2.5e-3)
+    across = refit & ~inside
+    assert inside.sum() >= 2 and across.sum() >= 2
     i = np.flatnonzero(refit)[0]
     np.testing.assert_allclose([q["disc_centre"][i], q["disc_radius"][i]], [11e-3, 2.5e-3], atol=0.15e-3)
     np.testing.assert_allclose([q["disc_G0"][i], q["disc_tau"][i]], [1000.0, 0.8e-3], rtol=0.1)
-    for name, truth, tol in (("G0", 1000.0, 0.04), ("tau", 0.8e-3, 0.1)):  # 1.8 % and 5.1 % at most
-        e_inc = np.abs(inc.params[name][refit] / truth - 1)
-        e_uni = np.abs(m.params[name][refit] / truth - 1)
-        assert e_inc.max() < tol and e_inc.mean() < 0.5 * e_uni.mean(), (name, e_inc, e_uni)
+    # inside, the disc's medium; across the edge, the background at the window's centre
+    for sel, truth, tols in ((inside, (1000.0, 0.8e-3), (0.04, 0.1)), (across, (2000.0, 0.5e-3), (0.04, 0.1))):
+        for name, t, tol in zip(("G0", "tau"), truth, tols):
+            e_inc = np.abs(inc.params[name][sel] / t - 1)
+            e_uni = np.abs(m.params[name][sel] / t - 1)
+            assert e_inc.max() < tol and e_inc.mean() < 0.5 * e_uni.mean(), (name, e_inc, e_uni)
     assert inc.valid[refit].all()
     assert np.all(inc.std["G0"][refit] < 0.2 * inc.params["G0"][refit])
     np.testing.assert_array_equal(inc.params["G0"][~refit], m.params["G0"][~refit])
@@ -825,4 +831,4 @@ def test_cli_map_path_inclusion_names_the_disc(soft_disc, tmp_path, capsys):
     tpm.save(f, soft_disc)
     assert main(["map", str(f), "--window", "0.005", "--quiet", "--path", "inclusion"]) == 0
     out = capsys.readouterr().out
-    assert "disc fitted by its exact field: centre 1" in out and "windows refitted inside it at" in out
+    assert "disc fitted by its exact field: centre 1" in out and "windows refitted by it at" in out

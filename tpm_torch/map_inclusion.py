@@ -12,14 +12,17 @@ in two stages:
 1. the disc (its centre, radius and medium) from the windows around it, the background held at the
    median of the windows entirely before the change (Nelder-Mead in the log parameters and mm);
 2. each window centred inside the fitted disc: its own medium as the disc's, the geometry and the
-   background held.
+   background held; each window centred outside it whose lines reach into it: its own background,
+   the disc (medium and geometry) held, so that it reads the medium at its centre. A window centred
+   within twice the std of the fitted edge (stage 1's covariance; at least one line spacing) may
+   lie on either side and keeps its uniform fit.
 
 A window's std is its Gauss-Newton std (the residual variance pooled over the strip's refitted
-windows: a window of a few independent cells cannot estimate its own) plus the path's covariance,
-the background's (its windows' median std over the square root of their number) and the geometry's
-(stage 1's Gauss-Newton, its windows' overlap counted: a line in k windows enters their sum k
-times), carried through the window's sensitivity to them. A refit is kept where its eq. 23 is no
-larger than the uniform fit's.
+windows: a window of a few independent cells cannot estimate its own) plus the path's covariance
+carried through the window's sensitivity to it: inside, the background's (its windows' median std
+over the square root of their number) and the geometry's (stage 1's Gauss-Newton, its windows'
+overlap counted: a line in k windows enters their sum k times); outside, the disc's medium and
+geometry jointly (stage 1's). A refit is kept where its eq. 23 is no larger than the uniform fit's.
 """
 
 from __future__ import annotations
@@ -116,12 +119,16 @@ def inclusion_refit(
     window: float,
     rheo: Any,
     opts: Any,
+    spans: np.ndarray | None = None,
 ) -> dict[str, Any] | None:
     """Refit one strip around a disc (module docstring).
 
     ``items``, ``ranges``, ``init`` and ``std_init`` (the first fit's estimates and std) and
     ``centres`` (m) are indexed by position; ``background_positions`` are the windows entirely
     before the change, ``disc_positions`` those stage 1 fits; ``guess`` = (centre, radius), m.
+    ``spans`` [positions, 2] (m): each window's first and last line; where given, stage 2 also
+    refits the windows centred outside the disc whose lines reach into it (their own background,
+    the disc held), and any window centred inside it that stage 1 did not take.
 
     Returns None where the refit cannot be done, else ``kept`` (the positions refitted),
     ``params`` and ``std`` (dicts of lists over ``kept``), ``objective`` (eq. 23), ``cells``,
@@ -160,29 +167,64 @@ def inclusion_refit(
     if not (math.isfinite(r.fun) and r.fun <= first):
         return None
     disc, c, a = _decode(rheo, r.x)
-    # stage 2: the windows centred inside the disc, each its own medium as the disc's
-    inside_rows = [j for j, q in enumerate(rows) if abs(centres[q] - c) < a]
-    if not inside_rows:
+    # stage 2: the windows centred inside the disc, each its own medium as the disc's; with
+    # ``spans``, also those centred outside whose lines reach into it, each its own background
+    positions = list(rows)
+
+    def reaches(q: int) -> bool:
+        return spans is not None and spans[q, 0] < c + a and spans[q, 1] > c - a
+
+    if spans is not None:
+        extra = [q for q in range(len(items)) if q not in rows and ranges[q] is not None and reaches(q)]
+        wins = wins + [_Window(items[q], ranges[q], opts, p) for q in extra]
+        positions += extra
+    inside_of = {j: abs(centres[q] - c) < a for j, q in enumerate(positions)}
+    cov1 = _disc_covariance(rheo, strip, disc, c, a)
+
+    def clear_of_edge(q: int) -> bool:
+        # a window centred within 2 std of the fitted edge (or one line spacing) may lie on either
+        # side of it: its medium is not the one side's, and it keeps its uniform fit
+        s = 1.0 if centres[q] >= c else -1.0
+        g = torch.tensor([-s, -1.0], dtype=F64)  # d (|x - c| - a) / d (c, a)
+        var = float(g @ cov1[p:, p:] @ g)
+        sd = math.sqrt(var) if math.isfinite(var) and var >= 0 else math.inf
+        return abs(abs(centres[q] - c) - a) > max(2.0 * sd, spacing)
+
+    spacing = float(np.min(np.diff(strip.lines))) if strip.lines.size > 1 else 0.0
+    chosen = [j for j, q in enumerate(positions) if (inside_of[j] or reaches(q)) and clear_of_edge(q)]
+    if not any(inside_of[j] for j in chosen):
         return None
     fits = []
-    for j in inside_rows:
+    opt = {"xatol": XATOL, "fatol": FATOL}
+    for j in chosen:
         one = _Strip(rheo, [wins[j]], acq_full, background)
+        if inside_of[j]:
 
-        def loss2(u: np.ndarray, one=one) -> float:
-            inside = _decode(rheo, np.concatenate([u, [c * 1e3, a * 1e3]]))[0]
-            return float(one.losses(inside, c, a)[0]) if admissible(inside, c, a) else math.inf
+            def loss2(u: np.ndarray, one=one) -> float:
+                inside = _decode(rheo, np.concatenate([u, [c * 1e3, a * 1e3]]))[0]
+                return float(one.losses(inside, c, a)[0]) if admissible(inside, c, a) else math.inf
 
-        opt = {"xatol": XATOL, "fatol": FATOL}
-        r2 = minimize(loss2, np.array(_encode(rheo, disc)), method="Nelder-Mead", options=opt)
+            r2 = minimize(loss2, np.array(_encode(rheo, disc)), method="Nelder-Mead", options=opt)
+        else:
+
+            def loss2(u: np.ndarray, one=one) -> float:
+                bg = _decode(rheo, np.concatenate([u, [c * 1e3, a * 1e3]]))[0]
+                ok = all(bounds[n][0] <= bg[n] <= bounds[n][1] for n in names)
+                return float(one.losses(disc, c, a, bg)[0]) if ok else math.inf
+
+            r2 = minimize(loss2, np.array(_encode(rheo, background)), method="Nelder-Mead", options=opt)
         fits.append((j, _decode(rheo, np.concatenate([r2.x, [c * 1e3, a * 1e3]]))[0], float(r2.fun)))
-    std, disc_std = _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init)
-    kept = [rows[j] for j, _, _ in fits]
+    std, disc_std = _std(
+        rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init, inside_of, cov1
+    )
+    kept = [positions[j] for j, _, _ in fits]
     return {
         "kept": kept,
         "params": {n: [own[n] for _, own, _ in fits] for n in names},
         "std": std,
         "objective": [math.sqrt(max(f, 0.0)) for _, _, f in fits],
         "cells": [wins[j].cells for j, _, _ in fits],
+        "inside": [bool(inside_of[j]) for j, _, _ in fits],
         "centre": c,
         "radius": a,
         "disc": disc,
@@ -190,12 +232,11 @@ def inclusion_refit(
     }
 
 
-def _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init) -> tuple[dict, dict]:
-    """Each refitted window's std (module docstring), and the std of stage 1's disc (its medium's,
-    its centre's and its radius's, m: stage 1's Gauss-Newton, the background held)."""
+def _disc_covariance(rheo, strip, disc: dict, c: float, a: float) -> torch.Tensor:
+    """Stage 1's Gauss-Newton covariance [P + 2, P + 2] of the disc's (log) medium, centre and
+    radius (m), the background held."""
     names, p = rheo.names, len(rheo.names)
     hm = H_MM * 1e-3
-    # stage 1's Gauss-Newton covariance of the geometry (c, a), the disc's medium free with it
     base1 = torch.cat(strip.residuals(disc, c, a))
 
     def col1(plus, minus, h):
@@ -207,7 +248,18 @@ def _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, 
     dof = max(sum(w.cells for w in strip.wins) - (p + 2), 1.0)
     # the windows overlap: each line enters as many of them as cover it, its data counted once
     overlap = sum(w.x.numel() for w in strip.wins) / strip.lines.size
-    cov1 = _inverse(jac.T @ jac) * float((base1 * base1).sum()) / dof * overlap
+    return _inverse(jac.T @ jac) * float((base1 * base1).sum()) / dof * overlap
+
+
+def _std(
+    rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init, inside_of, cov1
+) -> tuple[dict, dict]:
+    """Each refitted window's std (module docstring), and the std of stage 1's disc (its medium's,
+    its centre's and its radius's, m: ``cov1``, :func:`_disc_covariance`). A window centred
+    outside the disc (``inside_of[j]`` false) has its own background for parameters and the disc
+    (its medium and geometry, stage 1's covariance) for its path."""
+    names, p = rheo.names, len(rheo.names)
+    hm = H_MM * 1e-3
     # the path: the background's (log) parameters, their windows' median std over the square root
     # of their number, then the geometry (c, a) from stage 1
     nb = len(background_positions)
@@ -221,24 +273,30 @@ def _std(rheo, strip, wins, fits, disc, c, a, background, background_positions, 
     own_res = []
     for j, own, _ in fits:
         one = _Strip(rheo, [wins[j]], strip.acq, background)
-        own_res.append((one, own, one.residuals(own, c, a)[0]))
-    s2 = sum(float((r * r).sum()) for _, _, r in own_res) / sum(max(wins[j].cells - p, 1.0) for j, _, _ in fits)
+        inner = inside_of[j]
+        # (the window's medium, its path's medium): the disc's and the background's inside, swapped outside
+        pair = (own, background) if inner else (disc, own)
+        own_res.append((one, own, inner, one.residuals(pair[0], c, a, pair[1])[0]))
+    s2 = sum(float((r * r).sum()) for *_, r in own_res) / sum(max(wins[j].cells - p, 1.0) for j, _, _ in fits)
     out: dict[str, list] = {n: [] for n in names}
-    for one, own, _ in own_res:
+    for one, own, inner, _ in own_res:
+        path_medium = background if inner else disc
 
-        def res(inside=own, cc=c, aa=a, bg=background, one=one):
-            return one.residuals(inside, cc, aa, bg)[0]
+        def res(mine=own, cc=c, aa=a, other=path_medium, one=one, inner=inner):
+            return one.residuals(mine, cc, aa, other)[0] if inner else one.residuals(other, cc, aa, mine)[0]
 
         a_cols = [(res(_step(rheo, own, n, H_LOG)) - res(_step(rheo, own, n, -H_LOG))) / (2 * H_LOG) for n in names]
         b_cols = [
-            (res(bg=_step(rheo, background, n, H_LOG)) - res(bg=_step(rheo, background, n, -H_LOG))) / (2 * H_LOG)
+            (res(other=_step(rheo, path_medium, n, H_LOG)) - res(other=_step(rheo, path_medium, n, -H_LOG)))
+            / (2 * H_LOG)
             for n in names
         ]
         b_cols += [(res(cc=c + hm) - res(cc=c - hm)) / (2 * hm), (res(aa=a + hm) - res(aa=a - hm)) / (2 * hm)]
         am, bm = torch.stack(a_cols, -1), torch.stack(b_cols, -1)
         inv = _inverse(am.T @ am)
-        sens = -inv @ (am.T @ bm)  # d own / d path: the background's (log) parameters, then c, a in m
-        var = torch.diagonal(inv) * s2 + torch.diagonal(sens @ cov_path @ sens.T)
+        sens = -inv @ (am.T @ bm)  # d own / d path: the path medium's (log) parameters, then c, a in m
+        # inside, the path is the background and the geometry; outside, the disc: its medium and geometry jointly
+        var = torch.diagonal(inv) * s2 + torch.diagonal(sens @ (cov_path if inner else cov1) @ sens.T)
         for i, n in enumerate(names):
             v = float(var[i])
             sd = math.sqrt(max(v, 0.0)) if math.isfinite(v) else math.inf
@@ -280,6 +338,7 @@ def inclusion_fits(
     names, pooled = rheo.names, profile["valid"]
     near_pos, x_c = found
     last = np.array([x[s + n_lines - 1] for s in starts])
+    spans = np.stack([np.array([x[s] for s in starts]), last], -1)
     step = float(centres[1] - centres[0]) if nw > 1 else window
     out = []
     for iz in range(nz):
@@ -301,13 +360,25 @@ def inclusion_fits(
         init = [{n: float(est[n][row + iw]) for n in names} for iw in range(nw)]
         sd = [{n: float(std[n][row + iw]) for n in names} for iw in range(nw)]
         got = inclusion_refit(
-            items[row : row + nw], ranges[row : row + nw], before, disc, init, sd, centres, (c0, a0), window, rheo, opts
+            items[row : row + nw],
+            ranges[row : row + nw],
+            before,
+            disc,
+            init,
+            sd,
+            centres,
+            (c0, a0),
+            window,
+            rheo,
+            opts,
+            spans=spans,
         )
         if got is None:
             continue
         for j, iw in enumerate(got["kept"]):
             fit = {k: {n: got[k][n][j] for n in names} for k in ("params", "std")}
             fit.update(objective=got["objective"][j], cells=got["cells"][j], centre=got["centre"], radius=got["radius"])
+            fit.update(inside=got["inside"][j])
             fit.update(disc=got["disc"], disc_std=got["disc_std"])
             out.append((row + iw, fit))
     return out

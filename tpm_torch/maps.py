@@ -176,8 +176,10 @@ class MapOptions:
         uniform from the push and returns within the line, the disc's centre, radius and medium
         are fitted by the inclusion's exact field (:func:`tpm_torch.map_inclusion.inclusion_refit`,
         the background held at the windows before the change), then each window centred inside
-        the disc its own medium, its std taking in the background's and the geometry's; kept where
-        eq. 23 is no larger than the uniform model's. 2D pushes only; ``quality["disc_centre"]``,
+        the disc its own medium, its std taking in the background's and the geometry's, and each
+        window centred outside whose lines reach into the disc its own background, the disc held
+        (a window centred within twice the std of the fitted edge keeps its uniform fit); kept
+        where eq. 23 is no larger than the uniform model's. 2D pushes only; ``quality["disc_centre"]``,
         ``quality["disc_radius"]`` (m) and ``quality["disc_G0"]``, ``quality["disc_tau"]`` (each
         of the model's parameters: the disc's medium of the joint fit), each with its ``_std``,
         hold the disc of each refitted window (NaN elsewhere). ``"auto"``: each depth strip where
@@ -464,6 +466,7 @@ def local_map(
     interface_used = np.full(B, np.nan)
     disc_fit = {f"disc_{n}": np.full(B, np.nan) for n in (*names, "centre", "radius")}
     disc_fit.update({f"{k}_std": np.full(B, np.nan) for k in list(disc_fit)})
+    disc_side = np.zeros(B)  # a disc refit's side: 1 centred inside the disc, -1 outside
 
     if mo.prior_only:
         if prior is None:
@@ -526,6 +529,7 @@ def local_map(
                 if "interface" in fit:
                     interface_used[i] = fit["interface"]
                     continue
+                disc_side[i] = 1.0 if fit["inside"] else -1.0
                 for n in (*names, "centre", "radius"):
                     value = fit["disc"][n] if n in names else fit[n]
                     disc_fit[f"disc_{n}"][i], disc_fit[f"disc_{n}_std"][i] = value, fit["disc_std"][n]
@@ -542,14 +546,17 @@ def local_map(
     std_noise = std
     if method == "refined" and mo.edge_span > 0:
         span = mo.edge_span * mo.window
-        disc = np.isfinite(disc_fit["disc_centre"])
 
         def edges(n: str, s: np.ndarray) -> np.ndarray:
             e = edge_term(est[n], s, pooled, x=xs, z=zs, span=span)
-            if disc.any():
-                # a window refitted by the disc's field stands for the disc's medium: its
-                # variation is that of its fellow refits, not the uniform windows' across the edge
-                e = np.where(disc, edge_term(est[n], s, pooled & disc, x=xs, z=zs, span=span), e)
+            # a window refitted by the disc's field stands for the medium at its centre, the disc's
+            # or the background's, the edge between them modelled: its variation is that of the
+            # windows on its side (inside: its fellow refits; outside: those and the windows clear
+            # of the disc), not across the edge
+            for side, usable in ((1.0, disc_side == 1.0), (-1.0, disc_side != 1.0)):
+                mine = disc_side == side
+                if mine.any():
+                    e = np.where(mine, edge_term(est[n], s, pooled & usable, x=xs, z=zs, span=span), e)
             return e
 
         std = {n: np.hypot(s, edges(n, s)) for n, s in std_noise.items()}

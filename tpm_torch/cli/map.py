@@ -83,7 +83,7 @@ def register(sub, common) -> None:
         help="the model of the windows beyond a change: 'uniform' (the default: every window uniform from the "
         "push), 'layered' (the windows in the changed medium refitted by two half-spaces through the near "
         "medium and the interface the map finds) or 'inclusion' (where the medium changes and returns, a disc "
-        "fitted by its exact field and the windows inside it refitted) or 'auto' (each depth strip the "
+        "fitted by its exact field and the windows it reaches refitted) or 'auto' (each depth strip the "
         "inclusion path where it finds a disc, else the layered path); a 2D push only",
     )
     _add_push(p, unknown=True)
@@ -228,7 +228,7 @@ def _table(result) -> str:
         medium = ", ".join(f"{n} {disc(n)}" for n in names)
         rows.append(
             f"disc fitted by its exact field: centre {disc('centre', 1e3)} mm, radius {disc('radius', 1e3)} mm, "
-            f"{medium}; windows refitted inside it at window centres {where} mm"
+            f"{medium}; windows refitted by it at window centres {where} mm"
         )
     if result.z is not None:
         v = np.asarray(result.valid)
