@@ -28,6 +28,7 @@ geometry jointly (stage 1's). A refit is kept where its eq. 23 is no larger than
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -41,7 +42,7 @@ from .io import SWEData
 from .map_path import _inverse, _Window, layered_fits, near_change
 from .map_path import _log_step as _step
 
-__all__ = ["inclusion_fits", "inclusion_refit", "path_fits", "returning_run"]
+__all__ = ["check_path", "inclusion_fits", "inclusion_refit", "path_fits", "returning_run"]
 
 #: Nelder-Mead's tolerances: in the log parameters and mm (stage 1, stage 2), and eq. 23 squared
 XATOL, FATOL = 1e-3, 1e-10
@@ -394,3 +395,20 @@ def path_fits(path: str, items, ranges, est, std, profile, **where) -> list[tupl
     nw = where["shape"][1]
     with_disc = {i // nw for i, _ in discs}
     return discs + [(i, f) for i, f in halves if i // nw not in with_disc]
+
+
+def check_path(path: str, opts: Any, rheo: Any, prior_only: bool) -> None:
+    """Refuse a path (``MapOptions.path`` other than "uniform") whose model is not the map's: the
+    paths' models (two half-spaces, the disc's exact field) are 2D line pushes read in G0's
+    profile; warn that a prior-only map, which refits nothing, ignores it."""
+    if path == "uniform":
+        return
+    if opts.dims != 2 or opts.push_sigma_z is not None:
+        raise ValueError(f"path {path!r} models a 2D line push; got a finite push (push_sigma_z {opts.push_sigma_z!r})")
+    if "G0" not in rheo.names:
+        raise ValueError(f"path {path!r} follows the map's G0 profile; model {rheo.name!r} has {list(rheo.names)}")
+    if prior_only:
+        warnings.warn(
+            f"local map: path {path!r} has no effect on a prior-only map (the paths refit refined windows)",
+            stacklevel=3,
+        )

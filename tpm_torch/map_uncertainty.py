@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["edge_term", "noise_floor"]
+__all__ = ["disc_edge_terms", "edge_term", "noise_floor"]
 
 
 def noise_floor(
@@ -67,3 +67,26 @@ def edge_term(
     enough = near.sum(1) >= 2
     spread = np.where(enough, hi - lo, 0.0)
     return 0.5 * np.maximum(0.0, spread - 2.0 * np.where(np.isfinite(std), std, 0.0))
+
+
+def disc_edge_terms(
+    values: np.ndarray,
+    std: np.ndarray,
+    usable: np.ndarray,
+    side: np.ndarray,
+    *,
+    x: np.ndarray,
+    z: np.ndarray,
+    span: float,
+) -> np.ndarray:
+    """:func:`edge_term` for a map whose windows ``side`` [B] marks as refitted by a disc's field
+    (1: centred inside the disc, -1: outside; 0: not refitted). Such a window stands for the medium
+    at its centre, the edge between the disc and the background modelled: its variation is that of
+    the windows on its side (inside: its fellow refits; outside: those and the windows clear of the
+    disc), not across the edge. The other windows keep :func:`edge_term` over all ``usable``."""
+    e = edge_term(values, std, usable, x=x, z=z, span=span)
+    for s, same in ((1.0, side == 1.0), (-1.0, side != 1.0)):
+        mine = side == s
+        if mine.any():
+            e = np.where(mine, edge_term(values, std, usable & same, x=x, z=z, span=span), e)
+    return e

@@ -65,7 +65,7 @@ from .acquisition import positive
 from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
-from .map_inclusion import path_fits
+from .map_inclusion import check_path, path_fits
 from .map_phase import phase_velocity_map
 from .map_record import (
     change_positions,
@@ -77,7 +77,7 @@ from .map_record import (
     uniform_before,
     uniform_changes,
 )
-from .map_uncertainty import edge_term, noise_floor
+from .map_uncertainty import disc_edge_terms, edge_term, noise_floor
 from .map_windows import DEFAULT_WINDOW, batch_ranges, check_outward, window_ranges, window_starts
 from .rheology import get_model
 
@@ -350,19 +350,7 @@ def local_map(
     opts = FitOptions.build(options, **settings).replace(dk=mo.dk, n_starts=1, polish=mo.polish, gtol=mo.gtol)
     rheo = get_model(model)
     names = rheo.names
-    if mo.path != "uniform":
-        # the paths' models (two half-spaces, the disc's exact field) are 2D line pushes in G0's profile
-        if opts.dims != 2 or opts.push_sigma_z is not None:
-            raise ValueError(
-                f"path {mo.path!r} models a 2D line push; got a finite push (push_sigma_z {opts.push_sigma_z!r})"
-            )
-        if "G0" not in names:
-            raise ValueError(f"path {mo.path!r} follows the map's G0 profile; model {rheo.name!r} has {list(names)}")
-        if mo.prior_only:
-            warnings.warn(
-                f"local map: path {mo.path!r} has no effect on a prior-only map (the paths refit refined windows)",
-                stacklevel=2,
-            )
+    check_path(mo.path, opts, rheo, mo.prior_only)
     v_all = np.asarray(data.v)
     if v_all.ndim == 2:
         v_all, depths = v_all[None], None
@@ -546,20 +534,10 @@ def local_map(
     std_noise = std
     if method == "refined" and mo.edge_span > 0:
         span = mo.edge_span * mo.window
-
-        def edges(n: str, s: np.ndarray) -> np.ndarray:
-            e = edge_term(est[n], s, pooled, x=xs, z=zs, span=span)
-            # a window refitted by the disc's field stands for the medium at its centre, the disc's
-            # or the background's, the edge between them modelled: its variation is that of the
-            # windows on its side (inside: its fellow refits; outside: those and the windows clear
-            # of the disc), not across the edge
-            for side, usable in ((1.0, disc_side == 1.0), (-1.0, disc_side != 1.0)):
-                mine = disc_side == side
-                if mine.any():
-                    e = np.where(mine, edge_term(est[n], s, pooled & usable, x=xs, z=zs, span=span), e)
-            return e
-
-        std = {n: np.hypot(s, edges(n, s)) for n, s in std_noise.items()}
+        std = {
+            n: np.hypot(s, disc_edge_terms(est[n], s, pooled, disc_side, x=xs, z=zs, span=span))
+            for n, s in std_noise.items()
+        }
     for i in range(B):
         for n in names:
             e, s = est[n][i], std[n][i]
