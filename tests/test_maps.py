@@ -810,6 +810,39 @@ def test_the_inclusion_path_finds_the_disc_and_reads_its_medium(soft_disc, half_
     np.testing.assert_array_equal(two.std["tau"], ref.std["tau"])
 
 
+def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_not_determined():
+    # the FD solver's field: a 6 kPa, 0.3 ms disc of radius 2.5 mm (narrower than the 6 mm window)
+    # centred 11 mm from the push in 2 kPa / 0.5 ms; the windows inside it see too little of it to
+    # tell their own tau, and take the medium stage 1 fits from all the disc's lines
+    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 81, 0.1e-3, 0.1e-3, 150)
+    v = simulate_medium(Medium.inclusion(11e-3, 2.5e-3, (6000.0, 0.3e-3), (2000.0, 0.5e-3)), acq)[0].numpy()
+    data = tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        uni = local_map(data, window=6e-3)
+        held = local_map(data, window=6e-3, map_options=MapOptions(path="inclusion"))
+        own = local_map(data, window=6e-3, map_options=MapOptions(path="inclusion", max_rel_std=100.0))
+    q = held.quality
+    inside = np.isfinite(q["disc_centre"]) & (np.abs(held.x - q["disc_centre"]) < q["disc_radius"])
+    assert inside.sum() >= 2
+    # held exactly where the window's own refit leaves a std above max_rel_std (0.5) of its estimate
+    undetermined = inside & np.any([own.std_noise[n] > 0.5 * own.params[n] for n in ("G0", "tau")], 0)
+    assert undetermined.any()
+    np.testing.assert_array_equal(q["disc_held"] == 1, undetermined)
+    assert np.all(q["disc_held"][np.isfinite(q["disc_centre"]) & ~undetermined] == 0)
+    assert np.isnan(q["disc_held"][np.isnan(q["disc_centre"])]).all()
+    h = undetermined
+    for n in ("G0", "tau"):
+        np.testing.assert_array_equal(held.params[n][h], q[f"disc_{n}"][h])
+        np.testing.assert_array_equal(held.std_noise[n][h], q[f"disc_{n}_std"][h])
+        np.testing.assert_array_equal(held.params[n][~inside], own.params[n][~inside])
+    # the disc's G0 against the truth, closer than the uniform model's; tau within 3 std
+    e_held, e_uni = np.abs(held.params["G0"][h] / 6000.0 - 1), np.abs(uni.params["G0"][h] / 6000.0 - 1)
+    assert e_held.max() < 0.1 and e_held.mean() < 0.5 * e_uni.mean(), (e_held, e_uni)
+    assert np.all(np.abs(held.params["tau"][h] - 0.3e-3) < 3 * held.std_noise["tau"][h])
+    assert held.valid[h].all()
+
+
 @pytest.mark.slow
 def test_the_auto_path_takes_the_disc_where_it_finds_one_and_two_half_spaces_elsewhere(soft_disc, half_spaces):
     with warnings.catch_warnings():

@@ -12,10 +12,12 @@ in two stages:
 1. the disc (its centre, radius and medium) from the windows around it, the background held at the
    median of the windows entirely before the change (Nelder-Mead in the log parameters and mm);
 2. each window centred inside the fitted disc: its own medium as the disc's, the geometry and the
-   background held; each window centred outside it whose lines reach into it: its own background,
-   the disc (medium and geometry) held, so that it reads the medium at its centre. A window centred
-   within twice the std of the fitted edge (stage 1's covariance; at least one line spacing) may
-   lie on either side and keeps its uniform fit.
+   background held (where a parameter's std of that refit exceeds the map's ``max_rel_std``, the
+   window sees too little of the disc to tell its own medium and takes stage 1's); each window
+   centred outside it whose lines reach into it: its own background, the disc (medium and
+   geometry) held, so that it reads the medium at its centre. A window centred within twice the
+   std of the fitted edge (stage 1's covariance; at least one line spacing) may lie on either side
+   and keeps its uniform fit.
 
 A window's std is its Gauss-Newton std (the residual variance pooled over the strip's refitted
 windows: a window of a few independent cells cannot estimate its own) plus the path's covariance
@@ -121,6 +123,7 @@ def inclusion_refit(
     rheo: Any,
     opts: Any,
     spans: np.ndarray | None = None,
+    held_above: float | None = None,
 ) -> dict[str, Any] | None:
     """Refit one strip around a disc (module docstring).
 
@@ -130,10 +133,13 @@ def inclusion_refit(
     ``spans`` [positions, 2] (m): each window's first and last line; where given, stage 2 also
     refits the windows centred outside the disc whose lines reach into it (their own background,
     the disc held), and any window centred inside it that stage 1 did not take.
+    ``held_above``: a window centred inside the disc whose own std of a parameter exceeds this share
+    of its estimate takes stage 1's medium of the disc instead (its std the disc's, ``held`` true).
 
     Returns None where the refit cannot be done, else ``kept`` (the positions refitted),
     ``params`` and ``std`` (dicts of lists over ``kept``), ``objective`` (eq. 23), ``cells``,
-    ``centre`` and ``radius`` (m), ``disc`` (stage 1's medium of the disc) and ``disc_std``.
+    ``inside`` and ``held`` (bools over ``kept``), ``centre`` and ``radius`` (m), ``disc``
+    (stage 1's medium of the disc) and ``disc_std``.
     """
     names, p = rheo.names, len(rheo.names)
     rows = [q for q in disc_positions if ranges[q] is not None]
@@ -218,6 +224,17 @@ def inclusion_refit(
     std, disc_std = _std(
         rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init, inside_of, cov1
     )
+    held = [False] * len(fits)
+    if held_above is not None:
+        # a window inside a disc narrower than it sees too little of the disc to tell its own
+        # medium (a parameter's std beyond ``held_above``): the disc's, from all its lines, stands
+        for k, (j, own, _) in enumerate(fits):
+            if inside_of[j] and not all(std[n][k] <= held_above * abs(own[n]) for n in names):
+                one = _Strip(rheo, [wins[j]], acq_full, background)
+                fits[k] = (j, dict(disc), float(one.losses(disc, c, a)[0]))
+                for n in names:
+                    std[n][k] = disc_std[n]
+                held[k] = True
     kept = [positions[j] for j, _, _ in fits]
     return {
         "kept": kept,
@@ -226,6 +243,7 @@ def inclusion_refit(
         "objective": [math.sqrt(max(f, 0.0)) for _, _, f in fits],
         "cells": [wins[j].cells for j, _, _ in fits],
         "inside": [bool(inside_of[j]) for j, _, _ in fits],
+        "held": held,
         "centre": c,
         "radius": a,
         "disc": disc,
@@ -327,11 +345,13 @@ def inclusion_fits(
     opts: Any,
     window: float,
     level: float,
+    held_above: float | None = None,
 ) -> list[tuple[int, dict[str, Any]]]:
     """(window, fit) for every window of a map that the inclusion path refits (module docstring);
     ``fit``: ``params`` and ``std`` (dicts of floats), ``objective`` (eq. 23), ``cells``,
-    ``centre`` and ``radius`` (m), ``disc`` (stage 1's medium of the disc, a dict of floats) and
-    ``disc_std`` (its std, and the centre's and radius's, m)."""
+    ``inside`` and ``held`` (:func:`inclusion_refit`, ``held_above``), ``centre`` and ``radius``
+    (m), ``disc`` (stage 1's medium of the disc, a dict of floats) and ``disc_std`` (its std, and
+    the centre's and radius's, m)."""
     nz, nw = shape
     found = near_change(profile, shape, centres, level)
     if found is None:
@@ -373,13 +393,14 @@ def inclusion_fits(
             rheo,
             opts,
             spans=spans,
+            held_above=held_above,
         )
         if got is None:
             continue
         for j, iw in enumerate(got["kept"]):
             fit = {k: {n: got[k][n][j] for n in names} for k in ("params", "std")}
             fit.update(objective=got["objective"][j], cells=got["cells"][j], centre=got["centre"], radius=got["radius"])
-            fit.update(inside=got["inside"][j])
+            fit.update(inside=got["inside"][j], held=got["held"][j])
             fit.update(disc=got["disc"], disc_std=got["disc_std"])
             out.append((row + iw, fit))
     return out
@@ -391,7 +412,8 @@ def path_fits(path: str, items, ranges, est, std, profile, **where) -> list[tupl
     inclusion path's fits where it finds a disc and the layered path's elsewhere. Both read the
     first fits, each computed before either is applied; a layered fit has an ``interface``."""
     discs = inclusion_fits(items, ranges, est, std, profile, **where) if path != "layered" else []
-    halves = layered_fits(items, ranges, est, profile, **where) if path != "inclusion" else []
+    layered_where = {k: v for k, v in where.items() if k != "held_above"}
+    halves = layered_fits(items, ranges, est, profile, **layered_where) if path != "inclusion" else []
     nw = where["shape"][1]
     with_disc = {i // nw for i, _ in discs}
     return discs + [(i, f) for i, f in halves if i // nw not in with_disc]

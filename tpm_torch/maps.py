@@ -178,7 +178,9 @@ class MapOptions:
         the background held at the windows before the change), then each window centred inside
         the disc its own medium, its std taking in the background's and the geometry's, and each
         window centred outside whose lines reach into the disc its own background, the disc held
-        (a window centred within twice the std of the fitted edge keeps its uniform fit); kept
+        (a window centred within twice the std of the fitted edge keeps its uniform fit; a window
+        inside whose own refit leaves a parameter's std above ``max_rel_std`` takes the disc's
+        medium, ``quality["disc_held"]`` 1 there, 0 at the other disc refits); kept
         where eq. 23 is no larger than the uniform model's. 2D pushes only; ``quality["disc_centre"]``,
         ``quality["disc_radius"]`` (m) and ``quality["disc_G0"]``, ``quality["disc_tau"]`` (each
         of the model's parameters: the disc's medium of the joint fit), each with its ``_std``,
@@ -455,6 +457,7 @@ def local_map(
     disc_fit = {f"disc_{n}": np.full(B, np.nan) for n in (*names, "centre", "radius")}
     disc_fit.update({f"{k}_std": np.full(B, np.nan) for k in list(disc_fit)})
     disc_side = np.zeros(B)  # a disc refit's side: 1 centred inside the disc, -1 outside
+    disc_held = np.full(B, np.nan)  # 1 where a window inside the disc took stage 1's medium
 
     if mo.prior_only:
         if prior is None:
@@ -508,6 +511,8 @@ def local_map(
                 "window": mo.window,
                 "level": mo.change_level,
             }
+            if mo.path != "layered":
+                where["held_above"] = mo.max_rel_std
             for i, fit in path_fits(mo.path, items, ranges, est, std, profile, **where):
                 if not fit["objective"] <= objective[i]:
                     continue  # the path's model matches this window's peaks no better than a uniform medium
@@ -518,6 +523,7 @@ def local_map(
                     interface_used[i] = fit["interface"]
                     continue
                 disc_side[i] = 1.0 if fit["inside"] else -1.0
+                disc_held[i] = float(fit["held"])
                 for n in (*names, "centre", "radius"):
                     value = fit["disc"][n] if n in names else fit[n]
                     disc_fit[f"disc_{n}"][i], disc_fit[f"disc_{n}_std"][i] = value, fit["disc_std"][n]
@@ -571,6 +577,7 @@ def local_map(
         "gate": np.tile(gates, nz),
         "interface": interface_used,
         **disc_fit,
+        "disc_held": disc_held,
     }
     prior_out = {}
     if prior is not None:
