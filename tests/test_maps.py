@@ -841,6 +841,12 @@ def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_n
     assert e_held.max() < 0.1 and e_held.mean() < 0.5 * e_uni.mean(), (e_held, e_uni)
     assert np.all(np.abs(held.params["tau"][h] - 0.3e-3) < 3 * held.std_noise["tau"][h])
     assert held.valid[h].all()
+    # the CLI's summary names the windows that took the disc's medium
+    from tpm_torch.cli.map import _table
+
+    took = ", ".join(f"{x * 1e3:.1f}" for x in held.x[h])
+    assert f"(the disc's medium, too narrow for their own, at {took} mm)" in _table(held)
+    assert "too narrow for their own" not in _table(own)
 
 
 @pytest.mark.slow

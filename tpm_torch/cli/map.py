@@ -226,9 +226,13 @@ def _table(result) -> str:
             return f"{np.ravel(q[f'disc_{n}'])[i] * scale:.4g} +- {np.ravel(q[f'disc_{n}_std'])[i] * scale:.2g}"
 
         medium = ", ".join(f"{n} {disc(n)}" for n in names)
+        held = np.asarray(q.get("disc_held", np.zeros_like(centre)), dtype=float) == 1
+        held_flat = held.reshape(flat.shape).any(0)
+        took = ", ".join(f"{x * 1e3:.1f}" for x, h in zip(result.x, held_flat) if h)
         rows.append(
             f"disc fitted by its exact field: centre {disc('centre', 1e3)} mm, radius {disc('radius', 1e3)} mm, "
             f"{medium}; windows refitted by it at window centres {where} mm"
+            + (f" (the disc's medium, too narrow for their own, at {took} mm)" if took else "")
         )
     if result.z is not None:
         v = np.asarray(result.valid)
