@@ -1478,6 +1478,23 @@ def figure(acq, media, vs, path: str) -> None:
     plot_map(m, path, truth={"x": xs, **media["two regions"].profile(xs)})
 
 
+def inclusion_figure(acq, media, vs, path: str) -> None:
+    """The 0.5x inclusion (one noisy draw) mapped with the defaults and with the inclusion path, one
+    profile figure each (``PATH`` and ``PATH`` with ``_default`` before its suffix)."""
+    from pathlib import Path
+
+    from tpm_torch.plots import plot_map
+
+    d = tpm.SWEData(noisy(vs["inclusion 0.5x"], 1000), np.asarray(acq.x), np.asarray(acq.t))
+    xs = np.linspace(d.x[0], d.x[-1], 1001)
+    truth = {"x": xs, **media["inclusion 0.5x"].profile(xs)}
+    out = Path(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plot_map(local_map(d, map_options=MapOptions(path="inclusion")), out, truth=truth)
+        plot_map(local_map(d), out.with_name(out.stem + "_default" + out.suffix), truth=truth)
+
+
 VOLUME_DEPTHS = (17e-3, 23e-3, 6)
 
 
@@ -1660,15 +1677,18 @@ def main() -> None:
     )
     ap.add_argument("--figure", metavar="PNG", help="only write the figure of docs/maps.md")
     ap.add_argument("--volume-figure", metavar="PNG", help="only write the volume figure of docs/maps.md (from IQ)")
+    ap.add_argument("--inclusion-figure", metavar="PNG", help="only write the inclusion path's figures of docs/maps.md")
     args = ap.parse_args()
     torch.set_num_threads(2)
     from tpm_torch.maps import DEFAULT_WINDOW
 
     window = args.window or DEFAULT_WINDOW
-    if args.figure or args.volume_figure:
+    if args.figure or args.volume_figure or args.inclusion_figure:
         acq, media, vs, _ = fields(verbose=False)
         if args.figure:
             figure(acq, media, vs, args.figure)
+        if args.inclusion_figure:
+            inclusion_figure(acq, media, vs, args.inclusion_figure)
         if args.volume_figure:
             volume_figure(acq, media, args.volume_figure)
         return

@@ -170,6 +170,12 @@ def test_plot_map_draws_the_truth_where_it_is_given(line):
     step = xd[np.flatnonzero(np.diff(yd) != 0)]
     assert step.size == 1 and abs(step[0] - 8.0) <= 1.01 * (xs[1] - xs[0]) * 1e3
     np.testing.assert_allclose(yd[[0, -1]], [G0 / 1e3, 3 * G0 / 1e3])
+    # a std wider than the estimate does not take a positive parameter's axis below 0
+    import dataclasses
+
+    wide = dataclasses.replace(m, std={**m.std, "tau": m.std["tau"] + 3 * m.params["tau"]})
+    lo, hi = plot_map(wide).axes[1].get_ylim()
+    assert lo == 0.0 and hi > (wide.params["tau"] + wide.std["tau"]).max() * 1e3  # ms
 
 
 def test_cli_map_json_out_and_plot(line, tmp_path, capsys):

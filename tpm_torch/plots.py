@@ -314,7 +314,8 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
     from matplotlib.patches import Rectangle
 
     names = list(result.params)
-    units = get_model(result.model).units
+    rheo = get_model(result.model)
+    units = rheo.units
     x_mm = np.asarray(result.x) * 1e3
     valid = np.asarray(result.valid)
     truth_x, style = (np.asarray(truth["x"]) * 1e3, "default") if truth and "x" in truth else (x_mm, "steps-mid")
@@ -350,6 +351,8 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
                 )
             ax.set_ylabel(f"{n} ({unit})" if unit else n)
             ax.grid(alpha=0.3)
+            if rheo.parameter(n).log:  # a positive parameter: a wide error bar does not take the axis below 0
+                ax.set_ylim(bottom=max(ax.get_ylim()[0], 0.0))
         axes[0, 0].legend(fontsize=8, loc="best")
         axes[0, 0].set_title(f"local {result.model} map, window {result.window * 1e3:.3g} mm ({result.method})")
         axes[-1, 0].set_xlabel("window centre x (mm from the push)")
