@@ -816,13 +816,19 @@ def test_the_inclusion_path_finds_the_disc_and_reads_its_medium(soft_disc, half_
     np.testing.assert_array_equal(two.std["tau"], ref.std["tau"])
 
 
-def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_not_determined():
-    # the FD solver's field: a 6 kPa, 0.3 ms disc of radius 2.5 mm (narrower than the 6 mm window)
-    # centred 11 mm from the push in 2 kPa / 0.5 ms; the windows inside it see too little of it to
-    # tell their own tau, and take the medium stage 1 fits from all the disc's lines
+@pytest.fixture(scope="module")
+def narrow_stiff_disc():
+    # the FD solver's field: a 6 kPa, 0.3 ms disc of radius 2.5 mm (narrower than a 6 mm window)
+    # centred 11 mm from the push in 2 kPa / 0.5 ms; lines 2-22 mm, 15 ms
     acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 81, 0.1e-3, 0.1e-3, 150)
     v = simulate_medium(Medium.inclusion(11e-3, 2.5e-3, (6000.0, 0.3e-3), (2000.0, 0.5e-3)), acq)[0].numpy()
-    data = tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+    return tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
+
+
+def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_not_determined(narrow_stiff_disc):
+    # the windows inside the disc see too little of it to tell their own tau, and take the medium
+    # stage 1 fits from all the disc's lines
+    data = narrow_stiff_disc
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         uni = local_map(data, window=6e-3)
@@ -853,6 +859,23 @@ def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_n
     took = ", ".join(f"{x * 1e3:.1f}" for x in held.x[h])
     assert f"(the disc's medium, too narrow for their own, at {took} mm)" in _table(held)
     assert "too narrow for their own" not in _table(own)
+
+
+def test_a_disc_fitted_against_the_push_is_no_disc(narrow_stiff_disc):
+    # the spring-pot's disc fit on this field runs to the push's clearance (centre - radius = 4
+    # push_sigma), where the std's steps would leave the discs the field admits: the strip keeps
+    # its uniform fits instead of the map failing
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = local_map(narrow_stiff_disc, "springpot", window=6e-3, map_options=MapOptions(path="auto"))
+        plain = local_map(narrow_stiff_disc, "springpot", window=6e-3)
+    q = m.quality
+    found = np.isfinite(q["disc_centre"])
+    clear = 4 * tpm.FitOptions().acquisition(narrow_stiff_disc).push_sigma
+    assert np.all(q["disc_centre"][found] - q["disc_radius"][found] > clear)
+    untouched = ~found & np.isnan(q["interface"])
+    assert untouched.any()
+    np.testing.assert_array_equal(m.params["G0"][untouched], plain.params["G0"][untouched])
 
 
 @pytest.mark.slow

@@ -10,7 +10,8 @@ near medium by more than the map's change level, then a window back within it),
 in two stages:
 
 1. the disc (its centre, radius and medium) from the windows around it, the background held at the
-   median of the windows entirely before the change (Nelder-Mead in the log parameters and mm);
+   median of the windows entirely before the change (Nelder-Mead in the log parameters and mm); a
+   disc that ends against the push's clearance or at the smallest radius is no disc found;
 2. each window centred inside the fitted disc: its own medium as the disc's, the geometry and the
    background held (where a parameter's std of that refit exceeds the map's ``max_rel_std``, the
    window sees too little of the disc to tell its own medium and takes stage 1's); each window
@@ -174,6 +175,10 @@ def inclusion_refit(
     if not (math.isfinite(r.fun) and r.fun <= first):
         return None
     disc, c, a = _decode(rheo, r.x)
+    if c - a - H_MM * 1e-3 < clear or a - H_MM * 1e-3 < MIN_RADIUS:
+        # a disc at the edge of what the fit admits (against the push, or vanishing) is no
+        # inclusion the field resolves, and its std's steps would leave the admitted discs
+        return None
     # stage 2: the windows centred inside the disc, each its own medium as the disc's; with
     # ``spans``, also those centred outside whose lines reach into it, each its own background
     positions = list(rows)
