@@ -857,8 +857,8 @@ def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_n
     from tpm_torch.cli.map import _table
 
     took = ", ".join(f"{x * 1e3:.1f}" for x in held.x[h])
-    assert f"(the disc's medium, too narrow for their own, at {took} mm)" in _table(held)
-    assert "too narrow for their own" not in _table(own)
+    assert f"; windows at {took} mm report the disc's medium (too narrow for them" in _table(held)
+    assert "report the disc's medium" not in _table(own)
 
 
 def test_a_disc_fitted_against_the_push_is_no_disc(narrow_stiff_disc):

@@ -229,10 +229,11 @@ def _table(result) -> str:
         held = np.asarray(q.get("disc_held", np.zeros_like(centre)), dtype=float) == 1
         held_flat = held.reshape(flat.shape).any(0)
         took = ", ".join(f"{x * 1e3:.1f}" for x, h in zip(result.x, held_flat) if h)
+        if took:
+            took = f"; windows at {took} mm report the disc's medium (too narrow for them to read their own)"
         rows.append(
             f"disc fitted by its exact field: centre {disc('centre', 1e3)} mm, radius {disc('radius', 1e3)} mm, "
-            f"{medium}; windows refitted by it at window centres {where} mm"
-            + (f" (the disc's medium, too narrow for their own, at {took} mm)" if took else "")
+            f"{medium}; windows refitted by it at window centres {where} mm{took}"
         )
     if result.z is not None:
         v = np.asarray(result.valid)
