@@ -45,7 +45,7 @@ from .io import SWEData
 from .map_path import _inverse, _Window, layered_fits, near_change
 from .map_path import _log_step as _step
 
-__all__ = ["check_path", "inclusion_fits", "inclusion_refit", "path_fits", "returning_run"]
+__all__ = ["check_path", "inclusion_fits", "inclusion_refit", "keep_path_fits", "path_fits", "returning_run"]
 
 #: Nelder-Mead's tolerances: in the log parameters and mm (stage 1, stage 2), and eq. 23 squared
 XATOL, FATOL = 1e-3, 1e-10
@@ -139,7 +139,7 @@ def inclusion_refit(
 
     Returns None where the refit cannot be done, else ``kept`` (the positions refitted),
     ``params`` and ``std`` (dicts of lists over ``kept``), ``objective`` (eq. 23), ``cells``,
-    ``inside`` and ``held`` (bools over ``kept``), ``centre`` and ``radius`` (m), ``disc``
+    ``held`` (bools over ``kept``), ``centre`` and ``radius`` (m), ``disc``
     (stage 1's medium of the disc) and ``disc_std``.
     """
     names, p = rheo.names, len(rheo.names)
@@ -208,8 +208,9 @@ def inclusion_refit(
         return None
     fits = []
     opt = {"xatol": XATOL, "fatol": FATOL}
+    ones = {j: _Strip(rheo, [wins[j]], acq_full, background) for j in chosen}
     for j in chosen:
-        one = _Strip(rheo, [wins[j]], acq_full, background)
+        one = ones[j]
         if inside_of[j]:
 
             def loss2(u: np.ndarray, one=one) -> float:
@@ -235,8 +236,7 @@ def inclusion_refit(
         # medium (a parameter's std beyond ``held_above``): the disc's, from all its lines, stands
         for k, (j, own, _) in enumerate(fits):
             if inside_of[j] and not all(std[n][k] <= held_above * abs(own[n]) for n in names):
-                one = _Strip(rheo, [wins[j]], acq_full, background)
-                fits[k] = (j, dict(disc), float(one.losses(disc, c, a)[0]))
+                fits[k] = (j, dict(disc), float(ones[j].losses(disc, c, a)[0]))
                 for n in names:
                     std[n][k] = disc_std[n]
                 held[k] = True
@@ -247,7 +247,6 @@ def inclusion_refit(
         "std": std,
         "objective": [math.sqrt(max(f, 0.0)) for _, _, f in fits],
         "cells": [wins[j].cells for j, _, _ in fits],
-        "inside": [bool(inside_of[j]) for j, _, _ in fits],
         "held": held,
         "centre": c,
         "radius": a,
@@ -354,7 +353,7 @@ def inclusion_fits(
 ) -> list[tuple[int, dict[str, Any]]]:
     """(window, fit) for every window of a map that the inclusion path refits (module docstring);
     ``fit``: ``params`` and ``std`` (dicts of floats), ``objective`` (eq. 23), ``cells``,
-    ``inside`` and ``held`` (:func:`inclusion_refit`, ``held_above``), ``centre`` and ``radius``
+    ``held`` (:func:`inclusion_refit`, ``held_above``), ``centre`` and ``radius``
     (m), ``disc`` (stage 1's medium of the disc, a dict of floats) and ``disc_std`` (its std, and
     the centre's and radius's, m)."""
     nz, nw = shape
@@ -405,23 +404,54 @@ def inclusion_fits(
         for j, iw in enumerate(got["kept"]):
             fit = {k: {n: got[k][n][j] for n in names} for k in ("params", "std")}
             fit.update(objective=got["objective"][j], cells=got["cells"][j], centre=got["centre"], radius=got["radius"])
-            fit.update(inside=got["inside"][j], held=got["held"][j])
+            fit.update(held=got["held"][j])
             fit.update(disc=got["disc"], disc_std=got["disc_std"])
             out.append((row + iw, fit))
     return out
 
 
-def path_fits(path: str, items, ranges, est, std, profile, **where) -> list[tuple[int, dict[str, Any]]]:
+def path_fits(
+    path: str, items, ranges, est, std, profile, *, held_above: float | None = None, **where
+) -> list[tuple[int, dict[str, Any]]]:
     """(window, fit) of a map's path (``MapOptions.path``: "layered", "inclusion" or "auto"):
-    :func:`tpm_torch.map_path.layered_fits`, :func:`inclusion_fits`, or per depth strip the
-    inclusion path's fits where it finds a disc and the layered path's elsewhere. Both read the
-    first fits, each computed before either is applied; a layered fit has an ``interface``."""
-    discs = inclusion_fits(items, ranges, est, std, profile, **where) if path != "layered" else []
-    layered_where = {k: v for k, v in where.items() if k != "held_above"}
-    halves = layered_fits(items, ranges, est, profile, **layered_where) if path != "inclusion" else []
+    :func:`tpm_torch.map_path.layered_fits`, :func:`inclusion_fits` (``held_above`` its), or per
+    depth strip the inclusion path's fits where it finds a disc and the layered path's elsewhere.
+    Both read the first fits, each computed before either is applied; a layered fit has an
+    ``interface``."""
+    discs = (
+        inclusion_fits(items, ranges, est, std, profile, held_above=held_above, **where) if path != "layered" else []
+    )
+    halves = layered_fits(items, ranges, est, profile, **where) if path != "inclusion" else []
     nw = where["shape"][1]
     with_disc = {i // nw for i, _ in discs}
     return discs + [(i, f) for i, f in halves if i // nw not in with_disc]
+
+
+def keep_path_fits(fits, est, std, objective, cells, names, size: int) -> dict[str, np.ndarray]:
+    """Apply the fits of :func:`path_fits` to a map of ``size`` windows: each one that matches its
+    window's peaks no worse than the uniform fit (eq. 23, ``objective``) replaces that window's
+    ``est``, ``std``, ``objective`` and ``cells`` in place. Returns the map's quality arrays of its
+    path: ``interface`` (m), ``disc_<parameter>``, ``disc_centre``, ``disc_radius`` (m), each
+    with its ``_std``, NaN where no such refit is kept, and ``disc_held`` (1 where a window took the
+    disc's medium, 0 at the other disc refits, NaN elsewhere). No fits: the arrays all NaN."""
+    marks = {"interface": np.full(size, np.nan)}
+    disc_keys = [f"disc_{n}" for n in (*names, "centre", "radius")]
+    marks.update({k: np.full(size, np.nan) for k in disc_keys + [f"{k}_std" for k in disc_keys]})
+    marks["disc_held"] = np.full(size, np.nan)
+    for i, fit in fits:
+        if not fit["objective"] <= objective[i]:
+            continue  # the path's model matches this window's peaks no better than a uniform medium
+        for n in names:
+            est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
+        objective[i], cells[i] = fit["objective"], fit["cells"]
+        if "interface" in fit:
+            marks["interface"][i] = fit["interface"]
+            continue
+        marks["disc_held"][i] = float(fit["held"])
+        for n in (*names, "centre", "radius"):
+            value = fit["disc"][n] if n in names else fit[n]
+            marks[f"disc_{n}"][i], marks[f"disc_{n}_std"][i] = value, fit["disc_std"][n]
+    return marks
 
 
 def check_path(path: str, opts: Any, rheo: Any, prior_only: bool) -> None:

@@ -73,17 +73,21 @@ def disc_edge_terms(
     values: np.ndarray,
     std: np.ndarray,
     usable: np.ndarray,
-    side: np.ndarray,
+    centre: np.ndarray,
+    radius: np.ndarray,
     *,
     x: np.ndarray,
     z: np.ndarray,
     span: float,
 ) -> np.ndarray:
-    """:func:`edge_term` for a map whose windows ``side`` [B] marks as refitted by a disc's field
-    (1: centred inside the disc, -1: outside; 0: not refitted). Such a window stands for the medium
-    at its centre, the edge between the disc and the background modelled: its variation is that of
-    the windows on its side (inside: its fellow refits; outside: those and the windows clear of the
+    """:func:`edge_term` for a map whose windows a disc's field refitted: ``centre`` and ``radius``
+    [B] (m) their disc, NaN at the other windows. Such a window stands for the medium at its centre
+    ``x``, the edge between the disc and the background modelled: its variation is that of the
+    windows on its side (inside: its fellow refits; outside: those and the windows clear of the
     disc), not across the edge. The other windows keep :func:`edge_term` over all ``usable``."""
+    refit = np.isfinite(centre)
+    inside = refit & (np.abs(x - np.where(refit, centre, 0.0)) < np.where(refit, radius, 0.0))
+    side = np.where(inside, 1.0, np.where(refit, -1.0, 0.0))
     e = edge_term(values, std, usable, x=x, z=z, span=span)
     for s, same in ((1.0, side == 1.0), (-1.0, side != 1.0)):
         mine = side == s

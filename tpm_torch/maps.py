@@ -65,7 +65,7 @@ from .acquisition import positive
 from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
-from .map_inclusion import check_path, path_fits
+from .map_inclusion import check_path, keep_path_fits, path_fits
 from .map_phase import phase_velocity_map
 from .map_record import (
     change_positions,
@@ -453,11 +453,7 @@ def local_map(
             else:
                 pooled[i] = True
 
-    interface_used = np.full(B, np.nan)
-    disc_fit = {f"disc_{n}": np.full(B, np.nan) for n in (*names, "centre", "radius")}
-    disc_fit.update({f"{k}_std": np.full(B, np.nan) for k in list(disc_fit)})
-    disc_side = np.zeros(B)  # a disc refit's side: 1 centred inside the disc, -1 outside
-    disc_held = np.full(B, np.nan)  # 1 where a window inside the disc took stage 1's medium
+    marks = keep_path_fits([], est, std, objective, cells, names, B)  # the path's quality arrays, none kept
 
     if mo.prior_only:
         if prior is None:
@@ -511,27 +507,13 @@ def local_map(
                 "window": mo.window,
                 "level": mo.change_level,
             }
-            if mo.path != "layered":
-                where["held_above"] = mo.max_rel_std
-            for i, fit in path_fits(mo.path, items, ranges, est, std, profile, **where):
-                if not fit["objective"] <= objective[i]:
-                    continue  # the path's model matches this window's peaks no better than a uniform medium
-                for n in names:
-                    est[n][i], std[n][i] = fit["params"][n], fit["std"][n]
-                objective[i], cells[i] = fit["objective"], fit["cells"]
-                if "interface" in fit:
-                    interface_used[i] = fit["interface"]
-                    continue
-                disc_side[i] = 1.0 if fit["inside"] else -1.0
-                disc_held[i] = float(fit["held"])
-                for n in (*names, "centre", "radius"):
-                    value = fit["disc"][n] if n in names else fit[n]
-                    disc_fit[f"disc_{n}"][i], disc_fit[f"disc_{n}_std"][i] = value, fit["disc_std"][n]
+            fits = path_fits(mo.path, items, ranges, est, std, profile, held_above=mo.max_rel_std, **where)
+            marks = keep_path_fits(fits, est, std, objective, cells, names, B)
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
             # the uniform model's windows pool the residual variance among themselves; a path's refit
             # keeps its own std (its curvature and the path's: docs/benchmarks/maps.md, the paths'
             # spread / reported std)
-            refit = np.isfinite(interface_used) | np.isfinite(disc_fit["disc_centre"])
+            refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
             radius = mo.noise_pool * mo.window
             floor = noise_floor(objective, cells, len(names), pooled & ~refit, x=xs, z=zs, radius=radius)
             floor = np.where(refit, 1.0, floor)
@@ -540,8 +522,9 @@ def local_map(
     std_noise = std
     if method == "refined" and mo.edge_span > 0:
         span = mo.edge_span * mo.window
+        discs = marks["disc_centre"], marks["disc_radius"]
         std = {
-            n: np.hypot(s, disc_edge_terms(est[n], s, pooled, disc_side, x=xs, z=zs, span=span))
+            n: np.hypot(s, disc_edge_terms(est[n], s, pooled, *discs, x=xs, z=zs, span=span))
             for n, s in std_noise.items()
         }
     for i in range(B):
@@ -575,9 +558,7 @@ def local_map(
         "n_lines": np.full(B, float(n_lines)),
         "t_end": np.tile([float(data.t[e - 1]) for e in ends], nz),
         "gate": np.tile(gates, nz),
-        "interface": interface_used,
-        **disc_fit,
-        "disc_held": disc_held,
+        **marks,
     }
     prior_out = {}
     if prior is not None:
