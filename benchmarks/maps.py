@@ -6,6 +6,7 @@
     python benchmarks/maps.py --sections paired     # the change gates against the whole record
     python benchmarks/maps.py --sections more       # the reflection gate on more media
     python benchmarks/maps.py --sections path       # the layered path against the uniform model
+    python benchmarks/maps.py --sections targets    # the issue's targets, each path
 
 Media (:mod:`benchmarks.map_media`, simulated by :mod:`tpm_torch.heterogeneous`): uniform 2 kPa /
 0.5 ms; two regions across a flat interface at x = 12 mm (2 -> 6 kPa, 0.5 -> 0.3 ms); a cylindrical
@@ -24,6 +25,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,6 +43,7 @@ CENTRE, RADIUS = 15e-3, 3e-3
 PV_FREQUENCY = 100.0
 SECTIONS = (
     "media",
+    "targets",
     "windows",
     "gate",
     "paired",
@@ -309,6 +312,114 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
             + f" | {np.mean(val) * 100:.0f} % |"
         )
     return summary
+
+
+#: the paths of :func:`section_targets`, the default first
+TARGET_PATHS = ("uniform", "layered", "inclusion", "auto")
+
+
+def _target_rows(maps: dict, media, window: float) -> list[tuple[str, str, Any, list[float]]]:
+    """(measure, target, test, one value per path) of :func:`section_targets`; ``maps[path][medium]``
+    the noise-free map then the noisy ones."""
+    W, rows = window, []
+    two = media["two regions"]
+
+    def per_path(fn) -> list[float]:
+        return [fn(maps[p]) for p in TARGET_PATHS]
+
+    def far(k: int):
+        def fn(by: dict) -> float:
+            got = []
+            for m in by["two regions"][1:]:
+                sel = (m.x - INTERFACE) > W
+                got.append(region_errors(m, two.profile(m.x), sel)[k])
+            return float(np.nanmean(got) if k < 2 else np.mean(got) * 100)
+
+        return fn
+
+    def width(by: dict) -> float:
+        runs = by["two regions"]
+        mean_g = np.nanmean([np.where(m.valid, m.params["G0"], np.nan) for m in runs[1:]], 0)
+        return edge_width(runs[0].x, mean_g, 2000.0, 6000.0) / W
+
+    rows.append(("two regions, far windows: G0 error (%)", "<= 5", lambda v: v <= 5, per_path(far(0))))
+    rows.append(("two regions, far windows: tau error (%)", "<= 15", lambda v: v <= 15, per_path(far(1))))
+    rows.append(("two regions, far windows: valid (%)", ">= 50", lambda v: v >= 50, per_path(far(2))))
+    rows.append(("two regions: 10-90 % edge width (W)", "<= 1.5", lambda v: v <= 1.5, per_path(width)))
+    for name, medium in media.items():
+        for limit, target, test in ((3, "<= 2", lambda v: v <= 2), (5, "0", lambda v: v == 0)):
+
+            def beyond(by: dict, name=name, medium=medium, limit=limit) -> float:
+                z = z_scores([(m, None) for m in by[name]], medium)
+                return float(np.mean(z > limit) * 100) if z.size else math.nan
+
+            rows.append((f"{name}: valid windows x parameters > {limit} std (%)", target, test, per_path(beyond)))
+    for name in ("inclusion 3x", "inclusion 0.5x"):
+        inc = media[name].regions[0]
+        for n, true in (("G0", inc.G0 / media[name].G0), ("tau", inc.tau / media[name].tau)):
+
+            def contrast(by: dict, name=name, n=n, true=true) -> float:
+                c = [inclusion_contrast(m, m.params[n], W) for m in by[name][1:]]
+                return float((np.nanmean(c) / true - 1) * 100) if np.isfinite(c).any() else math.nan
+
+            if n == "G0":
+                rows.append(
+                    (f"{name}: G0 contrast error (%)", "within +-20", lambda v: abs(v) <= 20, per_path(contrast))
+                )
+            else:
+                rows.append((f"{name}: tau contrast error (%)", "reported", None, per_path(contrast)))
+    for n in ("G0", "tau"):
+
+        def ratio(by: dict, n=n) -> float:
+            got = []
+            for m in by["uniform"][1:]:
+                if m.valid.sum() >= 3:
+                    got.append(np.std(m.params[n][m.valid], ddof=1) / np.mean(m.std[n][m.valid]))
+            return float(np.mean(got)) if got else math.nan
+
+        rows.append((f"uniform: {n} spread / reported std", "0.5-1.5", lambda v: 0.5 <= v <= 1.5, per_path(ratio)))
+    return rows
+
+
+def section_targets(acq, media, vs, draws: int, window: float) -> None:
+    print(f"\n## The targets, each path (noise-free and {draws} noisy draws)\n")
+    print(
+        "The targets of the maps (two regions: the windows centred more than W from the interface, their mean "
+        "abs error over the valid windows; the edge width of the mean noisy G0 profile; every medium: the share "
+        "of the valid windows x parameters more than 3 and 5 reported std off the truth; inclusions: the "
+        "contrast of the tables above; uniform: the spread of a draw's valid estimates over their mean reported "
+        "std), mean over the noisy draws, for the default map and each `MapOptions.path`. A value in bold "
+        "misses its target.\n"
+    )
+    maps: dict = {}
+    times: dict = {}
+    for path in TARGET_PATHS:
+        maps[path], times[path] = {}, []
+        for name in media:
+            runs, t = _timed_maps(acq, vs[name], draws, MapOptions(window=window, path=path))
+            maps[path][name] = runs
+            times[path].append(t)
+    rows = _target_rows(maps, media, window)
+    heads = [f"`{p}`" + (" (default)" if p == "uniform" else "") for p in TARGET_PATHS]
+    print("| measure | target | " + " | ".join(heads) + " |")
+    print("|---|---|" + "---|" * len(heads))
+    missed = {p: [] for p in TARGET_PATHS}
+    for label, target, test, values in rows:
+        cells = []
+        for p, v in zip(TARGET_PATHS, values):
+            text = fmt(v, ".2f" if "(W)" in label or "spread" in label else ".1f")
+            if test is not None and not (np.isfinite(v) and test(v)):
+                missed[p].append(label)
+                text = f"**{text}**"
+            cells.append(text)
+        print(f"| {label} | {target} | " + " | ".join(cells) + " |")
+    print()
+    for p in TARGET_PATHS:
+        t = float(np.mean(times[p]))
+        if missed[p]:
+            print(f"`{p}` misses {len(missed[p])} of the targets ({'; '.join(missed[p])}); {t:.1f} s a map (mean).\n")
+        else:
+            print(f"`{p}` meets every target; {t:.1f} s a map (mean).\n")
 
 
 def section_windows(acq, media, vs, draws: int) -> None:
@@ -1699,6 +1810,8 @@ def main() -> None:
     acq, media, vs, facts = fields(verbose=False)
     if "media" in args.sections:
         section_media(acq, media, vs, args.draws, window)
+    if "targets" in args.sections:
+        section_targets(acq, media, vs, args.draws, window)
     if "windows" in args.sections:
         section_windows(acq, media, vs, max(2, args.draws // 3))
     if "gate" in args.sections:

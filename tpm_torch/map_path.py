@@ -16,10 +16,11 @@ A far window's own std is the spread of its Gauss-Newton step over redraws of eq
 to its residual in x-t (:func:`tpm_torch.fitting.bootstrap.noise_levels`). The peaks of a short
 window span two or three native cells, and the noise of their argmax is correlated along the curves
 in a way that one residual variance per cell (the fit's curvature std) does not hold; the redraws
-carry it as it is (``docs/benchmarks/maps.md``, the paths' spread / reported std). The std also takes in the path's uncertainty, the near medium's and
-the interface's (stage 1's covariance carried through the far windows' sensitivity to them): what a
-far window reads of tau moves several times as much as the near medium's tau
-(``docs/benchmarks/layered.md``).
+carry it as it is (``docs/benchmarks/maps.md``, the paths' spread / reported std). The std also
+takes in the path's uncertainty, the near medium's and the interface's (stage 1's covariance
+carried through the far windows' sensitivity to them): what a far window reads of tau moves
+several times as much as the near medium's tau (``docs/benchmarks/layered.md``).
+
 A refitted window whose G0 departs from the median of the refitted windows before it by more than
 the map's change level lies beyond a second change, which two half-spaces do not hold: it and the
 windows after it keep their first fit.
