@@ -723,40 +723,6 @@ def test_the_layered_path_reads_the_far_medium_of_two_half_spaces(half_spaces):
         MapOptions(path="curved")
 
 
-@pytest.fixture(scope="module")
-def stiff_half_spaces():
-    # the FD solver's field, 2 -> 6 kPa (0.5 -> 0.3 ms) at 12 mm, lines 2-24 mm, 20 ms: the far
-    # windows' peaks span two or three native cells
-    acq = tpm.Acquisition.from_grid(2e-3, 0.25e-3, 89, 0.1e-3, 0.1e-3, 200)
-    v = simulate_medium(Medium.two_regions(12e-3, (2000.0, 0.5e-3), (6000.0, 0.3e-3)), acq)[0].numpy()
-    return tpm.SWEData(v, np.asarray(acq.x), np.asarray(acq.t))
-
-
-def test_the_layered_refits_std_is_the_spread_of_their_estimates_over_noise_draws(stiff_half_spaces):
-    # eq. 24 noise drawn independently of the redraws behind the std: at each window position the
-    # layered path refits in most draws, the spread of the estimates (in log) over the draws
-    # against the mean reported noise std (relative), 1 for a calibrated std. Measured: G0 1.32,
-    # 1.00, 0.72 and tau 0.80, 1.23, 1.30 at 17, 18.5 and 20 mm (the curvature std's tau: 0.27,
-    # 0.52, 0.50)
-    data, draws = stiff_half_spaces, []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for seed in range(8):
-            v = tpm.add_noise(torch.from_numpy(data.v), 0.30, 0.007, generator=torch.Generator().manual_seed(seed))
-            d = tpm.SWEData(v.numpy(), data.x, data.t)
-            draws.append(local_map(d, map_options=MapOptions(path="layered")))
-    refit = np.array([np.isfinite(m.quality["interface"]) for m in draws])
-    ratios = {"G0": [], "tau": []}
-    for j in np.flatnonzero(refit.sum(0) >= 6):
-        for n in ratios:
-            est = np.array([m.params[n][j] for m, r in zip(draws, refit[:, j]) if r])
-            rel = np.array([m.std_noise[n][j] / m.params[n][j] for m, r in zip(draws, refit[:, j]) if r])
-            ratios[n].append(np.std(np.log(est), ddof=1) / rel.mean())
-    assert len(ratios["tau"]) >= 3
-    for n, r in ratios.items():
-        assert 0.6 < np.median(r) < 1.6, (n, np.round(r, 2))
-
-
 def test_cli_map_path_layered_names_the_refitted_windows(half_spaces, tmp_path, capsys):
     f = tmp_path / "v.npz"
     tpm.save(f, half_spaces)

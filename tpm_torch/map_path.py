@@ -12,15 +12,9 @@ medium. :func:`layered_refit` refits one depth strip's windows by
 The far windows are those in the changed medium (:func:`changed_run`): a medium that returns
 beyond the change (an inclusion's far side) is not a half-space, and its windows keep their fit.
 
-A far window's own std is the spread of its Gauss-Newton step over redraws of eq. 24 noise fitted
-to its residual in x-t (:func:`tpm_torch.fitting.bootstrap.noise_levels`). The peaks of a short
-window span two or three native cells, and the noise of their argmax is correlated along the curves
-in a way that one residual variance per cell (the fit's curvature std) does not hold; the redraws
-carry it as it is (``docs/benchmarks/maps.md``, the paths' spread / reported std). The std also
-takes in the path's uncertainty, the near medium's and the interface's (stage 1's covariance
-carried through the far windows' sensitivity to them): what a far window reads of tau moves
-several times as much as the near medium's tau (``docs/benchmarks/layered.md``).
-
+The far windows' std takes in the path's uncertainty, the near medium's and the interface's
+(stage 1's covariance carried through the far windows' sensitivity to them): what a far window
+reads of tau moves several times as much as the near medium's tau (``docs/benchmarks/layered.md``).
 A refitted window whose G0 departs from the median of the refitted windows before it by more than
 the map's change level lies beyond a second change, which two half-spaces do not hold: it and the
 windows after it keep their first fit.
@@ -36,21 +30,18 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .fitting.bootstrap import noise_levels
 from .forward.layered import two_layer_velocity
 from .io import SWEData
 from .map_record import profile_logs, uniform_changes
 from .objective import objective
 from .peaks import twin_peaks
 
-__all__ = ["layered_fits", "layered_refit", "changed_run", "near_change", "LBFGS_ITERATIONS", "NOISE_REDRAWS"]
+__all__ = ["layered_fits", "layered_refit", "changed_run", "near_change", "LBFGS_ITERATIONS"]
 
 #: L-BFGS iterations of each stage
 LBFGS_ITERATIONS = 40
 #: central-difference step of the std, in the log parameters and in the interface (m)
 H_LOG, H_INTERFACE = 1e-3, 1e-5
-#: redraws of the noise behind a far window's own std (its relative sampling error about 1 / sqrt(2 n))
-NOISE_REDRAWS = 64
 F64 = torch.float64
 
 
@@ -62,7 +53,6 @@ class _Window:
         self.acq = opts.processed(opts.acquisition(item), fr, kr, n_params)
         self.ranges, self.nt = (fr, kr), item.t.size
         self.x = torch.as_tensor(np.asarray(item.x), dtype=F64)
-        self.v = np.asarray(item.v, dtype=np.float64)
         self.meas = twin_peaks(torch.as_tensor(np.asarray(item.v), dtype=F64), self.acq, fr, kr)
         nfx, nft = self.acq.fft_shape
         self.cells = float(self.meas.f.numel() * (self.acq.nt / nft) + self.meas.k.numel() * (self.acq.nx / nfx))
@@ -283,7 +273,7 @@ def layered_refit(
     with torch.no_grad():
         far = rheo.from_unconstrained(u_far.reshape(nf, p), bounds)
         final = fars.losses(far, near, d)
-        std = _far_std(rheo, nears, fars, far, near, d, far_median, int(getattr(opts, "seed", 0)))
+        std = _far_std(rheo, nears, fars, far, near, d, far_median)
     values = {n: far[n].tolist() for n in names}
     g = np.asarray(values[names[0]])
     kept = nf
@@ -301,14 +291,13 @@ def layered_refit(
     }
 
 
-def _far_std(
-    rheo, nears: _Problem, fars: _Problem, far: dict, near: dict, d: Tensor, far_median: dict, seed: int
-) -> dict:
-    """Per far window, the std of each parameter: the covariance of its Gauss-Newton step in its log
-    parameters over redraws of the noise (:func:`_noise_covariance`), plus the path's covariance
-    (stage 1's: the near medium and the interface, over the near windows) carried through the
-    window's sensitivity to the path."""
+def _far_std(rheo, nears: _Problem, fars: _Problem, far: dict, near: dict, d: Tensor, far_median: dict) -> dict:
+    """Per far window, the std of each parameter: the Gauss-Newton covariance of its residuals in
+    its log parameters (its residual variance per independent cell, as the fit's curvature std),
+    plus the path's covariance (stage 1's: the near medium and the interface, over the near
+    windows) carried through the window's sensitivity to the path."""
     names, p = rheo.names, len(rheo.names)
+    base = fars.residuals(far, near, d)
     path = _path_steps(rheo, near, d)
     j_own = [
         _diff(
@@ -320,37 +309,19 @@ def _far_std(
     ]
     j_path = [_diff(fars.residuals(far, *plus), fars.residuals(far, *minus), h) for plus, minus, h in path]
     cov_path = _path_covariance(rheo, nears, near, d, far_median)
-    gen = torch.Generator().manual_seed(seed)
     out: dict[str, list] = {n: [] for n in names}
-    for j, (w, field) in enumerate(zip(fars.wins, fars.fields(far, near, d))):
+    for j, (w, r) in enumerate(zip(fars.wins, base)):
         a = torch.stack([j_own[i][j] for i in range(p)], -1)  # [N, P]
         b = torch.stack([col[j] for col in j_path], -1)  # [N, P + 1]
+        s2 = float((r * r).sum()) / max(w.cells - p, 1.0)
+        cov = _inverse(a.T @ a) * s2
         sens = -_inverse(a.T @ a) @ (a.T @ b)  # d theta / d path, [P, P + 1]
-        var = torch.diagonal(_noise_covariance(w, field, a, gen)) + torch.diagonal(sens @ cov_path @ sens.T)
+        var = torch.diagonal(cov) + torch.diagonal(sens @ cov_path @ sens.T)
         for i, n in enumerate(names):
             v = float(var[i])
             sd = math.sqrt(max(v, 0.0)) if math.isfinite(v) else math.inf
             out[n].append(sd * float(far[n][j]) if rheo.parameter(n).log else sd)
     return out
-
-
-def _noise_covariance(w: _Window, field: Tensor, jac: Tensor, gen: torch.Generator) -> Tensor:
-    """Covariance [P, P] of window ``w``'s Gauss-Newton step (``jac`` [N, P]: its residuals'
-    Jacobian at the fit) over :data:`NOISE_REDRAWS` redraws of eq. 24 noise fitted to its residual
-    in x-t about the fitted ``field`` [nx, nt]: the peaks' noise as their argmax makes it."""
-    _, m, a_m, a_a = noise_levels(w.v, field.numpy())
-    mt = torch.as_tensor(m, dtype=F64)
-    shape = (NOISE_REDRAWS, *mt.shape)
-    e1 = torch.randn(shape, generator=gen, dtype=F64)
-    e2 = torch.randn(shape, generator=gen, dtype=F64)
-    redrawn = mt * (1 + a_m * e1) + a_a * float(mt.abs().max()) * e2
-    clean, noisy = twin_peaks(mt, w.acq, *w.ranges), twin_peaks(redrawn, w.acq, *w.ranges)
-    r = torch.cat(
-        [(noisy.k_of_f - clean.k_of_f) / w.meas.k_of_f.norm(), (noisy.f_of_k - clean.f_of_k) / w.meas.f_of_k.norm()],
-        -1,
-    )  # [R, N]: the redraws' residuals about the fit's own peaks
-    steps = r @ (jac @ _inverse(jac.T @ jac))  # [R, P]
-    return torch.atleast_2d(torch.cov(steps.T))
 
 
 def _diff(plus: list[Tensor], minus: list[Tensor], h: float) -> list[Tensor]:

@@ -169,8 +169,7 @@ class MapOptions:
         windows entirely beyond that change are refitted by two half-spaces
         (:func:`tpm_torch.map_path.layered_refit`): the near medium and the interface from the
         windows before the change (their reflection modelled), then each far window's own medium,
-        its std the spread of its step over redraws of the noise fitted to its residual, taking in
-        the path's. A refit is kept where it matches the window's peaks at least
+        its std taking in the path's. A refit is kept where it matches the window's peaks at least
         as well as the uniform model (eq. 23) and the window lies before any second change. 2D
         pushes only; ``quality["interface"]`` holds the interface of each refitted window (NaN
         elsewhere). ``"inclusion"``: where a strip's refined profile departs from the medium
@@ -512,8 +511,8 @@ def local_map(
             marks = keep_path_fits(fits, est, std, objective, cells, names, B)
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
             # the uniform model's windows pool the residual variance among themselves; a path's refit
-            # keeps its own std (the layered path's from noise redraws, the disc's from its curvature,
-            # each with the path's: docs/benchmarks/maps.md, the paths' spread / reported std)
+            # keeps its own std (its curvature and the path's: docs/benchmarks/maps.md, the paths'
+            # spread / reported std)
             refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
             radius = mo.noise_pool * mo.window
             floor = noise_floor(objective, cells, len(names), pooled & ~refit, x=xs, z=zs, radius=radius)
