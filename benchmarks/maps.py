@@ -494,6 +494,7 @@ def section_tracked(acq, media, draws: int) -> None:
     )
     print("| medium | valid | near G0 / tau error | far G0 / tau error | G0 contrast (true) |\n|---|---|---|---|---|")
     W = 6e-3
+    calibration = []
     for name in ("two regions", "inclusion 3x"):
         medium = media[name]
         maps, whole, gated, changed, layered = [], [], [], [], []
@@ -511,6 +512,8 @@ def section_tracked(acq, media, draws: int) -> None:
                     gated.append(local_map(tracked, map_options=MapOptions(gate=GATES[1], change_gate=0)))
         rows = [(name, maps), (f"{name}, whole record", whole), (f"{name}, change gate {GATES[1]:g}", changed)]
         rows.append((f"{name}, layered path", layered))
+        for label, runs in ((name, maps), (f"{name}, layered path", layered)):
+            calibration.append((label, z_scores([(None, None)] + [(m, None) for m in runs], medium)))
         if name == "two regions":
             rows.insert(2, (f"{name}, gate {GATES[1]:g}", gated))
             for label, runs in rows:
@@ -526,6 +529,15 @@ def section_tracked(acq, media, draws: int) -> None:
                 valid = np.mean([m.valid.mean() for m in runs])
                 cg = [inclusion_contrast(m, m.params["G0"], W) for m in runs]
                 print(f"| {label} | {valid * 100:.0f} % | - | - | {fmt(np.nanmean(cg), '.2f')} ({true:.2f}) |")
+    print(
+        "\nThe reported std against the error on the tracked data: the valid windows x parameters of every draw "
+        "(median abs error / std: about 0.67 for a calibrated Gaussian std).\n"
+    )
+    print("| medium | valid windows x parameters | > 3 std | > 5 std | median abs error / std |\n|---|---|---|---|---|")
+    for label, z in calibration:
+        if z.size:
+            share = f"{np.mean(z > 3) * 100:.1f} % | {np.mean(z > 5) * 100:.1f} %"
+            print(f"| {label} | {z.size} | {share} | {np.median(z):.2f} |")
 
 
 def section_tracked_disc(acq, media, draws: int) -> None:
