@@ -113,6 +113,11 @@ def edge_width(x: np.ndarray, g: np.ndarray, lo: float, hi: float) -> float:
     return cross(lo + 0.9 * (hi - lo)) - cross(lo + 0.1 * (hi - lo))
 
 
+def mean_valid_profile(maps, n: str) -> np.ndarray:
+    """The mean over ``maps`` of each window's estimate of ``n``, over the maps where it is valid."""
+    return np.nanmean([np.where(m.valid, m.params[n], np.nan) for m in maps], 0)
+
+
 def own_std(m, n: str) -> np.ndarray:
     """The curvature std of each window's own fit, before the pooled noise floor."""
     return m.std_noise[n] / m.quality["std_floor"]
@@ -187,7 +192,7 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
                 f"{fmt(np.nanmean(et))} % | {fmt(np.nanmean(epv))} % |"
             )
     # edge width from the mean noisy G0 profile
-    mean_g = np.nanmean([np.where(m.valid, m.params["G0"], np.nan) for m, _ in runs["two regions"][1:]], 0)
+    mean_g = mean_valid_profile([m for m, _ in runs["two regions"][1:]], "G0")
     x = runs["two regions"][0][0].x
     width = edge_width(x, mean_g, 2000.0, 6000.0)
     clean_w = edge_width(x, runs["two regions"][0][0].params["G0"], 2000.0, 6000.0)
@@ -200,7 +205,7 @@ def section_media(acq, media, vs, draws: int, window: float) -> dict:
         "| x (mm) | true G0 (kPa) | G0 noise-free | G0 noisy mean | true tau (ms) | tau noise-free | tau noisy mean |"
     )
     print("|---|---|---|---|---|---|---|")
-    mean_t = np.nanmean([np.where(m.valid, m.params["tau"], np.nan) for m, _ in runs["two regions"][1:]], 0)
+    mean_t = mean_valid_profile([m for m, _ in runs["two regions"][1:]], "tau")
     m_clean = runs["two regions"][0][0]
     truth = m0.profile(x)
     for i, xi in enumerate(x):
@@ -339,7 +344,7 @@ def _target_rows(maps: dict, media, window: float) -> list[tuple[str, str, Any, 
 
     def width(by: dict) -> float:
         runs = by["two regions"]
-        mean_g = np.nanmean([np.where(m.valid, m.params["G0"], np.nan) for m in runs[1:]], 0)
+        mean_g = mean_valid_profile(runs[1:], "G0")
         return edge_width(runs[0].x, mean_g, 2000.0, 6000.0) / W
 
     rows.append(("two regions, far windows: G0 error (%)", "<= 5", lambda v: v <= 5, per_path(far(0))))
@@ -386,10 +391,10 @@ def section_targets(acq, media, vs, draws: int, window: float) -> None:
     print(
         "The targets of the maps (two regions: the windows centred more than W from the interface, their mean "
         "abs error over the valid windows; the edge width of the mean noisy G0 profile; every medium: the share "
-        "of the valid windows x parameters more than 3 and 5 reported std off the truth; inclusions: the "
-        "contrast of the tables above; uniform: the spread of a draw's valid estimates over their mean reported "
-        "std), mean over the noisy draws, for the default map and each `MapOptions.path`. A value in bold "
-        "misses its target.\n"
+        "of the valid windows x parameters more than 3 and 5 reported std off the truth, pooled over the noisy "
+        "draws; inclusions: the contrast of the tables above; uniform: the spread of a draw's valid estimates "
+        "over their mean reported std), mean over the noisy draws where not pooled, for the default map and "
+        "each `MapOptions.path`. A value in bold misses its target.\n"
     )
     maps: dict = {}
     times: dict = {}
@@ -445,7 +450,7 @@ def section_windows(acq, media, vs, draws: int) -> None:
             n = int(((two[0][0].x - INTERFACE) * side > w).sum())
             eg, et = np.nanmean([e[0] for e in errs]), np.nanmean([e[1] for e in errs])
             cells.append(f"{n} | {fmt(eg)} / {fmt(et)} %")
-        mean_g = np.nanmean([np.where(m.valid, m.params["G0"], np.nan) for m, _ in two], 0)
+        mean_g = mean_valid_profile([m for m, _ in two], "G0")
         width = edge_width(two[0][0].x, mean_g, 2000.0, 6000.0)
         cg = [inclusion_contrast(m, m.params["G0"], w) for m, _ in inc]
         print(
