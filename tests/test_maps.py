@@ -723,11 +723,52 @@ def test_the_layered_path_reads_the_far_medium_of_two_half_spaces(half_spaces):
         MapOptions(path="curved")
 
 
+def _reach_warnings(record) -> list[str]:
+    return [str(w.message) for w in record if "reach a change of the medium" in str(w.message)]
+
+
+def test_windows_that_reach_a_change_of_the_medium_are_marked_where_the_uniform_model_holds_them(half_spaces, line):
+    # 2 -> 4.5 kPa at 10 mm (the FD solver's field): the change the map locates, every window whose
+    # lines reach it marked, and among them every window off the medium at its centre by > 25 %
+    truth = Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3))
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        m = local_map(half_spaces, window=5e-3)
+        lay = local_map(half_spaces, window=5e-3, map_options=MapOptions(path="layered"))
+    said = _reach_warnings(record)
+    reached = m.quality["change_reached"]
+    marked = np.isfinite(reached)
+    x_c = float(np.nanmedian(reached))
+    assert abs(x_c - 10e-3) < 2e-3  # 11.6 mm: where the profile crosses halfway
+    n, starts = window_starts(half_spaces.x.size, 0.25e-3, 5e-3, m.step)
+    last = half_spaces.x[np.array(starts) + n - 1]
+    np.testing.assert_array_equal(marked, last >= x_c)
+    np.testing.assert_array_equal(reached[marked], x_c)
+    assert said[0].startswith(f"local map: {int((marked & m.valid).sum())} valid windows reach a change")
+    t = truth.profile(m.x)
+    off = np.maximum(*(np.abs(m.params[k] / t[k] - 1) for k in ("G0", "tau")))
+    assert (off > 0.25).sum() >= 5 and marked[off > 0.25].all(), (off, marked)  # 25-84 %; unmarked 22 % at most
+    # the layered path's refits model the change: they are not marked, the other windows that reach it are
+    refit = np.isfinite(lay.quality["interface"])
+    assert refit.any() and np.isnan(lay.quality["change_reached"][refit]).all()
+    np.testing.assert_array_equal(np.isfinite(lay.quality["change_reached"]), marked & ~refit)
+    assert len(said) == 2 and said[1].startswith(f"local map: {int((marked & ~refit & lay.valid).sum())} valid")
+    # a uniform medium: no change, nothing marked, no such warning
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        u = local_map(line)
+    assert np.isnan(u.quality["change_reached"]).all() and not _reach_warnings(record)
+
+
 def test_cli_map_path_layered_names_the_refitted_windows(half_spaces, tmp_path, capsys):
     f = tmp_path / "v.npz"
     tpm.save(f, half_spaces)
-    assert main(["map", str(f), "--window", "0.005", "--quiet", "--path", "layered"]) == 0
-    assert "windows refitted by two half-spaces (interface at" in capsys.readouterr().out
+    assert main(["map", str(f), "--window", "0.005", "--path", "layered"]) == 0
+    out = capsys.readouterr()
+    assert "windows refitted by two half-spaces (interface at" in out.out
+    # the windows across the change, which the path leaves to the uniform model, on stdout and stderr
+    assert "windows whose lines reach a change of the medium at 11.6 mm" in out.out
+    assert "valid windows reach a change of the medium at x = 11.6 mm" in out.err
     with pytest.raises(SystemExit) as exc:  # a usage error: argparse's one line on stderr, status 2
         main(["map", str(f), "--path", "curved"])
     assert exc.value.code == 2 and "invalid choice: 'curved'" in capsys.readouterr().err

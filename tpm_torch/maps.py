@@ -44,6 +44,15 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   which failed: no usable band, a band that carries more energy towards the push than away (an
   incoming wave dominates; not fitted), a prior outside its domain (prior-only maps), a fit that
   is not a verified minimum or fits poorly, or a relative std above ``max_rel_std``.
+* **Changes of the medium.** Where the map's own profile shows the medium uniform from the push up
+  to a change (:func:`tpm_torch.map_path.near_change`), a window whose lines reach that change
+  (lie across or beyond it) is not in a medium uniform from the push, which its model assumes: a
+  window across it averages two media, and one beyond it saw a wave that crossed it, whose path a
+  uniform model ascribes to the window's own medium. Its G0 and tau can then be off by more than
+  their std, which no check of the window's own fit can see. Where no path refit took such a
+  window, ``quality["change_reached"]`` holds the change's x (m; NaN elsewhere), and a warning
+  says how many valid windows it marks; validity is not changed by it. On the benchmark's media
+  the valid windows it leaves unmarked meet the calibration target (``docs/maps.md``).
 
 Defaults: W = 6 mm and a step of W / 4 (1.5 mm); the resolution is set by W (the measured 10-90 %
 width of a step in G0 is in ``docs/benchmarks/maps.md``).
@@ -66,6 +75,7 @@ from .fitting import FitOptions
 from .io import SWEData
 from .map_fit import prior_estimates, prior_starts, refine_windows
 from .map_inclusion import check_path, keep_path_fits, path_fits
+from .map_path import near_change
 from .map_phase import phase_velocity_map
 from .map_record import (
     change_positions,
@@ -264,7 +274,9 @@ class MapResult:
         ``objective`` (eq. 23 of its fit), ``independent_cells`` (its fit's independent residuals) and
         ``std_floor`` (the factor :func:`noise_floor` applied to its curvature std), all NaN
         prior-only; ``n_lines``; ``t_end`` (s), the last time of the record it keeps, and ``gate``,
-        the gate that set it (0: the whole record; :attr:`MapOptions.gate`, ``change_gate``).
+        the gate that set it (0: the whole record; :attr:`MapOptions.gate`, ``change_gate``);
+        ``change_reached`` (m), the change of the medium whose x a window's lines reach where its
+        estimate is the uniform model's (NaN elsewhere; see the module docstring).
     prior : dict
         The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
     time_s : float
@@ -454,6 +466,7 @@ def local_map(
                 pooled[i] = True
 
     marks = keep_path_fits([], est, std, objective, cells, names, B)  # the path's quality arrays, none kept
+    reach_at = np.full(nw, np.nan)  # the change of the medium each window position reaches, m
 
     if mo.prior_only:
         if prior is None:
@@ -495,6 +508,12 @@ def local_map(
                     if first_starts is None and not all(np.isfinite(list(d.values())).all() for d in init):
                         init = None
                     fit_positions(redo, init)
+        change = near_change(profile, (nz, nw), centres, mo.change_level) if profile is not None else None
+        if change is not None:
+            # the window positions whose lines reach the change the map shows ahead of its uniform
+            # near medium (read before a path refits anything)
+            last_lines = np.array([data.x[s + n_lines - 1] for s in starts])
+            reach_at = np.where(last_lines >= change[1], change[1], np.nan)
         if mo.path != "uniform":
             where = {
                 "x": data.x,
@@ -540,6 +559,17 @@ def local_map(
             "each window's reason is in the result)",
             stacklevel=2,
         )
+    refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
+    reached = np.where(refit, np.nan, np.tile(reach_at, nz))
+    marked = valid & np.isfinite(reached)
+    if marked.any():
+        warnings.warn(
+            f"local map: {int(marked.sum())} valid windows reach a change of the medium at x = "
+            f"{np.nanmedian(reached) * 1e3:.1f} mm (their lines lie across or beyond it), where a uniform "
+            "medium from the push does not hold: their G0 and tau can be off by more than their std "
+            "(quality['change_reached']; MapOptions(path='auto') refits the windows beyond it)",
+            stacklevel=2,
+        )
     shape = (nw,) if depths is None else (nz, nw)
 
     def grid(a: np.ndarray) -> np.ndarray:
@@ -558,6 +588,7 @@ def local_map(
         "n_lines": np.full(B, float(n_lines)),
         "t_end": np.tile([float(data.t[e - 1]) for e in ends], nz),
         "gate": np.tile(gates, nz),
+        "change_reached": reached,
         **marks,
     }
     prior_out = {}

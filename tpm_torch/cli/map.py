@@ -190,6 +190,8 @@ def _save_map(path: str, result) -> None:
         arrays[n], arrays[f"{n}_std"] = result.params[n], result.std[n]
         if n in result.std_noise:
             arrays[f"{n}_std_noise"] = result.std_noise[n]
+    if "change_reached" in result.quality:
+        arrays["change_reached"] = np.asarray(result.quality["change_reached"], dtype=float)
     reasons = result.reason if result.z is not None else [result.reason]
     arrays["reason"] = np.array([[r or "" for r in row] for row in reasons], dtype=str)
     np.savez(path, **arrays)
@@ -234,6 +236,14 @@ def _table(result) -> str:
         rows.append(
             f"disc fitted by its exact field: centre {disc('centre', 1e3)} mm, radius {disc('radius', 1e3)} mm, "
             f"{medium}; windows refitted by it at window centres {where} mm{took}"
+        )
+    reached = np.asarray(result.quality.get("change_reached", []), dtype=float)
+    if reached.size and np.isfinite(reached).any():
+        flat = reached.reshape(-1, reached.shape[-1]) if reached.ndim > 1 else reached[None]
+        where = ", ".join(f"{x * 1e3:.1f}" for x, f in zip(result.x, np.isfinite(flat).any(0)) if f)
+        rows.append(
+            f"windows whose lines reach a change of the medium at {np.nanmedian(reached) * 1e3:.1f} mm (a uniform "
+            f"medium from the push does not hold there; --path auto refits those beyond it): window centres {where} mm"
         )
     if result.z is not None:
         v = np.asarray(result.valid)
