@@ -48,6 +48,23 @@ def more_media() -> dict[str, Medium]:
     }
 
 
+def other_acquisition() -> tpm.Acquisition:
+    """A grid beside the targets': lines from 1.5 mm every 0.2 mm (120), frames every 0.08 ms to 20 ms."""
+    return tpm.Acquisition.from_grid(1.5e-3, 0.2e-3, 120, 0.08e-3, 0.08e-3, 250)
+
+
+def other_media() -> dict[str, Medium]:
+    """Media on :func:`other_acquisition` that no setting was tuned on: a 3x stiffer half-space
+    close to the push, a 3x inclusion of radius 3.5 mm and a stiff uniform medium."""
+    return {
+        "3 -> 9 kPa at 10 mm (other grid)": Medium.two_regions(10e-3, (3000.0, 0.4e-3), (9000.0, 0.2e-3)),
+        "3x inclusion r 3.5 mm at 14 mm (other grid)": Medium.inclusion(
+            14e-3, 3.5e-3, (7500.0, 0.25e-3), (2500.0, 0.5e-3)
+        ),
+        "uniform 12 kPa (other grid)": Medium.uniform(12000.0, 0.2e-3),
+    }
+
+
 #: where each of :func:`more_media` first changes along the line, m
 MORE_FIRST_CHANGE = (14e-3, 12e-3, 16e-3, 9.5e-3, 14e-3)
 
@@ -58,11 +75,15 @@ def _key(acq: tpm.Acquisition, ms: dict[str, Medium]) -> str:
 
 
 def fields(
-    verbose: bool = True, more: bool = False
+    verbose: bool = True, more: bool = False, other: bool = False
 ) -> tuple[tpm.Acquisition, dict[str, Medium], dict[str, np.ndarray], dict]:
     """(acquisition, media, noise-free v [nx, nt] per medium, solver facts), from the cache when it
-    holds this acquisition and these media (``more``: :func:`more_media` instead)."""
-    acq, ms = acquisition(), more_media() if more else media()
+    holds this acquisition and these media (``more``: :func:`more_media` instead; ``other``:
+    :func:`other_media` on :func:`other_acquisition`)."""
+    if other:
+        acq, ms = other_acquisition(), other_media()
+    else:
+        acq, ms = acquisition(), more_media() if more else media()
     path = CACHE / f"map_fields_{_key(acq, ms)}.npz"
     if path.exists():
         z = np.load(path, allow_pickle=False)

@@ -55,6 +55,7 @@ SECTIONS = (
     "polish",
     "tracked",
     "tracked-disc",
+    "reached",
     "speed",
     "solver",
 )
@@ -589,6 +590,88 @@ def section_tracked_disc(acq, media, draws: int) -> None:
             else:
                 disc_cells = ("-", "-")
             print(f"| {name} (true {truth}) | {label} | {valid:.0f} % | {window} | {disc_cells[0]} | {disc_cells[1]} |")
+
+
+def _reached_row(label: str, maps: list, medium: Medium, first: float | None, noisy_from: int = 1) -> tuple:
+    """(printed row, beyond-3 shares marked / unmarked, beyond-5 shares) of :func:`section_reached`
+    for ``maps`` (the noise-free map first where ``noisy_from`` is 1)."""
+    noisy = maps[noisy_from:]
+    fired = sum(bool((np.isfinite(m.quality["change_reached"]) & m.valid).any()) for m in noisy)
+    reached = [m.quality["change_reached"] for m in noisy]
+    at = [float(np.nanmedian(r)) for r in reached if np.isfinite(r).any()]
+    z = {True: [], False: []}
+    for m in noisy:
+        truth = medium.profile(m.x)
+        mark = np.isfinite(m.quality["change_reached"])
+        for n in ("G0", "tau"):
+            for side in (True, False):
+                ok = m.valid & (mark == side)
+                z[side].extend(np.abs(m.params[n][ok] - truth[n][ok]) / m.std[n][ok])
+    zs = {k: np.asarray(v) for k, v in z.items()}
+
+    def share(side: bool, limit: float) -> float:
+        return float(np.mean(zs[side] > limit) * 100) if zs[side].size else math.nan
+
+    change = f"{first * 1e3:.1f} mm" if first is not None else "none"
+    where = f"{np.median(at) * 1e3:.1f} mm" if at else "-"
+    cells = " | ".join(f"{zs[side].size} | {fmt(share(side, 3))} | {fmt(share(side, 5))}" for side in (True, False))
+    row = f"| {label} | {change} | {fired} of {len(noisy)} | {where} | {cells} |"
+    return row, share(True, 3), share(False, 3), share(False, 5), zs[True].size, zs[False].size
+
+
+def section_reached(acq, media, draws: int, tracked_draws: int) -> None:
+    from map_media import MORE_FIRST_CHANGE
+
+    from tpm_torch.tracking import track
+
+    print(f"\n## Windows that reach a change of the medium (noise-free and {draws} noisy draws)\n")
+    print(
+        "Every medium of the tables above, the further media and three media on another grid (lines from 1.5 mm "
+        "every 0.2 mm, frames every 0.08 ms: `benchmarks.map_media.other_media`, on which no setting was tuned) "
+        "mapped with the defaults, and three media as tracked synthetic IQ at 40 dB (as in the tracked section, "
+        f"{tracked_draws} draws of speckle and noise). Marked: the valid windows whose lines reach the change "
+        "of the medium that the map finds ahead of its uniform near medium (`quality['change_reached']`, the "
+        "warning of `local_map`); fired: the noisy draws where the map marks any; located: the median over "
+        "those draws of the change's x. Beyond 3 / 5 std: the share of the valid windows x parameters more "
+        "than 3 / 5 reported std off the medium at the window's centre, pooled over the noisy draws.\n"
+    )
+    print(
+        "| medium | first change | fired | located | marked: windows x parameters | > 3 std (%) | > 5 std (%) | "
+        "unmarked: windows x parameters | > 3 std (%) | > 5 std (%) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    sets = [(media, [None, INTERFACE, CENTRE - RADIUS, CENTRE - RADIUS], acq, fields(verbose=False)[2])]
+    _, more, vs_more, _ = fields(verbose=False, more=True)
+    sets.append((more, list(MORE_FIRST_CHANGE), acq, vs_more))
+    other_acq, other, vs_other, _ = fields(verbose=False, other=True)
+    sets.append((other, [10e-3, 10.5e-3, None], other_acq, vs_other))
+    results = []
+    for ms, firsts, a, vs in sets:
+        for (name, medium), first in zip(ms.items(), firsts):
+            maps = _gate_maps(a, vs[name], draws, MapOptions())
+            row, *rest = _reached_row(name, maps, medium, first)
+            print(row)
+            results.append(rest)
+    for name, first in (("uniform", None), ("two regions", INTERFACE), ("inclusion 0.5x", CENTRE - RADIUS)):
+        line: dict = {}
+        maps = []
+        for seed in range(tracked_draws):
+            iq = _medium_iq(acq, media[name], (19e-3, 21e-3), 3000 + seed, line)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                maps.append(local_map(track(iq)))
+        row, *rest = _reached_row(f"{name}, tracked IQ", maps, media[name], first, noisy_from=0)
+        print(row)
+        results.append(rest)
+    r = np.array(results, dtype=float)
+    marked_3 = np.nansum(r[:, 0] / 100 * r[:, 3])
+    total_3 = marked_3 + np.nansum(r[:, 1] / 100 * r[:, 4])
+    print(
+        f"\nOver these {len(results)} media the marked windows hold {marked_3:.0f} of the {total_3:.0f} valid windows "
+        "x parameters more than 3 std off; the unmarked ones are more than 3 std off in at most "
+        f"{np.nanmax(r[:, 1]):.1f} % and more than 5 std off in at most {np.nanmax(r[:, 2]):.1f} % of their windows "
+        "x parameters on any medium.\n"
+    )
 
 
 def section_polish(acq, media, vs, draws: int) -> None:
@@ -1852,6 +1935,8 @@ def main() -> None:
         section_tracked(acq, media, args.tracked_draws)
     if "tracked-disc" in args.sections:
         section_tracked_disc(acq, media, args.tracked_draws)
+    if "reached" in args.sections:
+        section_reached(acq, media, args.draws, args.tracked_draws)
     if "speed" in args.sections:
         section_speed(acq, vs, window)
     if "solver" in args.sections:
