@@ -176,6 +176,17 @@ def test_plot_map_draws_the_truth_where_it_is_given(line):
     wide = dataclasses.replace(m, std={**m.std, "tau": m.std["tau"] + 3 * m.params["tau"]})
     lo, hi = plot_map(wide).axes[1].get_ylim()
     assert lo == 0.0 and hi > (wide.params["tau"] + wide.std["tau"]).max() * 1e3  # ms
+    # the valid windows that reach a change the map found: squares, and the change a dashed line
+    marked = m.x > 10e-3
+    at = {**m.quality, "change_reached": np.where(marked, 11e-3, np.nan)}
+    ax = plot_map(dataclasses.replace(m, quality=at)).axes[0]
+    (change,) = [ln for ln in ax.get_lines() if ln.get_label().startswith("change the map finds (11.0 mm)")]
+    np.testing.assert_allclose(change.get_xdata(), [11.0, 11.0])
+    squares = [c for c in ax.containers if c.get_label() == "valid, reaching the change"]
+    circles = [c for c in ax.containers if c.get_label() == "valid"]
+    np.testing.assert_allclose(squares[0].lines[0].get_xdata(), m.x[marked & m.valid] * 1e3)
+    np.testing.assert_allclose(circles[0].lines[0].get_xdata(), m.x[~marked & m.valid] * 1e3)
+    assert not [c for c in plot_map(m).axes[0].containers if c.get_label() == "valid, reaching the change"]
 
 
 def test_cli_map_json_out_and_plot(line, tmp_path, capsys):

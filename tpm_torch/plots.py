@@ -299,7 +299,9 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
     """The figure of a local map (:class:`tpm_torch.maps.MapResult`).
 
     One line: each parameter along x with one-sigma error bars; valid windows filled, invalid ones
-    hollow and grey (their reasons are in the result). A volume: one image per parameter with a
+    hollow and grey (their reasons are in the result); valid windows whose lines reach a change of
+    the medium the map found (``quality["change_reached"]``, where a uniform medium from the push
+    does not hold) as squares, the change a dashed line. A volume: one image per parameter with a
     colour bar, invalid windows masked (hatched), beside the B-mode when ``bmode`` (``{"image":
     dB [depth, lines], "z": m, "x": m}``) is given. ``truth``: ``{name: values at result.x}``, drawn
     as steps between the window centres, or ``{"x": positions (m), name: values there}``, drawn as
@@ -323,6 +325,7 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
         fig, axes = plt.subplots(len(names), 1, figsize=(6.5, 2.6 * len(names)), sharex=True, squeeze=False)
         q = result.quality
         disc = np.flatnonzero(np.isfinite(np.asarray(q.get("disc_centre", np.full(x_mm.size, np.nan)))))
+        reached = np.isfinite(np.asarray(q.get("change_reached", np.full(x_mm.size, np.nan)), dtype=float))
         for ax, n in zip(axes[:, 0], names):
             scale, unit = _DISPLAY.get(units[n], (1.0, units[n]))
             y, e = np.asarray(result.params[n]) * scale, np.asarray(result.std[n]) * scale
@@ -336,7 +339,21 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
                 ax.axvspan(lo, hi, color="C1", alpha=0.12, lw=0)
                 ax.fill_between([lo, hi], m - sd, m + sd, color="C1", alpha=0.25, lw=0)
                 ax.plot([lo, hi], [m, m], color="C1", lw=1.5, label="fitted disc")
-            ax.errorbar(x_mm[valid], y[valid], yerr=e[valid], fmt="o", color="C0", ms=4, capsize=2, label="valid")
+            plain = valid & ~reached
+            ax.errorbar(x_mm[plain], y[plain], yerr=e[plain], fmt="o", color="C0", ms=4, capsize=2, label="valid")
+            if (valid & reached).any():
+                at = np.nanmedian(np.asarray(q["change_reached"], dtype=float)) * 1e3
+                ax.axvline(at, color="C3", ls="--", lw=1, label=f"change the map finds ({at:.1f} mm)")
+                ax.errorbar(
+                    x_mm[valid & reached],
+                    y[valid & reached],
+                    yerr=e[valid & reached],
+                    fmt="s",
+                    color="C3",
+                    ms=4,
+                    capsize=2,
+                    label="valid, reaching the change",
+                )
             if (~valid).any():
                 ax.errorbar(
                     x_mm[~valid],
