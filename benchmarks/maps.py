@@ -539,11 +539,28 @@ def section_tracked(acq, media, draws: int) -> None:
         "\nThe reported std against the error on the tracked data: the valid windows x parameters of every draw "
         "(median abs error / std: about 0.67 for a calibrated Gaussian std).\n"
     )
+    line = {}
+    uniform = []
+    for seed in range(draws):
+        iq = _medium_iq(acq, media["uniform"], (19e-3, 21e-3), 3000 + seed, line)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            uniform.append(local_map(track(iq)))
+    calibration.insert(0, ("uniform", z_scores([(None, None)] + [(m, None) for m in uniform], media["uniform"])))
+    spread = {}
+    for n in ("G0", "tau"):
+        got = [np.std(m.params[n][m.valid], ddof=1) / np.mean(m.std[n][m.valid]) for m in uniform if m.valid.sum() >= 3]
+        spread[n] = float(np.mean(got)) if got else math.nan
     print("| medium | valid windows x parameters | > 3 std | > 5 std | median abs error / std |\n|---|---|---|---|---|")
     for label, z in calibration:
         if z.size:
             share = f"{np.mean(z > 3) * 100:.1f} % | {np.mean(z > 5) * 100:.1f} %"
             print(f"| {label} | {z.size} | {share} | {np.median(z):.2f} |")
+    print(
+        "\nThe uniform medium's map, as in the targets (the spread of a draw's valid estimates over their mean "
+        f"reported std, mean over the draws; target 0.5-1.5): G0 {fmt(spread['G0'], '.2f')}, tau "
+        f"{fmt(spread['tau'], '.2f')}.\n"
+    )
 
 
 def section_tracked_disc(acq, media, draws: int) -> None:
