@@ -65,6 +65,18 @@ def test_a_volume_gives_rows_per_depth_and_nested_json(line):
     np.testing.assert_allclose(m.params["G0"][0], m.params["G0"][1], rtol=1e-5)  # the scale does not matter
     d = json.loads(json.dumps(m.to_dict()))
     assert d["z"] == [0.02, 0.021] and len(d["params"]["G0"]) == 2 and len(d["reason"][0]) == m.x.size
+    # the image of a volume: the change the map finds, where valid windows reach it, a dashed line
+    import dataclasses
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from tpm_torch.plots import plot_map
+
+    reached = np.where(m.x > 8e-3, 9e-3, np.nan)[None].repeat(2, 0)
+    fig = plot_map(dataclasses.replace(m, quality={**m.quality, "change_reached": reached}))
+    assert "dashed: the change the map finds (9.0 mm)" in fig.axes[0].get_title()
+    assert m.valid[reached == 9e-3].any() and "dashed" not in plot_map(m).axes[0].get_title()
 
 
 def test_bad_input_is_refused(line):

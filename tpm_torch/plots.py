@@ -302,7 +302,8 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
     hollow and grey (their reasons are in the result); valid windows whose lines reach a change of
     the medium the map found (``quality["change_reached"]``, where a uniform medium from the push
     does not hold) as squares, the change a dashed line. A volume: one image per parameter with a
-    colour bar, invalid windows masked (hatched), beside the B-mode when ``bmode`` (``{"image":
+    colour bar, invalid windows masked (hatched), the change a dashed line where valid windows
+    reach it, beside the B-mode when ``bmode`` (``{"image":
     dB [depth, lines], "z": m, "x": m}``) is given. ``truth``: ``{name: values at result.x}``, drawn
     as steps between the window centres, or ``{"x": positions (m), name: values there}``, drawn as
     given (a fine grid shows a step where it lies), on a profile. Returns the figure (written to
@@ -394,7 +395,13 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
             fig.colorbar(im, ax=ax, label=f"{n} ({unit})" if unit else n)
             ax.set_xlabel("x (mm from the push)")
             ax.set_ylabel("depth (mm)")
-            ax.set_title(f"{n}, window {result.window * 1e3:.3g} mm (hatched: not valid)", fontsize=9)
+            title = f"{n}, window {result.window * 1e3:.3g} mm (hatched: not valid)"
+            reached = np.asarray(result.quality.get("change_reached", []), dtype=float)
+            if reached.size and np.isfinite(reached[valid.reshape(reached.shape)]).any():
+                at = np.nanmedian(reached) * 1e3
+                ax.axvline(at, color="w", ls="--", lw=1)
+                title += f"\ndashed: the change the map finds ({at:.1f} mm)"
+            ax.set_title(title, fontsize=9)
     fig.tight_layout()
     if out is not None:
         fig.savefig(out, dpi=120)
