@@ -197,6 +197,16 @@ def _save_map(path: str, result) -> None:
     np.savez(path, **arrays)
 
 
+def _marked(result, key: str) -> tuple[np.ndarray, str]:
+    """(the quality array ``key``, the window centres (mm) where any strip holds a finite value, as
+    text; empty where none does)."""
+    a = np.asarray(result.quality.get(key, []), dtype=float)
+    if not (a.size and np.isfinite(a).any()):
+        return a, ""
+    flat = a.reshape(-1, a.shape[-1]) if a.ndim > 1 else a[None]
+    return a, ", ".join(f"{x * 1e3:.1f}" for x, f in zip(result.x, np.isfinite(flat).any(0)) if f)
+
+
 def _table(result) -> str:
     names = list(result.params)
     w, s = result.window * 1e3, result.step * 1e3
@@ -209,18 +219,15 @@ def _table(result) -> str:
         else:
             where = ", ".join(f"{x * 1e3:.1f} mm ({g:.2f})" for x, g in zip(result.x, gate) if g > 0)
             rows.append(f"records end before a reflection arrives (gate, W / c) at window centres {where}")
-    face = np.asarray(result.quality.get("interface", []), dtype=float)
-    if face.size and np.isfinite(face).any():
-        flat = face.reshape(-1, face.shape[-1]) if face.ndim > 1 else face[None]
-        where = ", ".join(f"{x * 1e3:.1f}" for x, f in zip(result.x, np.isfinite(flat).any(0)) if f)
+    face, where = _marked(result, "interface")
+    if where:
         rows.append(
             f"windows refitted by two half-spaces (interface at {np.nanmedian(face) * 1e3:.2f} mm) at window "
             f"centres {where} mm"
         )
-    centre = np.asarray(result.quality.get("disc_centre", []), dtype=float)
-    if centre.size and np.isfinite(centre).any():
+    centre, where = _marked(result, "disc_centre")
+    if where:
         flat = centre.reshape(-1, centre.shape[-1]) if centre.ndim > 1 else centre[None]
-        where = ", ".join(f"{x * 1e3:.1f}" for x, f in zip(result.x, np.isfinite(flat).any(0)) if f)
         q = result.quality
 
         def disc(n: str, scale: float = 1.0) -> str:
@@ -237,10 +244,8 @@ def _table(result) -> str:
             f"disc fitted by its exact field: centre {disc('centre', 1e3)} mm, radius {disc('radius', 1e3)} mm, "
             f"{medium}; windows refitted by it at window centres {where} mm{took}"
         )
-    reached = np.asarray(result.quality.get("change_reached", []), dtype=float)
-    if reached.size and np.isfinite(reached).any():
-        flat = reached.reshape(-1, reached.shape[-1]) if reached.ndim > 1 else reached[None]
-        where = ", ".join(f"{x * 1e3:.1f}" for x, f in zip(result.x, np.isfinite(flat).any(0)) if f)
+    reached, where = _marked(result, "change_reached")
+    if where:
         rows.append(
             f"windows whose lines reach a change of the medium at {np.nanmedian(reached) * 1e3:.1f} mm (a uniform "
             f"medium from the push does not hold there; --path auto refits those beyond it): window centres {where} mm"
