@@ -51,7 +51,8 @@ estimate is the medium that, uniform, would give that window's twin peaks.
   uniform model ascribes to the window's own medium. Its G0 and tau can then be off by more than
   their std, which no check of the window's own fit can see. Where no path refit took such a
   window, ``quality["change_reached"]`` holds the change's x (m; NaN elsewhere), and a warning
-  says how many valid windows it marks; validity is not changed by it. On the benchmark's media
+  says how many valid windows it marks; validity is not changed by it (a prior-only map, which
+  has no refined profile, marks none). On the benchmark's media
   the valid windows it leaves unmarked meet the calibration target (``docs/maps.md``).
 
 Defaults: W = 6 mm and a step of W / 4 (1.5 mm); the resolution is set by W (the measured 10-90 %
