@@ -776,6 +776,10 @@ def test_windows_that_reach_a_change_of_the_medium_are_marked_where_the_uniform_
     assert refit.any() and np.isnan(lay.quality["change_reached"][refit]).all()
     np.testing.assert_array_equal(np.isfinite(lay.quality["change_reached"]), marked & ~refit)
     assert len(said) == 2 and said[1].startswith(f"local map: {int((marked & ~refit & lay.valid).sum())} valid")
+    with warnings.catch_warnings(record=True) as record:  # no refined profile: nothing marked
+        warnings.simplefilter("always")
+        quick = local_map(half_spaces, window=5e-3, prior_only=True)
+    assert np.isnan(quick.quality["change_reached"]).all() and not _reach_warnings(record)
     # a uniform medium: no change, nothing marked, no such warning
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
