@@ -65,7 +65,7 @@ import math
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -88,6 +88,7 @@ from .map_record import (
     uniform_before,
     uniform_changes,
 )
+from .map_result import MapResult
 from .map_uncertainty import disc_edge_terms, edge_term, noise_floor
 from .map_windows import DEFAULT_WINDOW, batch_ranges, check_outward, window_ranges, window_starts
 from .rheology import get_model
@@ -248,81 +249,6 @@ class MapOptions:
             raise ValueError(f"speed_margin must be 0 (the limit of the bounds) or a factor >= 1; got {m!r}")
 
 
-@dataclass
-class MapResult:
-    """A local map: one estimate per window (and per depth strip for a volume).
-
-    Attributes
-    ----------
-    x : ndarray [nw]
-        Window centres, m from the push axis.
-    z : ndarray [nz] or None
-        Depths of the strips, m (None for one line).
-    params, std : dict of ndarray [nw] or [nz, nw]
-        Estimates and one-sigma std per window, SI (NaN where no estimate exists). A refined map's
-        std is its noise part ``std_noise`` and the map's variation across the window
-        (:func:`edge_term`) added in quadrature.
-    valid : ndarray of bool, like params
-        Whether each window passed every check.
-    reason : list (of lists) of str or None
-        Why a window is not valid; None where it is.
-    window, step : float
-        W and the step, m.
-    method : str
-        ``"prior"`` or ``"refined"``.
-    quality : dict of ndarray
-        Per window: ``f_lo``, ``f_hi`` (Hz), ``k_lo``, ``k_hi`` (rad/m) of the refinement's ranges and
-        ``objective`` (eq. 23 of its fit), ``independent_cells`` (its fit's independent residuals) and
-        ``std_floor`` (the factor :func:`noise_floor` applied to its curvature std), all NaN
-        prior-only; ``n_lines``; ``t_end`` (s), the last time of the record it keeps, and ``gate``,
-        the gate that set it (0: the whole record; :attr:`MapOptions.gate`, ``change_gate``);
-        ``change_reached`` (m), the change of the medium whose x a window's lines reach where its
-        estimate is the uniform model's (NaN elsewhere; see the module docstring).
-    prior : dict
-        The prior's estimates, std and validity (``params``, ``std``, ``valid``), like ``params``.
-    time_s : float
-        Wall time, s.
-    std_noise : dict of ndarray, like ``std``
-        The noise part of ``std``: the curvature std of each window's fit raised to the pooled
-        noise level (:func:`noise_floor`); the prior's std for a prior-only map.
-    """
-
-    x: np.ndarray
-    z: np.ndarray | None
-    params: dict[str, np.ndarray]
-    std: dict[str, np.ndarray]
-    valid: np.ndarray
-    reason: list
-    window: float
-    step: float
-    method: str
-    model: str
-    quality: dict[str, np.ndarray] = field(default_factory=dict)
-    prior: dict[str, Any] = field(default_factory=dict)
-    time_s: float = 0.0
-    std_noise: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready: ``x``, ``z`` (volumes), ``params``, ``std``, ``valid``, ``reason``, ``window``,
-        ``step``, ``method``, ``model``, ``quality`` (non-finite numbers as null)."""
-
-        def clean(a: np.ndarray) -> Any:
-            return [clean(r) for r in a] if np.ndim(a) > 1 else [float(v) if np.isfinite(v) else None for v in a]
-
-        out: dict[str, Any] = {"model": self.model, "method": self.method, "window": self.window, "step": self.step}
-        out["x"] = clean(self.x)
-        if self.z is not None:
-            out["z"] = clean(self.z)
-        out["params"] = {n: clean(a) for n, a in self.params.items()}
-        out["std"] = {n: clean(a) for n, a in self.std.items()}
-        out["std_noise"] = {n: clean(a) for n, a in self.std_noise.items()}
-        out["valid"] = self.valid.tolist()
-        out["reason"] = self.reason
-        out["quality"] = {n: clean(a) for n, a in self.quality.items()}
-        out["time_s"] = self.time_s
-        return out
-
-
 def local_map(
     data: SWEData,
     model: str = "kv",
@@ -468,6 +394,7 @@ def local_map(
 
     marks = keep_path_fits([], est, std, objective, cells, names, B)  # the path's quality arrays, none kept
     reach_at = np.full(nw, np.nan)  # the change of the medium each window position reaches, m
+    refit = np.zeros(B, dtype=bool)  # the windows a path refit took
 
     if mo.prior_only:
         if prior is None:
@@ -529,11 +456,11 @@ def local_map(
             }
             fits = path_fits(mo.path, items, ranges, est, std, profile, held_above=mo.max_rel_std, **where)
             marks = keep_path_fits(fits, est, std, objective, cells, names, B)
+        refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
             # the uniform model's windows pool the residual variance among themselves; a path's refit
             # keeps its own std (its curvature and the path's: docs/benchmarks/maps.md, the paths'
             # spread / reported std)
-            refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
             radius = mo.noise_pool * mo.window
             floor = noise_floor(objective, cells, len(names), pooled & ~refit, x=xs, z=zs, radius=radius)
             floor = np.where(refit, 1.0, floor)
@@ -560,7 +487,6 @@ def local_map(
             "each window's reason is in the result)",
             stacklevel=2,
         )
-    refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
     reached = np.where(refit, np.nan, np.tile(reach_at, nz))
     marked = valid & np.isfinite(reached)
     if marked.any():

@@ -327,6 +327,8 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
         q = result.quality
         disc = np.flatnonzero(np.isfinite(np.asarray(q.get("disc_centre", np.full(x_mm.size, np.nan)))))
         reached = np.isfinite(np.asarray(q.get("change_reached", np.full(x_mm.size, np.nan)), dtype=float))
+        shown = valid & reached
+        at = np.nanmedian(np.asarray(q["change_reached"], dtype=float)) * 1e3 if shown.any() else np.nan
         for ax, n in zip(axes[:, 0], names):
             scale, unit = _DISPLAY.get(units[n], (1.0, units[n]))
             y, e = np.asarray(result.params[n]) * scale, np.asarray(result.std[n]) * scale
@@ -342,13 +344,12 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
                 ax.plot([lo, hi], [m, m], color="C1", lw=1.5, label="fitted disc")
             plain = valid & ~reached
             ax.errorbar(x_mm[plain], y[plain], yerr=e[plain], fmt="o", color="C0", ms=4, capsize=2, label="valid")
-            if (valid & reached).any():
-                at = np.nanmedian(np.asarray(q["change_reached"], dtype=float)) * 1e3
+            if shown.any():
                 ax.axvline(at, color="C3", ls="--", lw=1, label=f"change the map finds ({at:.1f} mm)")
                 ax.errorbar(
-                    x_mm[valid & reached],
-                    y[valid & reached],
-                    yerr=e[valid & reached],
+                    x_mm[shown],
+                    y[shown],
+                    yerr=e[shown],
                     fmt="s",
                     color="C3",
                     ms=4,
@@ -384,6 +385,8 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
         dx = (x_mm[1] - x_mm[0]) if x_mm.size > 1 else result.window * 1e3
         dz = (z_mm[1] - z_mm[0]) if z_mm.size > 1 else 1.0
         extent = (x_mm[0] - dx / 2, x_mm[-1] + dx / 2, z_mm[-1] + dz / 2, z_mm[0] - dz / 2)
+        reached = np.asarray(result.quality.get("change_reached", np.full(valid.shape, np.nan)), dtype=float)
+        at = np.nanmedian(reached) * 1e3 if np.isfinite(reached[valid]).any() else np.nan
         for ax, n in zip(axes, names):
             scale, unit = _DISPLAY.get(units[n], (1.0, units[n]))
             img = np.ma.masked_where(~valid, np.asarray(result.params[n]) * scale)
@@ -396,9 +399,7 @@ def plot_map(result, out: str | None = None, bmode: Mapping[str, Any] | None = N
             ax.set_xlabel("x (mm from the push)")
             ax.set_ylabel("depth (mm)")
             title = f"{n}, window {result.window * 1e3:.3g} mm (hatched: not valid)"
-            reached = np.asarray(result.quality.get("change_reached", []), dtype=float)
-            if reached.size and np.isfinite(reached[valid.reshape(reached.shape)]).any():
-                at = np.nanmedian(reached) * 1e3
+            if np.isfinite(at):
                 ax.axvline(at, color="w", ls="--", lw=1)
                 title += f"\ndashed: the change the map finds ({at:.1f} mm)"
             ax.set_title(title, fontsize=9)
