@@ -119,6 +119,13 @@ def mean_valid_profile(maps, n: str) -> np.ndarray:
     return np.nanmean([np.where(m.valid, m.params[n], np.nan) for m in maps], 0)
 
 
+def uniform_spread(maps, n: str) -> float:
+    """The spread of each map's valid estimates of ``n`` over their mean reported std, mean over the
+    maps with at least 3 valid windows (NaN where none has): 1 for a calibrated std on a uniform medium."""
+    got = [np.std(m.params[n][m.valid], ddof=1) / np.mean(m.std[n][m.valid]) for m in maps if m.valid.sum() >= 3]
+    return float(np.mean(got)) if got else math.nan
+
+
 def own_std(m, n: str) -> np.ndarray:
     """The curvature std of each window's own fit, before the pooled noise floor."""
     return m.std_noise[n] / m.quality["std_floor"]
@@ -377,11 +384,7 @@ def _target_rows(maps: dict, media, window: float) -> list[tuple[str, str, Any, 
     for n in ("G0", "tau"):
 
         def ratio(by: dict, n=n) -> float:
-            got = []
-            for m in by["uniform"][1:]:
-                if m.valid.sum() >= 3:
-                    got.append(np.std(m.params[n][m.valid], ddof=1) / np.mean(m.std[n][m.valid]))
-            return float(np.mean(got)) if got else math.nan
+            return uniform_spread(by["uniform"][1:], n)
 
         rows.append((f"uniform: {n} spread / reported std", "0.5-1.5", lambda v: 0.5 <= v <= 1.5, per_path(ratio)))
     return rows
@@ -486,6 +489,27 @@ def _medium_iq(acq, medium, depth: tuple[float, float], seed: int, line: dict | 
     return iq
 
 
+_TRACKED: dict = {}
+
+
+def tracked_maps(acq, medium, draws: int) -> list:
+    """The default maps of ``draws`` tracked IQ draws of ``medium`` (:func:`_medium_iq`, seeds 3000,
+    3001, ...), made once per medium and number of draws for every section that reads them."""
+    from tpm_torch.tracking import track
+
+    key = (repr(medium), draws)
+    if key not in _TRACKED:
+        line: dict = {}
+        maps = []
+        for seed in range(draws):
+            iq = _medium_iq(acq, medium, (19e-3, 21e-3), 3000 + seed, line)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                maps.append(local_map(track(iq)))
+        _TRACKED[key] = maps
+    return _TRACKED[key]
+
+
 def section_tracked(acq, media, draws: int) -> None:
     from tpm_torch.tracking import track
 
@@ -539,18 +563,9 @@ def section_tracked(acq, media, draws: int) -> None:
         "\nThe reported std against the error on the tracked data: the valid windows x parameters of every draw "
         "(median abs error / std: about 0.67 for a calibrated Gaussian std).\n"
     )
-    line = {}
-    uniform = []
-    for seed in range(draws):
-        iq = _medium_iq(acq, media["uniform"], (19e-3, 21e-3), 3000 + seed, line)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            uniform.append(local_map(track(iq)))
+    uniform = tracked_maps(acq, media["uniform"], draws)
     calibration.insert(0, ("uniform", z_scores([(None, None)] + [(m, None) for m in uniform], media["uniform"])))
-    spread = {}
-    for n in ("G0", "tau"):
-        got = [np.std(m.params[n][m.valid], ddof=1) / np.mean(m.std[n][m.valid]) for m in uniform if m.valid.sum() >= 3]
-        spread[n] = float(np.mean(got)) if got else math.nan
+    spread = {n: uniform_spread(uniform, n) for n in ("G0", "tau")}
     print("| medium | valid windows x parameters | > 3 std | > 5 std | median abs error / std |\n|---|---|---|---|---|")
     for label, z in calibration:
         if z.size:
@@ -613,13 +628,14 @@ def _reached_row(label: str, maps: list, medium: Medium, first: float | None, no
     """(printed row, beyond-3 shares marked / unmarked, beyond-5 shares) of :func:`section_reached`
     for ``maps`` (the noise-free map first where ``noisy_from`` is 1)."""
     noisy = maps[noisy_from:]
-    fired = sum(bool((np.isfinite(m.quality["change_reached"]) & m.valid).any()) for m in noisy)
-    reached = [m.quality["change_reached"] for m in noisy]
-    at = [float(np.nanmedian(r)) for r in reached if np.isfinite(r).any()]
+    fired, at = 0, []
     z = {True: [], False: []}
     for m in noisy:
         truth = medium.profile(m.x)
         mark = np.isfinite(m.quality["change_reached"])
+        fired += bool((mark & m.valid).any())
+        if mark.any():
+            at.append(float(np.nanmedian(m.quality["change_reached"])))
         for n in ("G0", "tau"):
             for side in (True, False):
                 ok = m.valid & (mark == side)
@@ -636,10 +652,8 @@ def _reached_row(label: str, maps: list, medium: Medium, first: float | None, no
     return row, share(True, 3), share(False, 3), share(False, 5), zs[True].size, zs[False].size
 
 
-def section_reached(acq, media, draws: int, tracked_draws: int) -> None:
+def section_reached(acq, media, vs, draws: int, tracked_draws: int) -> None:
     from map_media import MORE_FIRST_CHANGE
-
-    from tpm_torch.tracking import track
 
     print(f"\n## Windows that reach a change of the medium (noise-free and {draws} noisy draws)\n")
     print(
@@ -657,7 +671,7 @@ def section_reached(acq, media, draws: int, tracked_draws: int) -> None:
         "unmarked: windows x parameters | > 3 std (%) | > 5 std (%) |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    sets = [(media, [None, INTERFACE, CENTRE - RADIUS, CENTRE - RADIUS], acq, fields(verbose=False)[2])]
+    sets = [(media, [None, INTERFACE, CENTRE - RADIUS, CENTRE - RADIUS], acq, vs)]
     _, more, vs_more, _ = fields(verbose=False, more=True)
     sets.append((more, list(MORE_FIRST_CHANGE), acq, vs_more))
     other_acq, other, vs_other, _ = fields(verbose=False, other=True)
@@ -670,13 +684,7 @@ def section_reached(acq, media, draws: int, tracked_draws: int) -> None:
             print(row)
             results.append(rest)
     for name, first in (("uniform", None), ("two regions", INTERFACE), ("inclusion 0.5x", CENTRE - RADIUS)):
-        line: dict = {}
-        maps = []
-        for seed in range(tracked_draws):
-            iq = _medium_iq(acq, media[name], (19e-3, 21e-3), 3000 + seed, line)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                maps.append(local_map(track(iq)))
+        maps = tracked_maps(acq, media[name], tracked_draws)
         row, *rest = _reached_row(f"{name}, tracked IQ", maps, media[name], first, noisy_from=0)
         print(row)
         results.append(rest)
@@ -1953,7 +1961,7 @@ def main() -> None:
     if "tracked-disc" in args.sections:
         section_tracked_disc(acq, media, args.tracked_draws)
     if "reached" in args.sections:
-        section_reached(acq, media, args.draws, args.tracked_draws)
+        section_reached(acq, media, vs, args.draws, args.tracked_draws)
     if "speed" in args.sections:
         section_speed(acq, vs, window)
     if "solver" in args.sections:
