@@ -849,16 +849,19 @@ def test_the_inclusion_path_finds_the_disc_and_reads_its_medium(soft_disc, half_
     q = inc.quality
     refit = np.isfinite(q["disc_centre"])
     assert refit.sum() >= 2 and np.isnan(m.quality["disc_centre"]).all()
-    # the windows whose lines reach into the disc: centred inside it, or outside and across its edge
-    assert np.all(np.abs(inc.x[refit] - 11e-3) < 2.5e-3 + 2.5e-3)
-    inside = refit & (np.abs(inc.x - 11e-3) < 2.5e-3)
-    across = refit & ~inside
-    assert inside.sum() >= 2 and across.sum() >= 2
     i = np.flatnonzero(refit)[0]
-    np.testing.assert_allclose([q["disc_centre"][i], q["disc_radius"][i]], [11e-3, 2.5e-3], atol=0.15e-3)
-    np.testing.assert_allclose([q["disc_G0"][i], q["disc_tau"][i]], [1000.0, 0.8e-3], rtol=0.1)
-    # inside, the disc's medium; across the edge, the background at the window's centre
-    for sel, truth, tols in ((inside, (1000.0, 0.8e-3), (0.04, 0.1)), (across, (2000.0, 0.5e-3), (0.04, 0.1))):
+    c, a = q["disc_centre"][i], q["disc_radius"][i]
+    np.testing.assert_allclose([c, a], [11e-3, 2.5e-3], atol=0.05e-3)
+    np.testing.assert_allclose([q["disc_G0"][i], q["disc_tau"][i]], [1000.0, 0.8e-3], rtol=0.02)
+    # every window of the strip but those centred at the fitted edge (they may lie on either side):
+    # inside the disc, and outside it before (the wave it reflects) and beyond (its shadow)
+    at_edge = np.abs(np.abs(inc.x - c) - a) < 0.5e-3
+    np.testing.assert_array_equal(refit, ~at_edge)
+    inside = refit & (np.abs(inc.x - c) < a)
+    outside = refit & ~inside
+    assert inside.sum() >= 2 and (outside & (inc.x < c)).sum() >= 2 and (outside & (inc.x > c)).sum() >= 2
+    # inside, the disc's medium; outside, the background at the window's centre
+    for sel, truth, tols in ((inside, (1000.0, 0.8e-3), (0.02, 0.03)), (outside, (2000.0, 0.5e-3), (0.01, 0.01))):
         for name, t, tol in zip(("G0", "tau"), truth, tols):
             e_inc = np.abs(inc.params[name][sel] / t - 1)
             e_uni = np.abs(m.params[name][sel] / t - 1)
@@ -894,9 +897,10 @@ def narrow_stiff_disc():
 
 
 def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_not_determined(narrow_stiff_disc):
-    # the windows inside the disc see too little of it to tell their own tau, and take the medium
-    # stage 1 fits from all the disc's lines
-    data = narrow_stiff_disc
+    # under eq. 24 noise the windows inside the disc see too little of it to tell their own tau,
+    # and take the medium stage 1 fits from all the disc's lines
+    noisy = tpm.add_noise(torch.as_tensor(narrow_stiff_disc.v), 0.30, 0.007, generator=torch.Generator().manual_seed(2))
+    data = tpm.SWEData(noisy.numpy(), narrow_stiff_disc.x, narrow_stiff_disc.t)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         uni = local_map(data, window=6e-3)
@@ -927,6 +931,24 @@ def test_a_window_inside_a_narrow_disc_takes_the_discs_medium_where_its_own_is_n
     took = ", ".join(f"{x * 1e3:.1f}" for x in held.x[h])
     assert f"; windows at {took} mm report the disc's medium (too narrow for them" in _table(held)
     assert "report the disc's medium" not in _table(own)
+
+
+def test_the_inclusion_path_reads_the_background_through_the_discs_field(narrow_stiff_disc):
+    # the stiff disc reflects a wave back towards the push that biases the uniform fits of the
+    # windows before it; stage 1 fits the background with the disc, so the disc comes out right
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        uni = local_map(narrow_stiff_disc, window=6e-3)
+        inc = local_map(narrow_stiff_disc, window=6e-3, map_options=MapOptions(path="inclusion"))
+    q = inc.quality
+    i = np.flatnonzero(np.isfinite(q["disc_centre"]))[0]
+    np.testing.assert_allclose([q["disc_centre"][i], q["disc_radius"][i]], [11e-3, 2.5e-3], atol=0.05e-3)
+    np.testing.assert_allclose([q["disc_G0"][i], q["disc_tau"][i]], [6000.0, 0.3e-3], rtol=0.02)
+    # the first window (lines 2-8 mm, clear of the disc from 8.5 mm): the uniform model reads the
+    # reflection as stiffness; refitted with the disc, it reads the background
+    assert inc.x[0] < q["disc_centre"][i] - q["disc_radius"][i] - 3e-3 and np.isfinite(q["disc_centre"][0])
+    assert abs(uni.params["G0"][0] / 2000.0 - 1) > 0.04
+    np.testing.assert_allclose([inc.params["G0"][0], inc.params["tau"][0]], [2000.0, 0.5e-3], rtol=0.01)
 
 
 def test_a_disc_fitted_against_the_push_is_no_disc(narrow_stiff_disc):

@@ -9,23 +9,28 @@ near medium by more than the map's change level, then a window back within it),
 :func:`inclusion_refit` fits that strip by :func:`tpm_torch.forward.inclusion.inclusion_velocity`
 in two stages:
 
-1. the disc (its centre, radius and medium) from the windows around it, the background held at the
-   median of the windows entirely before the change (Nelder-Mead in the log parameters and mm); a
-   disc that ends against the push's clearance or at the smallest radius is no disc found;
+1. the disc (its centre, radius and medium) and the background jointly, from the windows around
+   the disc and those entirely before the change (least squares in the log parameters and mm from
+   the background's median over the windows before the change): the series holds the wave the disc
+   reflects back towards the push, which biases those windows' uniform fits (a 3x disc of radius
+   2.5 mm reads its background 6 % stiff, and a disc fitted through that background reads its tau
+   0.46 ms for 0.30); a disc that ends against the push's clearance or at the smallest radius is no
+   disc found;
 2. each window centred inside the fitted disc: its own medium as the disc's, the geometry and the
    background held (where a parameter's std of that refit exceeds the map's ``max_rel_std``, the
-   window sees too little of the disc to tell its own medium and takes stage 1's); each window
-   centred outside it whose lines reach into it: its own background, the disc (medium and
-   geometry) held, so that it reads the medium at its centre. A window centred within twice the
+   window sees too little of the disc to tell its own medium and takes stage 1's); each other
+   window of the strip (centred outside the disc: the lines that reach into it, the wave the disc
+   reflects towards the push, the disc's shadow beyond it): its own background, the disc (medium
+   and geometry) held, so that it reads the medium at its centre. A window centred within twice the
    std of the fitted edge (stage 1's covariance; at least one line spacing) may lie on either side
    and keeps its uniform fit.
 
 A window's std is its Gauss-Newton std (the residual variance pooled over the strip's refitted
 windows: a window of a few independent cells cannot estimate its own) plus the path's covariance
-carried through the window's sensitivity to it: inside, the background's (its windows' median std
-over the square root of their number) and the geometry's (stage 1's Gauss-Newton, its windows'
-overlap counted: a line in k windows enters their sum k times); outside, the disc's medium and
-geometry jointly (stage 1's). A refit is kept where its eq. 23 is no larger than the uniform fit's.
+carried through the window's sensitivity to it (stage 1's Gauss-Newton, its windows' overlap
+counted: a line in k windows enters their sum k times): inside, the background's and the
+geometry's jointly; outside, the disc's medium and geometry jointly. A refit is kept where its
+eq. 23 is no larger than the uniform fit's.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.optimize import minimize
+from scipy.optimize import least_squares
 
 from .forward.inclusion import inclusion_velocity
 from .forward.layered import PUSH_CLEARANCE
@@ -47,10 +52,10 @@ from .map_path import _log_step as _step
 
 __all__ = ["check_path", "inclusion_fits", "inclusion_refit", "keep_path_fits", "path_fits", "returning_run"]
 
-#: Nelder-Mead's tolerances: in the log parameters and mm (stage 1, stage 2), and eq. 23 squared
-XATOL, FATOL = 1e-3, 1e-10
-#: the most evaluations of stage 1's search
-MAX_EVALUATIONS = 600
+#: the least squares of both stages: the relative step of their finite differences, their
+#: tolerances on the step and on the sum of squares, and the most evaluations of the residuals
+#: (the Jacobians' apart)
+DIFF_STEP, XTOL, FTOL, MAX_EVALS = 1e-3, 1e-6, 1e-10, 60
 #: the largest radius the fit takes, in window widths, and the smallest, m
 MAX_RADIUS, MIN_RADIUS = 1.5, 0.25e-3
 #: central-difference steps of the std: the log parameters and mm
@@ -99,12 +104,32 @@ class _Strip:
         return [w.residuals(f) for w, f in zip(self.wins, self.fields(*args, **kw))]
 
 
+def _medium(rheo: Any, u: np.ndarray) -> dict[str, float]:
+    """The parameters of a medium from its log parameters (raw where a parameter is not a log one)."""
+    return {n: float(math.exp(u[i]) if rheo.parameter(n).log else u[i]) for i, n in enumerate(rheo.names)}
+
+
 def _decode(rheo: Any, u: np.ndarray) -> tuple[dict[str, float], float, float]:
     """(inside parameters, centre m, radius m) of the search vector: the log parameters (raw where
-    a parameter is not a log one), then centre and radius in mm."""
+    a parameter is not a log one), then centre and radius in mm (and, in stage 1's, the
+    background's log parameters after them)."""
     p = len(rheo.names)
-    inside = {n: float(math.exp(u[i]) if rheo.parameter(n).log else u[i]) for i, n in enumerate(rheo.names)}
-    return inside, float(u[p]) * 1e-3, float(u[p + 1]) * 1e-3
+    return _medium(rheo, u[:p]), float(u[p]) * 1e-3, float(u[p + 1]) * 1e-3
+
+
+def _least_squares(fun, w0: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The minimiser of the sum of squares of ``fun`` within the box [lower, upper] from ``w0``
+    (scipy's trust-region reflective least squares, finite-difference Jacobian)."""
+    span = upper - lower
+    w0 = np.clip(w0, lower + 1e-6 * span, upper - 1e-6 * span)
+    out = least_squares(fun, w0, bounds=(lower, upper), diff_step=DIFF_STEP, xtol=XTOL, ftol=FTOL, max_nfev=MAX_EVALS)
+    return out.x
+
+
+def _log_bounds(rheo: Any, bounds: dict, name: str) -> tuple[float, float]:
+    """A parameter's bounds in the search's coordinate (its log where it is a log parameter)."""
+    lo, hi = bounds[name]
+    return (math.log(lo), math.log(hi)) if rheo.parameter(name).log else (float(lo), float(hi))
 
 
 def _encode(rheo: Any, inside: dict[str, float]) -> list[float]:
@@ -117,77 +142,98 @@ def inclusion_refit(
     background_positions: Sequence[int],
     disc_positions: Sequence[int],
     init: list[dict[str, float]],
-    std_init: list[dict[str, float]],
     centres: np.ndarray,
     guess: tuple[float, float],
     window: float,
     rheo: Any,
     opts: Any,
-    spans: np.ndarray | None = None,
+    outside: bool = False,
     held_above: float | None = None,
 ) -> dict[str, Any] | None:
     """Refit one strip around a disc (module docstring).
 
-    ``items``, ``ranges``, ``init`` and ``std_init`` (the first fit's estimates and std) and
-    ``centres`` (m) are indexed by position; ``background_positions`` are the windows entirely
-    before the change, ``disc_positions`` those stage 1 fits; ``guess`` = (centre, radius), m.
-    ``spans`` [positions, 2] (m): each window's first and last line; where given, stage 2 also
-    refits the windows centred outside the disc whose lines reach into it (their own background,
-    the disc held), and any window centred inside it that stage 1 did not take.
+    ``items``, ``ranges``, ``init`` (the first fit's estimates) and ``centres`` (m) are indexed by
+    position; ``background_positions`` are the windows entirely before the change (stage 1 fits
+    them for the background), ``disc_positions`` those around the disc it fits; ``guess`` =
+    (centre, radius), m.
+    ``outside``: stage 2 also refits every other window of the strip (centred outside the disc:
+    its own background, the disc held; the disc reflects the wave back towards the push and
+    shadows the lines beyond it), and any window centred inside it that stage 1 did not take.
     ``held_above``: a window centred inside the disc whose own std of a parameter exceeds this share
     of its estimate takes stage 1's medium of the disc instead (its std the disc's, ``held`` true).
 
     Returns None where the refit cannot be done, else ``kept`` (the positions refitted),
     ``params`` and ``std`` (dicts of lists over ``kept``), ``objective`` (eq. 23), ``cells``,
     ``held`` (bools over ``kept``), ``centre`` and ``radius`` (m), ``disc``
-    (stage 1's medium of the disc) and ``disc_std``.
+    (stage 1's medium of the disc), ``disc_std`` and ``background`` (stage 1's).
     """
     names, p = rheo.names, len(rheo.names)
     rows = [q for q in disc_positions if ranges[q] is not None]
-    if not rows or not background_positions:
+    before = [q for q in background_positions if ranges[q] is not None]
+    if not rows or not before:
         return None
     bounds = rheo.bounds(opts.bounds)
-    background = {n: float(np.median([init[q][n] for q in background_positions])) for n in names}
-    longest = max(rows, key=lambda q: items[q].t.size)
+    background = {n: float(np.median([init[q][n] for q in before])) for n in names}
+    longest = max(rows + before, key=lambda q: items[q].t.size)
     acq_full = opts.acquisition(items[longest])
     wins = [_Window(items[q], ranges[q], opts, p) for q in rows]
-    strip = _Strip(rheo, wins, acq_full, background)
+    # stage 1 reads the background from the windows before the change through the disc's field
+    strip = _Strip(rheo, wins + [_Window(items[q], ranges[q], opts, p) for q in before], acq_full, background)
     clear = PUSH_CLEARANCE * acq_full.push_sigma
 
+    def in_bounds(medium: dict) -> bool:
+        return all(bounds[n][0] <= medium[n] <= bounds[n][1] for n in names)
+
     def admissible(inside: dict, c: float, a: float) -> bool:
-        inside_ok = all(bounds[n][0] <= inside[n] <= bounds[n][1] for n in names)
-        return inside_ok and MIN_RADIUS <= a <= MAX_RADIUS * window and c - a >= clear
+        return in_bounds(inside) and MIN_RADIUS <= a <= MAX_RADIUS * window and c - a >= clear
 
     def loss1(u: np.ndarray) -> float:
         inside, c, a = _decode(rheo, u)
-        if not admissible(inside, c, a):
+        bg = _medium(rheo, u[p + 2 :])
+        if not (admissible(inside, c, a) and in_bounds(bg)):
             return math.inf
-        return float(strip.losses(inside, c, a).sum())
+        return float(strip.losses(inside, c, a, bg).sum())
 
     c0, a0 = guess
     inner = [q for q in rows if abs(centres[q] - c0) < a0] or rows
     start_inside = {n: float(np.median([init[q][n] for q in inner])) for n in names}
-    u0 = np.array(_encode(rheo, start_inside) + [c0 * 1e3, a0 * 1e3])
+    u0 = np.array(_encode(rheo, start_inside) + [c0 * 1e3, a0 * 1e3] + _encode(rheo, background))
     first = loss1(u0)
     if not math.isfinite(first):
         return None
-    r = minimize(loss1, u0, method="Nelder-Mead", options={"xatol": XATOL, "fatol": FATOL, "maxfev": MAX_EVALUATIONS})
-    if not (math.isfinite(r.fun) and r.fun <= first):
+    # trust-region least squares on the strip's peak residuals (their sum of squares is the sum of
+    # the windows' eq. 23 squared) in the disc's near edge c - a, so that the push's clearance is a
+    # bound (on the maps benchmark's discs it reaches Nelder-Mead's minimum in a tenth of the
+    # evaluations)
+    lo, hi = (np.array(v) for v in zip(*(_log_bounds(rheo, bounds, n) for n in names)))
+    edge_lo, edge_hi = clear * 1e3, float(strip.lines[-1]) * 1e3
+    lower = np.concatenate([lo, [edge_lo, MIN_RADIUS * 1e3], lo])
+    upper = np.concatenate([hi, [edge_hi, MAX_RADIUS * window * 1e3], hi])
+
+    def to_edge(u: np.ndarray) -> np.ndarray:
+        return np.concatenate([u[:p], [u[p] - u[p + 1]], u[p + 1 :]])
+
+    def from_edge(w: np.ndarray) -> np.ndarray:
+        return np.concatenate([w[:p], [w[p] + w[p + 1]], w[p + 1 :]])
+
+    def residuals1(w: np.ndarray) -> np.ndarray:
+        inside, c, a = _decode(rheo, from_edge(w))
+        return torch.cat(strip.residuals(inside, c, a, _medium(rheo, w[p + 2 :]))).numpy()
+
+    u = from_edge(_least_squares(residuals1, to_edge(u0), lower, upper))
+    if not loss1(u) <= first:
         return None
-    disc, c, a = _decode(rheo, r.x)
+    disc, c, a = _decode(rheo, u)
+    background = strip.background = _medium(rheo, u[p + 2 :])
     if c - a - H_MM * 1e-3 < clear or a - H_MM * 1e-3 < MIN_RADIUS:
         # a disc at the edge of what the fit admits (against the push, or vanishing) is no
         # inclusion the field resolves, and its std's steps would leave the admitted discs
         return None
     # stage 2: the windows centred inside the disc, each its own medium as the disc's; with
-    # ``spans``, also those centred outside whose lines reach into it, each its own background
+    # ``outside``, also every other window, each its own background
     positions = list(rows)
-
-    def reaches(q: int) -> bool:
-        return spans is not None and spans[q, 0] < c + a and spans[q, 1] > c - a
-
-    if spans is not None:
-        extra = [q for q in range(len(items)) if q not in rows and ranges[q] is not None and reaches(q)]
+    if outside:
+        extra = [q for q in range(len(items)) if q not in rows and ranges[q] is not None]
         wins = wins + [_Window(items[q], ranges[q], opts, p) for q in extra]
         positions += extra
     inside_of = {j: abs(centres[q] - c) < a for j, q in enumerate(positions)}
@@ -198,38 +244,33 @@ def inclusion_refit(
         # side of it: its medium is not the one side's, and it keeps its uniform fit
         s = 1.0 if centres[q] >= c else -1.0
         g = torch.tensor([-s, -1.0], dtype=F64)  # d (|x - c| - a) / d (c, a)
-        var = float(g @ cov1[p:, p:] @ g)
+        var = float(g @ cov1[p : p + 2, p : p + 2] @ g)
         sd = math.sqrt(var) if math.isfinite(var) and var >= 0 else math.inf
         return abs(abs(centres[q] - c) - a) > max(2.0 * sd, spacing)
 
     spacing = float(np.min(np.diff(strip.lines))) if strip.lines.size > 1 else 0.0
-    chosen = [j for j, q in enumerate(positions) if (inside_of[j] or reaches(q)) and clear_of_edge(q)]
+    chosen = [j for j, q in enumerate(positions) if (inside_of[j] or outside) and clear_of_edge(q)]
     if not any(inside_of[j] for j in chosen):
         return None
     fits = []
-    opt = {"xatol": XATOL, "fatol": FATOL}
     ones = {j: _Strip(rheo, [wins[j]], acq_full, background) for j in chosen}
     for j in chosen:
         one = ones[j]
         if inside_of[j]:
 
-            def loss2(u: np.ndarray, one=one) -> float:
-                inside = _decode(rheo, np.concatenate([u, [c * 1e3, a * 1e3]]))[0]
-                return float(one.losses(inside, c, a)[0]) if admissible(inside, c, a) else math.inf
+            def res2(w: np.ndarray, one=one) -> np.ndarray:
+                return one.residuals(_medium(rheo, w), c, a)[0].numpy()
 
-            r2 = minimize(loss2, np.array(_encode(rheo, disc)), method="Nelder-Mead", options=opt)
         else:
 
-            def loss2(u: np.ndarray, one=one) -> float:
-                bg = _decode(rheo, np.concatenate([u, [c * 1e3, a * 1e3]]))[0]
-                ok = all(bounds[n][0] <= bg[n] <= bounds[n][1] for n in names)
-                return float(one.losses(disc, c, a, bg)[0]) if ok else math.inf
+            def res2(w: np.ndarray, one=one) -> np.ndarray:
+                return one.residuals(disc, c, a, _medium(rheo, w))[0].numpy()
 
-            r2 = minimize(loss2, np.array(_encode(rheo, background)), method="Nelder-Mead", options=opt)
-        fits.append((j, _decode(rheo, np.concatenate([r2.x, [c * 1e3, a * 1e3]]))[0], float(r2.fun)))
-    std, disc_std = _std(
-        rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init, inside_of, cov1
-    )
+        start = disc if inside_of[j] else background
+        own = _medium(rheo, _least_squares(res2, np.array(_encode(rheo, start)), lo, hi))
+        loss = one.losses(own, c, a) if inside_of[j] else one.losses(disc, c, a, own)
+        fits.append((j, own, float(loss[0])))
+    std, disc_std = _std(rheo, strip, wins, fits, disc, c, a, background, inside_of, cov1)
     held = [False] * len(fits)
     if held_above is not None:
         # a window inside a disc narrower than it sees too little of the disc to tell its own
@@ -252,14 +293,16 @@ def inclusion_refit(
         "radius": a,
         "disc": disc,
         "disc_std": disc_std,
+        "background": background,
     }
 
 
 def _disc_covariance(rheo, strip, disc: dict, c: float, a: float) -> torch.Tensor:
-    """Stage 1's Gauss-Newton covariance [P + 2, P + 2] of the disc's (log) medium, centre and
-    radius (m), the background held."""
+    """Stage 1's Gauss-Newton covariance [2 P + 2, 2 P + 2] of the disc's (log) medium, centre and
+    radius (m), then the background's (log) medium (``strip.background``)."""
     names, p = rheo.names, len(rheo.names)
     hm = H_MM * 1e-3
+    bg = strip.background
     base1 = torch.cat(strip.residuals(disc, c, a))
 
     def col1(plus, minus, h):
@@ -267,32 +310,27 @@ def _disc_covariance(rheo, strip, disc: dict, c: float, a: float) -> torch.Tenso
 
     cols = [col1((_step(rheo, disc, n, H_LOG), c, a), (_step(rheo, disc, n, -H_LOG), c, a), H_LOG) for n in names]
     cols += [col1((disc, c + hm, a), (disc, c - hm, a), hm), col1((disc, c, a + hm), (disc, c, a - hm), hm)]
+    cols += [
+        col1((disc, c, a, _step(rheo, bg, n, H_LOG)), (disc, c, a, _step(rheo, bg, n, -H_LOG)), H_LOG) for n in names
+    ]
     jac = torch.stack(cols, -1)
-    dof = max(sum(w.cells for w in strip.wins) - (p + 2), 1.0)
+    dof = max(sum(w.cells for w in strip.wins) - (2 * p + 2), 1.0)
     # the windows overlap: each line enters as many of them as cover it, its data counted once
     overlap = sum(w.x.numel() for w in strip.wins) / strip.lines.size
     return _inverse(jac.T @ jac) * float((base1 * base1).sum()) / dof * overlap
 
 
-def _std(
-    rheo, strip, wins, fits, disc, c, a, background, background_positions, std_init, inside_of, cov1
-) -> tuple[dict, dict]:
+def _std(rheo, strip, wins, fits, disc, c, a, background, inside_of, cov1) -> tuple[dict, dict]:
     """Each refitted window's std (module docstring), and the std of stage 1's disc (its medium's,
     its centre's and its radius's, m: ``cov1``, :func:`_disc_covariance`). A window centred
     outside the disc (``inside_of[j]`` false) has its own background for parameters and the disc
     (its medium and geometry, stage 1's covariance) for its path."""
     names, p = rheo.names, len(rheo.names)
     hm = H_MM * 1e-3
-    # the path: the background's (log) parameters, their windows' median std over the square root
-    # of their number, then the geometry (c, a) from stage 1
-    nb = len(background_positions)
-    bg_var = []
-    for n in names:
-        sd = float(np.median([std_init[q][n] for q in background_positions]))
-        bg_var.append((sd / abs(background[n]) if rheo.parameter(n).log else sd) ** 2 / nb)
-    cov_path = torch.zeros(p + 2, p + 2, dtype=F64)
-    cov_path[:p, :p] = torch.diag(torch.tensor(bg_var, dtype=F64))
-    cov_path[p:, p:] = cov1[p:, p:]
+    # the path inside: the background's (log) parameters, then the geometry (c, a), stage 1's jointly
+    order = [*range(p + 2, 2 * p + 2), p, p + 1]
+    cov_path = cov1[order][:, order]
+    cov_disc = cov1[: p + 2, : p + 2]
     own_res = []
     for j, own, _ in fits:
         one = _Strip(rheo, [wins[j]], strip.acq, background)
@@ -319,7 +357,7 @@ def _std(
         inv = _inverse(am.T @ am)
         sens = -inv @ (am.T @ bm)  # d own / d path: the path medium's (log) parameters, then c, a in m
         # inside, the path is the background and the geometry; outside, the disc: its medium and geometry jointly
-        var = torch.diagonal(inv) * s2 + torch.diagonal(sens @ (cov_path if inner else cov1) @ sens.T)
+        var = torch.diagonal(inv) * s2 + torch.diagonal(sens @ (cov_path if inner else cov_disc) @ sens.T)
         for i, n in enumerate(names):
             v = float(var[i])
             sd = math.sqrt(max(v, 0.0)) if math.isfinite(v) else math.inf
@@ -337,7 +375,6 @@ def inclusion_fits(
     items: list[SWEData],
     ranges: list[tuple | None],
     est: dict[str, np.ndarray],
-    std: dict[str, np.ndarray],
     profile: dict,
     *,
     x: np.ndarray,
@@ -363,7 +400,6 @@ def inclusion_fits(
     names, pooled = rheo.names, profile["valid"]
     near_pos, x_c = found
     last = np.array([x[s + n_lines - 1] for s in starts])
-    spans = np.stack([np.array([x[s] for s in starts]), last], -1)
     step = float(centres[1] - centres[0]) if nw > 1 else window
     out = []
     for iz in range(nz):
@@ -383,20 +419,18 @@ def inclusion_fits(
         a0 = max(0.5 * (centres[run[-1]] - centres[run[0]] + step), MIN_RADIUS * 4)
         disc = list(range(int(near_pos[-1]) + 1, min(back + 2, nw)))
         init = [{n: float(est[n][row + iw]) for n in names} for iw in range(nw)]
-        sd = [{n: float(std[n][row + iw]) for n in names} for iw in range(nw)]
         got = inclusion_refit(
             items[row : row + nw],
             ranges[row : row + nw],
             before,
             disc,
             init,
-            sd,
             centres,
             (c0, a0),
             window,
             rheo,
             opts,
-            spans=spans,
+            outside=True,
             held_above=held_above,
         )
         if got is None:
@@ -411,16 +445,14 @@ def inclusion_fits(
 
 
 def path_fits(
-    path: str, items, ranges, est, std, profile, *, held_above: float | None = None, **where
+    path: str, items, ranges, est, profile, *, held_above: float | None = None, **where
 ) -> list[tuple[int, dict[str, Any]]]:
     """(window, fit) of a map's path (``MapOptions.path``: "layered", "inclusion" or "auto"):
     :func:`tpm_torch.map_path.layered_fits`, :func:`inclusion_fits` (``held_above`` its), or per
     depth strip the inclusion path's fits where it finds a disc and the layered path's elsewhere.
     Both read the first fits, each computed before either is applied; a layered fit has an
     ``interface``."""
-    discs = (
-        inclusion_fits(items, ranges, est, std, profile, held_above=held_above, **where) if path != "layered" else []
-    )
+    discs = inclusion_fits(items, ranges, est, profile, held_above=held_above, **where) if path != "layered" else []
     halves = layered_fits(items, ranges, est, profile, **where) if path != "inclusion" else []
     nw = where["shape"][1]
     with_disc = {i // nw for i, _ in discs}

@@ -186,10 +186,11 @@ class MapOptions:
         pushes only; ``quality["interface"]`` holds the interface of each refitted window (NaN
         elsewhere). ``"inclusion"``: where a strip's refined profile departs from the medium
         uniform from the push and returns within the line, the disc's centre, radius and medium
-        are fitted by the inclusion's exact field (:func:`tpm_torch.map_inclusion.inclusion_refit`,
-        the background held at the windows before the change), then each window centred inside
-        the disc its own medium, its std taking in the background's and the geometry's, and each
-        window centred outside whose lines reach into the disc its own background, the disc held
+        are fitted with the background by the inclusion's exact field
+        (:func:`tpm_torch.map_inclusion.inclusion_refit`, on the windows around the disc and those
+        before the change), then each window centred inside the disc its own medium, its std
+        taking in the background's and the geometry's, and each other window of the strip its own
+        background, the disc held
         (a window centred within twice the std of the fitted edge keeps its uniform fit; a window
         inside whose own refit leaves a parameter's std above ``max_rel_std`` takes the disc's
         medium, ``quality["disc_held"]`` 1 there, 0 at the other disc refits); kept
@@ -454,7 +455,7 @@ def local_map(
                 "window": mo.window,
                 "level": mo.change_level,
             }
-            fits = path_fits(mo.path, items, ranges, est, std, profile, held_above=mo.max_rel_std, **where)
+            fits = path_fits(mo.path, items, ranges, est, profile, held_above=mo.max_rel_std, **where)
             marks = keep_path_fits(fits, est, std, objective, cells, names, B)
         refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
