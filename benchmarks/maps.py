@@ -1143,8 +1143,8 @@ def section_path(draws: int) -> None:
 def section_disc(draws: int, path: str = "inclusion") -> None:
     title = {"inclusion": "inclusion path", "auto": "auto path"}[path]
     what = {
-        "inclusion": "where a strip's profile departs from the near medium and returns, a disc fitted by its exact "
-        "field and the windows whose lines reach into it refitted, `tpm_torch.map_inclusion`",
+        "inclusion": "where a strip's profile departs from the near medium and returns, a disc and the background "
+        "fitted by the disc's exact field and the strip's windows refitted through it, `tpm_torch.map_inclusion`",
         "auto": "each depth strip the inclusion path where it finds a disc, else the layered path",
     }[path]
     print(f"\n## The {title} against the uniform model, draw by draw (noise-free and {draws} noisy draws)\n")

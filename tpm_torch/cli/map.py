@@ -83,8 +83,8 @@ def register(sub, common) -> None:
         help="the model of the windows beyond a change: 'uniform' (the default: every window uniform from the "
         "push), 'layered' (the windows in the changed medium refitted by two half-spaces through the near "
         "medium and the interface the map finds) or 'inclusion' (where the medium changes and returns, a disc "
-        "fitted by its exact field and the windows it reaches refitted) or 'auto' (each depth strip the "
-        "inclusion path where it finds a disc, else the layered path); a 2D push only",
+        "and the background fitted by its exact field and the strip's windows refitted) or 'auto' (each depth "
+        "strip the inclusion path where it finds a disc, else the layered path); a 2D push only",
     )
     _add_push(p, unknown=True)
     _add_data(p)
