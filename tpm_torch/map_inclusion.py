@@ -174,7 +174,9 @@ def inclusion_refit(
         return None
     bounds = rheo.bounds(opts.bounds)
     background = {n: float(np.median([init[q][n] for q in before])) for n in names}
-    longest = max(rows + before, key=lambda q: items[q].t.size)
+    others = [q for q in range(len(items)) if q not in rows and ranges[q] is not None] if outside else []
+    # one record long enough for every window the strip refits
+    longest = max(rows + before + others, key=lambda q: items[q].t.size)
     acq_full = opts.acquisition(items[longest])
     wins = [_Window(items[q], ranges[q], opts, p) for q in rows]
     # stage 1 reads the background from the windows before the change through the disc's field
@@ -232,10 +234,8 @@ def inclusion_refit(
     # stage 2: the windows centred inside the disc, each its own medium as the disc's; with
     # ``outside``, also every other window, each its own background
     positions = list(rows)
-    if outside:
-        extra = [q for q in range(len(items)) if q not in rows and ranges[q] is not None]
-        wins = wins + [_Window(items[q], ranges[q], opts, p) for q in extra]
-        positions += extra
+    wins = wins + [_Window(items[q], ranges[q], opts, p) for q in others]
+    positions += others
     inside_of = {j: abs(centres[q] - c) < a for j, q in enumerate(positions)}
     cov1 = _disc_covariance(rheo, strip, disc, c, a)
 
