@@ -1156,7 +1156,9 @@ def section_disc(draws: int, path: str = "inclusion") -> None:
         "error of those inside and background windows and of the edge windows (centred outside the disc, within "
         "R + W/2 of its centre: their truth is the background), and the share of the valid windows x parameters "
         "centred within R + W/2 of the centre more than 3 reported std off the truth (pooled over the noisy draws). "
-        "Other media: every valid window against the medium at its centre. Refitted: the window positions the "
+        "Other media: every valid window against the medium at its centre. The media of the tables above, the "
+        "further media and the three on another grid (lines from 1.5 mm every 0.2 mm, frames every 0.08 ms: "
+        "`benchmarks.map_media.other_media`, on which no setting was tuned). Refitted: the window positions the "
         "noise-free map refitted; time: the mean wall time of one map.\n"
     )
     print(
@@ -1167,9 +1169,8 @@ def section_disc(draws: int, path: str = "inclusion") -> None:
     tally: dict[str, list] = {"gains": [], "loses": [], "within noise": []}
     times: dict[str, list] = {"uniform": [], path: []}
     discs = []
-    main, more = fields(verbose=False), fields(verbose=False, more=True)
-    cases = [(main[0], n, main[1][n], main[2][n]) for n in main[1]]
-    cases += [(more[0], n, more[1][n], more[2][n]) for n in more[1]]
+    sets = fields(verbose=False), fields(verbose=False, more=True), fields(verbose=False, other=True)
+    cases = [(acq, n, ms[n], vs[n]) for acq, ms, vs, _ in sets for n in ms]
     for acq, name, medium, v in cases:
         uni, t_u = _timed_maps(acq, v, draws, MapOptions())
         inc, t_i = _timed_maps(acq, v, draws, MapOptions(path=path))
