@@ -12,10 +12,9 @@ in two stages:
 1. the disc (its centre, radius and medium) and the background jointly, from the windows around
    the disc and those entirely before the change (least squares in the log parameters and mm from
    the background's median over the windows before the change): the series holds the wave the disc
-   reflects back towards the push, which biases those windows' uniform fits (a 3x disc of radius
-   2.5 mm reads its background 6 % stiff, and a disc fitted through that background reads its tau
-   0.46 ms for 0.30); a disc that ends against the push's clearance or at the smallest radius is no
-   disc found;
+   reflects back towards the push, which biases those windows' uniform fits towards stiffness, and
+   a disc fitted through a background held at them comes out wrong; a disc that ends against the
+   push's clearance or at the smallest radius is no disc found;
 2. each window centred inside the fitted disc: its own medium as the disc's, the geometry and the
    background held (where a parameter's std of that refit exceeds the map's ``max_rel_std``, the
    window sees too little of the disc to tell its own medium and takes stage 1's); each other
@@ -205,8 +204,7 @@ def inclusion_refit(
         return None
     # trust-region least squares on the strip's peak residuals (their sum of squares is the sum of
     # the windows' eq. 23 squared) in the disc's near edge c - a, so that the push's clearance is a
-    # bound (on the maps benchmark's discs it reaches Nelder-Mead's minimum in a tenth of the
-    # evaluations)
+    # bound
     lo, hi = (np.array(v) for v in zip(*(_log_bounds(rheo, bounds, n) for n in names)))
     edge_lo, edge_hi = clear * 1e3, float(strip.lines[-1]) * 1e3
     lower = np.concatenate([lo, [edge_lo, MIN_RADIUS * 1e3], lo])
