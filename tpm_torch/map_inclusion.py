@@ -164,7 +164,7 @@ def inclusion_refit(
     Returns None where the refit cannot be done, else ``kept`` (the positions refitted),
     ``params`` and ``std`` (dicts of lists over ``kept``), ``objective`` (eq. 23), ``cells``,
     ``held`` (bools over ``kept``), ``centre`` and ``radius`` (m), ``disc``
-    (stage 1's medium of the disc), ``disc_std`` and ``background`` (stage 1's).
+    (stage 1's medium of the disc) and ``disc_std``.
     """
     names, p = rheo.names, len(rheo.names)
     rows = [q for q in disc_positions if ranges[q] is not None]
@@ -177,9 +177,10 @@ def inclusion_refit(
     # one record long enough for every window the strip refits
     longest = max(rows + before + others, key=lambda q: items[q].t.size)
     acq_full = opts.acquisition(items[longest])
-    wins = [_Window(items[q], ranges[q], opts, p) for q in rows]
+    # each window's measured peaks, once for both stages
+    win = {q: _Window(items[q], ranges[q], opts, p) for q in dict.fromkeys(rows + before + others)}
     # stage 1 reads the background from the windows before the change through the disc's field
-    strip = _Strip(rheo, wins + [_Window(items[q], ranges[q], opts, p) for q in before], acq_full, background)
+    strip = _Strip(rheo, [win[q] for q in rows + before], acq_full, background)
     clear = PUSH_CLEARANCE * acq_full.push_sigma
 
     def in_bounds(medium: dict) -> bool:
@@ -231,9 +232,8 @@ def inclusion_refit(
         return None
     # stage 2: the windows centred inside the disc, each its own medium as the disc's; with
     # ``outside``, also every other window, each its own background
-    positions = list(rows)
-    wins = wins + [_Window(items[q], ranges[q], opts, p) for q in others]
-    positions += others
+    positions = rows + others
+    wins = [win[q] for q in positions]
     inside_of = {j: abs(centres[q] - c) < a for j, q in enumerate(positions)}
     cov1 = _disc_covariance(rheo, strip, disc, c, a)
 
@@ -268,7 +268,7 @@ def inclusion_refit(
         own = _medium(rheo, _least_squares(res2, np.array(_encode(rheo, start)), lo, hi))
         loss = one.losses(own, c, a) if inside_of[j] else one.losses(disc, c, a, own)
         fits.append((j, own, float(loss[0])))
-    std, disc_std = _std(rheo, strip, wins, fits, disc, c, a, background, inside_of, cov1)
+    std, disc_std = _std(rheo, ones, wins, fits, disc, c, a, background, inside_of, cov1)
     held = [False] * len(fits)
     if held_above is not None:
         # a window inside a disc narrower than it sees too little of the disc to tell its own
@@ -291,7 +291,6 @@ def inclusion_refit(
         "radius": a,
         "disc": disc,
         "disc_std": disc_std,
-        "background": background,
     }
 
 
@@ -318,9 +317,10 @@ def _disc_covariance(rheo, strip, disc: dict, c: float, a: float) -> torch.Tenso
     return _inverse(jac.T @ jac) * float((base1 * base1).sum()) / dof * overlap
 
 
-def _std(rheo, strip, wins, fits, disc, c, a, background, inside_of, cov1) -> tuple[dict, dict]:
-    """Each refitted window's std (module docstring), and the std of stage 1's disc (its medium's,
-    its centre's and its radius's, m: ``cov1``, :func:`_disc_covariance`). A window centred
+def _std(rheo, ones, wins, fits, disc, c, a, background, inside_of, cov1) -> tuple[dict, dict]:
+    """Each refitted window's std (module docstring; ``ones``: stage 2's record of each window
+    alone), and the std of stage 1's disc (its medium's, its centre's and its radius's, m:
+    ``cov1``, :func:`_disc_covariance`). A window centred
     outside the disc (``inside_of[j]`` false) has its own background for parameters and the disc
     (its medium and geometry, stage 1's covariance) for its path."""
     names, p = rheo.names, len(rheo.names)
@@ -331,7 +331,7 @@ def _std(rheo, strip, wins, fits, disc, c, a, background, inside_of, cov1) -> tu
     cov_disc = cov1[: p + 2, : p + 2]
     own_res = []
     for j, own, _ in fits:
-        one = _Strip(rheo, [wins[j]], strip.acq, background)
+        one = ones[j]
         inner = inside_of[j]
         # (the window's medium, its path's medium): the disc's and the background's inside, swapped outside
         pair = (own, background) if inner else (disc, own)
