@@ -726,20 +726,32 @@ def half_spaces():
 
 
 def test_the_layered_path_reads_the_far_medium_of_two_half_spaces(half_spaces):
-    # the windows beyond the change refitted through the path the map finds read the far medium
-    # closer than the uniform model
+    # the windows refitted through the path the map finds read the medium at their centre closer
+    # than the uniform model: those beyond the change the far medium, those before it (their
+    # record holds its reflection, some their lines cross it) the near one
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         m = local_map(half_spaces, window=5e-3)
         lay = local_map(half_spaces, window=5e-3, map_options=MapOptions(path="layered"))
     refit = np.isfinite(lay.quality["interface"])
-    assert refit.sum() >= 2 and np.isnan(m.quality["interface"]).all()
-    np.testing.assert_allclose(lay.quality["interface"][refit], 10e-3, atol=0.8e-3)  # 10.6 mm
-    for name, truth, tol in (("G0", 4500.0, 0.01), ("tau", 0.4e-3, 0.06)):  # 0.4 % and 5 % at most
-        e_lay = np.abs(lay.params[name][refit] / truth - 1)
-        e_uni = np.abs(m.params[name][refit] / truth - 1)
-        assert e_lay.max() < tol and e_lay.mean() < 0.5 * e_uni.mean(), (name, e_lay, e_uni)
+    assert np.isnan(m.quality["interface"]).all()
+    d = lay.quality["interface"][refit]
+    np.testing.assert_allclose(d, d[0])
+    assert abs(d[0] - 10e-3) < 0.8e-3  # 10.6 mm
+    truth = Medium.two_regions(10e-3, (2000.0, 0.5e-3), (4500.0, 0.4e-3)).profile(lay.x)
+    beyond, before = refit & (lay.x > d[0]), refit & (lay.x < d[0])
+    assert beyond.sum() >= 6 and before.sum() >= 4
+    # measured: beyond 0.5 / 6.1 % at most (the uniform model 6.6-25 / 8.5-84 %), before 5.3 / 3.0 %
+    # (the uniform model up to 25 / 13 %)
+    for sel, tols in ((beyond, (0.01, 0.07)), (before, (0.06, 0.04))):
+        for name, tol in zip(("G0", "tau"), tols):
+            e_lay = np.abs(lay.params[name][sel] / truth[name][sel] - 1)
+            e_uni = np.abs(m.params[name][sel] / truth[name][sel] - 1)
+            assert e_lay.max() < tol and e_lay.mean() < 0.5 * e_uni.mean(), (name, e_lay, e_uni)
     assert lay.valid[refit].all()
+    # the windows centred by the interface keep their uniform fit and its mark
+    np.testing.assert_array_equal(np.isfinite(lay.quality["change_reached"]), ~refit)
+    assert (np.abs(lay.x[~refit] - d[0]) < 1.5e-3).all()
     # the windows not refitted are the default map's, bit for bit
     np.testing.assert_array_equal(lay.params["G0"][~refit], m.params["G0"][~refit])
     with pytest.raises(ValueError, match="path must be"):

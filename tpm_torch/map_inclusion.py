@@ -446,12 +446,12 @@ def path_fits(
     path: str, items, ranges, est, profile, *, held_above: float | None = None, **where
 ) -> list[tuple[int, dict[str, Any]]]:
     """(window, fit) of a map's path (``MapOptions.path``: "layered", "inclusion" or "auto"):
-    :func:`tpm_torch.map_path.layered_fits`, :func:`inclusion_fits` (``held_above`` its), or per
+    :func:`tpm_torch.map_path.layered_fits`, :func:`inclusion_fits` (``held_above`` theirs), or per
     depth strip the inclusion path's fits where it finds a disc and the layered path's elsewhere.
     Both read the first fits, each computed before either is applied; a layered fit has an
     ``interface``."""
     discs = inclusion_fits(items, ranges, est, profile, held_above=held_above, **where) if path != "layered" else []
-    halves = layered_fits(items, ranges, est, profile, **where) if path != "inclusion" else []
+    halves = layered_fits(items, ranges, est, profile, held_above=held_above, **where) if path != "inclusion" else []
     nw = where["shape"][1]
     with_disc = {i // nw for i, _ in discs}
     return discs + [(i, f) for i, f in halves if i // nw not in with_disc]

@@ -7,10 +7,14 @@ medium. :func:`layered_refit` refits one depth strip's windows by
 
 1. the near medium and the interface, from the windows that lie entirely before the change (their
    incident and reflected waves modelled; the far medium held at the far windows' median first fit);
-2. each far window's own medium, the near medium and the interface held.
+2. each far window's own medium, the near medium and the interface held;
+3. each window centred before the interface, its own near medium, the far medium (the median of
+   stage 2's) and the interface held.
 
-The far windows are those in the changed medium (:func:`changed_run`): a medium that returns
-beyond the change (an inclusion's far side) is not a half-space, and its windows keep their fit.
+The far windows are those in the changed medium (:func:`changed_run`), with the windows across
+the interface centred beyond it: a medium that returns beyond the change (an inclusion's far
+side) is not a half-space, and its windows keep their fit, as does a window centred within twice
+the interface's std of it.
 
 The far windows' std takes in the path's uncertainty, the near medium's and the interface's
 (stage 1's covariance carried through the far windows' sensitivity to them): what a far window
@@ -130,6 +134,7 @@ def layered_fits(
     opts: Any,
     window: float,
     level: float,
+    held_above: float | None = None,
 ) -> list[tuple[int, dict[str, Any]]]:
     """(window, fit) for every window of a map (``items``, ``ranges`` and the first fit's ``est``,
     depth-major over ``shape`` = (strips, positions)) that two half-spaces refit: where the map's G0
@@ -154,8 +159,24 @@ def layered_fits(
         if not before or not beyond:
             continue
         init = [{n: float(est[n][row + iw]) for n in names} for iw in range(nw)]
+        # the positions before the run: each refitted for its own medium on its centre's side of
+        # the interface the path finds
+        across = list(range(beyond[0]))
         got = layered_refit(
-            items[row : row + nw], ranges[row : row + nw], before, beyond, init, x_c, window, rheo, opts, level
+            items[row : row + nw],
+            ranges[row : row + nw],
+            before,
+            beyond,
+            init,
+            x_c,
+            window,
+            rheo,
+            opts,
+            level,
+            across=across,
+            centres=centres,
+            lasts=last,
+            held_above=held_above,
         )
         if got is None:
             continue
@@ -211,8 +232,19 @@ def layered_refit(
     rheo: Any,
     opts: Any,
     level: float,
+    across: Sequence[int] = (),
+    centres: Sequence[float] | None = None,
+    lasts: Sequence[float] | None = None,
+    held_above: float | None = None,
 ) -> dict[str, Any] | None:
     """Refit one strip's windows ``far_positions`` by two half-spaces (module docstring).
+
+    ``across``: further positions (before ``far_positions``), refitted where their centre
+    (``centres``, m, by position) lies clear of the fitted interface: for the near medium before
+    it, for the far one beyond it where their last line (``lasts``, m) reaches it. Such a window
+    whose refit leaves a parameter's std
+    above ``held_above`` times its value keeps its first fit (a uniform fit across the change,
+    whose variation term the map adds).
 
     ``items``, ``ranges`` and ``init`` (the first fit's estimates) are indexed by position;
     ``interface`` (m) is the map's estimate of the change, and the fitted one stays within
@@ -228,7 +260,7 @@ def layered_refit(
     if not near_rows or not far_rows:
         return None
     bounds = rheo.bounds(opts.bounds)
-    longest = max(near_rows + far_rows, key=lambda q: items[q].t.size)
+    longest = max(near_rows + far_rows + [q for q in across if ranges[q] is not None], key=lambda q: items[q].t.size)
     acq_full = opts.acquisition(items[longest])
     nears = _Problem(rheo, [_Window(items[q], ranges[q], opts, p) for q in near_rows], acq_full)
     fars = _Problem(rheo, [_Window(items[q], ranges[q], opts, p) for q in far_rows], acq_full)
@@ -260,57 +292,145 @@ def layered_refit(
     near = {n: v.detach() for n, v in rheo.from_unconstrained(u_near[:p].reshape(1, p), bounds).items()}
     d = place(u_near[p:]).detach()
 
-    # stage 2: each far window's medium, the near medium and the interface held
+    # stage 2: each far window's medium, the near medium and the interface held; the windows
+    # across the interface whose centre lies beyond it join them (their uniform fits read the two
+    # media as one); a window centred within twice the interface's std of it keeps its first fit,
+    # its side not known
+    with torch.no_grad():
+        cov_path = _path_covariance(rheo, nears, near, d, far_median)
+    clear = 2 * math.sqrt(max(float(cov_path[-1, -1]), 0.0))
+    if centres is None or lasts is None:
+        across = []
+    across = [q for q in across if ranges[q] is not None and abs(centres[q] - float(d)) > clear]
+    joined = [q for q in across if centres[q] > float(d) and lasts[q] >= float(d)]
+    if joined:
+        far_rows = joined + far_rows
+        fars = _Problem(rheo, [_Window(items[q], ranges[q], opts, p) for q in joined] + fars.wins, acq_full)
     nf = len(far_rows)
 
     def far_loss(u: Tensor) -> Tensor:
         return fars.losses(rheo.from_unconstrained(u.reshape(nf, p), bounds), near, d).sum()
 
-    u0 = rheo.to_unconstrained({n: torch.tensor([init[q][n] for q in far_rows], dtype=F64) for n in names}, bounds)
+    # the joined windows start from the far medium their uniform fits fall short of
+    first = {n: float(far_median[n]) for n in names}
+    start = [first if q in joined else init[q] for q in far_rows]
+    u0 = rheo.to_unconstrained({n: torch.tensor([s[n] for s in start], dtype=F64) for n in names}, bounds)
     u_far, end2, start2 = _minimise(far_loss, u0.reshape(-1))
     if not (math.isfinite(end2) and end2 <= start2):
         return None
     with torch.no_grad():
         far = rheo.from_unconstrained(u_far.reshape(nf, p), bounds)
         final = fars.losses(far, near, d)
-        std = _far_std(rheo, nears, fars, far, near, d, far_median)
+        std = _side_std(rheo, fars.residuals, fars.wins, far, near, d, cov_path)
     values = {n: far[n].tolist() for n in names}
-    g = np.asarray(values[names[0]])
+    # a second change: a window of the run whose G0 departs from the run's windows before it
+    nj = len(joined)
+    g = np.asarray(values[names[0]])[nj:]
     kept = nf
-    for j in range(1, nf):
+    for j in range(1, nf - nj):
         if abs(g[j] / float(np.median(g[:j])) - 1) > level:
-            kept = j
+            kept = nj + j
             break
-    return {
-        "params": {n: v[:kept] for n, v in values.items()},
-        "std": {n: v[:kept] for n, v in std.items()},
-        "objective": np.sqrt(final.numpy())[:kept].tolist(),
-        "cells": [w.cells for w in fars.wins[:kept]],
-        "kept": far_rows[:kept],
+    take = [j for j in range(kept) if not (j < nj and _loose(rheo, values, std, j, held_above))]
+    values = {n: [v[j] for j in take] for n, v in values.items()}
+    std = {n: [v[j] for j in take] for n, v in std.items()}
+    objective = np.sqrt(final.numpy())
+    out = {
+        "params": values,
+        "std": std,
+        "objective": [float(objective[j]) for j in take],
+        "cells": [fars.wins[j].cells for j in take],
+        "kept": [far_rows[j] for j in take],
         "interface": float(d),
+    }
+    # stage 3: the windows centred before the interface (their record holds its reflection, or
+    # their lines reach it), each its own near medium, the far one (the median of the kept far
+    # fits) and the interface held
+    sides = [q for q in across if centres[q] < float(d)]
+    if sides:
+        wins = [_Window(items[q], ranges[q], opts, p) for q in sides]
+        got = _near_side(rheo, wins, acq_full, bounds, near, out, d, cov_path)
+        if got is not None:
+            take = [j for j in range(len(sides)) if not _loose(rheo, got["params"], got["std"], j, held_above)]
+            for k in ("params", "std"):
+                out[k] = {n: [got[k][n][j] for j in take] + out[k][n] for n in names}
+            out["objective"] = [got["objective"][j] for j in take] + out["objective"]
+            out["cells"] = [got["cells"][j] for j in take] + out["cells"]
+            out["kept"] = [sides[j] for j in take] + out["kept"]
+    return out
+
+
+def _loose(rheo, params: dict, std: dict, j: int, limit: float | None) -> bool:
+    """Whether fit ``j`` leaves a parameter's std above ``limit`` times its value (never without a limit)."""
+    return limit is not None and any(
+        not (math.isfinite(std[n][j]) and std[n][j] <= limit * abs(params[n][j])) for n in rheo.names
+    )
+
+
+def _near_side(
+    rheo, wins: list, acq_full, bounds, near: dict, far_out: dict, d: Tensor, cov_path: Tensor
+) -> dict | None:
+    """Stage 3 of :func:`layered_refit`: each of ``wins`` (across the interface ``d``, centred
+    before it) fitted for its own near medium from stage 1's ``near``, the far medium held at the
+    median of the kept far fits ``far_out`` (their ``params`` and ``std``). The std takes in the
+    held medium's (the median far window's relative std) and the interface's (stage 1's
+    ``cov_path``). None where no far window was kept or the fit does not lower its objective."""
+    names, p, m = rheo.names, len(rheo.names), len(wins)
+    if not far_out["kept"]:
+        return None
+    prob = _Problem(rheo, wins, acq_full)
+    held = {n: torch.tensor([float(np.median(far_out["params"][n]))], dtype=F64) for n in names}
+
+    def loss(u: Tensor) -> Tensor:
+        return prob.losses(held, rheo.from_unconstrained(u.reshape(m, p), bounds), d).sum()
+
+    start = {n: v.reshape(1).expand(m) for n, v in near.items()}
+    u, end, begin = _minimise(loss, rheo.to_unconstrained(start, bounds).reshape(-1))
+    if not (math.isfinite(end) and end <= begin):
+        return None
+    rel = [
+        float(np.median(np.asarray(far_out["std"][n]) / np.asarray(far_out["params"][n])))
+        if rheo.parameter(n).log
+        else float(np.median(far_out["std"][n]))
+        for n in names
+    ]
+    cov_held = torch.diag(torch.tensor([r * r for r in rel] + [float(cov_path[-1, -1])], dtype=F64))
+
+    def residuals(own: dict, far: dict, dd: Tensor) -> list[Tensor]:
+        return prob.residuals(far, own, dd)
+
+    with torch.no_grad():
+        own = rheo.from_unconstrained(u.reshape(m, p), bounds)
+        final = prob.losses(held, own, d)
+        std = _side_std(rheo, residuals, wins, own, held, d, cov_held)
+    return {
+        "params": {n: own[n].tolist() for n in names},
+        "std": std,
+        "objective": np.sqrt(final.numpy()).tolist(),
+        "cells": [w.cells for w in wins],
     }
 
 
-def _far_std(rheo, nears: _Problem, fars: _Problem, far: dict, near: dict, d: Tensor, far_median: dict) -> dict:
-    """Per far window, the std of each parameter: the Gauss-Newton covariance of its residuals in
-    its log parameters (its residual variance per independent cell, as the fit's curvature std),
-    plus the path's covariance (stage 1's: the near medium and the interface, over the near
-    windows) carried through the window's sensitivity to the path."""
+def _side_std(rheo, residuals, wins: list, own: dict, held: dict, d: Tensor, cov_path: Tensor) -> dict:
+    """Per window, the std of each of its own parameters ``own`` (dict of [M]): the Gauss-Newton
+    covariance of its residuals in its log parameters (its residual variance per independent
+    cell, as the fit's curvature std), plus the path's covariance ``cov_path`` (the held medium's
+    log parameters and the interface) carried through the window's sensitivity to the path.
+    ``residuals(own, held, d)`` gives the windows' residuals."""
     names, p = rheo.names, len(rheo.names)
-    base = fars.residuals(far, near, d)
-    path = _path_steps(rheo, near, d)
+    base = residuals(own, held, d)
+    path = _path_steps(rheo, held, d)
     j_own = [
         _diff(
-            fars.residuals(_log_step(rheo, far, n, H_LOG), near, d),
-            fars.residuals(_log_step(rheo, far, n, -H_LOG), near, d),
+            residuals(_log_step(rheo, own, n, H_LOG), held, d),
+            residuals(_log_step(rheo, own, n, -H_LOG), held, d),
             H_LOG,
         )
         for n in names
     ]
-    j_path = [_diff(fars.residuals(far, *plus), fars.residuals(far, *minus), h) for plus, minus, h in path]
-    cov_path = _path_covariance(rheo, nears, near, d, far_median)
+    j_path = [_diff(residuals(own, *plus), residuals(own, *minus), h) for plus, minus, h in path]
     out: dict[str, list] = {n: [] for n in names}
-    for j, (w, r) in enumerate(zip(fars.wins, base)):
+    for j, (w, r) in enumerate(zip(wins, base)):
         a = torch.stack([j_own[i][j] for i in range(p)], -1)  # [N, P]
         b = torch.stack([col[j] for col in j_path], -1)  # [N, P + 1]
         s2 = float((r * r).sum()) / max(w.cells - p, 1.0)
@@ -320,7 +440,7 @@ def _far_std(rheo, nears: _Problem, fars: _Problem, far: dict, near: dict, d: Te
         for i, n in enumerate(names):
             v = float(var[i])
             sd = math.sqrt(max(v, 0.0)) if math.isfinite(v) else math.inf
-            out[n].append(sd * float(far[n][j]) if rheo.parameter(n).log else sd)
+            out[n].append(sd * float(own[n][j]) if rheo.parameter(n).log else sd)
     return out
 
 
@@ -329,8 +449,8 @@ def _diff(plus: list[Tensor], minus: list[Tensor], h: float) -> list[Tensor]:
 
 
 def _path_steps(rheo, near: dict, d: Tensor) -> list[tuple]:
-    """((near, d) + step, (near, d) - step, h) for each path parameter: the near medium's log
-    parameters, then the interface."""
+    """((near, d) + step, (near, d) - step, h) for each path parameter: the held medium's
+    (``near``) log parameters, then the interface."""
     steps = [((_log_step(rheo, near, n, H_LOG), d), (_log_step(rheo, near, n, -H_LOG), d), H_LOG) for n in rheo.names]
     return steps + [((near, d + H_INTERFACE), (near, d - H_INTERFACE), H_INTERFACE)]
 

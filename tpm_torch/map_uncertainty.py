@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["disc_edge_terms", "edge_term", "noise_floor"]
+__all__ = ["edge_term", "noise_floor", "path_edge_terms"]
 
 
 def noise_floor(
@@ -69,27 +69,33 @@ def edge_term(
     return 0.5 * np.maximum(0.0, spread - 2.0 * np.where(np.isfinite(std), std, 0.0))
 
 
-def disc_edge_terms(
+def path_edge_terms(
     values: np.ndarray,
     std: np.ndarray,
     usable: np.ndarray,
     centre: np.ndarray,
     radius: np.ndarray,
+    interface: np.ndarray,
     *,
     x: np.ndarray,
     z: np.ndarray,
     span: float,
 ) -> np.ndarray:
-    """:func:`edge_term` for a map whose windows a disc's field refitted: ``centre`` and ``radius``
-    [B] (m) their disc, NaN at the other windows. Such a window stands for the medium at its centre
-    ``x``, the edge between the disc and the background modelled: its variation is that of the
-    windows on its side (inside: its fellow refits; outside: those and the windows clear of the
-    disc), not across the edge. The other windows keep :func:`edge_term` over all ``usable``."""
-    refit = np.isfinite(centre)
-    inside = refit & (np.abs(x - np.where(refit, centre, 0.0)) < np.where(refit, radius, 0.0))
-    side = np.where(inside, 1.0, np.where(refit, -1.0, 0.0))
+    """:func:`edge_term` for a map whose windows a path refitted: ``centre`` and ``radius`` [B] (m)
+    the disc of the windows a disc's field refitted, ``interface`` [B] (m) that of the windows two
+    half-spaces refitted, NaN at the other windows. Such a window stands for the medium at its
+    centre, the change modelled: its variation is that of the windows on its side, not across the
+    change (a disc's inside: its fellow refits; outside: those and the windows clear of the disc;
+    beyond an interface: its fellow refits there; before it: those and the windows no path
+    refitted). The other windows keep :func:`edge_term` over all ``usable``."""
+    disc = np.isfinite(centre)
+    inside = disc & (np.abs(x - np.where(disc, centre, 0.0)) < np.where(disc, radius, 0.0))
+    layered = np.isfinite(interface)
+    beyond = layered & (x > np.where(layered, interface, 0.0))
+    side = np.where(inside, 1.0, np.where(disc, -1.0, np.where(beyond, 2.0, np.where(layered, 3.0, 0.0))))
     e = edge_term(values, std, usable, x=x, z=z, span=span)
-    for s, same in ((1.0, side == 1.0), (-1.0, side != 1.0)):
+    cases = ((1.0, side == 1.0), (-1.0, side <= 0.0), (2.0, side == 2.0), (3.0, (side == 3.0) | (side == 0.0)))
+    for s, same in cases:
         mine = side == s
         if mine.any():
             e = np.where(mine, edge_term(values, std, usable & same, x=x, z=z, span=span), e)

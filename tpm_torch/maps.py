@@ -89,7 +89,7 @@ from .map_record import (
     uniform_changes,
 )
 from .map_result import MapResult
-from .map_uncertainty import disc_edge_terms, edge_term, noise_floor
+from .map_uncertainty import edge_term, noise_floor, path_edge_terms
 from .map_windows import DEFAULT_WINDOW, batch_ranges, check_outward, window_ranges, window_starts
 from .rheology import get_model
 
@@ -178,10 +178,11 @@ class MapOptions:
         acquisition in a medium uniform from the push. ``"layered"``: where the refined map shows
         the medium uniform from the push up to a change (the positions :func:`uniform_before`
         passes, with a change ahead, located by :func:`change_positions`), each depth strip's
-        windows entirely beyond that change are refitted by two half-spaces
+        windows beyond that change are refitted by two half-spaces
         (:func:`tpm_torch.map_path.layered_refit`): the near medium and the interface from the
-        windows before the change (their reflection modelled), then each far window's own medium,
-        its std taking in the path's. A refit is kept where it matches the window's peaks at least
+        windows before the change (their reflection modelled), then each far window's own medium
+        and each window across the interface its own medium on its centre's side, its std taking
+        in the path's. A refit is kept where it matches the window's peaks at least
         as well as the uniform model (eq. 23) and the window lies before any second change. 2D
         pushes only; ``quality["interface"]`` holds the interface of each refitted window (NaN
         elsewhere). ``"inclusion"``: where a strip's refined profile departs from the medium
@@ -470,9 +471,9 @@ def local_map(
     std_noise = std
     if method == "refined" and mo.edge_span > 0:
         span = mo.edge_span * mo.window
-        discs = marks["disc_centre"], marks["disc_radius"]
+        paths = marks["disc_centre"], marks["disc_radius"], marks["interface"]
         std = {
-            n: np.hypot(s, disc_edge_terms(est[n], s, pooled, *discs, x=xs, z=zs, span=span))
+            n: np.hypot(s, path_edge_terms(est[n], s, pooled, *paths, x=xs, z=zs, span=span))
             for n, s in std_noise.items()
         }
     for i in range(B):
