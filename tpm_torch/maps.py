@@ -178,12 +178,13 @@ class MapOptions:
         acquisition in a medium uniform from the push. ``"layered"``: where the refined map shows
         the medium uniform from the push up to a change (the positions :func:`uniform_before`
         passes, with a change ahead, located by :func:`change_positions`), each depth strip's
-        windows beyond that change are refitted by two half-spaces
+        windows up to any second change are refitted by two half-spaces
         (:func:`tpm_torch.map_path.layered_refit`): the near medium and the interface from the
-        windows before the change (their reflection modelled), then each far window's own medium
-        and each window across the interface its own medium on its centre's side, its std taking
-        in the path's. A refit is kept where it matches the window's peaks at least
-        as well as the uniform model (eq. 23) and the window lies before any second change. 2D
+        windows before the change (their reflection modelled), then each window's own medium on
+        its centre's side of the interface, the other side held, its std taking in the path's. A
+        refit is kept where it matches the window's peaks at least as well as the uniform model
+        (eq. 23); a window centred within twice the interface's std of it, or across it with a
+        refit whose std exceeds ``max_rel_std``, keeps its uniform fit. 2D
         pushes only; ``quality["interface"]`` holds the interface of each refitted window (NaN
         elsewhere). ``"inclusion"``: where a strip's refined profile departs from the medium
         uniform from the push and returns within the line, the disc's centre, radius and medium

@@ -81,10 +81,11 @@ def register(sub, common) -> None:
         choices=("uniform", "layered", "inclusion", "auto"),
         default=None,
         help="the model of the windows beyond a change: 'uniform' (the default: every window uniform from the "
-        "push), 'layered' (the windows in the changed medium refitted by two half-spaces through the near "
-        "medium and the interface the map finds) or 'inclusion' (where the medium changes and returns, a disc "
-        "and the background fitted by its exact field and the strip's windows refitted) or 'auto' (each depth "
-        "strip the inclusion path where it finds a disc, else the layered path); a 2D push only",
+        "push), 'layered' (the windows of a strip with a change ahead refitted by two half-spaces, each "
+        "for the medium on its side of the interface the map finds) or 'inclusion' (where the medium changes "
+        "and returns, a disc and the background fitted by its exact field and the strip's windows refitted) "
+        "or 'auto' (each depth strip the inclusion path where it finds a disc, else the layered path); a 2D "
+        "push only",
     )
     _add_push(p, unknown=True)
     _add_data(p)
