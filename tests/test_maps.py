@@ -415,6 +415,30 @@ def test_edge_term_is_half_the_variation_across_a_window_beyond_its_noise():
     assert np.all(edge_term(values, std, usable, x=x, z=np.arange(7.0), span=6e-3) == 0.0)
 
 
+def test_path_refits_take_the_variation_on_their_side_of_the_change():
+    from tpm_torch.map_uncertainty import edge_term, path_edge_terms
+
+    # the step of the test above; two half-spaces refitted the windows but the third (centred by
+    # the interface at 4 mm, its uniform fit 4)
+    x = np.arange(7) * 1.5e-3
+    values = np.array([2.0, 2.0, 4.0, 6.0, 6.0, 6.0, 6.0])
+    std, usable, z, none = np.full(7, 0.1), np.ones(7, bool), np.zeros(7), np.full(7, np.nan)
+    interface = np.where(np.arange(7) == 2, np.nan, 4e-3)
+    got = path_edge_terms(values, std, usable, none, none, interface, x=x, z=z, span=6e-3)
+    # before it: the windows of its side and the unrefitted one (range 2); beyond it: its fellow
+    # refits alone; the unrefitted window the whole range (4)
+    np.testing.assert_allclose(got, [0.9, 0.9, 1.9, 0.0, 0.0, 0.0, 0.0], rtol=1e-12)
+    # no refit: the plain variation term
+    plain = edge_term(values, std, usable, x=x, z=z, span=6e-3)
+    np.testing.assert_array_equal(path_edge_terms(values, std, usable, none, none, none, x=x, z=z, span=6e-3), plain)
+    # a disc of radius 2 mm about 6 mm refitted every window: inside (4.5, 6, 7.5 mm) its fellows
+    # alone, outside those and the windows clear of it
+    disc = np.array([2.0, 2.0, 2.0, 6.0, 6.0, 6.0, 2.0])
+    centre, radius = np.full(7, 6e-3), np.full(7, 2e-3)
+    got = path_edge_terms(disc, std, usable, centre, radius, none, x=x, z=z, span=6e-3)
+    np.testing.assert_allclose(got, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], atol=1e-12)
+
+
 def test_a_refined_map_adds_its_variation_to_the_noise_std():
     from tpm_torch.maps import edge_term
 
