@@ -1,9 +1,10 @@
-"""The layered path of a map's far windows: refits beyond a change by two half-spaces.
+"""The layered path of a map's windows by a change: refits by two half-spaces.
 
 A window beyond a change of the medium sees a wave that crossed the change: its spectrum carries
 the near medium's delay and loss, which a uniform model from the push ascribes to the window's own
-medium. :func:`layered_refit` refits one depth strip's windows by
-:func:`tpm_torch.forward.layered.two_layer_velocity` in two stages:
+medium; a window before it holds the change's reflection, and one across it two media.
+:func:`layered_refit` refits one depth strip's windows by
+:func:`tpm_torch.forward.layered.two_layer_velocity` in three stages:
 
 1. the near medium and the interface, from the windows that lie entirely before the change (their
    incident and reflected waves modelled; the far medium held at the far windows' median first fit);
@@ -14,14 +15,15 @@ medium. :func:`layered_refit` refits one depth strip's windows by
 The far windows are those in the changed medium (:func:`changed_run`), with the windows across
 the interface centred beyond it: a medium that returns beyond the change (an inclusion's far
 side) is not a half-space, and its windows keep their fit, as does a window centred within twice
-the interface's std of it.
+the interface's std of it or within a line pitch, and a window across the interface whose refit
+leaves a std above the map's limit.
 
-The far windows' std takes in the path's uncertainty, the near medium's and the interface's
-(stage 1's covariance carried through the far windows' sensitivity to them): what a far window
-reads of tau moves several times as much as the near medium's tau (``docs/benchmarks/layered.md``).
-A refitted window whose G0 departs from the median of the refitted windows before it by more than
-the map's change level lies beyond a second change, which two half-spaces do not hold: it and the
-windows after it keep their first fit.
+Each refit's std takes in the path's uncertainty (beyond the interface the near medium's and the
+interface's, stage 1's covariance carried through the window's sensitivity to them; before it the
+far medium's and the interface's): what a far window reads of tau moves several times as much as
+the near medium's tau (``docs/benchmarks/layered.md``). A far window whose G0 departs from the
+median of the far windows before it by more than the map's change level lies beyond a second
+change, which two half-spaces do not hold: it and the windows after it keep their first fit.
 """
 
 from __future__ import annotations
@@ -294,11 +296,12 @@ def layered_refit(
 
     # stage 2: each far window's medium, the near medium and the interface held; the windows
     # across the interface whose centre lies beyond it join them (their uniform fits read the two
-    # media as one); a window centred within twice the interface's std of it keeps its first fit,
-    # its side not known
+    # media as one); a window centred within twice the interface's std of it, or within a line
+    # pitch (the interface lies between two lines), keeps its first fit, its side not known
     with torch.no_grad():
         cov_path = _path_covariance(rheo, nears, near, d, far_median)
-    clear = 2 * math.sqrt(max(float(cov_path[-1, -1]), 0.0))
+    pitch = float(np.median(np.diff(np.asarray(items[longest].x))))
+    clear = max(2 * math.sqrt(max(float(cov_path[-1, -1]), 0.0)), pitch)
     if centres is None or lasts is None:
         across = []
     across = [q for q in across if ranges[q] is not None and abs(centres[q] - float(d)) > clear]

@@ -183,8 +183,8 @@ class MapOptions:
         windows before the change (their reflection modelled), then each window's own medium on
         its centre's side of the interface, the other side held, its std taking in the path's. A
         refit is kept where it matches the window's peaks at least as well as the uniform model
-        (eq. 23); a window centred within twice the interface's std of it, or across it with a
-        refit whose std exceeds ``max_rel_std``, keeps its uniform fit. 2D
+        (eq. 23); a window centred within twice the interface's std of it or a line pitch, or
+        across it with a refit whose std exceeds ``max_rel_std``, keeps its uniform fit. 2D
         pushes only; ``quality["interface"]`` holds the interface of each refitted window (NaN
         elsewhere). ``"inclusion"``: where a strip's refined profile departs from the medium
         uniform from the push and returns within the line, the disc's centre, radius and medium
@@ -461,12 +461,16 @@ def local_map(
             marks = keep_path_fits(fits, est, std, objective, cells, names, B)
         refit = np.isfinite(marks["interface"]) | np.isfinite(marks["disc_centre"])
         if opts.uncertainty == "curvature" and np.isfinite(objective).any():
-            # the uniform model's windows pool the residual variance among themselves; a path's refit
-            # keeps its own std (its curvature and the path's: docs/benchmarks/maps.md, the paths'
-            # spread / reported std)
+            # the uniform model's windows pool the residual variance among themselves, and so do the
+            # layered path's refits before its interface (the near medium's windows, whose path
+            # term is small); the other refits keep their own std (their curvature and the path's:
+            # docs/benchmarks/maps.md, the paths' spread / reported std)
             radius = mo.noise_pool * mo.window
+            face = marks["interface"]
+            before = np.isfinite(face) & (xs < np.where(np.isfinite(face), face, 0.0))
             floor = noise_floor(objective, cells, len(names), pooled & ~refit, x=xs, z=zs, radius=radius)
-            floor = np.where(refit, 1.0, floor)
+            near = noise_floor(objective, cells, len(names), pooled & before, x=xs, z=zs, radius=radius)
+            floor = np.where(before, near, np.where(refit, 1.0, floor))
             for n in names:
                 std[n] = std[n] * np.where(np.isfinite(floor), floor, 1.0)
     std_noise = std
