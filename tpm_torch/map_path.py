@@ -244,9 +244,8 @@ def layered_refit(
     ``across``: further positions (before ``far_positions``), refitted where their centre
     (``centres``, m, by position) lies clear of the fitted interface: for the near medium before
     it, for the far one beyond it where their last line (``lasts``, m) reaches it. Such a window
-    whose refit leaves a parameter's std
-    above ``held_above`` times its value keeps its first fit (a uniform fit across the change,
-    whose variation term the map adds).
+    whose refit leaves a parameter's std above ``held_above`` times its value keeps its first fit
+    (a uniform fit across the change, whose variation term the map adds).
 
     ``items``, ``ranges`` and ``init`` (the first fit's estimates) are indexed by position;
     ``interface`` (m) is the map's estimate of the change, and the fitted one stays within
@@ -262,7 +261,8 @@ def layered_refit(
     if not near_rows or not far_rows:
         return None
     bounds = rheo.bounds(opts.bounds)
-    longest = max(near_rows + far_rows + [q for q in across if ranges[q] is not None], key=lambda q: items[q].t.size)
+    across = [q for q in across if ranges[q] is not None] if centres is not None and lasts is not None else []
+    longest = max(near_rows + far_rows + across, key=lambda q: items[q].t.size)
     acq_full = opts.acquisition(items[longest])
     nears = _Problem(rheo, [_Window(items[q], ranges[q], opts, p) for q in near_rows], acq_full)
     fars = _Problem(rheo, [_Window(items[q], ranges[q], opts, p) for q in far_rows], acq_full)
@@ -302,9 +302,7 @@ def layered_refit(
         cov_path = _path_covariance(rheo, nears, near, d, far_median)
     pitch = float(np.median(np.diff(np.asarray(items[longest].x))))
     clear = max(2 * math.sqrt(max(float(cov_path[-1, -1]), 0.0)), pitch)
-    if centres is None or lasts is None:
-        across = []
-    across = [q for q in across if ranges[q] is not None and abs(centres[q] - float(d)) > clear]
+    across = [q for q in across if abs(centres[q] - float(d)) > clear]
     joined = [q for q in across if centres[q] > float(d) and lasts[q] >= float(d)]
     if joined:
         far_rows = joined + far_rows
